@@ -1,0 +1,61 @@
+# viik: every routine action. `make test` and `make serve` work on a fresh clone.
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+SYSTEM_STAMP := $(VENV)/.system-packages
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+# Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering.
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
+
+.PHONY: install system-packages serve test lint bench train data export evaluate docs clean
+
+$(SYSTEM_STAMP):
+	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); \
+	  else echo "need root to install $(APT_PACKAGES) (or install them yourself)"; exit 1; fi; fi
+	@mkdir -p $(VENV) && touch $@
+
+$(STAMP): pyproject.toml client/pyproject.toml | $(SYSTEM_STAMP)
+	@command -v $(PYTHON) >/dev/null || { echo "$(PYTHON) not found"; exit 1; }
+	[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first and pinned: its CPU wheel; an unpinned torch would pull a CUDA build.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev,bench]' -e ./client
+	touch $@
+
+install: $(SYSTEM_STAMP) $(STAMP)
+
+serve: install
+	$(BIN)/viik serve --host 127.0.0.1 --port 8000
+
+test: install
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+lint: install
+	$(BIN)/ruff check .
+
+bench: install
+	$(BIN)/python -m bench.collision
+	$(BIN)/python -m bench.service
+
+data: install
+	$(BIN)/viik data generate --out data/default --configs 120000 --images 16 --shard-size 60000
+
+train: install
+	$(BIN)/viik train --data data/default --out runs/default --minutes 100
+
+export: install
+	$(BIN)/viik export --checkpoint runs/default/checkpoint.pt --out models/viik-panda-default
+
+evaluate: install
+	$(BIN)/viik evaluate --model models/viik-panda-default --out docs/evaluation
+
+docs: install
+	$(BIN)/python -m bench.scene_pictures
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,73 @@
+"""Hand-built collision cases: known colliding and known free, for self and environment."""
+
+import numpy as np
+
+from viik.collision import SELF_COLLISION_PAIRS, CollisionChecker, compute_allowed_collisions, label_configurations
+from viik.scenes import Box, Scene, Sphere
+
+READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])  # the Panda's "ready" pose
+# Elbow folded so that the hand swings back into the base and shoulder (links 0-2).
+FOLDED = np.array([0.0, 0.2, 0.0, -3.0, 0.0, 0.2, 0.0])
+
+
+def test_ready_pose_is_free_of_self_collision():
+    labels = CollisionChecker().check(READY[None])
+    assert not labels.self_collision[0]
+    assert labels.env_collision is None
+
+
+def test_folded_arm_self_collides():
+    assert CollisionChecker().check(FOLDED[None]).self_collision[0]
+
+
+def test_box_around_the_hand_collides_and_far_box_does_not():
+    checker = CollisionChecker(Scene(obstacles=[Box(size=(0.1, 0.1, 0.1), position=(0.0, 0.0, 0.0))]))
+    # The ready pose's TCP is at (0.307, 0, 0.487), between the open fingers; the hand body
+    # spans z 0.52 .. 0.62 above it.
+    near = Scene(obstacles=[Sphere(radius=0.03, position=(0.307, 0.0, 0.56))])
+    between_fingers = Scene(obstacles=[Sphere(radius=0.01, position=(0.307, 0.0, 0.487))])
+    assert not CollisionChecker(between_fingers).check(READY[None]).env_collision[0]
+    far = Scene(obstacles=[Sphere(radius=0.03, position=(-0.6, 0.6, 1.2))])
+    assert CollisionChecker(near).check(READY[None]).env_collision[0]
+    assert not CollisionChecker(far).check(READY[None]).env_collision[0]
+    # A box overlapping only the fixed base link is ignored: link0 never moves.
+    assert not checker.check(READY[None]).env_collision[0]
+
+
+def test_table_plane_catches_configurations_below_it():
+    table = Scene(obstacles=[Box(size=(2.0, 2.0, 0.05), position=(0.0, 0.0, -0.025))])
+    down = READY.copy()
+    down[1] = 1.7   # shoulder pitched fully forward: the hand goes below the table top
+    down[3] = -0.1
+    labels = CollisionChecker(table).check(np.stack([READY, down]))
+    assert labels.env_collision.tolist() == [False, True]
+
+
+def test_env_distance_is_positive_when_free_and_zero_in_contact():
+    scene = Scene(obstacles=[Sphere(radius=0.05, position=(0.307, 0.3, 0.56))])
+    checker = CollisionChecker(scene)
+    d_free = checker.env_distance_from_transforms(checker.link_transforms(READY[None]))[0]
+    assert 0.0 < d_free < 0.3
+    touching = Scene(obstacles=[Sphere(radius=0.05, position=(0.307, 0.0, 0.56))])
+    c2 = CollisionChecker(touching)
+    assert c2.env_distance_from_transforms(c2.link_transforms(READY[None]))[0] == 0.0
+
+
+def test_parallel_labels_equal_serial_labels():
+    rng = np.random.default_rng(0)
+    from viik.robot import sample_configurations
+
+    q = sample_configurations(600, rng)
+    scene = Scene(obstacles=[Box(size=(0.4, 0.4, 0.4), position=(0.5, 0.0, 0.3))])
+    serial = CollisionChecker(scene).check(q)
+    parallel = label_configurations(q, scene, processes=2)
+    assert (serial.self_collision == parallel.self_collision).all()
+    assert (serial.env_collision == parallel.env_collision).all()
+    assert 0 < serial.env_collision.mean() < 1
+
+
+def test_allowed_collision_list_is_reproduced_on_fewer_samples():
+    # Fewer samples can only miss rare pairs, never invent one the frozen list lacks.
+    derived = set(compute_allowed_collisions(n=300, seed=0))
+    assert derived <= set(SELF_COLLISION_PAIRS)
+    assert len(derived) >= len(SELF_COLLISION_PAIRS) // 2

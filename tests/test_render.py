@@ -1,0 +1,45 @@
+"""Rendering: shape, determinism for a seed, the robot actually drawn, jitter changes pixels."""
+
+import numpy as np
+
+from viik.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
+from viik.scenes import load_scene
+
+Q = np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
+
+
+def test_views_shape_and_determinism():
+    renderer = SceneRenderer(load_scene("env-3"))
+    a = renderer.render(Q, TRAINING_AUGMENTATION, seed=3)
+    b = renderer.render(Q, TRAINING_AUGMENTATION, seed=3)
+    assert list(a) == DEFAULT_RIG.names
+    for name in a:
+        assert a[name].shape == (128, 128, 3) and a[name].dtype == np.uint8
+        assert np.array_equal(a[name], b[name])
+    assert stack_views(a).shape == (4, 3, 128, 128)
+    renderer.close()
+
+
+def test_robot_configuration_and_jitter_change_the_image():
+    renderer = SceneRenderer(load_scene("env-1"))
+    base = renderer.render(Q)
+    moved = renderer.render(Q + np.array([1.0, 0, 0, 0, 0, 0, 0]))
+    jittered = renderer.render(Q, TRAINING_AUGMENTATION, seed=1)
+    renderer.close()
+    assert (base["front"] != moved["front"]).mean() > 0.01
+    assert (base["front"] != jittered["front"]).mean() > 0.001
+    # Without jitter the nominal rig is reproduced exactly.
+    assert all(np.array_equal(base[k], SceneRenderer(load_scene("env-1")).render(Q)[k]) for k in base)
+
+
+def test_rig_json_round_trip_and_intrinsics():
+    rig = CameraRig.from_json(DEFAULT_RIG.to_json())
+    assert rig == DEFAULT_RIG
+    K = DEFAULT_RIG.views[0].intrinsics(128, 128)
+    assert K[0, 2] == 64 and K[1, 2] == 64 and np.isclose(K[0, 0], 64 / np.tan(np.radians(30)))
+    T = DEFAULT_RIG.views[0].extrinsics()
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    # The camera looks along its -z axis at the target.
+    look = -T[:3, 2]
+    to_target = np.subtract(DEFAULT_RIG.views[0].target, DEFAULT_RIG.views[0].position)
+    np.testing.assert_allclose(look, to_target / np.linalg.norm(to_target), atol=1e-12)

@@ -1,0 +1,137 @@
+"""Closed-form Panda IK given the redundant joint q7 (after He & Liu, 2021).
+
+He, Y. and Liu, S., "Analytical Inverse Kinematics for Franka Emika Panda - a Geometrical
+Solver for 7-DOF Manipulators with Unconventional Design", ICCAR 2021. Fixing q7 removes
+the redundancy; what is left has closed-form solutions, derived here from the modified-DH
+chain (a3 = 0.0825, a4 = -0.0825, a6 = 0.088, d1 = 0.333, d3 = 0.316, d5 = 0.384):
+
+1. Flange from TCP: T_F = T_tcp Trans_z(-0.1034) Rot_z(pi/4); O7 = O_F - 0.107 z_F.
+2. Frame 6 from q7: R6 = R7 Rot_z(-q7) Rot_x(-pi/2), O6 = O7 - 0.088 x6.
+3. q4 from the shoulder-wrist distance |O6 - S|, S = (0, 0, 0.333) (all of joints 1-3
+   pass through S): |u|^2 + |v|^2 - |O6 - S|^2 = 2 (alpha cos q4 + beta sin q4).
+4. q5, q6 from S seen in frame 6, S_6 = R6^T (S - O6) = (c6 P c5 + s6 Q, -s6 P c5 + c6 Q,
+   P s5) with P, Q functions of q4 alone.
+5. q1, q2, q3: R0_3 = R6 (R3_6)^T is a ZYZ Euler rotation Rot_z(q1) Rot_y(q2) Rot_z(q3).
+
+Up to 2 (q4) x 2 (q5) x 2 (q2) = 8 branches per pose; branches outside the joint limits
+are dropped. The result is exact up to round-off wherever the pose is reachable with the
+given q7.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from viik.robot import JOINT_LOWER, JOINT_UPPER
+
+__all__ = ["analytic_ik", "nearest_analytic_solution"]
+
+D1, D3, D5, A3, A6, D_FLANGE, TCP_OFFSET = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107, 0.1034
+# Step 3 constants: u = S - O4, v = O6 - O4 in frame 3.
+_U2 = A3**2 + D3**2
+_V2 = A3**2 + D5**2
+_ALPHA = A3**2 - D3 * D5
+_BETA = A3 * D5 + D3 * A3
+
+
+def _rot_z(t: np.ndarray) -> np.ndarray:
+    c, s = np.cos(t), np.sin(t)
+    out = np.zeros(t.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1
+    return out
+
+
+_RX_POS = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])   # Rot_x(+pi/2)
+_RX_NEG = _RX_POS.T                                        # Rot_x(-pi/2)
+
+
+def _wrap_into(q: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Shift angles by multiples of 2 pi into [lo, hi] where possible."""
+    q = (q + np.pi) % (2 * np.pi) - np.pi
+    q = np.where(q < lo, q + 2 * np.pi, q)
+    return np.where(q > hi, q - 2 * np.pi, q)
+
+
+def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All closed-form solutions for TCP targets (N, 4, 4) and joint-7 angles (N,).
+
+    Returns (N, 8, 7) joint angles and an (N, 8) mask of the branches that are real and
+    within the joint limits.
+    """
+    T = np.asarray(T_tcp, float).reshape(-1, 4, 4)
+    q7 = np.asarray(q7, float).reshape(-1)
+    n = len(T)
+    R_tcp, p_tcp = T[:, :3, :3], T[:, :3, 3]
+    R7 = R_tcp @ _rot_z(np.full(n, np.pi / 4))
+    p_flange = p_tcp - TCP_OFFSET * R_tcp[:, :, 2]
+    O7 = p_flange - D_FLANGE * R7[:, :, 2]
+    R6 = R7 @ _rot_z(-q7) @ _RX_NEG
+    O6 = O7 - A6 * R6[:, :, 0]
+    S = np.array([0.0, 0.0, D1])
+    L2 = ((O6 - S) ** 2).sum(-1)
+
+    # q4: alpha c4 + beta s4 = K = R cos(q4 - phi).
+    K = (_U2 + _V2 - L2) / 2
+    radius = np.hypot(_ALPHA, _BETA)
+    phi = np.arctan2(_BETA, _ALPHA)
+    c = K / radius
+    ok4 = np.abs(c) <= 1
+    delta = np.arccos(np.clip(c, -1, 1))
+    q4 = np.stack([phi + delta, phi - delta], axis=1)                     # (N, 2)
+    q4 = _wrap_into(q4, JOINT_LOWER[3], JOINT_UPPER[3])
+    s4, c4 = np.sin(q4), np.cos(q4)
+    P = A3 - A3 * c4 - D3 * s4
+    Q = A3 * s4 - D3 * c4 - D5
+
+    S6 = np.einsum("nji,nj->ni", R6, S - O6)                              # (N, 3)
+    ratio = S6[:, None, 2] / np.where(np.abs(P) < 1e-12, 1e-12, P)
+    ok5 = np.abs(ratio) <= 1
+    a5 = np.arcsin(np.clip(ratio, -1, 1))
+    q5 = np.stack([a5, np.pi - a5], axis=2)                               # (N, 2, 2)
+    q5 = _wrap_into(q5, JOINT_LOWER[4], JOINT_UPPER[4])
+    Pc5 = P[:, :, None] * np.cos(q5)
+    q6 = np.arctan2(Q[:, :, None], Pc5) - np.arctan2(S6[:, None, None, 1], S6[:, None, None, 0])
+    q6 = _wrap_into(q6, JOINT_LOWER[5], JOINT_UPPER[5])
+
+    # R3_6 = Rx(pi/2) Rz(q4) Rx(-pi/2) Rz(q5) Rx(pi/2) Rz(q6);  R0_3 = R6 R3_6^T.
+    q4b = np.broadcast_to(q4[:, :, None], q5.shape)
+    R36 = _RX_POS @ _rot_z(q4b) @ _RX_NEG @ _rot_z(q5) @ _RX_POS @ _rot_z(q6)
+    M = R6[:, None, None] @ np.swapaxes(R36, -1, -2)                     # (N, 2, 2, 3, 3)
+    sb = np.hypot(M[..., 0, 2], M[..., 1, 2])
+    q2p = np.arctan2(sb, M[..., 2, 2])
+    q1p = np.arctan2(M[..., 1, 2], M[..., 0, 2])
+    q3p = np.arctan2(M[..., 2, 1], -M[..., 2, 0])
+    q1 = np.stack([q1p, np.arctan2(-M[..., 1, 2], -M[..., 0, 2])], axis=-1)   # (N, 2, 2, 2)
+    q2 = np.stack([q2p, -q2p], axis=-1)
+    q3 = np.stack([q3p, np.arctan2(-M[..., 2, 1], M[..., 2, 0])], axis=-1)
+
+    shape = q1.shape
+    full = np.stack([
+        q1, q2, q3,
+        np.broadcast_to(q4[:, :, None, None], shape),
+        np.broadcast_to(q5[..., None], shape),
+        np.broadcast_to(q6[..., None], shape),
+        np.broadcast_to(q7[:, None, None, None], shape),
+    ], axis=-1).reshape(n, 8, 7)
+    real = (np.broadcast_to(ok4[:, None, None, None], shape) & np.broadcast_to(ok5[:, :, None, None], shape)).reshape(n, 8)
+    within = ((full >= JOINT_LOWER - 1e-9) & (full <= JOINT_UPPER + 1e-9)).all(-1)
+    return full, real & within
+
+
+def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each seed (N, 7): the closed-form solution with the seed's q7 nearest to the seed.
+
+    Returns (N, 7) configurations (the seed itself where no branch exists) and an (N,)
+    mask of the seeds that got an analytic solution.
+    """
+    q_seed = np.asarray(q_seed, float).reshape(-1, 7)
+    T = np.asarray(T_tcp, float)
+    if T.ndim == 2:
+        T = np.broadcast_to(T, (len(q_seed), 4, 4))
+    q7 = np.clip(q_seed[:, 6], JOINT_LOWER[6], JOINT_UPPER[6])
+    solutions, valid = analytic_ik(T, q7)
+    dist = np.where(valid, np.abs(solutions - q_seed[:, None]).sum(-1), np.inf)
+    best = dist.argmin(1)
+    found = np.isfinite(dist[np.arange(len(best)), best])
+    out = np.where(found[:, None], solutions[np.arange(len(best)), best], q_seed)
+    return out, found

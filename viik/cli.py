@@ -1,0 +1,214 @@
+"""The ``viik`` command line: scenes, data, train, evaluate, export, serve."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "training_scenes", "unseen_scenes"]
+
+
+def training_scenes(n_procedural: int = 20) -> list:
+    """The default model's training scenes: the ten built-ins plus seeded procedural ones."""
+    from viik.scenes import FAMILIES, builtin_scene_ids, generate_scene, load_scene
+
+    scenes = [load_scene(s) for s in builtin_scene_ids()]
+    clutters = ("low", "medium", "high")
+    for i in range(n_procedural):
+        family, clutter = FAMILIES[i % len(FAMILIES)], clutters[(i // len(FAMILIES)) % 3]
+        scenes.append(generate_scene(family, 1000 + i, clutter, name=f"proc-{family}-{clutter}-{1000 + i}"))
+    return scenes
+
+
+def unseen_scenes() -> list:
+    """Five procedural scenes (one per family) that no training set contains."""
+    from viik.scenes import FAMILIES, generate_scene
+
+    clutters = ("medium", "low", "medium", "low", "medium")
+    return [generate_scene(f, 9000 + i, c, name=f"unseen-{f}-{9000 + i}") for i, (f, c) in
+            enumerate(zip(FAMILIES, clutters))]
+
+
+def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:
+    from viik.collision import CollisionChecker
+    from viik.robot import sample_configurations
+    from viik.scenes import load_scene
+
+    q = sample_configurations(samples, seed)
+    transforms = CollisionChecker.link_transforms(q)
+    rows = []
+    self_flags = CollisionChecker(None).self_collision_from_transforms(transforms)
+    for sid in scene_ids:
+        scene = load_scene(sid)
+        env = CollisionChecker(scene).env_collision_from_transforms(transforms)
+        rows.append({"scene": sid, "family": scene.family, "clutter": scene.clutter,
+                     "obstacles": len(scene.obstacles), "env_collision_rate": float(env.mean()),
+                     "self_collision_rate": float(self_flags.mean())})
+    return rows
+
+
+def cmd_scenes_list(args) -> int:
+    from viik.scenes import builtin_scene_ids
+
+    rows = _scene_rates(builtin_scene_ids(), args.samples, args.seed)
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"{'scene':8} {'family':10} {'clutter':8} {'obstacles':>9} {'env-collision':>14}")
+    for r in rows:
+        print(f"{r['scene']:8} {r['family']:10} {r['clutter']:8} {r['obstacles']:>9} {100 * r['env_collision_rate']:>13.1f}%")
+    mean = np.mean([r["env_collision_rate"] for r in rows])
+    print(f"mean env-collision {100 * mean:.1f}%, self-collision {100 * rows[0]['self_collision_rate']:.1f}% "
+          f"({args.samples} uniform configurations, seed {args.seed})")
+    return 0
+
+
+def _parse_config(text: str | None) -> np.ndarray:
+    from viik.robot import JOINT_LOWER, JOINT_UPPER
+
+    if text is None:
+        return np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
+    try:
+        q = np.array([float(v) for v in text.replace(",", " ").split()])
+    except ValueError:
+        raise SystemExit(f"--config: expected 7 numbers (radians), got {text!r}") from None
+    if q.shape != (7,) or not np.isfinite(q).all():
+        raise SystemExit(f"--config: expected 7 finite numbers (radians), got {text!r}")
+    if (q < JOINT_LOWER - 1e-9).any() or (q > JOINT_UPPER + 1e-9).any():
+        raise SystemExit(f"--config: {q.tolist()} is outside the joint limits {JOINT_LOWER.tolist()} .. "
+                         f"{JOINT_UPPER.tolist()}")
+    return q
+
+
+def _scene_arg(name: str):
+    from viik.scenes import load_scene
+
+    try:
+        return load_scene(name)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
+
+
+def cmd_scenes_show(args) -> int:
+    from PIL import Image
+
+    from viik.render import contact_sheet, render_views
+
+    views = render_views(_scene_arg(args.scene), _parse_config(args.config), seed=args.seed)
+    sheet = contact_sheet(views)
+    if args.scale != 1:
+        sheet = np.asarray(Image.fromarray(sheet).resize((sheet.shape[1] * args.scale, sheet.shape[0] * args.scale),
+                                                         Image.NEAREST))
+    Image.fromarray(sheet).save(args.out)
+    print(f"wrote {args.out} (views {', '.join(views)})")
+    return 0
+
+
+def cmd_scenes_render(args) -> int:
+    from PIL import Image
+
+    from viik.render import DEFAULT_RIG, render_views
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    q = _parse_config(args.config)
+    views = render_views(_scene_arg(args.scene), q, seed=args.seed)
+    files = {}
+    for name, image in views.items():
+        Image.fromarray(image).save(out / f"{name}.png")
+        files[name] = f"{name}.png"
+    meta = {"scene": args.scene, "seed": args.seed, "robot_configuration": q.tolist(), "views": files,
+            "rig": DEFAULT_RIG.to_json()}
+    (out / "views.json").write_text(json.dumps(meta, indent=1))
+    print(f"wrote {len(files)} views and views.json to {out}")
+    return 0
+
+
+def cmd_data_generate(args) -> int:
+    from viik.dataset import DatasetSpec, generate_dataset
+
+    if args.scenes == "default":
+        scenes = training_scenes(args.procedural)
+    else:
+        scenes = [_scene_arg(s) for s in args.scenes.split(",")]
+    spec = DatasetSpec(scenes, args.configs, args.images, args.shard_size, args.seed, args.processes)
+    manifest = generate_dataset(Path(args.out), spec)
+    print(json.dumps(manifest["last_run"]))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from viik.dataset import DatasetError
+    from viik.train import CheckpointError, TrainConfig, train
+
+    model = json.loads(args.model) if args.model else {}
+    cfg = TrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
+                      batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads, device=args.device,
+                      validate_every=args.validate_every, model=model)
+    try:
+        train(cfg)
+    except (DatasetError, CheckpointError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="viik", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    scenes = sub.add_parser("scenes", help="built-in scenes").add_subparsers(dest="action", required=True)
+    p = scenes.add_parser("list", help="the built-in scenes with their measured collision rates")
+    p.add_argument("--samples", type=int, default=5000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_scenes_list)
+    for name, func, help_text in (("show", cmd_scenes_show, "one PNG with all views"),
+                                  ("render", cmd_scenes_render, "one PNG per view + views.json")):
+        p = scenes.add_parser(name, help=help_text)
+        p.add_argument("scene", help="built-in id (env-1 .. env-10) or a scene .json file")
+        p.add_argument("--out", required=True)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--config", help="robot configuration: 7 joint angles in radians")
+        if name == "show":
+            p.add_argument("--scale", type=int, default=1)
+        p.set_defaults(func=func)
+
+    data = sub.add_parser("data", help="training data").add_subparsers(dest="action", required=True)
+    p = data.add_parser("generate", help="label configurations and render image sets (resumable)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--scenes", default="default", help="'default' or comma-separated scene ids/files")
+    p.add_argument("--procedural", type=int, default=20, help="procedural scenes added by 'default'")
+    p.add_argument("--configs", type=int, default=200_000, help="configurations per scene")
+    p.add_argument("--images", type=int, default=16, help="image sets per scene")
+    p.add_argument("--shard-size", type=int, default=100_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--processes", type=int, default=2)
+    p.set_defaults(func=cmd_data_generate)
+
+    p = sub.add_parser("train", help="train VisionFlow (resumes from OUT/checkpoint.pt)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of this run")
+    p.add_argument("--total-steps", type=int, default=200_000, help="length of the cosine schedule")
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--validate-every", type=int, default=1000)
+    p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"blocks": 8, "hidden": 192}\'')
+    p.set_defaults(func=cmd_train)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,309 @@
+"""Exact collision checking of Panda configurations with python-fcl.
+
+Each link's triangle mesh (rtb-data's Panda meshes, MIT licence, loaded by trimesh) is an
+FCL BVH model. A configuration is checked in two stages:
+
+1. a vectorised broad phase over all N configurations at once: bounding spheres of the
+   links (fixed in the link frame) against each other and against the obstacles' world
+   axis-aligned boxes;
+2. an exact FCL narrow phase only for the pairs that survive, link objects placed with
+   ``setTransform`` and pairs checked one by one (python-fcl's broad-phase managers call
+   back into Python per pair and are slower).
+
+Self-collision checks only :data:`SELF_COLLISION_PAIRS`: every link pair except the
+allowed-collision list, which, as MoveIt's setup assistant does for an SRDF, excludes
+adjacent links and pairs that collide in every or in no sampled configuration (see
+:func:`compute_allowed_collisions`). ``panda_link0`` is excluded from environment checks:
+it is bolted to the table and never moves.
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import fcl
+import numpy as np
+import torch
+import trimesh
+
+from viik.robot import LINK_NAMES, panda, sample_configurations
+from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
+
+__all__ = [
+    "SELF_COLLISION_PAIRS",
+    "CollisionChecker",
+    "CollisionLabels",
+    "label_configurations",
+    "LabelPool",
+    "compute_allowed_collisions",
+    "mesh_path",
+]
+
+_MESH_FILES = {
+    "panda_link0": "link0.stl",
+    "panda_link1": "link1.stl",
+    "panda_link2": "link2.stl",
+    "panda_link3": "link3.stl",
+    "panda_link4": "link4.stl",
+    "panda_link5": "link5.stl",
+    "panda_link6": "link6.stl",
+    "panda_link7": "link7.stl",
+    "panda_hand": "hand.stl",
+    "panda_leftfinger": "finger.stl",
+    "panda_rightfinger": "finger.stl",
+}
+
+#: Link index pairs (into LINK_NAMES) checked for self-collision. Produced by
+#: ``compute_allowed_collisions(n=5000, seed=0)`` and frozen here so that labels do not
+#: change when sampling would; ``tests/test_collision.py`` re-derives it on fewer samples.
+SELF_COLLISION_PAIRS: tuple[tuple[int, int], ...] = (
+    (0, 5), (0, 6), (0, 7), (0, 8), (0, 9), (0, 10),
+    (1, 5), (1, 6), (1, 7), (1, 8), (1, 9), (1, 10),
+    (2, 5), (2, 6), (2, 7), (2, 8), (2, 9), (2, 10),
+    (5, 8), (5, 9), (5, 10),
+)
+
+ENV_LINKS = tuple(range(1, len(LINK_NAMES)))
+
+
+def mesh_path(link: str) -> Path:
+    """Path of a link's mesh inside the installed rtb-data package."""
+    import rtbdata
+
+    return Path(rtbdata.__file__).parent / "meshes" / "FRANKA-EMIKA" / "Panda" / _MESH_FILES[link]
+
+
+@functools.cache
+def link_mesh(link: str) -> trimesh.Trimesh:
+    """The link's triangle mesh in the link frame (metres)."""
+    return trimesh.load(mesh_path(link), force="mesh")
+
+
+def _bvh(vertices: np.ndarray, faces: np.ndarray) -> fcl.BVHModel:
+    model = fcl.BVHModel()
+    model.beginModel(len(vertices), len(faces))
+    model.addSubModel(np.asarray(vertices, float), np.asarray(faces, np.int64))
+    model.endModel()
+    return model
+
+
+def _obstacle_geometry(obstacle) -> tuple[fcl.CollisionGeometry, np.ndarray]:
+    """FCL geometry of an obstacle and its corner points (for the world AABB)."""
+    if isinstance(obstacle, Box):
+        half = np.asarray(obstacle.size) / 2
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+        return fcl.Box(*obstacle.size), corners
+    if isinstance(obstacle, Sphere):
+        r = obstacle.radius
+        return fcl.Sphere(r), np.array([[-r, -r, -r], [r, r, r]])
+    if isinstance(obstacle, (Cylinder, Capsule)):
+        r, half = obstacle.radius, obstacle.length / 2
+        cap = r if isinstance(obstacle, Capsule) else 0.0
+        corners = np.array([[sx * r, sy * r, sz * (half + cap)] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        geom = fcl.Capsule(r, obstacle.length) if isinstance(obstacle, Capsule) else fcl.Cylinder(r, obstacle.length)
+        return geom, corners
+    if isinstance(obstacle, Mesh):
+        vertices, faces = obstacle.triangles()
+        return _bvh(vertices, faces), vertices
+    raise TypeError(f"unsupported obstacle type {type(obstacle).__name__}")
+
+
+@dataclass
+class CollisionLabels:
+    """Per-configuration collision flags: ``self_collision`` (N,), ``env_collision`` (N,)."""
+
+    self_collision: np.ndarray
+    env_collision: np.ndarray | None
+
+
+class CollisionChecker:
+    """Self- and environment-collision checks for batches of configurations.
+
+    Example:
+        >>> checker = CollisionChecker(load_scene("env-1"))
+        >>> labels = checker.check(np.zeros((3, 7)))
+    """
+
+    def __init__(self, scene: Scene | None = None, self_pairs=None) -> None:
+        self.self_pairs = np.array(self_pairs if self_pairs is not None else SELF_COLLISION_PAIRS, dtype=int)
+        self._link_objects = []
+        centres, radii = [], []
+        for name in LINK_NAMES:
+            mesh = link_mesh(name)
+            self._link_objects.append(fcl.CollisionObject(_bvh(mesh.vertices, mesh.faces), fcl.Transform()))
+            centre = (mesh.bounds[0] + mesh.bounds[1]) / 2
+            centres.append(centre)
+            radii.append(np.linalg.norm(mesh.vertices - centre, axis=1).max())
+        self._centres, self._radii = np.array(centres), np.array(radii)
+        self._request = fcl.CollisionRequest()
+        self.scene = scene
+        self._obstacles, lo, hi = [], [], []
+        for obstacle in scene.obstacles if scene is not None else []:
+            geom, corners = _obstacle_geometry(obstacle)
+            T = obstacle.transform()
+            self._obstacles.append(fcl.CollisionObject(geom, fcl.Transform(T[:3, :3], T[:3, 3])))
+            world = corners @ T[:3, :3].T + T[:3, 3]
+            lo.append(world.min(0))
+            hi.append(world.max(0))
+        self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+
+    # -- helpers ---------------------------------------------------------------------
+    @staticmethod
+    def link_transforms(q: np.ndarray) -> np.ndarray:
+        """(N, L, 4, 4) float64 link transforms of (N, 7) configurations."""
+        with torch.no_grad():
+            return panda(torch.float64).link_transforms(np.asarray(q, float)).numpy()
+
+    def _sphere_centres(self, transforms: np.ndarray) -> np.ndarray:
+        return np.einsum("nlij,lj->nli", transforms[..., :3, :3], self._centres) + transforms[..., :3, 3]
+
+    def _place(self, link: int, T: np.ndarray) -> fcl.CollisionObject:
+        obj = self._link_objects[link]
+        obj.setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
+        return obj
+
+    def _collide(self, a: fcl.CollisionObject, b: fcl.CollisionObject) -> bool:
+        return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
+
+    # -- public API ------------------------------------------------------------------
+    def self_collision_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
+        """(N,) self-collision flags from (N, L, 4, 4) link transforms."""
+        n = len(transforms)
+        out = np.zeros(n, dtype=bool)
+        if len(self.self_pairs) == 0:
+            return out
+        c = self._sphere_centres(transforms)
+        i, j = self.self_pairs[:, 0], self.self_pairs[:, 1]
+        near = np.linalg.norm(c[:, i] - c[:, j], axis=-1) < self._radii[i] + self._radii[j]
+        for k in np.flatnonzero(near.any(1)):
+            for p in np.flatnonzero(near[k]):
+                a, b = self.self_pairs[p]
+                if self._collide(self._place(a, transforms[k, a]), self._place(b, transforms[k, b])):
+                    out[k] = True
+                    break
+        return out
+
+    def _env_candidates(self, transforms: np.ndarray) -> np.ndarray:
+        """(N, L', O) mask: link sphere of ENV_LINKS touches the obstacle's world AABB."""
+        c = self._sphere_centres(transforms)[:, ENV_LINKS]
+        r = self._radii[list(ENV_LINKS)]
+        nearest = np.clip(c[:, :, None, :], self._aabb_lo, self._aabb_hi)
+        return np.linalg.norm(c[:, :, None, :] - nearest, axis=-1) < r[None, :, None]
+
+    def env_collision_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
+        """(N,) environment-collision flags from (N, L, 4, 4) link transforms."""
+        out = np.zeros(len(transforms), dtype=bool)
+        if not self._obstacles:
+            return out
+        near = self._env_candidates(transforms)
+        for k in np.flatnonzero(near.any((1, 2))):
+            for li, o in zip(*np.nonzero(near[k])):
+                link = ENV_LINKS[li]
+                if self._collide(self._place(link, transforms[k, link]), self._obstacles[o]):
+                    out[k] = True
+                    break
+        return out
+
+    def env_distance_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
+        """(N,) minimum link-obstacle distance in metres (0 where in contact; inf if no obstacles).
+
+        An exact FCL distance query per link-obstacle pair: about ten times the cost of a
+        collision check, so it is opt-in.
+        """
+        out = np.full(len(transforms), np.inf)
+        request = fcl.DistanceRequest()
+        for k in range(len(transforms)):
+            for link in ENV_LINKS:
+                obj = self._place(link, transforms[k, link])
+                for obstacle in self._obstacles:
+                    d = fcl.distance(obj, obstacle, request, fcl.DistanceResult())
+                    out[k] = min(out[k], max(d, 0.0))
+        return out
+
+    def check(self, q: np.ndarray) -> CollisionLabels:
+        """Self- and environment-collision flags of (N, 7) configurations (radians)."""
+        transforms = self.link_transforms(q)
+        env = self.env_collision_from_transforms(transforms) if self.scene is not None else None
+        return CollisionLabels(self.self_collision_from_transforms(transforms), env)
+
+
+# ---------------------------------------------------------------------------------------
+# Parallel labelling for data generation.
+
+_WORKER: dict = {}
+
+
+def _init_worker(scene_json: str | None) -> None:
+    torch.set_num_threads(1)
+    scene = Scene.model_validate_json(scene_json) if scene_json else None
+    _WORKER["checker"] = CollisionChecker(scene)
+
+
+def _label_chunk(q: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    labels = _WORKER["checker"].check(q)
+    return labels.self_collision, labels.env_collision
+
+
+class LabelPool:
+    """Worker processes that label configurations against one scene (reused across calls).
+
+    FK and the broad phase run in each worker on its chunk, so the parent only splits the
+    array and joins the flags. ``processes=1`` labels in this process.
+    """
+
+    def __init__(self, scene: Scene | None, processes: int | None = None) -> None:
+        self.scene = scene
+        self.processes = processes or min(2, os.cpu_count() or 1)
+        scene_json = scene.model_dump_json() if scene is not None else None
+        if self.processes == 1:
+            _init_worker(scene_json)
+            self._pool = None
+        else:
+            self._pool = mp.get_context("spawn").Pool(self.processes, _init_worker, (scene_json,))
+
+    def label(self, q: np.ndarray, chunk: int = 2000) -> CollisionLabels:
+        chunks = [q[i:i + chunk] for i in range(0, len(q), chunk)]
+        results = self._pool.map(_label_chunk, chunks) if self._pool else [_label_chunk(c) for c in chunks]
+        self_flags = np.concatenate([r[0] for r in results]) if results else np.zeros(0, bool)
+        env_flags = np.concatenate([r[1] for r in results]) if self.scene is not None and results else None
+        return CollisionLabels(self_flags, env_flags)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+
+    def __enter__(self) -> LabelPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def label_configurations(q: np.ndarray, scene: Scene | None, processes: int | None = None) -> CollisionLabels:
+    """Collision labels of many configurations, in parallel over ``processes`` workers."""
+    with LabelPool(scene, processes) as pool:
+        return pool.label(q)
+
+
+def compute_allowed_collisions(n: int = 20000, seed: int = 0, always: float = 0.95) -> list[tuple[int, int]]:
+    """The self-collision pairs to check, derived as MoveIt's setup assistant does.
+
+    Samples ``n`` uniform configurations and drops a pair when the links are adjacent in
+    the chain, when they collide in at least ``always`` of the samples, or when they never
+    collide. Returns the remaining (i, j) index pairs into :data:`LINK_NAMES`.
+    """
+    all_pairs = [(i, j) for i in range(len(LINK_NAMES)) for j in range(i + 1, len(LINK_NAMES))]
+    checker = CollisionChecker(None, self_pairs=all_pairs)
+    transforms = checker.link_transforms(sample_configurations(n, seed))
+    counts = np.zeros(len(all_pairs))
+    for k in range(n):
+        for p, (a, b) in enumerate(all_pairs):
+            counts[p] += checker._collide(checker._place(a, transforms[k, a]), checker._place(b, transforms[k, b]))
+    adjacent = {(i, i + 1) for i in range(8)} | {(8, 9), (8, 10)}
+    return [pair for pair, c in zip(all_pairs, counts)
+            if pair not in adjacent and 0 < c < always * n]

@@ -1,0 +1,111 @@
+"""Batched refinement of IK samples: damped least squares (Levenberg-Marquardt) on FK.
+
+For every sample at once (no per-sample Python loop), with e the 6-vector TCP error
+[p* - p; log(R* R^T)] in the base frame and J the (6, 7) geometric Jacobian:
+
+    dq = J^T (J J^T + lambda I)^-1 W e,        q <- clip(q + dq, q_lo, q_hi)
+
+(Wampler 1986; Buss 2004). The damping is adaptive per sample (Levenberg-Marquardt): a
+step that lowers the weighted error is kept and lambda shrinks; otherwise it is rejected
+and lambda grows. A sample stops changing once it is within tolerance. The orientation
+error is weighted by ``rotation_weight`` (metres per radian) so that 1 mm and 0.5 deg
+count about alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from viik.robot import JOINT_LOWER, JOINT_UPPER, PandaKinematics, panda
+
+__all__ = ["RefineResult", "refine_configurations", "pose_error_vectors"]
+
+
+@dataclass
+class RefineResult:
+    q: np.ndarray                 # (N, 7) refined configurations, radians
+    position_error_m: np.ndarray  # (N,)
+    angular_error_rad: np.ndarray  # (N,)
+    converged: np.ndarray         # (N,) within both tolerances
+    iterations: int
+
+
+def _rotation_log(R: torch.Tensor) -> torch.Tensor:
+    """Axis-angle vectors (N, 3) of rotations (N, 3, 3) (the SO(3) logarithm)."""
+    cos = (R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
+    axis = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=-1)
+    angle = torch.atan2(axis.norm(dim=-1) / 2, cos)
+    sin = torch.sin(angle)
+    small = sin.abs() < 1e-6
+    scale = torch.where(small, 0.5 + angle**2 / 12, angle / (2 * torch.where(small, torch.ones_like(sin), sin)))
+    vec = axis * scale[:, None]
+    # Near 180 deg the antisymmetric part vanishes: take the axis from R + I instead.
+    near_pi = (angle > np.pi - 1e-3)
+    if near_pi.any():
+        M = (R[near_pi] + torch.eye(3, dtype=R.dtype)) / 2
+        col = M.diagonal(dim1=1, dim2=2).argmax(-1)
+        axis_pi = M[torch.arange(len(col)), :, col]
+        axis_pi = axis_pi / axis_pi.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        vec[near_pi] = axis_pi * angle[near_pi][:, None]
+    return vec
+
+
+def pose_error_vectors(T: torch.Tensor, T_target: torch.Tensor) -> torch.Tensor:
+    """(N, 6) [dp; dtheta] taking T to T_target, in the base frame."""
+    dp = T_target[:, :3, 3] - T[:, :3, 3]
+    dr = _rotation_log(T_target[:, :3, :3] @ T[:, :3, :3].transpose(1, 2))
+    return torch.cat([dp, dr], dim=-1)
+
+
+def refine_configurations(q: np.ndarray, target: np.ndarray, iterations: int = 10,
+                          position_tolerance: float = 1e-4, angular_tolerance: float = np.radians(0.05),
+                          rotation_weight: float = 0.1, damping: float = 1e-3,
+                          kinematics: PandaKinematics | None = None) -> RefineResult:
+    """Refine configurations (N, 7) towards target TCP transforms (N, 4, 4) or one (4, 4).
+
+    Returns the refined configurations with their final errors; ``converged`` uses the
+    tolerances (defaults 0.1 mm, 0.05 deg: well inside the service's 1 mm / 0.5 deg claim).
+    """
+    kin = kinematics or panda(torch.float64)
+    dtype = kin.dtype
+    qt = torch.as_tensor(np.asarray(q), dtype=dtype).reshape(-1, 7).clone()
+    Tt = torch.as_tensor(np.asarray(target), dtype=dtype)
+    if Tt.ndim == 2:
+        Tt = Tt.expand(len(qt), 4, 4)
+    lo = torch.as_tensor(JOINT_LOWER, dtype=dtype)
+    hi = torch.as_tensor(JOINT_UPPER, dtype=dtype)
+    qt = torch.maximum(torch.minimum(qt, hi), lo)
+    weights = torch.tensor([1, 1, 1, rotation_weight, rotation_weight, rotation_weight], dtype=dtype)
+    lam = torch.full((len(qt),), damping, dtype=dtype)
+    eye = torch.eye(6, dtype=dtype)
+    with torch.no_grad():
+        T, J = kin.tcp_pose_and_jacobian(qt)
+        err = pose_error_vectors(T, Tt)
+        cost = ((err * weights) ** 2).sum(-1)
+        done_iters = 0
+        for _ in range(iterations):
+            active = (err[:, :3].norm(dim=-1) > position_tolerance) | (err[:, 3:].norm(dim=-1) > angular_tolerance)
+            if not active.any():
+                break
+            done_iters += 1
+            idx = torch.nonzero(active).squeeze(1)
+            Jw = J[idx] * weights[None, :, None]
+            ew = err[idx] * weights
+            A = Jw @ Jw.transpose(1, 2) + lam[idx, None, None] * eye
+            dq = (Jw.transpose(1, 2) @ torch.linalg.solve(A, ew.unsqueeze(-1))).squeeze(-1)
+            q_new = torch.maximum(torch.minimum(qt[idx] + dq, hi), lo)
+            T_new, J_new = kin.tcp_pose_and_jacobian(q_new)
+            err_new = pose_error_vectors(T_new, Tt[idx])
+            cost_new = ((err_new * weights) ** 2).sum(-1)
+            better = cost_new < cost[idx]
+            keep = idx[better]
+            qt[keep], T[keep], J[keep], err[keep], cost[keep] = (
+                q_new[better], T_new[better], J_new[better], err_new[better], cost_new[better])
+            lam[keep] = (lam[keep] * 0.3).clamp_min(1e-6)
+            lam[idx[~better]] = (lam[idx[~better]] * 10).clamp_max(1e3)
+        pos = err[:, :3].norm(dim=-1).numpy()
+        ang = err[:, 3:].norm(dim=-1).numpy()
+    return RefineResult(qt.numpy(), pos, ang, (pos <= position_tolerance) & (ang <= angular_tolerance), done_iters)

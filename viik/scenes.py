@@ -1,0 +1,425 @@
+"""Workcell scenes: a versioned JSON format, the built-in benchmark scenes, a generator.
+
+A scene is a list of obstacles in the robot base frame (metres). Primitives carry their
+size: ``box.size`` is the full extent [x, y, z]; ``cylinder`` and ``capsule`` have a
+``radius`` and a ``length`` along their local z axis (for the capsule, the length of the
+cylindrical part between the two hemispheres); ``sphere`` has a ``radius``. Triangle meshes
+come inline, as ``vertices`` + ``faces`` or as base64 ``data`` in STL or OBJ ``format``;
+scenes never name files, so a scene received over the network cannot read the disk.
+
+Every built-in scene has the robot standing on a table whose top is the plane z = 0.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import functools
+import hashlib
+import io
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = [
+    "Orientation",
+    "Box",
+    "Sphere",
+    "Cylinder",
+    "Capsule",
+    "Mesh",
+    "Obstacle",
+    "Scene",
+    "FAMILIES",
+    "BUILTIN_SCENES",
+    "load_scene",
+    "builtin_scene_ids",
+    "generate_scene",
+    "scene_hash",
+]
+
+SCENE_FORMAT_VERSION = 1
+DATA_DIR = Path(__file__).parent / "scenes_data"
+FAMILIES = ("table", "bookshelf", "bin", "cage", "kitchen")
+ClutterLevel = Literal["low", "medium", "high"]
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Colour = Annotated[list[Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]], Field(min_length=3, max_length=4)]
+
+
+class Orientation(BaseModel):
+    """A quaternion with named fields; normalised on input, rejected when zero."""
+
+    model_config = ConfigDict(extra="forbid")
+    w: Finite = 1.0
+    x: Finite = 0.0
+    y: Finite = 0.0
+    z: Finite = 0.0
+
+    @model_validator(mode="after")
+    def _normalise(self) -> Orientation:
+        norm = math.sqrt(self.w**2 + self.x**2 + self.y**2 + self.z**2)
+        if norm < 1e-9:
+            raise ValueError("orientation quaternion must not be zero")
+        self.w, self.x, self.y, self.z = self.w / norm, self.x / norm, self.y / norm, self.z / norm
+        return self
+
+    def as_wxyz(self) -> np.ndarray:
+        return np.array([self.w, self.x, self.y, self.z])
+
+
+class _Shape(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str | None = None
+    position: Vec3 = (0.0, 0.0, 0.0)
+    orientation: Orientation = Field(default_factory=Orientation)
+    color: Colour = Field(default_factory=lambda: [0.6, 0.6, 0.6])
+
+    def transform(self) -> np.ndarray:
+        """4x4 pose of the shape's frame in the base frame."""
+        from viik.robot import quaternion_to_matrix
+
+        out = np.eye(4)
+        out[:3, :3] = quaternion_to_matrix(self.orientation.as_wxyz()[None])[0]
+        out[:3, 3] = self.position
+        return out
+
+
+class Box(_Shape):
+    type: Literal["box"] = "box"
+    size: tuple[Positive, Positive, Positive]
+
+
+class Sphere(_Shape):
+    type: Literal["sphere"] = "sphere"
+    radius: Positive
+
+
+class Cylinder(_Shape):
+    type: Literal["cylinder"] = "cylinder"
+    radius: Positive
+    length: Positive
+
+
+class Capsule(_Shape):
+    type: Literal["capsule"] = "capsule"
+    radius: Positive
+    length: Positive
+
+
+class Mesh(_Shape):
+    """A triangle mesh: ``vertices`` + ``faces``, or base64 ``data`` of an STL/OBJ file."""
+
+    type: Literal["mesh"] = "mesh"
+    vertices: list[Vec3] | None = None
+    faces: list[tuple[int, int, int]] | None = None
+    data: str | None = None
+    format: Literal["stl", "obj"] | None = None
+    scale: Positive = 1.0
+
+    @model_validator(mode="after")
+    def _check_geometry(self) -> Mesh:
+        inline = self.vertices is not None or self.faces is not None
+        encoded = self.data is not None or self.format is not None
+        if inline == encoded:
+            raise ValueError("mesh needs either vertices + faces or data + format")
+        if inline:
+            if not self.vertices or len(self.vertices) < 3:
+                raise ValueError("mesh vertices: at least 3 needed")
+            if not self.faces:
+                raise ValueError("mesh faces: at least one face needed")
+            n = len(self.vertices)
+            bad = [f for f in self.faces if min(f) < 0 or max(f) >= n]
+            if bad:
+                raise ValueError(f"mesh faces: index out of range 0..{n - 1} in face {list(bad[0])}")
+        else:
+            if self.data is None or self.format is None:
+                raise ValueError("mesh with data needs both data and format")
+            self.triangles()  # decode now so that a bad file fails validation
+        return self
+
+    def triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (V, 3) float64 in the shape frame (scaled) and faces (F, 3) int64."""
+        if self.vertices is not None:
+            return np.asarray(self.vertices, float) * self.scale, np.asarray(self.faces, np.int64)
+        return _decode_mesh(self.data, self.format, self.scale)
+
+
+@functools.lru_cache(maxsize=64)
+def _decode_mesh(data: str, fmt: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    try:
+        raw = base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise ValueError(f"mesh data is not valid base64: {exc}") from None
+    try:
+        mesh = trimesh.load(io.BytesIO(raw), file_type=fmt, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise ValueError(f"mesh data is not a readable {fmt.upper()} file: {exc}") from None
+    vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+    if len(faces) == 0:
+        raise ValueError(f"mesh data ({fmt.upper()}) has no faces")
+    if not np.isfinite(vertices).all():
+        raise ValueError("mesh data has non-finite vertices")
+    return vertices * scale, faces
+
+
+Obstacle = Annotated[Box | Sphere | Cylinder | Capsule | Mesh, Field(discriminator="type")]
+
+
+class Scene(BaseModel):
+    """A workcell: obstacles in the robot base frame."""
+
+    model_config = ConfigDict(extra="forbid")
+    version: Literal[1] = SCENE_FORMAT_VERSION
+    name: str = "scene"
+    family: str | None = None
+    clutter: ClutterLevel | None = None
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=1000)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not v or len(v) > 200:
+            raise ValueError("name must have 1 to 200 characters")
+        return v
+
+
+def scene_hash(scene: Scene) -> str:
+    """sha256 of the scene's canonical JSON: names a scene in manifests and caches."""
+    text = json.dumps(scene.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------------------------
+# Built-in scenes and the procedural generator.
+
+#: env-N -> (family, clutter, generator seed). The JSON under scenes_data/ is the truth;
+#: this table says how it was made (``viik scenes regenerate``).
+BUILTIN_SCENES: dict[str, tuple[str, ClutterLevel, int]] = {
+    "env-1": ("table", "medium", 101),
+    "env-2": ("bookshelf", "low", 102),
+    "env-3": ("bin", "medium", 103),
+    "env-4": ("kitchen", "medium", 104),
+    "env-5": ("cage", "high", 105),
+    "env-6": ("table", "low", 106),
+    "env-7": ("bookshelf", "low", 107),
+    "env-8": ("bin", "low", 108),
+    "env-9": ("cage", "low", 109),
+    "env-10": ("kitchen", "low", 110),
+}
+
+
+def builtin_scene_ids() -> list[str]:
+    return list(BUILTIN_SCENES)
+
+
+@functools.lru_cache(maxsize=32)
+def _load_builtin(scene_id: str) -> str:
+    return (DATA_DIR / f"{scene_id}.json").read_text()
+
+
+def load_scene(scene_id_or_path: str) -> Scene:
+    """A built-in scene by id (``env-3``) or a scene JSON file by path."""
+    if scene_id_or_path in BUILTIN_SCENES:
+        return Scene.model_validate_json(_load_builtin(scene_id_or_path))
+    path = Path(scene_id_or_path)
+    if not path.suffix == ".json" or not path.is_file():
+        raise ValueError(
+            f"unknown scene {scene_id_or_path!r}: not a built-in id ({', '.join(BUILTIN_SCENES)}) "
+            "nor an existing .json file"
+        )
+    return Scene.model_validate_json(path.read_text())
+
+
+_COLOURS = {
+    "table": [0.55, 0.42, 0.3],
+    "wood": [0.7, 0.55, 0.35],
+    "wall": [0.85, 0.85, 0.8],
+    "metal": [0.45, 0.47, 0.5],
+    "bin": [0.2, 0.35, 0.7],
+}
+_N_ITEMS = {"low": 3, "medium": 6, "high": 10}
+
+
+def _quat_z(yaw: float) -> dict:
+    return {"w": math.cos(yaw / 2), "x": 0.0, "y": 0.0, "z": math.sin(yaw / 2)}
+
+
+def _box(name, centre, size, colour, yaw=0.0) -> dict:
+    return {"type": "box", "name": name, "position": list(map(float, centre)), "size": list(map(float, size)),
+            "orientation": _quat_z(yaw), "color": colour}
+
+
+def _mount_table() -> dict:
+    # The robot stands on a 1.8 x 1.8 m table whose top is z = 0, 0.6 m from its back edge.
+    return _box("table", (0.3, 0.0, -0.025), (1.8, 1.8, 0.05), _COLOURS["table"])
+
+
+def _random_item(rng: np.random.Generator, name: str, x: tuple, y: tuple, z_base: float) -> dict:
+    """A small object resting on the plane z = z_base within the given x/y ranges."""
+    colour = [float(c) for c in rng.uniform(0.15, 0.95, 3)]
+    kind = rng.choice(["box", "cylinder", "sphere", "capsule"], p=[0.45, 0.3, 0.15, 0.1])
+    px, py = rng.uniform(*x), rng.uniform(*y)
+    if kind == "box":
+        size = rng.uniform([0.06, 0.06, 0.06], [0.25, 0.25, 0.35])
+        return _box(name, (px, py, z_base + size[2] / 2), size, colour, rng.uniform(0, math.pi))
+    if kind == "sphere":
+        r = rng.uniform(0.04, 0.12)
+        return {"type": "sphere", "name": name, "position": [px, py, z_base + r], "radius": r, "color": colour}
+    r, length = rng.uniform(0.03, 0.09), rng.uniform(0.1, 0.4)
+    if kind == "capsule":
+        return {"type": "capsule", "name": name, "position": [px, py, z_base + length / 2 + r], "radius": r,
+                "length": length, "color": colour}
+    return {"type": "cylinder", "name": name, "position": [px, py, z_base + length / 2], "radius": r,
+            "length": length, "color": colour}
+
+
+def _table_family(rng, clutter) -> list[dict]:
+    n = {"low": 6, "medium": 10, "high": 16}[clutter]
+    return [_random_item(rng, f"item{i}", (-0.45, 0.8), (-0.75, 0.75), 0.0) for i in range(n)]
+
+
+def _bookshelf_family(rng, clutter) -> list[dict]:
+    d, width, height = rng.uniform(0.4, 0.55), rng.uniform(1.0, 1.4), rng.uniform(1.1, 1.4)
+    depth, t = 0.3, 0.02
+    yaw = rng.uniform(-0.3, 0.3)
+    c, s = math.cos(yaw), math.sin(yaw)
+
+    def place(local_x, local_y, z):
+        return (d * c + local_x * c - local_y * s, d * s + local_x * s + local_y * c, z)
+
+    wood = _COLOURS["wood"]
+    parts = [
+        _box("back", place(depth, 0, height / 2), (t, width, height), wood, yaw),
+        _box("side_left", place(depth / 2, width / 2, height / 2), (depth, t, height), wood, yaw),
+        _box("side_right", place(depth / 2, -width / 2, height / 2), (depth, t, height), wood, yaw),
+    ]
+    n_boards = int(rng.integers(3, 5))
+    levels = np.linspace(0.0, height, n_boards + 1)[1:]
+    for i, z in enumerate(levels):
+        parts.append(_box(f"board{i}", place(depth / 2, 0, z), (depth, width, t), wood, yaw))
+    for i in range(_N_ITEMS[clutter]):
+        z = float(rng.choice(np.concatenate([[0.0], levels[:-1]]))) + t / 2
+        lx, ly = rng.uniform(0.05, depth - 0.05), rng.uniform(-width / 2 + 0.08, width / 2 - 0.08)
+        item = _random_item(rng, f"book{i}", (0, 0), (0, 0), z)
+        item["position"][:2] = list(place(lx, ly, 0)[:2])
+        parts.append(item)
+    return parts
+
+
+def _bin_family(rng, clutter) -> list[dict]:
+    cx, cy = rng.uniform(0.45, 0.55), rng.uniform(-0.15, 0.15)
+    lx, ly, h, t = rng.uniform(0.35, 0.45), rng.uniform(0.5, 0.7), rng.uniform(0.25, 0.4), 0.015
+    colour = _COLOURS["bin"]
+    parts = [
+        _box("bin_wall_front", (cx - lx / 2, cy, h / 2), (t, ly, h), colour),
+        _box("bin_wall_back", (cx + lx / 2, cy, h / 2), (t, ly, h), colour),
+        _box("bin_wall_left", (cx, cy + ly / 2, h / 2), (lx, t, h), colour),
+        _box("bin_wall_right", (cx, cy - ly / 2, h / 2), (lx, t, h), colour),
+    ]
+    for i in range(_N_ITEMS[clutter]):
+        parts.append(_random_item(rng, f"part{i}", (cx - lx / 2 + 0.06, cx + lx / 2 - 0.06),
+                                  (cy - ly / 2 + 0.06, cy + ly / 2 - 0.06), 0.0))
+    if clutter != "low":
+        side = 1 if cy < 0 else -1
+        parts.append(_box("tote", (rng.uniform(0.3, 0.5), side * rng.uniform(0.45, 0.6), 0.1), (0.3, 0.25, 0.2),
+                          [0.8, 0.3, 0.2]))
+    return parts
+
+
+def _cage_family(rng, clutter) -> list[dict]:
+    half_x, half_y, top = rng.uniform(0.5, 0.6), rng.uniform(0.5, 0.65), rng.uniform(1.0, 1.2)
+    metal, r = _COLOURS["metal"], 0.025
+    cx = 0.15
+    parts = []
+    for i, (sx, sy) in enumerate([(1, 1), (1, -1), (-1, 1), (-1, -1)]):
+        parts.append({"type": "cylinder", "name": f"post{i}", "position": [cx + sx * half_x, sy * half_y, top / 2],
+                      "radius": r, "length": top, "color": metal})
+    parts.append(_box("top_front", (cx + half_x, 0, top), (0.05, 2 * half_y, 0.05), metal))
+    parts.append(_box("top_back", (cx - half_x, 0, top), (0.05, 2 * half_y, 0.05), metal))
+    parts.append(_box("top_left", (cx, half_y, top), (2 * half_x, 0.05, 0.05), metal))
+    parts.append(_box("top_right", (cx, -half_y, top), (2 * half_x, 0.05, 0.05), metal))
+    n_bars = {"low": 1, "medium": 3, "high": 9}[clutter]
+    for i in range(n_bars):
+        z = rng.uniform(0.35, 0.9)
+        if i % 2 == 0:  # horizontal bars across the front opening: narrow passages
+            parts.append({"type": "capsule", "name": f"bar{i}", "position": [cx + half_x, 0.0, z], "radius": 0.02,
+                          "length": 2 * half_y, "orientation": {"w": math.cos(math.pi / 4), "x": math.sin(math.pi / 4),
+                                                               "y": 0.0, "z": 0.0}, "color": metal})
+        else:
+            side = rng.choice([-1, 1])
+            parts.append({"type": "capsule", "name": f"bar{i}", "position": [cx, side * half_y, z], "radius": 0.02,
+                          "length": 2 * half_x, "orientation": {"w": math.cos(math.pi / 4), "x": 0.0,
+                                                               "y": math.sin(math.pi / 4), "z": 0.0}, "color": metal})
+    if clutter == "high":
+        parts.append(_box("fixture", (rng.uniform(0.45, 0.6), rng.uniform(-0.3, 0.3), 0.12), (0.25, 0.2, 0.24),
+                          [0.75, 0.6, 0.2]))
+        parts.append(_box("overhead_plate", (0.3, 0.0, rng.uniform(0.75, 0.8)), (1.0, 1.2, 0.03), metal))
+        parts.append(_box("side_panel", (0.2, rng.choice([-1, 1]) * 0.45, 0.45), (0.6, 0.03, 0.9), metal))
+    for i in range(_N_ITEMS[clutter] // 2):
+        parts.append(_random_item(rng, f"item{i}", (0.3, 0.65), (-0.45, 0.45), 0.0))
+    return parts
+
+
+def _kitchen_family(rng, clutter) -> list[dict]:
+    wall_x = rng.uniform(0.6, 0.75)
+    wall = _COLOURS["wall"]
+    cab_bottom, cab_depth = rng.uniform(0.65, 0.8), rng.uniform(0.3, 0.4)
+    parts = [
+        _box("wall", (wall_x + 0.05, 0, 0.75), (0.1, 1.6, 1.5), wall),
+        _box("cabinet", (wall_x - cab_depth / 2, 0, cab_bottom + 0.25), (cab_depth, 1.2, 0.5), [0.9, 0.9, 0.9]),
+        _box("shelf", (wall_x - 0.12, 0, rng.uniform(0.35, 0.45)), (0.24, 0.9, 0.02), _COLOURS["wood"]),
+    ]
+    if clutter != "low":
+        parts.append(_box("side_cabinet", (0.45, rng.choice([-1, 1]) * 0.62, 0.35), (0.5, 0.3, 0.7), [0.9, 0.9, 0.9]))
+    for i in range(_N_ITEMS[clutter] + 1):
+        parts.append(_random_item(rng, f"utensil{i}", (0.3, wall_x - 0.1), (-0.5, 0.5), 0.0))
+    return parts
+
+
+_FAMILY_BUILDERS = {
+    "table": _table_family,
+    "bookshelf": _bookshelf_family,
+    "bin": _bin_family,
+    "cage": _cage_family,
+    "kitchen": _kitchen_family,
+}
+
+
+def generate_scene(family: str, seed: int, clutter: ClutterLevel = "medium", name: str | None = None) -> Scene:
+    """A procedurally generated scene of ``family`` (one of :data:`FAMILIES`), seeded.
+
+    Obstacles keep clear of the robot's base (a 0.25 m radius column around the z axis),
+    where any obstacle would collide with every configuration.
+    """
+    if family not in _FAMILY_BUILDERS:
+        raise ValueError(f"unknown scene family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if clutter not in _N_ITEMS:
+        raise ValueError(f"unknown clutter level {clutter!r}; choose low, medium or high")
+    rng = np.random.default_rng(seed)
+    parts = _FAMILY_BUILDERS[family](rng, clutter) + _surroundings(rng, clutter)
+    obstacles = [_mount_table()] + [o for o in parts if _clear_of_base(o)]
+    return Scene(name=name or f"{family}-{clutter}-{seed}", family=family, clutter=clutter, obstacles=obstacles)
+
+
+def _surroundings(rng: np.random.Generator, clutter: ClutterLevel) -> list[dict]:
+    """What stands around the robot in any workcell: a back wall, side clutter on the table."""
+    parts = [_box("back_wall", (rng.uniform(-0.5, -0.4), 0, 0.6), (0.05, 1.8, 1.2), _COLOURS["wall"])]
+    n = {"low": 2, "medium": 4, "high": 10}[clutter]
+    for i in range(n):
+        side = 1 if i % 2 == 0 else -1
+        parts.append(_random_item(rng, f"side{i}", (-0.35, 0.35), tuple(sorted((side * 0.35, side * 0.7))), 0.0))
+    return parts
+
+
+def _clear_of_base(obstacle: dict) -> bool:
+    x, y = obstacle["position"][:2]
+    return math.hypot(x, y) > 0.25
