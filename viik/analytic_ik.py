@@ -118,20 +118,33 @@ def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return full, real & within
 
 
-def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each seed (N, 7): the closed-form solution with the seed's q7 nearest to the seed.
+Q7_OFFSETS = (0.0, 0.05, -0.05, 0.15, -0.15, 0.4, -0.4, 0.8, -0.8)
 
-    Returns (N, 7) configurations (the seed itself where no branch exists) and an (N,)
-    mask of the seeds that got an analytic solution.
+
+def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray,
+                              q7_offsets: tuple[float, ...] = Q7_OFFSETS) -> tuple[np.ndarray, np.ndarray]:
+    """For each seed (N, 7): the closed-form solution nearest to the seed (L1 in joint space).
+
+    The seed's own q7 is tried first; a pose can be unreachable at that q7 (each pose has
+    a feasible q7 interval), so seeds without a solution retry at q7 + offset for the
+    offsets in turn, nearest first. Returns (N, 7) configurations (the seed itself where
+    every try failed) and an (N,) mask of the seeds that got an analytic solution.
     """
     q_seed = np.asarray(q_seed, float).reshape(-1, 7)
     T = np.asarray(T_tcp, float)
     if T.ndim == 2:
         T = np.broadcast_to(T, (len(q_seed), 4, 4))
-    q7 = np.clip(q_seed[:, 6], JOINT_LOWER[6], JOINT_UPPER[6])
-    solutions, valid = analytic_ik(T, q7)
-    dist = np.where(valid, np.abs(solutions - q_seed[:, None]).sum(-1), np.inf)
-    best = dist.argmin(1)
-    found = np.isfinite(dist[np.arange(len(best)), best])
-    out = np.where(found[:, None], solutions[np.arange(len(best)), best], q_seed)
+    out = q_seed.copy()
+    found = np.zeros(len(q_seed), bool)
+    for offset in q7_offsets:
+        todo = np.flatnonzero(~found)
+        if len(todo) == 0:
+            break
+        q7 = np.clip(q_seed[todo, 6] + offset, JOINT_LOWER[6], JOINT_UPPER[6])
+        solutions, valid = analytic_ik(T[todo], q7)
+        dist = np.where(valid, np.abs(solutions - q_seed[todo, None]).sum(-1), np.inf)
+        best = dist.argmin(1)
+        ok = np.isfinite(dist[np.arange(len(todo)), best])
+        out[todo[ok]] = solutions[np.arange(len(todo)), best][ok]
+        found[todo[ok]] = True
     return out, found

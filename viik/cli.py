@@ -156,6 +156,48 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from export.cli import export_checkpoint
+    from viik.train import CheckpointError
+
+    try:
+        card = export_checkpoint(Path(args.checkpoint), Path(args.out), args.model_id, args.evaluation)
+    except CheckpointError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    print(json.dumps({"model_id": card["model_id"], "parity": card["parity"], "files": card["files"]}, indent=1))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from viik.evaluate import EvaluationError, evaluate_model
+
+    try:
+        evaluate_model(Path(args.model), Path(args.out), poses=args.poses, samples=args.samples, seed=args.seed,
+                       threads=args.threads, scenes=args.scenes.split(",") if args.scenes else None,
+                       unseen=not args.no_unseen, write_card=args.write_card)
+    except EvaluationError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return 0
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    from export.model_card import ModelCardError
+    from service import Settings, create_app
+
+    overrides = {"model_dir": Path(args.model)} if args.model else {}
+    settings = Settings(**overrides)
+    try:
+        from export.model_card import load_model_card
+
+        load_model_card(settings.model_dir)
+    except ModelCardError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning", access_log=False)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="viik", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -202,6 +244,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--validate-every", type=int, default=1000)
     p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"blocks": 8, "hidden": 192}\'')
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("export", help="checkpoint -> ONNX encoder + sampler and model.json")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--model-id", default=None, help="defaults to the output directory's name")
+    p.add_argument("--evaluation", default=None, help="evaluation.json to put into the model card")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("evaluate", help="paper-style evaluation of an exported model")
+    p.add_argument("--model", required=True, help="model directory (model.json + ONNX)")
+    p.add_argument("--out", required=True, help="directory for evaluation.json and evaluation.md")
+    p.add_argument("--poses", type=int, default=20, help="test poses per scene")
+    p.add_argument("--samples", type=int, default=1000, help="samples per pose")
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--scenes", default=None, help="comma-separated scene ids (default: the ten built-ins)")
+    p.add_argument("--no-unseen", action="store_true", help="skip the five unseen procedural scenes")
+    p.add_argument("--write-card", action="store_true", help="store the summary in the model's model.json")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("serve", help="serve a model over HTTP (POST /solve)")
+    p.add_argument("--model", default=None, help="model directory (default: VIIK_MODEL_DIR or the shipped model)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.set_defaults(func=cmd_serve)
     return parser
 
 

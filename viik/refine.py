@@ -1,4 +1,11 @@
-"""Batched refinement of IK samples: damped least squares (Levenberg-Marquardt) on FK.
+"""Batched refinement of IK samples: closed-form projection, then Levenberg-Marquardt.
+
+:func:`refine_samples` is what the service and ``viik evaluate`` call: each sample is
+first projected onto the exact solution set with its own q7 (:mod:`viik.analytic_ik`,
+nearest branch), and the samples for which that has no solution, or whose result misses
+the tolerance, go to damped least squares, the general fallback.
+
+Damped least squares / Levenberg-Marquardt:
 
 For every sample at once (no per-sample Python loop), with e the 6-vector TCP error
 [p* - p; log(R* R^T)] in the base frame and J the (6, 7) geometric Jacobian:
@@ -19,9 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from viik.robot import JOINT_LOWER, JOINT_UPPER, PandaKinematics, panda
+from viik.analytic_ik import nearest_analytic_solution
+from viik.robot import JOINT_LOWER, JOINT_UPPER, PandaKinematics, panda, pose_errors
 
-__all__ = ["RefineResult", "refine_configurations", "pose_error_vectors"]
+__all__ = ["RefineResult", "refine_configurations", "refine_samples", "pose_error_vectors"]
 
 
 @dataclass
@@ -109,3 +117,32 @@ def refine_configurations(q: np.ndarray, target: np.ndarray, iterations: int = 1
         pos = err[:, :3].norm(dim=-1).numpy()
         ang = err[:, 3:].norm(dim=-1).numpy()
     return RefineResult(qt.numpy(), pos, ang, (pos <= position_tolerance) & (ang <= angular_tolerance), done_iters)
+
+
+def refine_samples(q: np.ndarray, target: np.ndarray, lm_iterations: int = 10, position_tolerance: float = 1e-4,
+                   angular_tolerance: float = np.radians(0.05), use_analytic: bool = True) -> RefineResult:
+    """Refine flow samples (N, 7) to target TCP transforms (N, 4, 4) or one (4, 4).
+
+    Closed-form projection with each sample's q7 first (exact, about 10 ms per 1000), then
+    LM from the original sample for whatever that left outside the tolerances.
+    """
+    q = np.asarray(q, float).reshape(-1, 7)
+    T = np.asarray(target, float)
+    T = np.broadcast_to(T, (len(q), 4, 4)) if T.ndim == 2 else T
+    kin = panda(torch.float64)
+    out = np.clip(q, JOINT_LOWER, JOINT_UPPER)
+    if use_analytic:
+        out, found = nearest_analytic_solution(T, out)
+    else:
+        found = np.zeros(len(q), bool)
+    with torch.no_grad():
+        pos, ang = pose_errors(kin.tcp_transform(out).numpy(), T)
+    ok = found & (pos <= position_tolerance) & (ang <= angular_tolerance)
+    iterations = 0
+    if not ok.all():
+        rest = np.flatnonzero(~ok)
+        lm = refine_configurations(q[rest], T[rest], lm_iterations, position_tolerance, angular_tolerance,
+                                   kinematics=kin)
+        out[rest], pos[rest], ang[rest] = lm.q, lm.position_error_m, lm.angular_error_rad
+        iterations = lm.iterations
+    return RefineResult(out, pos, ang, (pos <= position_tolerance) & (ang <= angular_tolerance), iterations)

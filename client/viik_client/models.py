@@ -1,0 +1,78 @@
+"""Typed request and response objects of the viik API."""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A TCP target in the robot base frame: position [x, y, z] (m), quaternion (w, x, y, z)."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+
+    def to_json(self) -> dict:
+        w, x, y, z = self.orientation
+        return {"position": list(self.position), "orientation": {"w": w, "x": x, "y": y, "z": z}}
+
+
+class PoseResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    configurations: list[list[float]]
+    self_collision_score: list[float]
+    env_collision_score: list[float]
+    position_error_m: list[float] | None = None
+    angular_error_rad: list[float] | None = None
+    self_collision: list[bool] | None = None
+    env_collision: list[bool] | None = None
+    requested: int
+    found: int
+
+    def predicted_free(self) -> list[list[float]]:
+        """Configurations the model predicts free (both scores < 0)."""
+        return [q for q, s, e in zip(self.configurations, self.self_collision_score, self.env_collision_score)
+                if s < 0 and e < 0]
+
+    def collision_free(self, max_position_error_m: float = 1e-3) -> list[list[float]]:
+        """Verified collision-free configurations within the position tolerance (needs verify)."""
+        if self.self_collision is None or self.position_error_m is None:
+            raise ValueError("collision_free() needs a response made with verify=true")
+        env = self.env_collision or [False] * len(self.configurations)
+        return [q for q, s, c, p in zip(self.configurations, self.self_collision, env, self.position_error_m)
+                if not s and not c and p <= max_position_error_m]
+
+
+class SolveResult(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    model: str
+    results: list[PoseResult]
+    timings_ms: dict[str, float]
+    image_cache_hit: bool
+
+
+class ModelCard(BaseModel):
+    model_config = ConfigDict(extra="allow", protected_namespaces=())
+    model_id: str
+    rig: dict
+    robot: dict
+
+    @property
+    def view_names(self) -> list[str]:
+        return [v["name"] for v in self.rig["views"]]
+
+
+def load_views(directory: str | Path) -> dict[str, bytes]:
+    """Image bytes per view from a directory written by ``viik scenes render`` (views.json)."""
+    directory = Path(directory)
+    meta = json.loads((directory / "views.json").read_text())
+    return {name: (directory / file).read_bytes() for name, file in meta["views"].items()}
+
+
+def encode_images(images: dict[str, bytes]) -> dict[str, str]:
+    return {name: base64.b64encode(data).decode("ascii") for name, data in images.items()}

@@ -1,0 +1,102 @@
+"""Export the two halves of VisionFlow to ONNX.
+
+* ``encoder.onnx``: images (S, V, 3, H, W) uint8 -> image_feature (S, F). Runs once per
+  image set; the service caches its output by a hash of the image bytes.
+* ``sampler.onnx``: image_feature (1, F), pose (B, 7) [x, y, z, qw, qx, qy, qz],
+  z (B, 10), eps (B, L) -> configurations (B, 7) radians, self_collision_score (B,),
+  env_collision_score (B,). The noise comes in as inputs so that the service owns the
+  seed and the temperature, and the parity check can feed torch and ONNX the same noise.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from viik.dequantize import FLOW_DIM, split_samples
+from viik.model import VisionFlow
+from viik.robot import denormalize_joints
+
+__all__ = ["ENCODER_FILE", "SAMPLER_FILE", "OPSET", "export_model", "parity_check", "SamplerGraph"]
+
+ENCODER_FILE = "encoder.onnx"
+SAMPLER_FILE = "sampler.onnx"
+OPSET = 17
+
+
+class SamplerGraph(nn.Module):
+    """The generative direction with joint de-normalisation, as one graph."""
+
+    def __init__(self, model: VisionFlow) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, image_feature, pose, z, eps):
+        x = self.model.sample(image_feature, pose, z, eps)
+        q_norm, self_score, env_score = split_samples(x)
+        return denormalize_joints(q_norm), self_score, env_score
+
+
+def _example_inputs(model: VisionFlow, batch: int = 3):
+    c = model.config
+    images = torch.zeros((1, c.views, 3, c.image_size, c.image_size), dtype=torch.uint8)
+    pose = torch.tensor([[0.4, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]]).repeat(batch, 1)
+    z = torch.randn(batch, FLOW_DIM, generator=torch.Generator().manual_seed(0))
+    eps = torch.randn(batch, c.latent_dim, generator=torch.Generator().manual_seed(1))
+    return images, pose, z, eps
+
+
+def export_model(model: VisionFlow, out_dir: Path) -> dict[str, Path]:
+    """Write encoder.onnx and sampler.onnx (opset 17, dynamic batch) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model = model.eval().cpu()
+    images, pose, z, eps = _example_inputs(model)
+    with torch.no_grad():
+        h = model.image_feature(images)
+        torch.onnx.export(model.encoder, (images,), out_dir / ENCODER_FILE, input_names=["images"],
+                          output_names=["image_feature"], dynamic_axes={"images": {0: "sets"}, "image_feature": {0: "sets"}},
+                          opset_version=OPSET, dynamo=False)
+        torch.onnx.export(SamplerGraph(model), (h, pose, z, eps), out_dir / SAMPLER_FILE,
+                          input_names=["image_feature", "pose", "z", "eps"],
+                          output_names=["configurations", "self_collision_score", "env_collision_score"],
+                          dynamic_axes={"pose": {0: "batch"}, "z": {0: "batch"}, "eps": {0: "batch"},
+                                        "configurations": {0: "batch"}, "self_collision_score": {0: "batch"},
+                                        "env_collision_score": {0: "batch"}},
+                          opset_version=OPSET, dynamo=False)
+    return {"encoder": out_dir / ENCODER_FILE, "sampler": out_dir / SAMPLER_FILE}
+
+
+def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 0) -> dict[str, float]:
+    """Max |torch - onnxruntime| of both graphs on the same random images, poses and noise."""
+    import onnxruntime as ort
+
+    from viik.robot import matrix_to_quaternion, panda, sample_configurations
+
+    model = model.eval().cpu()
+    rng = np.random.default_rng(seed)
+    c = model.config
+    images = rng.integers(0, 256, (2, c.views, 3, c.image_size, c.image_size), dtype=np.uint8)
+    q = sample_configurations(batch, rng)
+    with torch.no_grad():
+        T = panda(torch.float64).tcp_transform(q).numpy()
+    pose = np.concatenate([T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3])], 1).astype(np.float32)
+    z = rng.standard_normal((batch, FLOW_DIM)).astype(np.float32)
+    eps = rng.standard_normal((batch, c.latent_dim)).astype(np.float32)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    enc = ort.InferenceSession(str(Path(out_dir) / ENCODER_FILE), options, providers=["CPUExecutionProvider"])
+    smp = ort.InferenceSession(str(Path(out_dir) / SAMPLER_FILE), options, providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        h_torch = model.image_feature(torch.from_numpy(images)).numpy()
+        ref = SamplerGraph(model)(torch.from_numpy(h_torch[:1]), torch.from_numpy(pose), torch.from_numpy(z),
+                                  torch.from_numpy(eps))
+    h_onnx = enc.run(None, {"images": images})[0]
+    out = smp.run(None, {"image_feature": h_torch[:1], "pose": pose, "z": z, "eps": eps})
+    return {
+        "encoder_max_abs_diff": float(np.abs(h_onnx - h_torch).max()),
+        "sampler_max_abs_diff": float(max(np.abs(o - r.numpy()).max() for o, r in zip(out, ref))),
+    }

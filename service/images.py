@@ -1,0 +1,84 @@
+"""Decoding and validation of the request's camera images.
+
+Images must be PNG or JPEG at exactly the rig's resolution: they are rejected, not
+resized, because the model was trained on the rig's pixels and a silently rescaled view
+would shift every pixel's viewing ray. The pixel count is checked from the header before
+any pixel is decoded, so a decompression bomb costs nothing.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from viik.render import CameraRig
+
+__all__ = ["ImageError", "decode_base64_views", "decode_views"]
+
+MAX_PIXELS = 4096 * 4096
+
+
+class ImageError(ValueError):
+    """A view could not be used; ``field`` names it (e.g. ``images.front``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+def _check_names(names: list[str], rig: CameraRig, where: str) -> None:
+    expected = rig.names
+    missing = [n for n in expected if n not in names]
+    unknown = [n for n in names if n not in expected]
+    if missing or unknown:
+        parts = []
+        if missing:
+            parts.append(f"missing views {missing}")
+        if unknown:
+            parts.append(f"unknown views {unknown}")
+        raise ImageError(where, f"{'; '.join(parts)}; the model's rig has views {expected}")
+
+
+def _decode_one(raw: bytes, field: str, rig: CameraRig) -> np.ndarray:
+    try:
+        with Image.open(io.BytesIO(raw)) as img:
+            if img.format not in ("PNG", "JPEG"):
+                raise ImageError(field, f"image format {img.format} is not supported; send PNG or JPEG")
+            w, h = img.size
+            if w * h > MAX_PIXELS:
+                raise ImageError(field, f"image is {w}x{h} pixels, over the limit of {MAX_PIXELS} pixels")
+            if (w, h) != (rig.width, rig.height):
+                raise ImageError(field, f"image is {w}x{h}; the model's rig needs {rig.width}x{rig.height} "
+                                        "(images are not resized)")
+            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    except ImageError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        raise ImageError(field, f"bytes are not a readable PNG or JPEG image ({type(exc).__name__})") from None
+
+
+def decode_views(files: dict[str, bytes], rig: CameraRig) -> tuple[np.ndarray, bytes]:
+    """Raw image bytes per view -> (V, 3, H, W) uint8 in rig order, plus the cache key bytes."""
+    _check_names(list(files), rig, "images")
+    arrays, key = [], []
+    for name in rig.names:
+        arrays.append(_decode_one(files[name], f"images.{name}", rig).transpose(2, 0, 1))
+        key.append(name.encode() + b"\0" + files[name])
+    return np.stack(arrays), b"\1".join(key)
+
+
+def decode_base64_views(images: dict[str, str], rig: CameraRig) -> tuple[np.ndarray, bytes]:
+    """Base64 strings per view -> as :func:`decode_views`."""
+    _check_names(list(images), rig, "images")
+    files = {}
+    for name, text in images.items():
+        try:
+            files[name] = base64.b64decode(text, validate=True)
+        except (binascii.Error, ValueError):
+            raise ImageError(f"images.{name}", "not valid base64") from None
+    return decode_views(files, rig)

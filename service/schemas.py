@@ -1,0 +1,107 @@
+"""Request and response schemas of ``POST /solve`` (the names clients and planners rely on)."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from viik.scenes import Scene
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class Orientation(BaseModel):
+    """Unit quaternion with named fields; non-unit ones are normalised, zero ones rejected."""
+
+    model_config = ConfigDict(extra="forbid")
+    w: Finite
+    x: Finite
+    y: Finite
+    z: Finite
+
+    @model_validator(mode="after")
+    def _normalise(self) -> Orientation:
+        norm = math.sqrt(self.w**2 + self.x**2 + self.y**2 + self.z**2)
+        if not norm > 1e-9:
+            raise ValueError("quaternion must not be zero")
+        self.w, self.x, self.y, self.z = self.w / norm, self.x / norm, self.y / norm, self.z / norm
+        return self
+
+
+class TargetPose(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    position: tuple[Finite, Finite, Finite] = Field(description="[x, y, z] in metres, robot base frame")
+    orientation: Orientation
+
+
+class SolveOptions(BaseModel):
+    """Everything of a solve request except the images."""
+
+    model_config = ConfigDict(extra="forbid")
+    poses: list[TargetPose] = Field(min_length=1, max_length=64)
+    num_solutions: int = Field(1000, ge=1, le=10000)
+    collision_free_only: bool = False
+    refine: bool = False
+    verify: bool = False
+    scene: Scene | None = None
+    scene_id: str | None = None
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+
+    @model_validator(mode="after")
+    def _one_scene(self) -> SolveOptions:
+        if self.scene is not None and self.scene_id is not None:
+            raise ValueError("give either scene or scene_id, not both")
+        return self
+
+    @field_validator("scene_id")
+    @classmethod
+    def _known_scene(cls, v: str | None) -> str | None:
+        from viik.scenes import BUILTIN_SCENES
+
+        if v is not None and v not in BUILTIN_SCENES:
+            raise ValueError(f"unknown scene_id {v!r}; built-in scenes are {', '.join(BUILTIN_SCENES)}")
+        return v
+
+
+class SolveRequest(SolveOptions):
+    images: dict[str, str] = Field(description="view name -> base64 PNG or JPEG, one per view of the model's rig")
+
+
+class PoseResult(BaseModel):
+    configurations: list[list[float]] = Field(description="n x 7 joint angles, radians")
+    self_collision_score: list[float] = Field(description="predicted; < 0 means predicted free")
+    env_collision_score: list[float] = Field(description="predicted; < 0 means predicted free")
+    position_error_m: list[float] | None = None
+    angular_error_rad: list[float] | None = None
+    self_collision: list[bool] | None = Field(None, description="verified (FCL)")
+    env_collision: list[bool] | None = Field(None, description="verified (FCL); null when no scene was given")
+    requested: int
+    found: int
+
+
+class Timings(BaseModel):
+    decode: float
+    encode: float
+    sample: float
+    refine: float
+    verify: float
+    total: float
+
+
+class SolveResponse(BaseModel):
+    model: str
+    results: list[PoseResult]
+    timings_ms: Timings
+    image_cache_hit: bool
+
+
+class ErrorItem(BaseModel):
+    field: str
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: str
+    detail: list[ErrorItem]

@@ -1,0 +1,55 @@
+"""Shared fixtures: a tiny exported model built on the fly (random weights, real graphs)."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED_MODEL = REPO / "models" / "viik-panda-default"
+TINY_CONFIG = {"blocks": 2, "hidden": 32, "latent_blocks": 1, "latent_hidden": 32, "latent_dim": 8, "feature_dim": 16}
+
+
+def tiny_model(seed: int = 0):
+    from viik.model import ModelConfig, VisionFlow
+
+    torch.manual_seed(seed)
+    model = VisionFlow(ModelConfig(**TINY_CONFIG))
+    # Zero-initialised output layers make a new flow the identity: perturb every weight so
+    # that parity and invertibility are tested on a non-trivial map.
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return model
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir(tmp_path_factory) -> Path:
+    from export import export_model, parity_check, write_model_card
+    from viik.render import DEFAULT_RIG
+
+    model = tiny_model()
+    out = tmp_path_factory.mktemp("tiny-model")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        files = export_model(model, out)
+    write_model_card(out, "tiny-test-model", files, model.config.to_dict(), DEFAULT_RIG.to_json(),
+                     {"steps": 0}, None, parity_check(model, out))
+    return out
+
+
+@pytest.fixture(scope="session")
+def rendered_views(tmp_path_factory) -> Path:
+    """env-3 rendered by the CLI, exactly as a user would send it."""
+    from viik.cli import main
+
+    out = tmp_path_factory.mktemp("views")
+    assert main(["scenes", "render", "env-3", "--out", str(out), "--seed", "1"]) == 0
+    return out
