@@ -281,6 +281,22 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         # Plain json.dumps of lists: several times faster than pydantic's encoder for 1000 x 7.
         return Response(json.dumps(body, allow_nan=False, default=_json_default), media_type="application/json")
 
+    def openapi() -> dict:
+        # /solve reads its body itself (JSON or multipart), so FastAPI does not see the
+        # request model: add SolveRequest and what it references to the components.
+        if app.openapi_schema is None:
+            from fastapi.openapi.utils import get_openapi
+
+            spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            schema = SolveRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            components = spec.setdefault("components", {}).setdefault("schemas", {})
+            for name, definition in schema.pop("$defs", {}).items():
+                components.setdefault(name, definition)
+            components["SolveRequest"] = schema
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi
     return app
 
 

@@ -30,7 +30,8 @@ def test_log_det_matches_autograd_jacobian():
     x, c = torch.randn(4, 6, dtype=torch.float64), torch.randn(4, 3, dtype=torch.float64)
     _, logdet = flow(x, c)
     for i in range(4):
-        J = torch.autograd.functional.jacobian(lambda v: flow(v[None], c[i : i + 1])[0][0], x[i])
+        ci = c[i : i + 1]
+        J = torch.autograd.functional.jacobian(lambda v, ci=ci: flow(v[None], ci)[0][0], x[i])
         assert abs(torch.linalg.slogdet(J)[1] - logdet[i]) < 1e-9
 
 

@@ -29,7 +29,7 @@ def test_closed_form_recovers_the_configuration_and_every_branch_is_exact():
 def test_nearest_solution_keeps_q7():
     q = sample_configurations(50, 1)
     noisy = q + np.random.default_rng(0).normal(0, 0.1, q.shape)
-    out, found = nearest_analytic_solution(_targets(q), noisy, q7_offsets=(0.0,))
+    out, found = nearest_analytic_solution(_targets(q), noisy, q7_offsets=(0.0,), sweep=0)
     assert found.mean() > 0.8
     np.testing.assert_allclose(out[found, 6], np.clip(noisy[found, 6], JOINT_LOWER[6], JOINT_UPPER[6]))
     # Retrying at nearby q7 values finds a solution for (nearly) every reachable pose.

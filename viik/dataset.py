@@ -92,6 +92,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
         "rig": rig.to_json(),
         "scenes": [s.name for s in spec.scenes],
     }
+    header = json.loads(json.dumps(header))  # compare as stored (tuples become lists)
     if manifest and manifest.get("header") != header:
         raise DatasetError(f"{manifest_path}: exists with other settings; use a new directory to change them")
     manifest.setdefault("header", header)

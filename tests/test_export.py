@@ -1,0 +1,67 @@
+"""ONNX export: parity with torch, dynamic batch, model card hashes, CLI on a checkpoint."""
+
+import json
+import warnings
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from export import export_model, load_model_card, parity_check
+from export.cli import export_checkpoint
+from tests.conftest import tiny_model
+
+
+def test_parity_within_1e4(tmp_path):
+    model = tiny_model(seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        export_model(model, tmp_path)
+    parity = parity_check(model, tmp_path, batch=200)
+    assert parity["encoder_max_abs_diff"] <= 1e-4 and parity["sampler_max_abs_diff"] <= 1e-4
+
+
+def test_dynamic_batch(tiny_model_dir):
+    card = load_model_card(tiny_model_dir)
+    sampler = ort.InferenceSession(str(tiny_model_dir / card["files"]["sampler"]["path"]))
+    encoder = ort.InferenceSession(str(tiny_model_dir / card["files"]["encoder"]["path"]))
+    h = encoder.run(None, {"images": np.zeros((3, 4, 3, 128, 128), np.uint8)})[0]
+    assert h.shape == (3, card["onnx"]["feature_dim"])
+    for n in (1, 17, 1000):
+        out = sampler.run(None, {"image_feature": h[:1], "pose": np.tile([[0.4, 0, 0.4, 0, 1, 0, 0]], (n, 1)).astype(
+            np.float32), "z": np.zeros((n, 10), np.float32), "eps": np.zeros((n, card["onnx"]["latent_dim"]),
+                                                                               np.float32)})
+        assert out[0].shape == (n, 7) and out[1].shape == (n,) and out[2].shape == (n,)
+
+
+def test_model_card_contents(tiny_model_dir):
+    card = load_model_card(tiny_model_dir)
+    for key in ("model_id", "rig", "normalisation", "robot", "architecture", "files", "training", "parity"):
+        assert key in card
+    assert card["robot"]["tcp"]["link"] == "panda_hand_tcp" and len(card["robot"]["joint_names"]) == 7
+    assert len(card["rig"]["views"]) == 4 and card["rig"]["views"][0]["intrinsics"][0][2] == 64
+    assert all(len(f["sha256"]) == 64 for f in card["files"].values())
+
+
+def test_export_checkpoint_cli_and_bad_checkpoints(tmp_path):
+    from viik.cli import main
+    from viik.render import DEFAULT_RIG
+    from viik.train import CheckpointError
+
+    model = tiny_model()
+    ckpt = tmp_path / "checkpoint.pt"
+    torch.save({"model": model.state_dict(), "model_config": model.config.to_dict(), "step": 7, "wall_seconds": 60.0,
+                "rig": DEFAULT_RIG.to_json(), "train_config": {"batch": 8}}, ckpt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "m")]) == 0
+    card = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert card["training"]["steps"] == 7 and card["model_id"] == "m"
+    other = dict(model.config.to_dict(), hidden=64)
+    torch.save({"model": model.state_dict(), "model_config": other, "step": 1, "wall_seconds": 1.0}, tmp_path / "x.pt")
+    with pytest.raises(CheckpointError, match="x.pt"):
+        export_checkpoint(tmp_path / "x.pt", tmp_path / "n")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(SystemExit, match="junk.pt"):
+        main(["export", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "o")])

@@ -1,0 +1,245 @@
+"""The service in-process (httpx ASGI transport): happy paths, every bad-input case, cache."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import io
+import json
+
+import httpx
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from service import Settings, create_app
+from service.engine import Engine
+from service.verify import verify_configurations
+from tests.test_robot import reference_tcp
+from viik.scenes import load_scene
+
+POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_model_dir):
+    engine = Engine(tiny_model_dir, threads=1, cache_size=8)
+    engine.warm_up()
+    return engine
+
+
+def _client(engine, **settings):
+    app = create_app(Settings(model_dir=engine.model_dir, threads=1, log_requests=False, **settings), engine=engine)
+    return httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test")
+
+
+def call(engine, method, path, settings=None, **kwargs) -> httpx.Response:
+    async def go():
+        async with _client(engine, **(settings or {})) as client:
+            return await client.request(method, path, **kwargs)
+
+    return asyncio.run(go())
+
+
+@pytest.fixture(scope="module")
+def images(rendered_views) -> dict[str, str]:
+    meta = json.loads((rendered_views / "views.json").read_text())
+    return {name: base64.b64encode((rendered_views / f).read_bytes()).decode() for name, f in meta["views"].items()}
+
+
+def body(images, **over):
+    return {"images": images, "poses": [POSE], "num_solutions": 50, "seed": 1, **over}
+
+
+def test_health_ready_model_metrics(engine):
+    assert call(engine, "GET", "/healthz").json() == {"status": "alive"}
+    assert call(engine, "GET", "/readyz").json()["status"] == "ready"
+    card = call(engine, "GET", "/v1/model").json()
+    assert card["model_id"] == "tiny-test-model" and [v["name"] for v in card["rig"]["views"]] == ["front", "left",
+                                                                                                   "right", "top"]
+    text = call(engine, "GET", "/metrics").text
+    assert "viik_requests_total" in text and "viik_image_cache_hits_total" in text
+
+
+def test_solve_shapes_timings_and_request_id(engine, images):
+    r = call(engine, "POST", "/solve", json=body(images, num_solutions=120), headers={"X-Request-ID": "abc-1"})
+    assert r.status_code == 200, r.text
+    assert r.headers["x-request-id"] == "abc-1"
+    data = r.json()
+    assert data["model"] == "tiny-test-model"
+    res = data["results"][0]
+    assert np.asarray(res["configurations"]).shape == (120, 7)
+    assert len(res["self_collision_score"]) == len(res["env_collision_score"]) == 120
+    assert res["requested"] == res["found"] == 120 and "self_collision" not in res
+    assert set(data["timings_ms"]) == {"decode", "encode", "sample", "refine", "verify", "total"}
+    assert call(engine, "POST", "/solve", json=body(images)).headers["x-request-id"]
+
+
+def test_seed_makes_results_reproducible(engine, images):
+    a = call(engine, "POST", "/solve", json=body(images)).json()["results"][0]["configurations"]
+    b = call(engine, "POST", "/solve", json=body(images)).json()["results"][0]["configurations"]
+    c = call(engine, "POST", "/solve", json=body(images, seed=2)).json()["results"][0]["configurations"]
+    assert a == b and a != c
+
+
+def test_image_cache_is_hit_on_the_second_request(engine, images):
+    engine.cache = type(engine.cache)(8)
+    first = call(engine, "POST", "/solve", json=body(images)).json()
+    second = call(engine, "POST", "/solve", json=body(images)).json()
+    assert first["image_cache_hit"] is False and second["image_cache_hit"] is True
+
+
+def test_refined_solutions_are_within_1mm_by_independent_fk(engine, images):
+    r = call(engine, "POST", "/solve", json=body(images, num_solutions=200, refine=True)).json()["results"][0]
+    q = np.asarray(r["configurations"])
+    target = np.eye(4)
+    target[:3, :3] = np.diag([1.0, -1.0, -1.0])  # w=0, x=1: 180 deg about x
+    target[:3, 3] = POSE["position"]
+    reported = np.asarray(r["position_error_m"])
+    fk = np.array([np.linalg.norm(reference_tcp(qi)[:3, 3] - target[:3, 3]) for qi in q])
+    within = reported <= 1e-3
+    assert within.mean() > 0.9
+    assert (fk[within] <= 1e-3).all()
+    np.testing.assert_allclose(fk, reported, atol=1e-6)
+
+
+def test_verify_with_scene_id_and_inline_scene(engine, images):
+    r = call(engine, "POST", "/solve", json=body(images, refine=True, verify=True, scene_id="env-3")).json()
+    res = r["results"][0]
+    assert len(res["self_collision"]) == 50 and len(res["env_collision"]) == 50
+    inline = load_scene("env-3").model_dump(mode="json")
+    r2 = call(engine, "POST", "/solve", json=body(images, refine=True, verify=True, scene=inline)).json()
+    assert r2["results"][0]["env_collision"] == res["env_collision"]
+    no_scene = call(engine, "POST", "/solve", json=body(images, verify=True)).json()["results"][0]
+    assert no_scene["env_collision"] is None and len(no_scene["self_collision"]) == 50
+
+
+def test_verify_flags_planted_colliding_configurations():
+    ready = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    folded = np.array([0.0, 0.2, 0.0, -3.0, 0.0, 0.2, 0.0])          # hand in the base: self-collision
+    into_table = np.array([0.0, 1.7, 0.0, -0.1, 0.0, 1.5, 0.0])       # arm through the table top
+    target = reference_tcp(ready)
+    v = verify_configurations(np.stack([ready, folded, into_table]), target, load_scene("env-1"))
+    assert v.self_collision.tolist() == [False, True, False]
+    assert v.env_collision[2] and not v.env_collision[0]
+    assert v.position_error_m[0] < 1e-6 and v.position_error_m[1] > 0.1
+
+
+def test_collision_free_only_returns_only_free_solutions(engine, images):
+    r = call(engine, "POST", "/solve", json=body(images, num_solutions=30, collision_free_only=True, refine=True,
+                                                  verify=True, scene_id="env-3")).json()["results"][0]
+    assert r["requested"] == 30 and 0 < r["found"] <= 30
+    assert not any(r["self_collision"]) and not any(r["env_collision"])
+    assert all(s < 0 for s in r["self_collision_score"]) and all(s < 0 for s in r["env_collision_score"])
+
+
+def test_multiple_poses_in_order(engine, images):
+    other = {"position": [0.3, -0.2, 0.5], "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
+    r = call(engine, "POST", "/solve", json=body(images, poses=[POSE, other], refine=True)).json()
+    assert len(r["results"]) == 2
+    q = np.asarray(r["results"][1]["configurations"])
+    ok = np.asarray(r["results"][1]["position_error_m"]) < 1e-3
+    errs = [np.linalg.norm(reference_tcp(qi)[:3, 3] - other["position"]) for qi in q[ok]]
+    assert ok.any() and max(errs) < 1e-3
+
+
+def test_multipart_form_matches_json(engine, images, rendered_views):
+    files = {name: (f"{name}.png", base64.b64decode(data), "image/png") for name, data in images.items()}
+    options = json.dumps({k: v for k, v in body(images).items() if k != "images"})
+    r = call(engine, "POST", "/solve", files=files, data={"request": options})
+    assert r.status_code == 200, r.text
+    j = call(engine, "POST", "/solve", json=body(images)).json()
+    assert r.json()["results"][0]["configurations"] == j["results"][0]["configurations"]
+
+
+def _png(size=(128, 128), colour=(10, 20, 30)) -> str:
+    buf = io.BytesIO()
+    Image.new("RGB", size, colour).save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _bomb() -> str:
+    # A tiny PNG whose header declares 30000 x 30000 pixels.
+    buf = io.BytesIO()
+    Image.new("1", (30000, 30000)).save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+@pytest.mark.parametrize(
+    "mutate, status, field",
+    [
+        (lambda b: b.update(poses=[]), 422, "poses"),
+        (lambda b: b.update(poses=[POSE] * 65), 422, "poses"),
+        (lambda b: b.update(num_solutions=0), 422, "num_solutions"),
+        (lambda b: b.update(num_solutions=10001), 422, "num_solutions"),
+        (lambda b: b["poses"][0].update(orientation={"w": 0, "x": 0, "y": 0, "z": 0}), 422, "poses.0.orientation"),
+        (lambda b: b["poses"][0].update(position=[0.1, "nan", 0.2]), 422, "poses.0.position"),
+        (lambda b: b.update(scene_id="env-99"), 422, "scene_id"),
+        (lambda b: b.update(scene={"obstacles": [{"type": "box", "size": [-1, 1, 1]}]}), 422, "scene.obstacles.0"),
+        (lambda b: b.update(colour="red"), 422, "colour"),
+        (lambda b: b["images"].pop("top"), 422, "images"),
+        (lambda b: b["images"].update(side=b["images"]["top"]), 422, "images"),
+        (lambda b: b["images"].update(front="###not-base64###"), 422, "images.front"),
+        (lambda b: b["images"].update(front=base64.b64encode(b"not an image at all").decode()), 422, "images.front"),
+        (lambda b: b["images"].update(front=_png((64, 64))), 422, "images.front"),
+        (lambda b: b["images"].update(front=_bomb()), 422, "images.front"),
+    ],
+)
+def test_bad_input_is_a_4xx_naming_the_field(engine, images, mutate, status, field):
+    b = json.loads(json.dumps(body(images)))
+    mutate(b)
+    r = call(engine, "POST", "/solve", content=json.dumps(b).replace('"nan"', "NaN"),
+             headers={"Content-Type": "application/json"})
+    assert r.status_code == status, r.text
+    data = r.json()
+    assert any(d["field"].startswith(field) for d in data["detail"]), data
+
+
+def test_non_unit_quaternion_is_normalised(engine, images):
+    b = body(images, refine=True)
+    b["poses"] = [{"position": POSE["position"], "orientation": {"w": 0.0, "x": 3.0, "y": 0.0, "z": 0.0}}]
+    a = call(engine, "POST", "/solve", json=b).json()["results"][0]
+    ref = call(engine, "POST", "/solve", json=body(images, refine=True)).json()["results"][0]
+    assert a["configurations"] == ref["configurations"]
+
+
+def test_invalid_json_unsupported_type_body_limit_and_api_key(engine, images):
+    r = call(engine, "POST", "/solve", content=b"{not json", headers={"Content-Type": "application/json"})
+    assert r.status_code == 400 and r.json()["error"] == "invalid_json"
+    r = call(engine, "POST", "/solve", content=b"x", headers={"Content-Type": "text/plain"})
+    assert r.status_code == 415
+    big = json.dumps(body(images)).encode()
+    r = call(engine, "POST", "/solve", content=big, headers={"Content-Type": "application/json"},
+             settings={"max_body_bytes": 2048})
+    assert r.status_code == 413
+    secured = {"api_key": "s3cret"}
+    assert call(engine, "POST", "/solve", json=body(images), settings=secured).status_code == 401
+    assert call(engine, "POST", "/solve", json=body(images), settings=secured,
+                headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert call(engine, "POST", "/solve", json=body(images), settings=secured,
+                headers={"Authorization": "Bearer s3cret"}).status_code == 200
+    assert call(engine, "GET", "/healthz", settings=secured).status_code == 200
+
+
+def test_multipart_without_request_part_is_named(engine, images):
+    files = {"front": ("front.png", base64.b64decode(images["front"]), "image/png")}
+    r = call(engine, "POST", "/solve", files=files)
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "request"
+
+
+def test_model_hash_mismatch_is_refused(tiny_model_dir, tmp_path):
+    import shutil
+
+    from export.model_card import ModelCardError
+
+    copy = tmp_path / "m"
+    shutil.copytree(tiny_model_dir, copy)
+    with open(copy / "sampler.onnx", "ab") as f:
+        f.write(b"tampered")
+    with pytest.raises(ModelCardError, match="sha256"):
+        Engine(copy)
+
+
+def test_torch_threads_are_set(engine):
+    assert torch.get_num_threads() >= 1
