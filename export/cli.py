@@ -16,7 +16,7 @@ PARITY_TOLERANCE = 1e-4
 
 
 def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
-                      evaluation: str | None = None) -> dict:
+                      evaluation: str | None = None, temperature: float = 1.0) -> dict:
     """Export, check parity (max abs diff <= 1e-4, else raise) and write model.json."""
     model, ckpt = load_checkpoint(checkpoint)
     files = export_model(model, out)
@@ -40,4 +40,4 @@ def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
     }
     eval_summary = json.loads(Path(evaluation).read_text()).get("summary") if evaluation else None
     return write_model_card(out, model_id or Path(out).name, files, model.config.to_dict(), ckpt["rig"], training,
-                            eval_summary, parity)
+                            eval_summary, parity, temperature)

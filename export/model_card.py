@@ -27,7 +27,8 @@ def sha256_file(path: Path) -> str:
 
 
 def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model_config: dict, rig: dict,
-                     training: dict, evaluation: dict | None = None, parity: dict | None = None) -> dict:
+                     training: dict, evaluation: dict | None = None, parity: dict | None = None,
+                     temperature: float = 1.0) -> dict:
     from viik.model import _POSITION_CENTRE, _POSITION_SCALE
 
     out_dir = Path(out_dir)
@@ -54,6 +55,8 @@ def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model
         "files": {name: {"path": Path(p).name, "sha256": sha256_file(p)} for name, p in files.items()},
         "onnx": {"opset": 17, "flow_dim": 10, "latent_dim": model_config["latent_dim"],
                  "feature_dim": model_config["feature_dim"]},
+        "sampling": {"temperature": temperature,
+                     "noise": "z ~ N(0, temperature^2 I_10), eps ~ N(0, I_latent); scores < 0 = predicted free"},
         "training": training,
         "evaluation": evaluation or {},
         "parity": parity or {},

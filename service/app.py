@@ -255,7 +255,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                    for p in options.poses]
         solutions, timings = await run_in_threadpool(
             engine.solve, h, targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
-            options.collision_free_only)
+            options.collision_free_only, options.temperature)
         results = []
         for s in solutions:
             item = {

@@ -85,6 +85,9 @@ class Engine:
         self.rig = CameraRig.from_json(self.card["rig"])
         self.latent_dim = int(self.card["onnx"]["latent_dim"])
         self.max_rounds = max_rounds
+        # Scale of the flow's base noise z ~ N(0, T^2 I): lower T trades diversity for
+        # raw accuracy (IKFlow's latent-scale knob). The model card sets the default.
+        self.temperature = float(self.card.get("sampling", {}).get("temperature", 1.0))
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -117,12 +120,14 @@ class Engine:
         return h, False
 
     # -- sampling ------------------------------------------------------------------------
-    def sample(self, h: np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator):
+    def sample(self, h: np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,
+               temperature: float | None = None):
         """n samples for one target transform (4, 4): (q (n, 7), self score, env score)."""
         from viik.robot import matrix_to_quaternion
 
         pose = np.concatenate([T[:3, 3], matrix_to_quaternion(T[None, :3, :3])[0]]).astype(np.float32)
-        z = rng.standard_normal((n, FLOW_DIM), dtype=np.float32)
+        scale = self.temperature if temperature is None else temperature
+        z = rng.standard_normal((n, FLOW_DIM), dtype=np.float32) * np.float32(scale)
         eps = rng.standard_normal((n, self.latent_dim), dtype=np.float32)
         q, s_self, s_env = self._sampler.run(None, {"image_feature": h.astype(np.float32),
                                                     "pose": np.broadcast_to(pose, (n, 7)).copy(), "z": z, "eps": eps})
@@ -135,7 +140,8 @@ class Engine:
         return q, s_self, s_env
 
     def solve(self, h: np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
-              scene: Scene | None, seed: int | None, collision_free_only: bool = False) -> tuple[list[PoseSolution], dict]:
+              scene: Scene | None, seed: int | None, collision_free_only: bool = False,
+              temperature: float | None = None) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / verify) n solutions for each target transform.
 
         With ``collision_free_only`` the engine samples in rounds and keeps predicted-free
@@ -157,7 +163,7 @@ class Engine:
                 rate = accepted / drawn if drawn else 1.0
                 m = shortfall if not collision_free_only else int(min(10000, max(n, 2 * shortfall / max(rate, 0.02))))
                 t0 = time.perf_counter()
-                q, s_self, s_env = self.sample(h, T, m, rng)
+                q, s_self, s_env = self.sample(h, T, m, rng, temperature)
                 timings["sample"] += time.perf_counter() - t0
                 part = PoseSolution(q, s_self, s_env)
                 if refine:

@@ -48,6 +48,8 @@ class SolveOptions(BaseModel):
     scene: Scene | None = None
     scene_id: str | None = None
     seed: int | None = Field(None, ge=0, le=2**63 - 1)
+    temperature: float | None = Field(None, gt=0, le=2, allow_inf_nan=False,
+                                      description="scale of the flow's base noise; default from the model card")
 
     @model_validator(mode="after")
     def _one_scene(self) -> SolveOptions:

@@ -243,3 +243,12 @@ def test_model_hash_mismatch_is_refused(tiny_model_dir, tmp_path):
 
 def test_torch_threads_are_set(engine):
     assert torch.get_num_threads() >= 1
+
+
+def test_temperature_controls_the_spread(engine, images):
+    def spread(t):
+        r = call(engine, "POST", "/solve", json=body(images, num_solutions=200, temperature=t)).json()
+        return np.asarray(r["results"][0]["self_collision_score"]).std()
+
+    assert spread(0.05) < spread(1.5)
+    assert call(engine, "POST", "/solve", json=body(images, temperature=0)).status_code == 422

@@ -161,7 +161,8 @@ def cmd_export(args) -> int:
     from viik.train import CheckpointError
 
     try:
-        card = export_checkpoint(Path(args.checkpoint), Path(args.out), args.model_id, args.evaluation)
+        card = export_checkpoint(Path(args.checkpoint), Path(args.out), args.model_id, args.evaluation,
+                                 args.temperature)
     except CheckpointError as exc:
         raise SystemExit(f"error: {exc}") from None
     print(json.dumps({"model_id": card["model_id"], "parity": card["parity"], "files": card["files"]}, indent=1))
@@ -174,7 +175,7 @@ def cmd_evaluate(args) -> int:
     try:
         evaluate_model(Path(args.model), Path(args.out), poses=args.poses, samples=args.samples, seed=args.seed,
                        threads=args.threads, scenes=args.scenes.split(",") if args.scenes else None,
-                       unseen=not args.no_unseen, write_card=args.write_card)
+                       unseen=not args.no_unseen, write_card=args.write_card, temperature=args.temperature)
     except EvaluationError as exc:
         raise SystemExit(f"error: {exc}") from None
     return 0
@@ -250,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--model-id", default=None, help="defaults to the output directory's name")
     p.add_argument("--evaluation", default=None, help="evaluation.json to put into the model card")
+    p.add_argument("--temperature", type=float, default=1.0, help="default sampling temperature in the card")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("evaluate", help="paper-style evaluation of an exported model")
@@ -262,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", default=None, help="comma-separated scene ids (default: the ten built-ins)")
     p.add_argument("--no-unseen", action="store_true", help="skip the five unseen procedural scenes")
     p.add_argument("--write-card", action="store_true", help="store the summary in the model's model.json")
+    p.add_argument("--temperature", type=float, default=None, help="base-noise scale (default: the model card's)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("serve", help="serve a model over HTTP (POST /solve)")

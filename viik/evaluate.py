@@ -62,7 +62,7 @@ def _test_targets(scene: Scene, n: int, seed: int) -> np.ndarray:
     return np.concatenate(chosen)[:n]
 
 
-def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int) -> dict:
+def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int, temperature: float | None) -> dict:
     kin = panda(torch.float64)
     checker = CollisionChecker(scene)
     renderer = SceneRenderer(scene, engine.rig)
@@ -80,7 +80,7 @@ def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int) -
     t_sample = t_refine = 0.0
     for T in targets:
         t0 = time.perf_counter()
-        q, s_self, s_env = engine.sample(h, T, samples, rng)
+        q, s_self, s_env = engine.sample(h, T, samples, rng, temperature)
         t_sample += time.perf_counter() - t0
         with torch.no_grad():
             pos, ang = pose_errors(kin.tcp_transform(q).numpy(), np.broadcast_to(T, (len(q), 4, 4)))
@@ -175,7 +175,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1000, seed: int = 12345,
                    threads: int = 2, scenes: list[str] | None = None, unseen: bool = True,
-                   write_card: bool = False) -> dict:
+                   write_card: bool = False, temperature: float | None = None) -> dict:
     """Run the protocol above; writes ``evaluation.json`` and ``evaluation.md`` into ``out``."""
     from export.model_card import ModelCardError
     from service.engine import Engine
@@ -192,19 +192,21 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
         raise EvaluationError(str(exc)) from None
     rows = []
     for i, scene in enumerate(seen):
-        rows.append(_evaluate_scene(engine, scene, poses, samples, seed + i))
+        rows.append(_evaluate_scene(engine, scene, poses, samples, seed + i, temperature))
         print(_row(rows[-1]), flush=True)
     unseen_rows = []
     if unseen:
         for i, scene in enumerate(unseen_scenes()):
-            unseen_rows.append(_evaluate_scene(engine, scene, poses, samples, seed + 100 + i))
+            unseen_rows.append(_evaluate_scene(engine, scene, poses, samples, seed + 100 + i, temperature))
             print(_row(unseen_rows[-1]), flush=True)
     summary = {"seen_mean": _mean_row(rows, "mean (seen)")}
     if unseen_rows:
         summary["unseen_mean"] = _mean_row(unseen_rows, "mean (unseen)")
+    t = engine.temperature if temperature is None else temperature
     summary["protocol"] = {"poses_per_scene": poses, "samples_per_pose": samples, "seed": seed, "threads": threads,
+                           "temperature": t,
                            "command": f"viik evaluate --model {model_dir} --out {out} --poses {poses} "
-                                      f"--samples {samples} --seed {seed} --threads {threads}"}
+                                      f"--samples {samples} --seed {seed} --threads {threads} --temperature {t}"}
     result = {"model": engine.model_id, "scenes": rows, "unseen_scenes": unseen_rows, "summary": summary}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
