@@ -9,7 +9,7 @@ export PYOPENGL_PLATFORM ?= egl
 # Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
-.PHONY: install system-packages serve test lint bench train data export evaluate docs clean
+.PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml client/pyproject.toml | $(SYSTEM_STAMP)
 	$(BIN)/pip install -q --upgrade pip
 	# torch first and pinned: its CPU wheel; an unpinned torch would pull a CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,bench]' -e ./client
+	$(BIN)/pip install -q -e '.[dev,bench,examples]' -e ./client
 	touch $@
 
 install: $(SYSTEM_STAMP) $(STAMP)
@@ -41,6 +41,7 @@ lint: install
 bench: install
 	$(BIN)/python -m bench.collision
 	$(BIN)/python -m bench.service
+	$(BIN)/python -m bench.trac_ik
 
 data: install
 	$(BIN)/viik data generate --out data/default --configs 120000 --images 16 --shard-size 60000
@@ -49,13 +50,17 @@ train: install
 	$(BIN)/viik train --data data/default --out runs/default --minutes 100
 
 export: install
-	$(BIN)/viik export --checkpoint runs/default/checkpoint.pt --out models/viik-panda-default
+	$(BIN)/viik export --checkpoint runs/default/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default
 
 evaluate: install
-	$(BIN)/viik evaluate --model models/viik-panda-default --out docs/evaluation
+	$(BIN)/viik evaluate --model models/viik-panda-default --out docs/evaluation --write-card
 
 docs: install
 	$(BIN)/python -m bench.scene_pictures
+	$(BIN)/python -m bench.figures
+
+openapi: install
+	$(BIN)/python -m service.openapi
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from viik_client import AsyncClient, Client, Pose, ViikError, load_views
 
@@ -75,3 +76,14 @@ def test_transport_errors_are_viik_errors():
     with Client(f"http://127.0.0.1:{_free_port()}", timeout=1) as client, pytest.raises(ViikError) as info:
         client.model()
     assert info.value.status == 0
+
+
+def test_planner_example_plans_to_a_service_goal(server, rendered_views):
+    from examples.planner.plan import plan
+
+    url, _ = server
+    result = plan(url, "env-3", [0.45, 0.1, 0.35, 0.0, 1.0, 0.0, 0.0], goals=20, seconds=10, api_key="k3y",
+                  views_dir=rendered_views)
+    assert result["goals_found"] > 0
+    assert result["solved"] and len(result["path"]) >= 2
+    assert np.allclose(result["path"][0], [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], atol=1e-9)
