@@ -83,3 +83,13 @@ def test_unknown_scene_id_is_named():
 def test_scene_json_files_are_versioned():
     for sid in builtin_scene_ids():
         assert json.loads(load_scene(sid).model_dump_json())["version"] == 1
+
+
+def test_unseen_scenes_are_not_training_scenes():
+    from viik.scenes import default_training_scenes, unseen_test_scenes
+
+    train = {scene_hash(s) for s in default_training_scenes()}
+    unseen = unseen_test_scenes()
+    assert len(train) == 30 and len(unseen) == 5
+    assert not train & {scene_hash(s) for s in unseen}
+    assert {s.family for s in unseen} == set(FAMILIES)

@@ -9,28 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "training_scenes", "unseen_scenes"]
-
-
-def training_scenes(n_procedural: int = 20) -> list:
-    """The default model's training scenes: the ten built-ins plus seeded procedural ones."""
-    from viik.scenes import FAMILIES, builtin_scene_ids, generate_scene, load_scene
-
-    scenes = [load_scene(s) for s in builtin_scene_ids()]
-    clutters = ("low", "medium", "high")
-    for i in range(n_procedural):
-        family, clutter = FAMILIES[i % len(FAMILIES)], clutters[(i // len(FAMILIES)) % 3]
-        scenes.append(generate_scene(family, 1000 + i, clutter, name=f"proc-{family}-{clutter}-{1000 + i}"))
-    return scenes
-
-
-def unseen_scenes() -> list:
-    """Five procedural scenes (one per family) that no training set contains."""
-    from viik.scenes import FAMILIES, generate_scene
-
-    clutters = ("medium", "low", "medium", "low", "medium")
-    return [generate_scene(f, 9000 + i, c, name=f"unseen-{f}-{9000 + i}") for i, (f, c) in
-            enumerate(zip(FAMILIES, clutters))]
+__all__ = ["main"]
 
 
 def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:
@@ -132,7 +111,9 @@ def cmd_data_generate(args) -> int:
     from viik.dataset import DatasetSpec, generate_dataset
 
     if args.scenes == "default":
-        scenes = training_scenes(args.procedural)
+        from viik.scenes import default_training_scenes
+
+        scenes = default_training_scenes(args.procedural)
     else:
         scenes = [_scene_arg(s) for s in args.scenes.split(",")]
     spec = DatasetSpec(scenes, args.configs, args.images, args.shard_size, args.seed, args.processes)

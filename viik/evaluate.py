@@ -30,7 +30,7 @@ from viik.collision import CollisionChecker
 from viik.refine import refine_samples
 from viik.render import SceneRenderer, stack_views
 from viik.robot import panda, pose_errors, sample_configurations
-from viik.scenes import Scene, builtin_scene_ids, load_scene
+from viik.scenes import Scene, builtin_scene_ids, load_scene, unseen_test_scenes
 
 __all__ = ["evaluate_model", "EvaluationError", "diversity", "iou"]
 
@@ -179,7 +179,6 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
     """Run the protocol above; writes ``evaluation.json`` and ``evaluation.md`` into ``out``."""
     from export.model_card import ModelCardError
     from service.engine import Engine
-    from viik.cli import unseen_scenes
 
     torch.set_num_threads(threads)
     try:
@@ -196,7 +195,7 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
         print(_row(rows[-1]), flush=True)
     unseen_rows = []
     if unseen:
-        for i, scene in enumerate(unseen_scenes()):
+        for i, scene in enumerate(unseen_test_scenes()):
             unseen_rows.append(_evaluate_scene(engine, scene, poses, samples, seed + 100 + i, temperature))
             print(_row(unseen_rows[-1]), flush=True)
     summary = {"seen_mean": _mean_row(rows, "mean (seen)")}

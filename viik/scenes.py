@@ -40,6 +40,8 @@ __all__ = [
     "builtin_scene_ids",
     "generate_scene",
     "scene_hash",
+    "default_training_scenes",
+    "unseen_test_scenes",
 ]
 
 SCENE_FORMAT_VERSION = 1
@@ -423,3 +425,21 @@ def _surroundings(rng: np.random.Generator, clutter: ClutterLevel) -> list[dict]
 def _clear_of_base(obstacle: dict) -> bool:
     x, y = obstacle["position"][:2]
     return math.hypot(x, y) > 0.25
+
+
+def default_training_scenes(n_procedural: int = 20) -> list[Scene]:
+    """The default model's training scenes: the ten built-ins plus seeded procedural ones
+    (families in turn, clutter low/medium/high in turn, seeds 1000 + i)."""
+    scenes = [load_scene(s) for s in builtin_scene_ids()]
+    clutters: tuple[ClutterLevel, ...] = ("low", "medium", "high")
+    for i in range(n_procedural):
+        family, clutter = FAMILIES[i % len(FAMILIES)], clutters[(i // len(FAMILIES)) % 3]
+        scenes.append(generate_scene(family, 1000 + i, clutter, name=f"proc-{family}-{clutter}-{1000 + i}"))
+    return scenes
+
+
+def unseen_test_scenes() -> list[Scene]:
+    """Five procedural scenes, one per family (seeds 9000+), that no training set contains."""
+    clutters: tuple[ClutterLevel, ...] = ("medium", "low", "medium", "low", "medium")
+    return [generate_scene(f, 9000 + i, c, name=f"unseen-{f}-{9000 + i}")
+            for i, (f, c) in enumerate(zip(FAMILIES, clutters))]

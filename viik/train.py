@@ -92,15 +92,12 @@ class _Batches:
     def __init__(self, data: TrainingData, val_fraction: float, seed: int) -> None:
         self.data = data
         self.rng = np.random.default_rng(seed)
-        self.train_idx, self.val_idx = [], []
-        for q in data.q:
-            n_val = max(1, int(len(q) * val_fraction))
-            self.train_idx.append(n_val)  # training uses rows [n_val, n)
-            self.val_idx.append(n_val)
+        # Per scene, rows [0, n_val) are held out for validation; training draws from the rest.
+        self.n_val = [max(1, int(len(q) * val_fraction)) for q in data.q]
 
     def draw(self, batch: int, split: str = "train"):
         s = int(self.rng.integers(len(self.data.q)))
-        n_val = self.val_idx[s]
+        n_val = self.n_val[s]
         n = len(self.data.q[s])
         rows = self.rng.integers(n_val, n, batch) if split == "train" else self.rng.integers(0, n_val, batch)
         k = int(self.rng.integers(len(self.data.images[s])))
@@ -116,7 +113,7 @@ def _validate(model: VisionFlow, batches: _Batches, cfg: TrainConfig, gen: torch
     nll, pos_err, ang_err = [], [], []
     with torch.no_grad():
         for s in range(len(batches.data.q)):
-            rows = np.arange(min(256, batches.val_idx[s]))
+            rows = np.arange(min(256, batches.n_val[s]))
             images = torch.from_numpy(batches.data.images[s][:1])
             q = torch.from_numpy(batches.data.q[s][rows])
             pose = torch.from_numpy(batches.data.pose[s][rows])
