@@ -19,6 +19,7 @@ import torch
 
 from export.model_card import load_model_card
 from service.verify import verify_configurations
+from viik.analytic_ik import reflect_into
 from viik.dequantize import FLOW_DIM
 from viik.refine import refine_samples
 from viik.render import CameraRig
@@ -131,10 +132,10 @@ class Engine:
         eps = rng.standard_normal((n, self.latent_dim), dtype=np.float32)
         q, s_self, s_env = self._sampler.run(None, {"image_feature": h.astype(np.float32),
                                                     "pose": np.broadcast_to(pose, (n, 7)).copy(), "z": z, "eps": eps})
-        # A flow can map far-tail noise outside the joint box: clip to the limits (the
-        # refinement and verification then see a valid configuration) and read a
+        # A flow can map tail noise outside the joint box: mirror it back inside (clipping
+        # would collapse all such samples onto the limit, one solution), and read a
         # non-finite score as "colliding".
-        q = np.clip(np.nan_to_num(q.astype(np.float64)), JOINT_LOWER, JOINT_UPPER)
+        q = reflect_into(np.nan_to_num(q.astype(np.float64)), JOINT_LOWER, JOINT_UPPER)
         s_self = np.nan_to_num(s_self.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
         s_env = np.nan_to_num(s_env.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
         return q, s_self, s_env

@@ -121,14 +121,26 @@ def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarr
 Q7_OFFSETS = (0.0, 0.05, -0.05, 0.15, -0.15, 0.4, -0.4, 0.8, -0.8)
 
 
+def reflect_into(q: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+    """Mirror values at the bounds into [lo, hi] (a triangle wave).
+
+    Unlike clipping, distinct inputs stay distinct: clipping would send every
+    out-of-range sample to the same limit value, and with it to the same IK solution.
+    """
+    span = hi - lo
+    u = np.mod(q - lo, 2 * span)
+    return lo + np.where(u > span, 2 * span - u, u)
+
+
 def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray, q7_offsets: tuple[float, ...] = Q7_OFFSETS,
                               sweep: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """For each seed (N, 7): the closed-form solution nearest to the seed (L1 in joint space).
 
     The seed's own q7 is tried first; a pose can be unreachable at that q7 (each pose has
     a feasible q7 interval), so seeds without a solution retry at q7 + offset for the
-    offsets in turn, and then on a ``sweep``-point grid over joint 7's whole range, nearest
-    to the seed's q7 first. Returns (N, 7) configurations (the seed itself where every try
+    offsets in turn, and then at ``sweep`` further offsets spread over joint 7's whole
+    range (mirrored at the limits, so every seed keeps its own q7 and distinct seeds give
+    distinct solutions). Returns (N, 7) configurations (the seed itself where every try
     failed) and an (N,) mask of the seeds that got an analytic solution.
     """
     q_seed = np.asarray(q_seed, float).reshape(-1, 7)
@@ -137,16 +149,13 @@ def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray, q7_offsets:
         T = np.broadcast_to(T, (len(q_seed), 4, 4))
     out = q_seed.copy()
     found = np.zeros(len(q_seed), bool)
-    grid = np.linspace(JOINT_LOWER[6], JOINT_UPPER[6], sweep) if sweep else np.zeros(0)
-    nearest_grid = np.argsort(np.abs(grid[None] - q_seed[:, 6:7]), axis=1)
-    for k in range(len(q7_offsets) + len(grid)):
+    span = JOINT_UPPER[6] - JOINT_LOWER[6]
+    sweep_offsets = [sign * span * k / sweep for k in range(1, sweep // 2 + 1) for sign in (1, -1)]
+    for offset in list(q7_offsets) + sweep_offsets:
         todo = np.flatnonzero(~found)
         if len(todo) == 0:
             break
-        if k < len(q7_offsets):
-            q7 = np.clip(q_seed[todo, 6] + q7_offsets[k], JOINT_LOWER[6], JOINT_UPPER[6])
-        else:
-            q7 = grid[nearest_grid[todo, k - len(q7_offsets)]]
+        q7 = reflect_into(q_seed[todo, 6] + offset, JOINT_LOWER[6], JOINT_UPPER[6])
         solutions, valid = analytic_ik(T[todo], q7)
         dist = np.where(valid, np.abs(solutions - q_seed[todo, None]).sum(-1), np.inf)
         best = dist.argmin(1)

@@ -13,8 +13,10 @@ Reported: raw position (mm) and angular (deg) error; the refined share within 1 
 0.5 deg; self- and env-collision % among all samples and among predicted-free samples
 (score < 0 on both flags), for the raw samples (what the scores describe) and after
 refinement; the base rates of uniformly random configurations; IoU of predicted and true
-colliding sets; diversity (share of distinct samples on a 0.01 rad grid); time per 1000
-samples for sampling and refinement.
+colliding sets; diversity (share of distinct samples on a 0.01 rad grid), of the raw
+samples and of the refined solutions (these lie on the pose's one-dimensional self-motion
+manifolds, so nearby ones share grid cells); time per 1000 samples for sampling and
+refinement.
 """
 
 from __future__ import annotations
@@ -76,7 +78,7 @@ def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int, t
     base_q = sample_configurations(5000, np.random.default_rng([seed, 2]))
     base = checker.check(base_q)
     rng = np.random.default_rng([seed, 3])
-    acc = {k: [] for k in ("pos", "ang", "rpos", "rang", "conv", "ps", "pe", "ts", "te", "rts", "rte", "div")}
+    acc = {k: [] for k in ("pos", "ang", "rpos", "rang", "conv", "ps", "pe", "ts", "te", "rts", "rte", "div", "rdiv")}
     t_sample = t_refine = 0.0
     for T in targets:
         t0 = time.perf_counter()
@@ -100,8 +102,9 @@ def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int, t
         acc["te"].append(raw_labels.env_collision)
         acc["rts"].append(ref_labels.self_collision)
         acc["rte"].append(ref_labels.env_collision)
-        acc["div"].append(diversity(refined.q))
-    a = {k: np.concatenate(v) if k != "div" else np.array(v) for k, v in acc.items()}
+        acc["div"].append(diversity(q))
+        acc["rdiv"].append(diversity(refined.q))
+    a = {k: np.array(v) if k in ("div", "rdiv") else np.concatenate(v) for k, v in acc.items()}
     free = a["ps"] & a["pe"]
 
     def pct(x):
@@ -131,6 +134,7 @@ def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int, t
         "self_iou": iou(~a["ps"], a["ts"]),
         "env_iou": iou(~a["pe"], a["te"]),
         "diversity_pct": float(100 * a["div"].mean()),
+        "refined_diversity_pct": float(100 * a["rdiv"].mean()),
         "sample_ms_per_1000": 1000 * t_sample / len(targets) * (1000 / samples),
         "refine_ms_per_1000": 1000 * t_refine / len(targets) * (1000 / samples),
     }
@@ -146,7 +150,7 @@ _COLUMNS = [
     ("env base rate", "base_env_collision_pct", "{:.1f} %"),
     ("pred-free share", "predicted_free_pct", "{:.1f} %"),
     ("IoU self / env", ("self_iou", "env_iou"), "{:.2f} / {:.2f}"),
-    ("diversity", "diversity_pct", "{:.1f} %"),
+    ("diversity raw / refined", ("diversity_pct", "refined_diversity_pct"), "{:.1f} / {:.1f} %"),
     ("sample / refine ms per 1000", ("sample_ms_per_1000", "refine_ms_per_1000"), "{:.0f} / {:.0f}"),
 ]
 

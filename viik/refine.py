@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from viik.analytic_ik import nearest_analytic_solution
+from viik.analytic_ik import nearest_analytic_solution, reflect_into
 from viik.robot import JOINT_LOWER, JOINT_UPPER, PandaKinematics, panda, pose_errors
 
 __all__ = ["RefineResult", "refine_configurations", "refine_samples", "pose_error_vectors"]
@@ -130,7 +130,7 @@ def refine_samples(q: np.ndarray, target: np.ndarray, lm_iterations: int = 10, p
     T = np.asarray(target, float)
     T = np.broadcast_to(T, (len(q), 4, 4)) if T.ndim == 2 else T
     kin = panda(torch.float64)
-    out = np.clip(q, JOINT_LOWER, JOINT_UPPER)
+    out = reflect_into(q, JOINT_LOWER, JOINT_UPPER)
     if use_analytic:
         out, found = nearest_analytic_solution(T, out)
     else:
