@@ -7,10 +7,10 @@ file whose hash differs), and the training and evaluation summaries.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
+from viik.dataset import sha256_file
 from viik.robot import FINGER_OPENING_M, JOINT_LOWER, JOINT_NAMES, JOINT_UPPER, TCP_LINK
 
 __all__ = ["MODEL_CARD", "write_model_card", "load_model_card", "sha256_file", "ModelCardError"]
@@ -20,10 +20,6 @@ MODEL_CARD = "model.json"
 
 class ModelCardError(RuntimeError):
     """model.json is missing or inconsistent with the files beside it."""
-
-
-def sha256_file(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model_config: dict, rig: dict,

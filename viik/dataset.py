@@ -29,7 +29,7 @@ from viik.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRend
 from viik.robot import matrix_to_quaternion, panda, sample_configurations
 from viik.scenes import Scene, scene_hash
 
-__all__ = ["DatasetSpec", "generate_dataset", "TrainingData", "load_dataset", "DatasetError"]
+__all__ = ["DatasetSpec", "generate_dataset", "TrainingData", "load_dataset", "DatasetError", "sha256_file"]
 
 MANIFEST = "manifest.json"
 
@@ -48,8 +48,9 @@ class DatasetSpec:
     processes: int = 2
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file: names shards in the manifest and model files in the card."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def tcp_poses(q: np.ndarray) -> np.ndarray:
@@ -108,7 +109,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
             rel = f"labels/{scene.name}-{k:03d}.npz"
             n = min(spec.shard_size, spec.configs_per_scene - k * spec.shard_size)
             known = manifest["shards"].get(rel)
-            if known and (out / rel).exists() and _sha256(out / rel) == known["sha256"]:
+            if known and (out / rel).exists() and sha256_file(out / rel) == known["sha256"]:
                 progress.update(n)
                 continue
             rng = np.random.default_rng([spec.seed, si, k])
@@ -118,7 +119,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
             pose = tcp_poses(q)
             _atomic_save(out / rel, q=q.astype(np.float32), pose=pose.astype(np.float32),
                          self=labels.self_collision, env=labels.env_collision)
-            manifest["shards"][rel] = {"scene": scene.name, "n": n, "sha256": _sha256(out / rel),
+            manifest["shards"][rel] = {"scene": scene.name, "n": n, "sha256": sha256_file(out / rel),
                                        "self_rate": float(labels.self_collision.mean()),
                                        "env_rate": float(labels.env_collision.mean())}
             labelled += n
@@ -128,7 +129,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
             pool.close()
         rel = f"images/{scene.name}.npz"
         known = manifest["shards"].get(rel)
-        if not (known and (out / rel).exists() and _sha256(out / rel) == known["sha256"]):
+        if not (known and (out / rel).exists() and sha256_file(out / rel) == known["sha256"]):
             rng = np.random.default_rng([spec.seed, si, 10_000])
             robot_q = sample_configurations(spec.image_sets_per_scene, rng)
             seeds = rng.integers(0, 2**31, spec.image_sets_per_scene)
@@ -137,7 +138,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
                                for qi, s in zip(robot_q, seeds)])
             renderer.close()
             _atomic_save(out / rel, images=images, robot_q=robot_q.astype(np.float32), seeds=seeds)
-            manifest["shards"][rel] = {"scene": scene.name, "n": len(images), "sha256": _sha256(out / rel)}
+            manifest["shards"][rel] = {"scene": scene.name, "n": len(images), "sha256": sha256_file(out / rel)}
             rendered += len(images)
         shards = [v for v in manifest["shards"].values() if v["scene"] == scene.name and "env_rate" in v]
         total = sum(v["n"] for v in shards)
@@ -208,7 +209,7 @@ def load_dataset(root: Path, scenes: list[str] | None = None, verify: bool = Tru
             raise DatasetError(f"{manifest_path}: scene {name!r} is not complete in this dataset")
         parts = []
         for rel in label_shards + [image_rel]:
-            if verify and (root / rel).exists() and _sha256(root / rel) != manifest["shards"][rel]["sha256"]:
+            if verify and (root / rel).exists() and sha256_file(root / rel) != manifest["shards"][rel]["sha256"]:
                 raise DatasetError(f"{root / rel}: sha256 does not match the manifest (corrupt or changed shard)")
         for rel in label_shards:
             parts.append(_load_npz(root / rel, ("q", "pose", "self", "env")))
