@@ -24,7 +24,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.engine import Engine, pose_matrix
-from service.images import ImageError, decode_base64_views, decode_views
+from service.images import ImageError, decode_base64_views, decode_key, decode_views
 from service.schemas import ErrorResponse, SolveOptions, SolveRequest, SolveResponse
 from service.settings import Settings
 from viik.scenes import load_scene
@@ -209,12 +209,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                 if name == "request":
                     continue
                 files[name] = value.encode() if isinstance(value, str) else await value.read()
-            t0 = time.perf_counter()
-            try:
-                images, key = await run_in_threadpool(decode_views, files, engine.rig)
-            except ImageError as exc:
-                raise _BadRequest(422, "invalid_image", [(exc.field, exc.message)]) from None
-            return options, images, key, time.perf_counter() - t0
+            return options, *(await _decode(engine, decode_views, files))
         if content_type and not content_type.startswith("application/json"):
             raise _BadRequest(415, "unsupported_media_type",
                               [("Content-Type", f"{content_type!r}; send application/json or multipart/form-data")])
@@ -226,12 +221,21 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             if "json_invalid" in kinds:
                 raise _BadRequest(400, "invalid_json", [("body", exc.errors()[0]["msg"])]) from None
             raise _BadRequest(422, "invalid_request", _validation_detail(exc)) from None
+        return req, *(await _decode(engine, decode_base64_views, req.images))
+
+    async def _decode(engine: Engine, decoder, payload):
+        """(images thunk, cache key bytes, seconds). On a cache hit the pixels are not decoded:
+        the same bytes were decoded and validated when the feature was cached."""
         t0 = time.perf_counter()
         try:
-            images, key = await run_in_threadpool(decode_base64_views, req.images, engine.rig)
+            key = decode_key(payload, engine.rig, base64_encoded=decoder is decode_base64_views)
+            if engine.has_feature(key):
+                # Decoded only if the entry is evicted before the encoder looks it up.
+                return (lambda: decoder(payload, engine.rig)[0]), key, time.perf_counter() - t0
+            images, key = await run_in_threadpool(decoder, payload, engine.rig)
         except ImageError as exc:
             raise _BadRequest(422, "invalid_image", [(exc.field, exc.message)]) from None
-        return req, images, key, time.perf_counter() - t0
+        return (lambda: images), key, time.perf_counter() - t0
 
     @app.post("/solve", summary="IK solutions for target poses from the workcell's images",
               response_model=SolveResponse, openapi_extra=_REQUEST_BODY_DOC,
@@ -258,16 +262,18 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             options.collision_free_only, options.temperature)
         results = []
         for s in solutions:
+            # 1e-7 rad / 1e-6 score resolution: far below the refinement tolerance, and the
+            # shorter numbers make encoding and parsing 1000 x 7 floats markedly cheaper.
             item = {
-                "configurations": s.configurations.tolist(),
-                "self_collision_score": s.self_score.tolist(),
-                "env_collision_score": s.env_score.tolist(),
+                "configurations": np.round(s.configurations, 7).tolist(),
+                "self_collision_score": np.round(s.self_score, 6).tolist(),
+                "env_collision_score": np.round(s.env_score, 6).tolist(),
                 "requested": s.requested,
                 "found": int(len(s.configurations)),
             }
             if options.refine or options.verify:
-                item["position_error_m"] = s.position_error_m.tolist()
-                item["angular_error_rad"] = s.angular_error_rad.tolist()
+                item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
+                item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
             if options.verify:
                 item["self_collision"] = s.self_collision.tolist()
                 item["env_collision"] = None if s.env_collision is None else s.env_collision.tolist()

@@ -110,12 +110,18 @@ class Engine:
         self.ready = True
 
     # -- images --------------------------------------------------------------------------
-    def encode(self, images: np.ndarray, key_bytes: bytes) -> tuple[np.ndarray, bool]:
-        """(V, 3, H, W) uint8 -> (1, F) feature; returns (feature, cache_hit)."""
+    def has_feature(self, key_bytes: bytes) -> bool:
+        return self.cache.get(hashlib.sha256(key_bytes).hexdigest()) is not None
+
+    def encode(self, images, key_bytes: bytes) -> tuple[np.ndarray, bool]:
+        """(V, 3, H, W) uint8, or a callable returning it (decoded only on a cache miss),
+        -> (1, F) feature; returns (feature, cache_hit)."""
         key = hashlib.sha256(key_bytes).hexdigest()
         cached = self.cache.get(key)
         if cached is not None:
             return cached, True
+        if callable(images):
+            images = images()
         h = self._encoder.run(None, {"images": images[None]})[0]
         self.cache.put(key, h)
         return h, False

@@ -17,7 +17,7 @@ from PIL import Image, UnidentifiedImageError
 
 from viik.render import CameraRig
 
-__all__ = ["ImageError", "decode_base64_views", "decode_views"]
+__all__ = ["ImageError", "decode_base64_views", "decode_views", "decode_key"]
 
 MAX_PIXELS = 4096 * 4096
 
@@ -62,6 +62,16 @@ def _decode_one(raw: bytes, field: str, rig: CameraRig) -> np.ndarray:
         raise ImageError(field, f"bytes are not a readable PNG or JPEG image ({type(exc).__name__})") from None
 
 
+def decode_key(payload: dict, rig: CameraRig, base64_encoded: bool) -> bytes:
+    """The cache key bytes of a request's views without decoding any pixels (names checked)."""
+    _check_names(list(payload), rig, "images")
+    parts = []
+    for name in rig.names:
+        raw = payload[name]
+        parts.append(name.encode() + b"\0" + (raw.encode("ascii", "replace") if base64_encoded else raw))
+    return b"\1".join(parts)
+
+
 def decode_views(files: dict[str, bytes], rig: CameraRig) -> tuple[np.ndarray, bytes]:
     """Raw image bytes per view -> (V, 3, H, W) uint8 in rig order, plus the cache key bytes."""
     _check_names(list(files), rig, "images")
@@ -81,4 +91,5 @@ def decode_base64_views(images: dict[str, str], rig: CameraRig) -> tuple[np.ndar
             files[name] = base64.b64decode(text, validate=True)
         except (binascii.Error, ValueError):
             raise ImageError(f"images.{name}", "not valid base64") from None
-    return decode_views(files, rig)
+    pixels, _ = decode_views(files, rig)
+    return pixels, decode_key(images, rig, base64_encoded=True)
