@@ -50,7 +50,7 @@ train: install
 	$(BIN)/viik train --data data/default --out runs/default --minutes 100
 
 export: install
-	$(BIN)/viik export --checkpoint runs/default/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default
+	$(BIN)/viik export --checkpoint runs/default/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default --temperature 0.6
 
 evaluate: install
 	$(BIN)/viik evaluate --model models/viik-panda-default --out docs/evaluation --write-card
