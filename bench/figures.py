@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     home = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     views = renderer.render(home)
     renderer.close()
-    h, _ = engine.encode(stack_views(views, engine.rig), b"figure")
+    h, _ = engine.encode(stack_views(views, engine.rig), "figure")
     q, s_self, s_env = engine.sample(h, T, 1000, rng)
     refined = refine_samples(q, T)
     verified = verify_configurations(refined.q, T, scene)

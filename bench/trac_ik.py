@@ -8,6 +8,7 @@ Run: ``python -m bench.trac_ik [--model DIR] [--poses 3]``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     renderer = SceneRenderer(scene, engine.rig)
     images = stack_views(renderer.render(sample_configurations(1, rng)[0]), engine.rig)
     renderer.close()
-    h, _ = engine.encode(images, images.tobytes())
+    h, _ = engine.encode(images, hashlib.sha256(images.tobytes()).hexdigest())
     rows = []
     for T in targets:
         qw, qx, qy, qz = matrix_to_quaternion(T[None, :3, :3])[0]

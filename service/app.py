@@ -24,7 +24,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.engine import Engine, pose_matrix
-from service.images import ImageError, decode_base64_views, decode_key, decode_views
+from service.images import ImageError, cache_key, decode_base64_views, decode_views
 from service.schemas import ErrorResponse, SolveOptions, SolveRequest, SolveResponse
 from service.settings import Settings
 from viik.scenes import load_scene
@@ -224,18 +224,18 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         return req, *(await _decode(engine, decode_base64_views, req.images))
 
     async def _decode(engine: Engine, decoder, payload):
-        """(images thunk, cache key bytes, seconds). On a cache hit the pixels are not decoded:
+        """(images or a thunk, cache key, seconds). On a cache hit the pixels are not decoded:
         the same bytes were decoded and validated when the feature was cached."""
         t0 = time.perf_counter()
         try:
-            key = decode_key(payload, engine.rig, base64_encoded=decoder is decode_base64_views)
+            key = cache_key(payload, engine.rig, base64_encoded=decoder is decode_base64_views)
             if engine.has_feature(key):
                 # Decoded only if the entry is evicted before the encoder looks it up.
-                return (lambda: decoder(payload, engine.rig)[0]), key, time.perf_counter() - t0
-            images, key = await run_in_threadpool(decoder, payload, engine.rig)
+                return (lambda: decoder(payload, engine.rig)), key, time.perf_counter() - t0
+            images = await run_in_threadpool(decoder, payload, engine.rig)
         except ImageError as exc:
             raise _BadRequest(422, "invalid_image", [(exc.field, exc.message)]) from None
-        return (lambda: images), key, time.perf_counter() - t0
+        return images, key, time.perf_counter() - t0
 
     @app.post("/solve", summary="IK solutions for target poses from the workcell's images",
               response_model=SolveResponse, openapi_extra=_REQUEST_BODY_DOC,

@@ -6,7 +6,6 @@ thin wrappers, and tests call the engine directly.
 
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
 from collections import OrderedDict
@@ -110,13 +109,13 @@ class Engine:
         self.ready = True
 
     # -- images --------------------------------------------------------------------------
-    def has_feature(self, key_bytes: bytes) -> bool:
-        return self.cache.get(hashlib.sha256(key_bytes).hexdigest()) is not None
+    def has_feature(self, key: str) -> bool:
+        return self.cache.get(key) is not None
 
-    def encode(self, images, key_bytes: bytes) -> tuple[np.ndarray, bool]:
+    def encode(self, images, key: str) -> tuple[np.ndarray, bool]:
         """(V, 3, H, W) uint8, or a callable returning it (decoded only on a cache miss),
-        -> (1, F) feature; returns (feature, cache_hit)."""
-        key = hashlib.sha256(key_bytes).hexdigest()
+        -> (1, F) feature; returns (feature, cache_hit). ``key`` names the image set in the
+        cache (:func:`service.images.cache_key`)."""
         cached = self.cache.get(key)
         if cached is not None:
             return cached, True

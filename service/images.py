@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import hashlib
 import io
 
 import numpy as np
@@ -17,7 +18,7 @@ from PIL import Image, UnidentifiedImageError
 
 from viik.render import CameraRig
 
-__all__ = ["ImageError", "decode_base64_views", "decode_views", "decode_key"]
+__all__ = ["ImageError", "decode_base64_views", "decode_views", "cache_key"]
 
 MAX_PIXELS = 4096 * 4096
 
@@ -62,27 +63,29 @@ def _decode_one(raw: bytes, field: str, rig: CameraRig) -> np.ndarray:
         raise ImageError(field, f"bytes are not a readable PNG or JPEG image ({type(exc).__name__})") from None
 
 
-def decode_key(payload: dict, rig: CameraRig, base64_encoded: bool) -> bytes:
-    """The cache key bytes of a request's views without decoding any pixels (names checked)."""
+def cache_key(payload: dict, rig: CameraRig, base64_encoded: bool) -> str:
+    """sha256 of a request's views (name + bytes, in rig order), without decoding pixels.
+
+    ``payload`` maps view names to raw bytes, or to base64 text when ``base64_encoded``.
+    The view names are checked here, so a bad set fails before any hashing or decoding.
+    """
     _check_names(list(payload), rig, "images")
-    parts = []
+    digest = hashlib.sha256()
     for name in rig.names:
         raw = payload[name]
-        parts.append(name.encode() + b"\0" + (raw.encode("ascii", "replace") if base64_encoded else raw))
-    return b"\1".join(parts)
+        digest.update(name.encode() + b"\0")
+        digest.update(raw.encode("ascii", "replace") if base64_encoded else raw)
+        digest.update(b"\1")
+    return digest.hexdigest()
 
 
-def decode_views(files: dict[str, bytes], rig: CameraRig) -> tuple[np.ndarray, bytes]:
-    """Raw image bytes per view -> (V, 3, H, W) uint8 in rig order, plus the cache key bytes."""
+def decode_views(files: dict[str, bytes], rig: CameraRig) -> np.ndarray:
+    """Raw image bytes per view -> (V, 3, H, W) uint8 in rig order."""
     _check_names(list(files), rig, "images")
-    arrays, key = [], []
-    for name in rig.names:
-        arrays.append(_decode_one(files[name], f"images.{name}", rig).transpose(2, 0, 1))
-        key.append(name.encode() + b"\0" + files[name])
-    return np.stack(arrays), b"\1".join(key)
+    return np.stack([_decode_one(files[name], f"images.{name}", rig).transpose(2, 0, 1) for name in rig.names])
 
 
-def decode_base64_views(images: dict[str, str], rig: CameraRig) -> tuple[np.ndarray, bytes]:
+def decode_base64_views(images: dict[str, str], rig: CameraRig) -> np.ndarray:
     """Base64 strings per view -> as :func:`decode_views`."""
     _check_names(list(images), rig, "images")
     files = {}
@@ -91,5 +94,4 @@ def decode_base64_views(images: dict[str, str], rig: CameraRig) -> tuple[np.ndar
             files[name] = base64.b64decode(text, validate=True)
         except (binascii.Error, ValueError):
             raise ImageError(f"images.{name}", "not valid base64") from None
-    pixels, _ = decode_views(files, rig)
-    return pixels, decode_key(images, rig, base64_encoded=True)
+    return decode_views(files, rig)

@@ -22,12 +22,12 @@ def test_card_and_hashes():
 
 def test_rendered_request_gets_1000_refined_solutions(rendered_views):
     from service.engine import Engine, pose_matrix
-    from service.images import decode_views
+    from service.images import cache_key, decode_views
 
     engine = Engine(SHIPPED_MODEL, threads=1)
     meta = json.loads((rendered_views / "views.json").read_text())
-    images, key = decode_views({n: (rendered_views / f).read_bytes() for n, f in meta["views"].items()}, engine.rig)
-    h, _ = engine.encode(images, key)
+    files = {n: (rendered_views / f).read_bytes() for n, f in meta["views"].items()}
+    h, _ = engine.encode(decode_views(files, engine.rig), cache_key(files, engine.rig, base64_encoded=False))
     q_goal = np.array([0.3, 0.2, -0.2, -2.0, 0.1, 2.2, 0.5])
     T = reference_tcp(q_goal)
     position = T[:3, 3]

@@ -21,6 +21,7 @@ refinement.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -71,7 +72,7 @@ def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int, t
     robot_q = sample_configurations(1, np.random.default_rng([seed, 1]))[0]
     images = stack_views(renderer.render(robot_q, seed=seed), engine.rig)
     renderer.close()
-    h, _ = engine.encode(images, images.tobytes())
+    h, _ = engine.encode(images, hashlib.sha256(images.tobytes()).hexdigest())
     q_targets = _test_targets(scene, poses, seed)
     with torch.no_grad():
         targets = kin.tcp_transform(q_targets).numpy()
