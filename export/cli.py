@@ -8,19 +8,53 @@ from pathlib import Path
 from export.model_card import write_model_card
 from export.onnx_export import export_model, parity_check
 from viik.model import count_parameters
-from viik.train import load_checkpoint
+from viik.train import CheckpointError, load_checkpoint
 
 __all__ = ["export_checkpoint", "PARITY_TOLERANCE"]
 
 PARITY_TOLERANCE = 1e-4
 
 
+def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: float):
+    """(field, grid spec, model-card section) for a "field" model; (None, None, None) otherwise."""
+    if model.config.pathway != "field":
+        return None, None, None
+    from viik.field_data import FIELD_BOX
+    from viik.scene_field import GridSpec
+    from viik.spheres import load_sphere_model
+    from viik.train_field import GRID_STEP, load_field_checkpoint
+
+    path = Path(field_checkpoint or ckpt.get("train_config", {}).get("field_checkpoint", ""))
+    if not path.is_file():
+        raise CheckpointError(f"{path}: the scene field checkpoint this model was conditioned on is missing; "
+                              "pass --field-checkpoint")
+    field, fckpt = load_field_checkpoint(path)
+    spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
+    history = fckpt.get("history", [])
+    section = {
+        "grid": spec.to_json(),
+        "truncation_m": field.config.truncation,
+        "architecture": field.config.to_dict(),
+        "parameters": sum(p.numel() for p in field.parameters()),
+        "training": {"steps": fckpt["step"], "wall_minutes": round(fckpt["wall_seconds"] / 60, 1),
+                     "dataset": fckpt.get("train_config", {}).get("data"), "last_validation": history[-1] if history else None,
+                     "hardware": "2-core CPU (no GPU)"},
+        "score": {"margin_m": env_margin, "probability_scale_m": 0.01,
+                  "definition": "max over link spheres of (radius + margin - distance); < 0 predicted free; "
+                                "probability = sigmoid(score / probability_scale_m)"},
+        "spheres": load_sphere_model().to_json(),
+    }
+    return field, spec, section
+
+
 def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
-                      evaluation: str | None = None, temperature: float = 1.0) -> dict:
+                      evaluation: str | None = None, temperature: float = 1.0,
+                      field_checkpoint: Path | None = None, env_margin: float = 0.0) -> dict:
     """Export, check parity (max abs diff <= 1e-4, else raise) and write model.json."""
     model, ckpt = load_checkpoint(checkpoint)
-    files = export_model(model, out)
-    parity = parity_check(model, out)
+    field, spec, field_section = _scene_field(model, ckpt, field_checkpoint, env_margin)
+    files = export_model(model, out, field, spec)
+    parity = parity_check(model, out, field=field, spec=spec)
     worst = max(parity.values())
     if worst > PARITY_TOLERANCE:
         raise RuntimeError(f"ONNX parity check failed: max abs diff {worst:.2e} > {PARITY_TOLERANCE}")
@@ -40,4 +74,4 @@ def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
     }
     eval_summary = json.loads(Path(evaluation).read_text()).get("summary") if evaluation else None
     return write_model_card(out, model_id or Path(out).name, files, model.config.to_dict(), ckpt["rig"], training,
-                            eval_summary, parity, temperature)
+                            eval_summary, parity, temperature, field_section)

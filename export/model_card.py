@@ -24,7 +24,7 @@ class ModelCardError(RuntimeError):
 
 def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model_config: dict, rig: dict,
                      training: dict, evaluation: dict | None = None, parity: dict | None = None,
-                     temperature: float = 1.0) -> dict:
+                     temperature: float = 1.0, scene_field: dict | None = None) -> dict:
     from viik.model import _POSITION_CENTRE, _POSITION_SCALE
 
     out_dir = Path(out_dir)
@@ -54,6 +54,7 @@ def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model
         "sampling": {"temperature": temperature,
                      "noise": "z ~ N(0, temperature^2 I_10), eps ~ N(0, I_latent); scores < 0 = predicted free"},
         "training": training,
+        "scene_field": scene_field,
         "evaluation": evaluation or {},
         "parity": parity or {},
     }

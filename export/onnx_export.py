@@ -1,7 +1,9 @@
 """Export the two halves of VisionFlow to ONNX.
 
-* ``encoder.onnx``: images (S, V, 3, H, W) uint8 -> image_feature (S, F). Runs once per
-  image set; the service caches its output by a hash of the image bytes.
+* ``encoder.onnx``: images (S, V, 3, H, W) uint8 -> image_feature (S, F) and, for the
+  "field" pathway, distance_grid (S, X, Y, Z): the scene field evaluated on its grid
+  (:mod:`viik.scene_field`) and the flow's scene code computed from it. Runs once per
+  image set; the service caches both by a hash of the image bytes.
 * ``sampler.onnx``: image_feature (1, F), pose (B, 7) [x, y, z, qw, qx, qy, qz],
   z (B, 10), eps (B, L) -> configurations (B, 7) radians, self_collision_score (B,),
   env_collision_score (B,). The noise comes in as inputs so that the service owns the
@@ -20,7 +22,7 @@ from viik.dequantize import FLOW_DIM, split_samples
 from viik.model import VisionFlow
 from viik.robot import denormalize_joints
 
-__all__ = ["ENCODER_FILE", "SAMPLER_FILE", "OPSET", "export_model", "parity_check", "SamplerGraph"]
+__all__ = ["ENCODER_FILE", "SAMPLER_FILE", "OPSET", "export_model", "parity_check", "SamplerGraph", "FieldEncoderGraph"]
 
 ENCODER_FILE = "encoder.onnx"
 SAMPLER_FILE = "sampler.onnx"
@@ -40,6 +42,26 @@ class SamplerGraph(nn.Module):
         return denormalize_joints(q_norm), self_score, env_score
 
 
+class FieldEncoderGraph(nn.Module):
+    """Images -> (image_feature, distance_grid): the scene field on its grid, then the scene code."""
+
+    def __init__(self, field, model: VisionFlow, spec) -> None:
+        super().__init__()
+        self.field, self.model, self.spec = field, model, spec
+
+    def forward(self, images):
+        grid = self.field.grid(images, self.spec)
+        return self.model.image_feature(grid), grid
+
+
+def _encoder_graph(model: VisionFlow, field, spec):
+    if model.config.pathway == "field":
+        if field is None or spec is None:
+            raise ValueError("a 'field' model exports with its scene field and grid spec")
+        return FieldEncoderGraph(field.eval().cpu(), model, spec), ["image_feature", "distance_grid"]
+    return model.encoder, ["image_feature"]
+
+
 def _example_inputs(model: VisionFlow, batch: int = 3):
     c = model.config
     images = torch.zeros((1, c.views, 3, c.image_size, c.image_size), dtype=torch.uint8)
@@ -49,16 +71,21 @@ def _example_inputs(model: VisionFlow, batch: int = 3):
     return images, pose, z, eps
 
 
-def export_model(model: VisionFlow, out_dir: Path) -> dict[str, Path]:
-    """Write encoder.onnx and sampler.onnx (opset 17, dynamic batch) into ``out_dir``."""
+def export_model(model: VisionFlow, out_dir: Path, field=None, spec=None) -> dict[str, Path]:
+    """Write encoder.onnx and sampler.onnx (opset 17, dynamic batch) into ``out_dir``.
+
+    A "field" model needs its scene field and grid spec: they become part of encoder.onnx.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval().cpu()
     images, pose, z, eps = _example_inputs(model)
+    encoder, outputs = _encoder_graph(model, field, spec)
     with torch.no_grad():
-        h = model.image_feature(images)
-        torch.onnx.export(model.encoder, (images,), out_dir / ENCODER_FILE, input_names=["images"],
-                          output_names=["image_feature"], dynamic_axes={"images": {0: "sets"}, "image_feature": {0: "sets"}},
+        h = encoder(images)
+        h = h[0] if isinstance(h, tuple) else h
+        torch.onnx.export(encoder, (images,), out_dir / ENCODER_FILE, input_names=["images"],
+                          output_names=outputs, dynamic_axes={"images": {0: "sets"}, **{o: {0: "sets"} for o in outputs}},
                           opset_version=OPSET, dynamo=False)
         torch.onnx.export(SamplerGraph(model), (h, pose, z, eps), out_dir / SAMPLER_FILE,
                           input_names=["image_feature", "pose", "z", "eps"],
@@ -70,7 +97,8 @@ def export_model(model: VisionFlow, out_dir: Path) -> dict[str, Path]:
     return {"encoder": out_dir / ENCODER_FILE, "sampler": out_dir / SAMPLER_FILE}
 
 
-def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 0) -> dict[str, float]:
+def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 0, field=None,
+                 spec=None) -> dict[str, float]:
     """Max |torch - onnxruntime| of both graphs on the same random images, poses and noise."""
     import onnxruntime as ort
 
@@ -90,13 +118,16 @@ def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 
     options.intra_op_num_threads = 1
     enc = ort.InferenceSession(str(Path(out_dir) / ENCODER_FILE), options, providers=["CPUExecutionProvider"])
     smp = ort.InferenceSession(str(Path(out_dir) / SAMPLER_FILE), options, providers=["CPUExecutionProvider"])
+    encoder, _ = _encoder_graph(model, field, spec)
     with torch.no_grad():
-        h_torch = model.image_feature(torch.from_numpy(images)).numpy()
+        enc_torch = encoder(torch.from_numpy(images))
+        enc_torch = [t.numpy() for t in (enc_torch if isinstance(enc_torch, tuple) else (enc_torch,))]
+        h_torch = enc_torch[0]
         ref = SamplerGraph(model)(torch.from_numpy(h_torch[:1]), torch.from_numpy(pose), torch.from_numpy(z),
                                   torch.from_numpy(eps))
-    h_onnx = enc.run(None, {"images": images})[0]
+    enc_onnx = enc.run(None, {"images": images})
     out = smp.run(None, {"image_feature": h_torch[:1], "pose": pose, "z": z, "eps": eps})
     return {
-        "encoder_max_abs_diff": float(np.abs(h_onnx - h_torch).max()),
+        "encoder_max_abs_diff": float(max(np.abs(o - t).max() for o, t in zip(enc_onnx, enc_torch))),
         "sampler_max_abs_diff": float(max(np.abs(o - r.numpy()).max() for o, r in zip(out, ref))),
     }

@@ -252,13 +252,13 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             return _error(exc.status, exc.error, exc.detail)
         scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
         t0 = time.perf_counter()
-        h, hit = await run_in_threadpool(engine.encode, images, key)
+        code, hit = await run_in_threadpool(engine.encode, images, key)
         t_encode = time.perf_counter() - t0
         (metrics.cache_hits if hit else metrics.cache_misses).inc()
         targets = [pose_matrix(p.position, (p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z))
                    for p in options.poses]
         solutions, timings = await run_in_threadpool(
-            engine.solve, h, targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
+            engine.solve, code, targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
             options.collision_free_only, options.temperature)
         results = []
         for s in solutions:
@@ -268,6 +268,9 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                 "configurations": np.round(s.configurations, 7).tolist(),
                 "self_collision_score": np.round(s.self_score, 6).tolist(),
                 "env_collision_score": np.round(s.env_score, 6).tolist(),
+                "env_collision_probability": np.round(s.env_probability, 6).tolist(),
+                "flow_env_collision_score": np.round(s.flow_env_score, 6).tolist(),
+                "self_collision": s.self_collision.tolist(),
                 "requested": s.requested,
                 "found": int(len(s.configurations)),
             }
@@ -275,7 +278,6 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                 item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
                 item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
             if options.verify:
-                item["self_collision"] = s.self_collision.tolist()
                 item["env_collision"] = None if s.env_collision is None else s.env_collision.tolist()
             metrics.solutions.inc(len(s.configurations))
             results.append(item)

@@ -1,7 +1,23 @@
-"""The inference engine: ONNX sessions, the image-feature cache, sampling, refine, verify.
+"""The inference engine: ONNX sessions, the image cache, sampling, refine, scores, verify.
 
 Plain functions and one class, no web framework: the routes in :mod:`service.app` are
 thin wrappers, and tests call the engine directly.
+
+Per image set the encoder gives an :class:`ImageCode`: the flow's image feature and, for
+models with a scene field, the workcell's predicted distance grid; both are cached by a
+hash of the image bytes. Per target pose the engine then
+
+1. samples the flow (configurations and the paper's two flag scores),
+2. refines on request (closed-form projection, LM fallback),
+3. computes every returned configuration's link frames once (numpy FK) and from them
+   - ``env_score``: the predicted environment score of *that* configuration (the refined
+     one when refined), from the distance grid and the link spheres (:mod:`viik.env_score`),
+   - ``self_collision``: exact FCL self-collision, in every mode (it needs no map),
+4. with a scene and ``verify``: FK pose errors and exact FCL environment collisions.
+
+``collision_free_only`` keeps, without a scene, configurations predicted env-free and
+exactly self-free; with a scene and ``verify``, exactly free ones: predictions then only
+order the candidates (lowest score first), they never exclude a verifiably free one.
 """
 
 from __future__ import annotations
@@ -17,15 +33,19 @@ import onnxruntime as ort
 import torch
 
 from export.model_card import load_model_card
-from service.verify import verify_configurations
+from service.verify import checker_for, checker_lock, verify_configurations
 from viik.analytic_ik import reflect_into
+from viik.chain import UrdfChain
 from viik.dequantize import FLOW_DIM
+from viik.env_score import environment_scores
 from viik.refine import refine_samples
 from viik.render import CameraRig
-from viik.robot import JOINT_LOWER, JOINT_UPPER, quaternion_to_matrix
+from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES, TCP_LINK, URDF_PATH, quaternion_to_matrix
+from viik.scene_field import GridSpec
 from viik.scenes import Scene
+from viik.spheres import SphereModel, load_sphere_model
 
-__all__ = ["Engine", "PoseSolution", "FeatureCache"]
+__all__ = ["Engine", "PoseSolution", "FeatureCache", "ImageCode"]
 
 
 class FeatureCache:
@@ -56,15 +76,25 @@ class FeatureCache:
         return len(self._items)
 
 
+@dataclass(frozen=True)
+class ImageCode:
+    """What the encoder makes of one image set: the flow's feature (1, F) and the distance grid (X, Y, Z) or None."""
+
+    feature: np.ndarray
+    grid: np.ndarray | None = None
+
+
 @dataclass
 class PoseSolution:
     configurations: np.ndarray          # (n, 7)
-    self_score: np.ndarray              # (n,)
-    env_score: np.ndarray               # (n,)
+    self_score: np.ndarray              # (n,) the flow's self-collision flag output (paper)
+    env_score: np.ndarray               # (n,) predicted env score of the returned configuration
+    flow_env_score: np.ndarray | None = None   # (n,) the flow's env flag output (paper), of the raw sample
+    env_probability: np.ndarray | None = None  # (n,) sigmoid(env_score / scale)
     position_error_m: np.ndarray | None = None
     angular_error_rad: np.ndarray | None = None
-    self_collision: np.ndarray | None = None
-    env_collision: np.ndarray | None = None
+    self_collision: np.ndarray | None = None   # (n,) exact (FCL), always
+    env_collision: np.ndarray | None = None    # (n,) exact (FCL), with a scene and verify
     requested: int = 0
 
 
@@ -88,6 +118,12 @@ class Engine:
         # Scale of the flow's base noise z ~ N(0, T^2 I): lower T trades diversity for
         # raw accuracy (IKFlow's latent-scale knob). The model card sets the default.
         self.temperature = float(self.card.get("sampling", {}).get("temperature", 1.0))
+        field = self.card.get("scene_field")
+        self.field_spec = GridSpec.from_json(field["grid"]) if field else None
+        self.env_margin = float(field["score"]["margin_m"]) if field else 0.0
+        self.env_probability_scale = float(field["score"].get("probability_scale_m", 0.01)) if field else 0.01
+        self.field_truncation = float(field["truncation_m"]) if field else 0.15
+        self.spheres = SphereModel.from_json(field["spheres"]) if field else load_sphere_model()
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -98,39 +134,52 @@ class Engine:
                                              providers=["CPUExecutionProvider"])
         torch.set_num_threads(threads)
         self.cache = FeatureCache(cache_size)
+        self._chain = UrdfChain.from_file(URDF_PATH)
+        self._frames = LINK_NAMES + (TCP_LINK,)
         self.ready = False
+
+    @property
+    def has_scene_field(self) -> bool:
+        return self.field_spec is not None
 
     def warm_up(self) -> None:
         """One encode and one full solve, so the first request pays no lazy initialisation."""
         images = np.zeros((len(self.rig.views), 3, self.rig.height, self.rig.width), np.uint8)
-        h = self._encoder.run(None, {"images": images[None]})[0]
+        code = self.encode_images(images)
         T = pose_matrix([0.4, 0.0, 0.4], [0.0, 1.0, 0.0, 0.0])
-        self.solve(h, [T], 16, refine=True, verify=True, scene=None, seed=0)
+        self.solve(code, [T], 16, refine=True, verify=True, scene=None, seed=0)
         self.ready = True
 
     # -- images --------------------------------------------------------------------------
     def has_feature(self, key: str) -> bool:
         return self.cache.get(key) is not None
 
-    def encode(self, images, key: str) -> tuple[np.ndarray, bool]:
+    def encode_images(self, images: np.ndarray) -> ImageCode:
+        """(V, 3, H, W) uint8 -> :class:`ImageCode` (no cache)."""
+        outputs = self._encoder.run(None, {"images": images[None]})
+        grid = outputs[1][0] if len(outputs) > 1 else None
+        return ImageCode(outputs[0], grid)
+
+    def encode(self, images, key: str) -> tuple[ImageCode, bool]:
         """(V, 3, H, W) uint8, or a callable returning it (decoded only on a cache miss),
-        -> (1, F) feature; returns (feature, cache_hit). ``key`` names the image set in the
-        cache (:func:`service.images.cache_key`)."""
+        -> (:class:`ImageCode`, cache_hit). ``key`` names the image set in the cache
+        (:func:`service.images.cache_key`)."""
         cached = self.cache.get(key)
         if cached is not None:
             return cached, True
         if callable(images):
             images = images()
-        h = self._encoder.run(None, {"images": images[None]})[0]
-        self.cache.put(key, h)
-        return h, False
+        code = self.encode_images(images)
+        self.cache.put(key, code)
+        return code, False
 
     # -- sampling ------------------------------------------------------------------------
-    def sample(self, h: np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,
+    def sample(self, code: ImageCode | np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,
                temperature: float | None = None):
-        """n samples for one target transform (4, 4): (q (n, 7), self score, env score)."""
+        """n flow samples for one target transform (4, 4): (q (n, 7), flow self score, flow env score)."""
         from viik.robot import matrix_to_quaternion
 
+        h = code.feature if isinstance(code, ImageCode) else code
         pose = np.concatenate([T[:3, 3], matrix_to_quaternion(T[None, :3, :3])[0]]).astype(np.float32)
         scale = self.temperature if temperature is None else temperature
         z = rng.standard_normal((n, FLOW_DIM), dtype=np.float32) * np.float32(scale)
@@ -145,18 +194,64 @@ class Engine:
         s_env = np.nan_to_num(s_env.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
         return q, s_self, s_env
 
-    def solve(self, h: np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
+    def link_frames(self, q: np.ndarray) -> np.ndarray:
+        """(N, L + 1, 4, 4): the links of LINK_NAMES, then the TCP."""
+        return self._chain.link_transforms(q, self._frames)
+
+    def env_scores(self, code: ImageCode, q: np.ndarray, frames: np.ndarray | None = None,
+                   margin: float | None = None) -> np.ndarray | None:
+        """Predicted environment scores (N,) of configurations (N, 7) from the code's grid; None without a field."""
+        if code.grid is None:
+            return None
+        frames = self.link_frames(q) if frames is None else frames
+        return environment_scores(code.grid, self.field_spec, q, self.env_margin if margin is None else margin,
+                                  self.spheres, self.field_truncation, transforms=frames[:, :len(LINK_NAMES)])
+
+    def _candidates(self, code: ImageCode, T: np.ndarray, m: int, rng, temperature, refine: bool, verify: bool,
+                    scene: Scene | None, timings: dict) -> PoseSolution:
+        t0 = time.perf_counter()
+        q, s_self, s_env = self.sample(code, T, m, rng, temperature)
+        timings["sample"] += time.perf_counter() - t0
+        part = PoseSolution(q, s_self, s_env, flow_env_score=s_env)
+        if refine:
+            t0 = time.perf_counter()
+            r = refine_samples(q, T)
+            part.configurations, part.position_error_m, part.angular_error_rad = r.q, r.position_error_m, \
+                r.angular_error_rad
+            timings["refine"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        frames = self.link_frames(part.configurations)
+        predicted = self.env_scores(code, part.configurations, frames)
+        if predicted is not None:
+            part.env_score = predicted
+        part.env_probability = 1 / (1 + np.exp(-np.clip(part.env_score / self.env_probability_scale, -50, 50)))
+        checker = checker_for(None)
+        with checker_lock(checker):
+            part.self_collision = checker.self_collision_from_transforms(frames[:, :len(LINK_NAMES)])
+        timings["score"] += time.perf_counter() - t0
+        if verify:
+            t0 = time.perf_counter()
+            v = verify_configurations(part.configurations, T, scene, frames=frames, self_collision=part.self_collision)
+            timings["verify"] += time.perf_counter() - t0
+            part.position_error_m, part.angular_error_rad = v.position_error_m, v.angular_error_rad
+            part.env_collision = v.env_collision
+        return part
+
+    def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
               temperature: float | None = None) -> tuple[list[PoseSolution], dict]:
-        """Sample (and refine / verify) n solutions for each target transform.
+        """Sample (and refine / score / verify) n solutions for each target transform.
 
-        With ``collision_free_only`` the engine samples in rounds and keeps predicted-free
-        samples (score < 0 on both flags; with ``verify``, verified-free ones) until n are
-        found or ``max_rounds`` rounds are spent; each round draws twice the shortfall
-        divided by the acceptance rate seen so far (at least n, at most 10000).
+        With ``collision_free_only`` the engine samples in rounds and keeps the free ones
+        (see the module docstring) until n are found or ``max_rounds`` rounds are spent;
+        each round draws twice the shortfall divided by the acceptance rate seen so far
+        (at least n, at most 10000).
         """
+        if not isinstance(code, ImageCode):
+            code = ImageCode(np.asarray(code))
         rng = np.random.default_rng(seed)
-        timings = {"sample": 0.0, "refine": 0.0, "verify": 0.0}
+        timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
+        exact_env = verify and scene is not None
         out = []
         for T in targets:
             kept: list[PoseSolution] = []
@@ -168,30 +263,19 @@ class Engine:
                     break
                 rate = accepted / drawn if drawn else 1.0
                 m = shortfall if not collision_free_only else int(min(10000, max(n, 2 * shortfall / max(rate, 0.02))))
-                t0 = time.perf_counter()
-                q, s_self, s_env = self.sample(h, T, m, rng, temperature)
-                timings["sample"] += time.perf_counter() - t0
-                part = PoseSolution(q, s_self, s_env)
-                if refine:
-                    t0 = time.perf_counter()
-                    r = refine_samples(q, T)
-                    part.configurations, part.position_error_m, part.angular_error_rad = r.q, r.position_error_m, \
-                        r.angular_error_rad
-                    timings["refine"] += time.perf_counter() - t0
+                part = self._candidates(code, T, m, rng, temperature, refine, verify, scene, timings)
+                order = np.arange(m)
                 keep = np.ones(m, bool)
                 if collision_free_only:
-                    keep = (s_self < 0) & (s_env < 0)
-                if verify:
-                    t0 = time.perf_counter()
-                    v = verify_configurations(part.configurations, T, scene, only=keep)
-                    timings["verify"] += time.perf_counter() - t0
-                    part.position_error_m, part.angular_error_rad = v.position_error_m, v.angular_error_rad
-                    part.self_collision, part.env_collision = v.self_collision, v.env_collision
-                    if collision_free_only:
-                        keep &= ~v.self_collision & (~v.env_collision if v.env_collision is not None else True)
+                    keep = ~part.self_collision
+                    if exact_env:
+                        keep &= ~part.env_collision
+                        order = np.argsort(part.env_score, kind="stable")
+                    else:
+                        keep &= part.env_score < 0
                 drawn += m
                 accepted += int(keep.sum())
-                idx = np.flatnonzero(keep)[:shortfall]
+                idx = order[keep[order]][:shortfall]
                 kept.append(_select(part, idx))
                 have += len(idx)
             result = _concat(kept)
@@ -200,12 +284,12 @@ class Engine:
         return out, {k: v * 1000 for k, v in timings.items()}
 
 
-def _select(p: PoseSolution, idx: np.ndarray) -> PoseSolution:
-    def pick(a):
-        return None if a is None else a[idx]
+_FIELDS = ("configurations", "self_score", "env_score", "flow_env_score", "env_probability", "position_error_m",
+           "angular_error_rad", "self_collision", "env_collision")
 
-    return PoseSolution(p.configurations[idx], p.self_score[idx], p.env_score[idx], pick(p.position_error_m),
-                        pick(p.angular_error_rad), pick(p.self_collision), pick(p.env_collision))
+
+def _select(p: PoseSolution, idx: np.ndarray) -> PoseSolution:
+    return PoseSolution(**{f: None if getattr(p, f) is None else getattr(p, f)[idx] for f in _FIELDS})
 
 
 def _concat(parts: list[PoseSolution]) -> PoseSolution:
@@ -213,5 +297,4 @@ def _concat(parts: list[PoseSolution]) -> PoseSolution:
         values = [getattr(p, name) for p in parts]
         return None if any(v is None for v in values) else np.concatenate(values)
 
-    return PoseSolution(cat("configurations"), cat("self_score"), cat("env_score"), cat("position_error_m"),
-                        cat("angular_error_rad"), cat("self_collision"), cat("env_collision"))
+    return PoseSolution(**{f: cat(f) for f in _FIELDS})

@@ -73,12 +73,22 @@ class SolveRequest(SolveOptions):
 
 class PoseResult(BaseModel):
     configurations: list[list[float]] = Field(description="n x 7 joint angles, radians")
-    self_collision_score: list[float] = Field(description="predicted; < 0 means predicted free")
-    env_collision_score: list[float] = Field(description="predicted; < 0 means predicted free")
+    self_collision_score: list[float] = Field(
+        description="the flow's self-collision flag output for the raw sample (the paper's score); < 0 means "
+                    "predicted free. The exact answer is self_collision")
+    env_collision_score: list[float] = Field(
+        description="predicted environment collision of the returned configuration (the refined one when refined), "
+                    "from the images: the largest link-sphere penetration into the predicted workcell, metres "
+                    "(margin included); < 0 means predicted free")
+    env_collision_probability: list[float] | None = Field(
+        None, description="sigmoid(env_collision_score / scale): the same prediction as a probability")
+    flow_env_collision_score: list[float] | None = Field(
+        None, description="the flow's environment flag output for the raw sample (the paper's score); < 0 means "
+                          "predicted free")
     position_error_m: list[float] | None = None
     angular_error_rad: list[float] | None = None
-    self_collision: list[bool] | None = Field(None, description="verified (FCL)")
-    env_collision: list[bool] | None = Field(None, description="verified (FCL); null when no scene was given")
+    self_collision: list[bool] | None = Field(None, description="exact (FCL), for every returned configuration")
+    env_collision: list[bool] | None = Field(None, description="verified (FCL) with verify; null when no scene was given")
     requested: int
     found: int
 
@@ -88,6 +98,7 @@ class Timings(BaseModel):
     encode: float
     sample: float
     refine: float
+    score: float = Field(0.0, description="FK, predicted environment scores and exact self-collision")
     verify: float
     total: float
 

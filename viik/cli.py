@@ -137,13 +137,55 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_field_data(args) -> int:
+    from viik.field_data import FieldDataSpec, generate_field_data
+
+    spec = FieldDataSpec(scenes=args.scenes, builtin_image_sets=args.builtin_image_sets, image_sets=args.image_sets,
+                         points=args.points, n_labels=args.labels, seed=args.seed, processes=args.processes)
+    try:
+        manifest = generate_field_data(Path(args.out), spec)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    print(json.dumps(manifest))
+    return 0
+
+
+def cmd_field_train(args) -> int:
+    from viik.train_field import FieldTrainConfig, train_field
+
+    cfg = FieldTrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
+                           sets=args.sets, points=args.points, lr=args.lr, seed=args.seed, threads=args.threads,
+                           device=args.device, validate_every=args.validate_every,
+                           model=json.loads(args.model) if args.model else {})
+    try:
+        train_field(cfg)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return 0
+
+
+def cmd_field_condition(args) -> int:
+    from viik.finetune import FinetuneConfig, condition_on_field
+    from viik.train import CheckpointError
+
+    cfg = FinetuneConfig(flow_checkpoint=args.flow_checkpoint, field_checkpoint=args.field_checkpoint, data=args.data,
+                         out=args.out, minutes=args.minutes, total_steps=args.total_steps, batch=args.batch, lr=args.lr,
+                         seed=args.seed, threads=args.threads)
+    try:
+        condition_on_field(cfg)
+    except (FileNotFoundError, CheckpointError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return 0
+
+
 def cmd_export(args) -> int:
     from export.cli import export_checkpoint
     from viik.train import CheckpointError
 
     try:
         card = export_checkpoint(Path(args.checkpoint), Path(args.out), args.model_id, args.evaluation,
-                                 args.temperature)
+                                 args.temperature, Path(args.field_checkpoint) if args.field_checkpoint else None,
+                                 args.env_margin)
     except CheckpointError as exc:
         raise SystemExit(f"error: {exc}") from None
     print(json.dumps({"model_id": card["model_id"], "parity": card["parity"], "files": card["files"]}, indent=1))
@@ -155,8 +197,8 @@ def cmd_evaluate(args) -> int:
 
     try:
         evaluate_model(Path(args.model), Path(args.out), poses=args.poses, samples=args.samples, seed=args.seed,
-                       threads=args.threads, scenes=args.scenes.split(",") if args.scenes else None,
-                       unseen=not args.no_unseen, write_card=args.write_card, temperature=args.temperature)
+                       threads=args.threads, scenes=args.scenes.split(",") if args.scenes is not None else None,
+                       unseen=args.unseen, write_card=args.write_card)
     except EvaluationError as exc:
         raise SystemExit(f"error: {exc}") from None
     return 0
@@ -227,12 +269,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"blocks": 8, "hidden": 192}\'')
     p.set_defaults(func=cmd_train)
 
+    field = sub.add_parser("field", help="the scene field: distances from images").add_subparsers(
+        dest="action", required=True)
+    p = field.add_parser("data", help="randomised workcells: image sets, query points, exact distances, labels")
+    p.add_argument("--out", required=True)
+    p.add_argument("--scenes", type=int, default=1000, help="randomised workcells (seeds 0..N-1)")
+    p.add_argument("--builtin-image-sets", type=int, default=8, help="image sets per built-in scene (0: none)")
+    p.add_argument("--image-sets", type=int, default=2, help="image sets per workcell")
+    p.add_argument("--points", type=int, default=6144, help="query points per image set")
+    p.add_argument("--labels", type=int, default=4000, help="FCL-labelled configurations per scene")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--processes", type=int, default=2)
+    p.set_defaults(func=cmd_field_data)
+    p = field.add_parser("train", help="train the scene field (resumes from OUT/field-checkpoint.pt)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of this run")
+    p.add_argument("--total-steps", type=int, default=12_000, help="length of the cosine schedule")
+    p.add_argument("--sets", type=int, default=4, help="image sets per step")
+    p.add_argument("--points", type=int, default=2048, help="query points per image set and step")
+    p.add_argument("--lr", type=float, default=1.5e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--validate-every", type=int, default=1000)
+    p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"width": 32}\'')
+    p.set_defaults(func=cmd_field_train)
+
+    p = field.add_parser("condition", help="condition a trained flow on the scene field (warm start, resumable)")
+    p.add_argument("--flow-checkpoint", required=True, help="the flow to start from (viik train's checkpoint)")
+    p.add_argument("--field-checkpoint", required=True, help="the trained scene field")
+    p.add_argument("--data", required=True, help="the scene-field dataset (its labelled configurations)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--total-steps", type=int, default=6000)
+    p.add_argument("--batch", type=int, default=512)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_field_condition)
+
     p = sub.add_parser("export", help="checkpoint -> ONNX encoder + sampler and model.json")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--model-id", default=None, help="defaults to the output directory's name")
     p.add_argument("--evaluation", default=None, help="evaluation.json to put into the model card")
     p.add_argument("--temperature", type=float, default=1.0, help="default sampling temperature in the card")
+    p.add_argument("--field-checkpoint", default=None,
+                   help="scene field checkpoint (default: the one the flow was conditioned on)")
+    p.add_argument("--env-margin", type=float, default=0.0,
+                   help="safety margin (m) of the environment score: larger keeps fewer, safer configurations")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("evaluate", help="paper-style evaluation of an exported model")
@@ -242,10 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=1000, help="samples per pose")
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--scenes", default=None, help="comma-separated scene ids (default: the ten built-ins)")
-    p.add_argument("--no-unseen", action="store_true", help="skip the five unseen procedural scenes")
+    p.add_argument("--scenes", default=None, help="comma-separated built-in scene ids (default: all ten; '' for none)")
+    p.add_argument("--unseen", type=int, default=24, help="held-out randomised workcells (every family, 0: none)")
     p.add_argument("--write-card", action="store_true", help="store the summary in the model's model.json")
-    p.add_argument("--temperature", type=float, default=None, help="base-noise scale (default: the model card's)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("serve", help="serve a model over HTTP (POST /solve)")

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import trimesh
 
-from viik.robot import LINK_NAMES, panda, sample_configurations
+from viik.robot import LINK_NAMES, sample_configurations
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 
 __all__ = [
@@ -69,6 +69,18 @@ SELF_COLLISION_PAIRS: tuple[tuple[int, int], ...] = (
 
 ENV_LINKS = tuple(range(1, len(LINK_NAMES)))
 
+#: Added to every sphere radius in the broad phase: the spheres cover the surface samples
+#: they were fitted to, and this covers the surface between samples with room to spare.
+BROAD_PHASE_INFLATION_M = 0.01
+
+
+@functools.cache
+def _chain():
+    from viik.chain import UrdfChain
+    from viik.robot import URDF_PATH
+
+    return UrdfChain.from_file(URDF_PATH)
+
 
 def mesh_path(link: str) -> Path:
     """Path of a link's mesh inside the installed rtb-data package."""
@@ -99,7 +111,8 @@ def _obstacle_geometry(obstacle) -> tuple[fcl.CollisionGeometry, np.ndarray]:
         return fcl.Box(*obstacle.size), corners
     if isinstance(obstacle, Sphere):
         r = obstacle.radius
-        return fcl.Sphere(r), np.array([[-r, -r, -r], [r, r, r]])
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * r
+        return fcl.Sphere(r), corners
     if isinstance(obstacle, (Cylinder, Capsule)):
         r, half = obstacle.radius, obstacle.length / 2
         cap = r if isinstance(obstacle, Capsule) else 0.0
@@ -124,21 +137,28 @@ class CollisionChecker:
     """Self- and environment-collision checks for batches of configurations.
 
     Example:
+        >>> from viik.scenes import load_scene
         >>> checker = CollisionChecker(load_scene("env-1"))
         >>> labels = checker.check(np.zeros((3, 7)))
     """
 
     def __init__(self, scene: Scene | None = None, self_pairs=None) -> None:
+        from viik.spheres import load_sphere_model
+
         self.self_pairs = np.array(self_pairs if self_pairs is not None else SELF_COLLISION_PAIRS, dtype=int)
         self._link_objects = []
-        centres, radii = [], []
         for name in LINK_NAMES:
             mesh = link_mesh(name)
             self._link_objects.append(fcl.CollisionObject(_bvh(mesh.vertices, mesh.faces), fcl.Transform()))
-            centre = (mesh.bounds[0] + mesh.bounds[1]) / 2
-            centres.append(centre)
-            radii.append(np.linalg.norm(mesh.vertices - centre, axis=1).max())
-        self._centres, self._radii = np.array(centres), np.array(radii)
+        # Broad phase: the fitted sphere model, inflated to cover the gaps between the
+        # surface samples it was fitted to (mm); a pair whose spheres are all apart cannot touch.
+        self.spheres = load_sphere_model()
+        self._radii = self.spheres.radii + BROAD_PHASE_INFLATION_M
+        self._sphere_pairs = []
+        for a, b in self.self_pairs:
+            ia, ib = np.flatnonzero(self.spheres.link == a), np.flatnonzero(self.spheres.link == b)
+            reach = (self._radii[ia][:, None] + self._radii[ib][None]) ** 2
+            self._sphere_pairs.append((ia, ib, reach))
         self._request = fcl.CollisionRequest()
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
@@ -150,16 +170,15 @@ class CollisionChecker:
             lo.append(world.min(0))
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+        env_spheres = np.flatnonzero(np.isin(self.spheres.link, ENV_LINKS))
+        self._env_spheres = env_spheres
+        self._env_sphere_link = np.searchsorted(np.array(ENV_LINKS), self.spheres.link[env_spheres])
 
     # -- helpers ---------------------------------------------------------------------
     @staticmethod
     def link_transforms(q: np.ndarray) -> np.ndarray:
-        """(N, L, 4, 4) float64 link transforms of (N, 7) configurations."""
-        with torch.no_grad():
-            return panda(torch.float64).link_transforms(np.asarray(q, float)).numpy()
-
-    def _sphere_centres(self, transforms: np.ndarray) -> np.ndarray:
-        return np.einsum("nlij,lj->nli", transforms[..., :3, :3], self._centres) + transforms[..., :3, 3]
+        """(N, L, 4, 4) float64 link transforms of (N, 7) configurations (numpy FK)."""
+        return _chain().link_transforms(np.asarray(q, float), LINK_NAMES)
 
     def _place(self, link: int, T: np.ndarray) -> fcl.CollisionObject:
         obj = self._link_objects[link]
@@ -170,15 +189,23 @@ class CollisionChecker:
         return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
 
     # -- public API ------------------------------------------------------------------
+    def self_pair_candidates(self, transforms: np.ndarray) -> np.ndarray:
+        """(N, P) mask of the self-collision pairs whose inflated spheres overlap."""
+        near = np.zeros((len(transforms), len(self.self_pairs)), bool)
+        if not self._sphere_pairs:
+            return near
+        c = self.spheres.world_centres_from_transforms(transforms)
+        for p, (ia, ib, reach) in enumerate(self._sphere_pairs):
+            d = c[:, ia, None, :] - c[:, None, ib, :]
+            near[:, p] = (np.einsum("nabk,nabk->nab", d, d) < reach).any((1, 2))
+        return near
+
     def self_collision_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
         """(N,) self-collision flags from (N, L, 4, 4) link transforms."""
-        n = len(transforms)
-        out = np.zeros(n, dtype=bool)
+        out = np.zeros(len(transforms), dtype=bool)
         if len(self.self_pairs) == 0:
             return out
-        c = self._sphere_centres(transforms)
-        i, j = self.self_pairs[:, 0], self.self_pairs[:, 1]
-        near = np.linalg.norm(c[:, i] - c[:, j], axis=-1) < self._radii[i] + self._radii[j]
+        near = self.self_pair_candidates(transforms)
         for k in np.flatnonzero(near.any(1)):
             for p in np.flatnonzero(near[k]):
                 a, b = self.self_pairs[p]
@@ -188,11 +215,28 @@ class CollisionChecker:
         return out
 
     def _env_candidates(self, transforms: np.ndarray) -> np.ndarray:
-        """(N, L', O) mask: link sphere of ENV_LINKS touches the obstacle's world AABB."""
-        c = self._sphere_centres(transforms)[:, ENV_LINKS]
-        r = self._radii[list(ENV_LINKS)]
+        """(N, L', O) mask: an inflated sphere of link ENV_LINKS[l] reaches obstacle o.
+
+        First against the obstacle's world AABB, then, for primitives, against its exact
+        signed distance (:mod:`viik.sdf`): a sphere that covers part of a link and stays
+        farther than its radius from the obstacle proves that part clear.
+        """
+        from viik.sdf import obstacle_distance
+
+        n = len(transforms)
+        c = self.spheres.world_centres_from_transforms(transforms)[:, self._env_spheres]
+        r = self._radii[self._env_spheres]
         nearest = np.clip(c[:, :, None, :], self._aabb_lo, self._aabb_hi)
-        return np.linalg.norm(c[:, :, None, :] - nearest, axis=-1) < r[None, :, None]
+        gap = c[:, :, None, :] - nearest
+        touch = np.einsum("nsok,nsok->nso", gap, gap) < (r ** 2)[None, :, None]   # (N, S', O)
+        out = np.zeros((n, len(ENV_LINKS), len(self._obstacles)), bool)
+        for o, obstacle in enumerate(self.scene.obstacles if self.scene is not None else []):
+            k, sph = np.nonzero(touch[:, :, o])
+            if len(k) and not isinstance(obstacle, Mesh):
+                reach = obstacle_distance(obstacle, c[k, sph]) < r[sph]
+                k, sph = k[reach], sph[reach]
+            out[k, self._env_sphere_link[sph], o] = True
+        return out
 
     def env_collision_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
         """(N,) environment-collision flags from (N, L, 4, 4) link transforms."""

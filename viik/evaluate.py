@@ -1,27 +1,31 @@
-"""``viik evaluate``: paper-style tables for an exported model (what the service runs).
+"""``viik evaluate``: what the service returns, judged against the exact scene.
 
-Protocol, per scene (the ten built-ins, plus five procedural scenes no training set
-contains):
+Protocol, per scene (the ten built-in scenes, then randomised workcells from
+:data:`viik.scenes.WORKCELL_TEST_SEEDS`, which no training set contains, every family and
+some without a back wall):
 
-* a fresh image set: the robot drawn at a random configuration with a seed outside the
-  training data, the nominal rig (no jitter);
-* P test poses: TCP poses of uniformly drawn configurations that are free of self- and
-  environment collision (a planner's goals are reachable), never seen in training;
-* 1000 samples per pose through the exported ONNX sampler.
+* a fresh image set: the robot drawn at a random collision-free configuration with a seed
+  outside the training data, the nominal rig (no jitter);
+* P collision-free target poses: TCP poses of uniformly drawn configurations free of self-
+  and environment collision;
+* per target, ``POST /solve``'s work through the exported model (:class:`Engine`): 1000
+  solutions, refined, every returned configuration scored from the images and checked
+  exactly (FCL) against the true scene.
 
-Reported: raw position (mm) and angular (deg) error; the refined share within 1 mm and
-0.5 deg; self- and env-collision % among all samples and among predicted-free samples
-(score < 0 on both flags), for the raw samples (what the scores describe) and after
-refinement; the base rates of uniformly random configurations; IoU of predicted and true
-colliding sets; diversity (share of distinct samples on a 0.01 rad grid), of the raw
-samples and of the refined solutions (these lie on the pose's one-dimensional self-motion
-manifolds, so nearby ones share grid cells); time per 1000 samples for sampling and
-refinement.
+Reported per scene, on the **returned** configurations: per-pose ROC-AUC of the
+environment score; the environment-collision share among all returned and among those
+predicted free (score < 0), the share of truly free ones kept (recall); the uniform base
+rate; self-collision among returned predicted-free (exact: the service checks it on every
+configuration); the paper's flow flag (the flow's env output for the raw sample) judged the
+same way; the ablation — the same targets with another scene's images and with a blank
+(table-only) image set, judged against the true scene; ``collision_free_only`` without a
+scene (how many of 1000 come back, and how many of those truly collide); hard targets
+(10-90 % of returned solutions free); the cost of the image pathway per image set and of
+the scores per 1000 configurations.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -30,12 +34,12 @@ import numpy as np
 import torch
 
 from viik.collision import CollisionChecker
-from viik.refine import refine_samples
+from viik.metrics import free_set_figures, roc_auc
 from viik.render import SceneRenderer, stack_views
-from viik.robot import panda, pose_errors, sample_configurations
-from viik.scenes import Scene, builtin_scene_ids, load_scene, unseen_test_scenes
+from viik.robot import panda, sample_configurations
+from viik.scenes import Scene, builtin_scene_ids, generate_workcell, load_scene
 
-__all__ = ["evaluate_model", "EvaluationError", "diversity", "iou"]
+__all__ = ["evaluate_model", "EvaluationError", "diversity", "test_workcells", "markdown_tables"]
 
 
 class EvaluationError(RuntimeError):
@@ -48,15 +52,33 @@ def diversity(q: np.ndarray, grid: float = 0.01) -> float:
     return len(np.unique(cells, axis=0)) / max(len(q), 1)
 
 
-def iou(predicted: np.ndarray, true: np.ndarray) -> float:
-    """|P and T| / |P or T| of the colliding sets (1.0 when both are empty)."""
-    union = (predicted | true).sum()
-    return float((predicted & true).sum() / union) if union else 1.0
+def test_workcells(n: int = 24) -> list[Scene]:
+    """n held-out workcells: the first test seeds, taken so that every family (and "open",
+    no family) appears about equally often and both with and without a back wall."""
+    from viik.scenes import FAMILIES, WORKCELL_TEST_SEEDS
+
+    kinds = list(FAMILIES) + ["open"]
+    per_kind = {k: 0 for k in kinds}
+    walls = {k: 0 for k in kinds}
+    chosen = []
+    for seed in WORKCELL_TEST_SEEDS:
+        scene = generate_workcell(seed)
+        kind = scene.family
+        has_wall = any(o.name == "back_wall" for o in scene.obstacles)
+        quota = -(-n // len(kinds))
+        # alternate walls within a family so that both kinds are evaluated
+        if per_kind[kind] >= quota or (walls[kind] > per_kind[kind] // 2 and has_wall):
+            continue
+        per_kind[kind] += 1
+        walls[kind] += has_wall
+        chosen.append(scene)
+        if len(chosen) == n:
+            break
+    return chosen
 
 
-def _test_targets(scene: Scene, n: int, seed: int) -> np.ndarray:
+def _free_targets(scene: Scene, n: int, rng: np.random.Generator) -> np.ndarray:
     checker = CollisionChecker(scene)
-    rng = np.random.default_rng(seed)
     chosen = []
     while sum(len(c) for c in chosen) < n:
         q = sample_configurations(4 * n, rng)
@@ -65,168 +87,252 @@ def _test_targets(scene: Scene, n: int, seed: int) -> np.ndarray:
     return np.concatenate(chosen)[:n]
 
 
-def _evaluate_scene(engine, scene: Scene, poses: int, samples: int, seed: int, temperature: float | None) -> dict:
-    kin = panda(torch.float64)
-    checker = CollisionChecker(scene)
-    renderer = SceneRenderer(scene, engine.rig)
-    robot_q = sample_configurations(1, np.random.default_rng([seed, 1]))[0]
-    images = stack_views(renderer.render(robot_q, seed=seed), engine.rig)
-    renderer.close()
-    h, _ = engine.encode(images, hashlib.sha256(images.tobytes()).hexdigest())
-    q_targets = _test_targets(scene, poses, seed)
-    with torch.no_grad():
-        targets = kin.tcp_transform(q_targets).numpy()
-    base_q = sample_configurations(5000, np.random.default_rng([seed, 2]))
-    base = checker.check(base_q)
-    rng = np.random.default_rng([seed, 3])
-    acc = {k: [] for k in ("pos", "ang", "rpos", "rang", "conv", "ps", "pe", "ts", "te", "rts", "rte", "div", "rdiv")}
-    t_sample = t_refine = 0.0
-    for T in targets:
-        t0 = time.perf_counter()
-        q, s_self, s_env = engine.sample(h, T, samples, rng, temperature)
-        t_sample += time.perf_counter() - t0
-        with torch.no_grad():
-            pos, ang = pose_errors(kin.tcp_transform(q).numpy(), np.broadcast_to(T, (len(q), 4, 4)))
-        t0 = time.perf_counter()
-        refined = refine_samples(q, T)
-        t_refine += time.perf_counter() - t0
-        conv = (refined.position_error_m <= 1e-3) & (refined.angular_error_rad <= np.radians(0.5))
-        raw_labels, ref_labels = checker.check(q), checker.check(refined.q)
-        acc["pos"].append(pos)
-        acc["ang"].append(ang)
-        acc["rpos"].append(refined.position_error_m)
-        acc["rang"].append(refined.angular_error_rad)
-        acc["conv"].append(conv)
-        acc["ps"].append(s_self < 0)
-        acc["pe"].append(s_env < 0)
-        acc["ts"].append(raw_labels.self_collision)
-        acc["te"].append(raw_labels.env_collision)
-        acc["rts"].append(ref_labels.self_collision)
-        acc["rte"].append(ref_labels.env_collision)
-        acc["div"].append(diversity(q))
-        acc["rdiv"].append(diversity(refined.q))
-    a = {k: np.array(v) if k in ("div", "rdiv") else np.concatenate(v) for k, v in acc.items()}
-    free = a["ps"] & a["pe"]
+def _image_set(scene: Scene, rig, rng: np.random.Generator, robot_q: np.ndarray | None = None) -> np.ndarray:
+    if robot_q is None:
+        robot_q = _free_targets(scene, 1, rng)[0]
+    renderer = SceneRenderer(scene, rig)
+    try:
+        return stack_views(renderer.render(robot_q, seed=int(rng.integers(2**31))), rig)
+    finally:
+        renderer.close()
 
-    def pct(x):
-        return float(100 * x.mean()) if len(x) else float("nan")
 
+def _blank_scene(scene: Scene) -> Scene:
+    """The scene's own table only: what the cameras see with every obstacle removed."""
+    table = [o for o in scene.obstacles if o.name == "table"] or scene.obstacles[:1]
+    return Scene(name=f"{scene.name}-blank", obstacles=table)
+
+
+def _mean(values) -> float:
+    values = [v for v in values if v == v]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _pct(x: float) -> float:
+    return 100 * x if x == x else float("nan")
+
+
+def _variant(engine, code, scene: Scene, targets: np.ndarray, samples: int, seed: int) -> dict:
+    """Solve every target with one image code; judge the returned configurations exactly."""
+    aucs, flow_aucs, env_scores, env, self_c, flow_env, ok, free_share, divs = [], [], [], [], [], [], [], [], []
+    for k, T in enumerate(targets):
+        (s,), _ = engine.solve(code, [T], samples, refine=True, verify=True, scene=scene, seed=seed + k)
+        aucs.append(roc_auc(s.env_score, s.env_collision))
+        flow_aucs.append(roc_auc(s.flow_env_score, s.env_collision))
+        env_scores.append(s.env_score)
+        env.append(s.env_collision)
+        self_c.append(s.self_collision)
+        flow_env.append(s.flow_env_score)
+        ok.append((s.position_error_m <= 1e-3) & (s.angular_error_rad <= np.radians(0.5)))
+        free_share.append(float((~s.env_collision & ~s.self_collision).mean()))
+        divs.append(diversity(s.configurations))
+    return {"auc": aucs, "flow_auc": flow_aucs, "score": env_scores, "env": env, "self": self_c, "flow_env": flow_env,
+            "ok": ok, "free_share": free_share, "diversity": divs}
+
+
+def _figures(v: dict, mask: list[bool] | None = None) -> dict:
+    idx = [i for i in range(len(v["env"])) if mask is None or mask[i]]
+    if not idx:
+        return {}
+    env = np.concatenate([v["env"][i] for i in idx])
+    score = np.concatenate([v["score"][i] for i in idx])
+    selfc = np.concatenate([v["self"][i] for i in idx])
+    flow = np.concatenate([v["flow_env"][i] for i in idx])
+    predicted_free = (score < 0) & ~selfc
+    fig = free_set_figures(predicted_free, env | selfc)
+    flow_fig = free_set_figures(flow < 0, env)
+    colliding = env | selfc
     return {
-        "scene": scene.name,
-        "family": scene.family,
-        "clutter": scene.clutter,
-        "poses": len(targets),
-        "samples_per_pose": samples,
-        "position_error_mm_mean": float(1000 * a["pos"].mean()),
-        "position_error_mm_median": float(1000 * np.median(a["pos"])),
-        "angular_error_deg_mean": float(np.degrees(a["ang"]).mean()),
-        "angular_error_deg_median": float(np.degrees(np.median(a["ang"]))),
-        "refined_within_1mm_0.5deg_pct": pct(a["conv"]),
-        "refined_position_error_mm_mean": float(1000 * a["rpos"].mean()),
-        "self_collision_pct": pct(a["ts"]),
-        "self_collision_pred_free_pct": pct(a["ts"][free]),
-        "env_collision_pct": pct(a["te"]),
-        "env_collision_pred_free_pct": pct(a["te"][free]),
-        "refined_self_collision_pred_free_pct": pct(a["rts"][free]),
-        "refined_env_collision_pred_free_pct": pct(a["rte"][free]),
-        "predicted_free_pct": pct(free),
-        "base_self_collision_pct": pct(base.self_collision),
-        "base_env_collision_pct": pct(base.env_collision),
-        "self_iou": iou(~a["ps"], a["ts"]),
-        "env_iou": iou(~a["pe"], a["te"]),
-        "diversity_pct": float(100 * a["div"].mean()),
-        "refined_diversity_pct": float(100 * a["rdiv"].mean()),
-        "sample_ms_per_1000": 1000 * t_sample / len(targets) * (1000 / samples),
-        "refine_ms_per_1000": 1000 * t_refine / len(targets) * (1000 / samples),
+        "targets": len(idx),
+        "auc_mean": _mean([v["auc"][i] for i in idx]),
+        "auc_median": float(np.nanmedian([v["auc"][i] for i in idx])) if any(v["auc"][i] == v["auc"][i] for i in idx)
+        else float("nan"),
+        "env_all_pct": _pct(float(env.mean())),
+        "env_pred_free_pct": _pct(float(env[predicted_free].mean())) if predicted_free.any() else float("nan"),
+        "self_pred_free_pct": _pct(float(selfc[predicted_free].mean())) if predicted_free.any() else float("nan"),
+        "self_all_pct": _pct(float(selfc.mean())),
+        "kept_free_pct": _pct(fig["kept_free"]),
+        "predicted_free_pct": _pct(fig["predicted_free_share"]),
+        "collisions_removed_pct": _pct(float((~predicted_free[colliding]).mean())) if colliding.any() else float("nan"),
+        "flow_auc_mean": _mean([v["flow_auc"][i] for i in idx]),
+        "flow_env_pred_free_pct": _pct(flow_fig["collision_predicted_free"]),
+        "flow_kept_free_pct": _pct(flow_fig["kept_free"]),
+        "refined_ok_pct": _pct(float(np.concatenate([v["ok"][i] for i in idx]).mean())),
+        "diversity_pct": _pct(_mean([v["diversity"][i] for i in idx])),
     }
 
 
-_COLUMNS = [
-    ("scene", "scene", "{}"),
-    ("pos mm (mean / median)", ("position_error_mm_mean", "position_error_mm_median"), "{:.1f} / {:.1f}"),
-    ("ang ° (mean)", "angular_error_deg_mean", "{:.1f}"),
-    ("refined ≤1 mm & 0.5°", "refined_within_1mm_0.5deg_pct", "{:.1f} %"),
-    ("self-coll. all / pred-free", ("self_collision_pct", "self_collision_pred_free_pct"), "{:.1f} / {:.1f} %"),
-    ("env-coll. all / pred-free", ("env_collision_pct", "env_collision_pred_free_pct"), "{:.1f} / {:.1f} %"),
-    ("env base rate", "base_env_collision_pct", "{:.1f} %"),
-    ("pred-free share", "predicted_free_pct", "{:.1f} %"),
-    ("IoU self / env", ("self_iou", "env_iou"), "{:.2f} / {:.2f}"),
-    ("diversity raw / refined", ("diversity_pct", "refined_diversity_pct"), "{:.1f} / {:.1f} %"),
-    ("sample / refine ms per 1000", ("sample_ms_per_1000", "refine_ms_per_1000"), "{:.0f} / {:.0f}"),
-]
+def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    rig = engine.rig
+    targets_q = _free_targets(scene, poses + 1, rng)
+    robot_q, targets_q = targets_q[0], targets_q[1:]
+    images = {"own": _image_set(scene, rig, rng, robot_q), "other": _image_set(other, rig, rng),
+              "blank": _image_set(_blank_scene(scene), rig, rng, robot_q)}
+    t0 = time.perf_counter()
+    codes = {"own": engine.encode_images(images["own"])}
+    encode_ms = 1000 * (time.perf_counter() - t0)
+    codes["other"], codes["blank"] = engine.encode_images(images["other"]), engine.encode_images(images["blank"])
+    with torch.no_grad():
+        targets = panda(torch.float64).tcp_transform(targets_q).numpy()
+    base = CollisionChecker(scene).check(sample_configurations(5000, rng))
+    variants = {name: _variant(engine, code, scene, targets, samples, seed) for name, code in codes.items()}
+    own = variants["own"]
+    hard = [0.1 <= f <= 0.9 for f in own["free_share"]]
+
+    # collision_free_only without a scene: predicted-free and exactly self-free.
+    checker = CollisionChecker(scene)
+    cfo_counts, cfo_env = [], []
+    for k, T in enumerate(targets):
+        (s,), _ = engine.solve(codes["own"], [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
+                               collision_free_only=True)
+        cfo_counts.append(len(s.configurations))
+        if len(s.configurations):
+            cfo_env.append(checker.check(s.configurations).env_collision)
+
+    # The cost of the scores alone, beyond the FK the engine does anyway.
+    q = sample_configurations(1000, rng)
+    t0 = time.perf_counter()
+    frames = engine.link_frames(q)
+    t1 = time.perf_counter()
+    engine.env_scores(codes["own"], q, frames)
+    t2 = time.perf_counter()
+    row = {
+        "scene": scene.name, "family": scene.family, "clutter": scene.clutter,
+        "back_wall": any(o.name == "back_wall" for o in scene.obstacles),
+        "poses": len(targets), "samples_per_pose": samples,
+        "base_env_pct": _pct(float(base.env_collision.mean())),
+        **_figures(own),
+        "hard_targets": int(sum(hard)),
+        "hard": _figures(own, hard),
+        "other_images": other.name,
+        "other_auc_mean": _mean(variants["other"]["auc"]),
+        "other_env_pred_free_pct": _figures(variants["other"])["env_pred_free_pct"],
+        "blank_auc_mean": _mean(variants["blank"]["auc"]),
+        "blank_env_pred_free_pct": _figures(variants["blank"])["env_pred_free_pct"],
+        "cfo_min_returned": int(min(cfo_counts)),
+        "cfo_mean_returned": float(np.mean(cfo_counts)),
+        "cfo_env_pct": _pct(float(np.concatenate(cfo_env).mean())) if cfo_env else float("nan"),
+        "encode_ms": encode_ms,
+        "fk_ms_per_1000": 1000 * (t1 - t0),
+        "score_ms_per_1000": 1000 * (t2 - t1),
+    }
+    return row
 
 
-def _row(r: dict) -> str:
-    cells = []
-    for _, key, fmt in _COLUMNS:
-        values = [r[k] for k in key] if isinstance(key, tuple) else [r[key]]
-        cells.append(fmt.format(*values))
-    return "| " + " | ".join(cells) + " |"
+_KEYS = ("auc_mean", "auc_median", "env_all_pct", "env_pred_free_pct", "self_pred_free_pct", "kept_free_pct",
+         "base_env_pct", "flow_auc_mean", "flow_env_pred_free_pct", "other_auc_mean", "other_env_pred_free_pct",
+         "blank_auc_mean", "blank_env_pred_free_pct", "cfo_mean_returned", "cfo_env_pct", "refined_ok_pct",
+         "diversity_pct", "encode_ms", "fk_ms_per_1000", "score_ms_per_1000", "collisions_removed_pct")
 
 
-def _mean_row(rows: list[dict], name: str) -> dict:
-    out = {"scene": name}
-    for key in rows[0]:
-        if isinstance(rows[0][key], float):
-            out[key] = float(np.nanmean([r[key] for r in rows]))
+def _summary(rows: list[dict]) -> dict:
+    out = {k: _mean([r.get(k, float("nan")) for r in rows]) for k in _KEYS}
+    out["scenes"] = len(rows)
+    out["cfo_min_returned"] = int(min(r["cfo_min_returned"] for r in rows))
+    out["own_at_most_half_of_other"] = int(sum(
+        r["env_pred_free_pct"] <= 0.5 * r["other_env_pred_free_pct"] for r in rows
+        if r["other_env_pred_free_pct"] == r["other_env_pred_free_pct"]))
+    hard = [r["hard"] for r in rows if r["hard"]]
+    out["hard_targets"] = int(sum(r["hard_targets"] for r in rows))
+    for k in ("auc_mean", "env_all_pct", "env_pred_free_pct", "kept_free_pct", "collisions_removed_pct"):
+        values = [(h[k], h["targets"]) for h in hard if h.get(k) == h.get(k)]
+        out[f"hard_{k}"] = float(np.average([v for v, _ in values], weights=[w for _, w in values])) if values \
+            else float("nan")
     return out
 
 
-def markdown_table(rows: list[dict]) -> str:
-    header = "| " + " | ".join(c[0] for c in _COLUMNS) + " |"
-    rule = "|" + "---|" * len(_COLUMNS)
-    return "\n".join([header, rule] + [_row(r) for r in rows])
+def _fmt(v, pattern="{:.1f}") -> str:
+    if isinstance(v, float) and v != v:
+        return "—"
+    return pattern.format(v)
+
+
+def markdown_tables(result: dict) -> str:
+    """The README's evaluation and ablation tables from an evaluation result."""
+    lines = []
+    header = ("| scene | env AUC mean / median | env-coll. returned: all / pred-free | free kept | base rate | "
+              "self-coll. pred-free | flow flag: AUC / pred-free coll. | hard targets: n, coll. removed | "
+              "cfo no scene: min / mean returned, coll. |")
+    for group, title in (("builtin", "Built-in scenes"), ("unseen", "Unseen workcells")):
+        rows = result[group]
+        if not rows:
+            continue
+        lines += [f"**{title}**", "", header, "|" + "---|" * 9]
+        for r in rows + [{"scene": "**mean**", **result["summary"][group]}]:
+            hard_removed = r["hard"].get("collisions_removed_pct", float("nan")) if "hard" in r else \
+                r.get("hard_collisions_removed_pct", float("nan"))
+            lines.append(
+                f"| {r['scene']} | {_fmt(r['auc_mean'], '{:.3f}')} / {_fmt(r['auc_median'], '{:.3f}')} | "
+                f"{_fmt(r['env_all_pct'])} / {_fmt(r['env_pred_free_pct'])} % | {_fmt(r['kept_free_pct'])} % | "
+                f"{_fmt(r['base_env_pct'])} % | {_fmt(r['self_pred_free_pct'])} % | "
+                f"{_fmt(r['flow_auc_mean'], '{:.3f}')} / {_fmt(r['flow_env_pred_free_pct'])} % | "
+                f"{r.get('hard_targets', '')}, {_fmt(hard_removed)} % | "
+                f"{r['cfo_min_returned']} / {_fmt(r['cfo_mean_returned'], '{:.0f}')}, {_fmt(r['cfo_env_pct'])} % |")
+        lines.append("")
+    lines += ["**Ablation** (same targets, judged against the true scene: env-collision share among returned "
+              "predicted-free, and mean per-pose AUC)", "",
+              "| group | own images | another scene's images | blank (table-only) images | scenes where own ≤ ½ other |",
+              "|---|---|---|---|---|"]
+    for group in ("builtin", "unseen"):
+        s = result["summary"].get(group)
+        if not s:
+            continue
+        lines.append(f"| {group} | {_fmt(s['env_pred_free_pct'])} % (AUC {_fmt(s['auc_mean'], '{:.3f}')}) | "
+                     f"{_fmt(s['other_env_pred_free_pct'])} % (AUC {_fmt(s['other_auc_mean'], '{:.3f}')}) | "
+                     f"{_fmt(s['blank_env_pred_free_pct'])} % (AUC {_fmt(s['blank_auc_mean'], '{:.3f}')}) | "
+                     f"{s['own_at_most_half_of_other']} of {s['scenes']} |")
+    lines += ["", "**Cost** (onnxruntime / numpy on this machine's threads)", "",
+              "| group | image pathway per image set | FK per 1000 | env scores per 1000 beyond FK |", "|---|---|---|---|"]
+    for group in ("builtin", "unseen"):
+        s = result["summary"].get(group)
+        if s:
+            lines.append(f"| {group} | {_fmt(s['encode_ms'], '{:.0f}')} ms | {_fmt(s['fk_ms_per_1000'])} ms | "
+                         f"{_fmt(s['score_ms_per_1000'])} ms |")
+    return "\n".join(lines) + "\n"
 
 
 def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1000, seed: int = 12345,
-                   threads: int = 2, scenes: list[str] | None = None, unseen: bool = True,
-                   write_card: bool = False, temperature: float | None = None) -> dict:
-    """Run the protocol above; writes ``evaluation.json`` and ``evaluation.md`` into ``out``."""
-    from export.model_card import ModelCardError
+                   threads: int = 2, scenes: list[str] | None = None, unseen: int = 24, write_card: bool = False,
+                   log=print) -> dict:
+    """Run the protocol of the module docstring; writes evaluation.json and evaluation.md into ``out``."""
+    from export.model_card import MODEL_CARD, ModelCardError
     from service.engine import Engine
 
-    torch.set_num_threads(threads)
     try:
-        engine = Engine(model_dir, threads=threads, cache_size=0)
-    except (ModelCardError, FileNotFoundError) as exc:
+        engine = Engine(Path(model_dir), threads=threads, cache_size=0)
+    except ModelCardError as exc:
         raise EvaluationError(str(exc)) from None
+    if not engine.has_scene_field:
+        raise EvaluationError(f"{model_dir}: the model has no scene field; this evaluation judges its env scores")
     try:
-        seen = [load_scene(s) for s in (scenes or builtin_scene_ids())]
+        builtin = [load_scene(s) for s in (scenes if scenes is not None else builtin_scene_ids())]
     except ValueError as exc:
         raise EvaluationError(str(exc)) from None
-    rows = []
-    for i, scene in enumerate(seen):
-        rows.append(_evaluate_scene(engine, scene, poses, samples, seed + i, temperature))
-        print(_row(rows[-1]), flush=True)
-    unseen_rows = []
-    if unseen:
-        for i, scene in enumerate(unseen_test_scenes()):
-            unseen_rows.append(_evaluate_scene(engine, scene, poses, samples, seed + 100 + i, temperature))
-            print(_row(unseen_rows[-1]), flush=True)
-    summary = {"seen_mean": _mean_row(rows, "mean (seen)")}
-    if unseen_rows:
-        summary["unseen_mean"] = _mean_row(unseen_rows, "mean (unseen)")
-    t = engine.temperature if temperature is None else temperature
-    summary["protocol"] = {"poses_per_scene": poses, "samples_per_pose": samples, "seed": seed, "threads": threads,
-                           "temperature": t,
-                           "command": f"viik evaluate --model {model_dir} --out {out} --poses {poses} "
-                                      f"--samples {samples} --seed {seed} --threads {threads} --temperature {t}"}
-    result = {"model": engine.model_id, "scenes": rows, "unseen_scenes": unseen_rows, "summary": summary}
+    workcells = test_workcells(unseen) if unseen else []
+    result: dict = {"model": engine.model_id, "protocol": {"poses": poses, "samples": samples, "seed": seed,
+                                                         "threads": threads}, "builtin": [], "unseen": []}
+    started = time.time()
+    for group, group_scenes in (("builtin", builtin), ("unseen", workcells)):
+        for i, scene in enumerate(group_scenes):
+            pool = group_scenes if len(group_scenes) > 1 else builtin + workcells
+            other = pool[(pool.index(scene) + 1) % len(pool)] if len(pool) > 1 else _blank_scene(scene)
+            row = _evaluate_scene(engine, scene, other, poses, samples, seed + 1000 * i + (0 if group == "builtin"
+                                                                                        else 500_000))
+            result[group].append(row)
+            log(f"{group} {scene.name}: AUC {row['auc_mean']:.3f}, pred-free coll. {row['env_pred_free_pct']:.1f} % "
+                f"(other {row['other_env_pred_free_pct']:.1f} %, blank {row['blank_env_pred_free_pct']:.1f} %), kept "
+                f"{row['kept_free_pct']:.1f} %, cfo min {row['cfo_min_returned']} ({time.time() - started:.0f} s)")
+    result["summary"] = {g: _summary(result[g]) for g in ("builtin", "unseen") if result[g]}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "evaluation.json").write_text(json.dumps(result, indent=1) + "\n")
-    table = markdown_table(rows + [summary["seen_mean"]])
-    if unseen_rows:
-        table += "\n\nScenes the model never saw (procedural, one per family):\n\n"
-        table += markdown_table(unseen_rows + [summary["unseen_mean"]])
-    (out / "evaluation.md").write_text(f"# Evaluation of {engine.model_id}\n\n{table}\n\n"
-                                       f"Reproduce: `{summary['protocol']['command']}`\n")
-    print(table)
+    (out / "evaluation.json").write_text(json.dumps(result, indent=1, allow_nan=True) + "\n")
+    (out / "evaluation.md").write_text(f"# Evaluation of {engine.model_id}\n\n"
+                                       f"`viik evaluate --model {model_dir} --out {out}` ({poses} targets per scene, "
+                                       f"{samples} solutions each, {threads} threads)\n\n" + markdown_tables(result))
     if write_card:
-        from export.model_card import MODEL_CARD
-
         card_path = Path(model_dir) / MODEL_CARD
         card = json.loads(card_path.read_text())
-        card["evaluation"] = summary
+        card["evaluation"] = result["summary"]
         card_path.write_text(json.dumps(card, indent=1) + "\n")
     return result

@@ -26,7 +26,7 @@ from viik.dequantize import FLOW_DIM
 from viik.encoder import ImageEncoder
 from viik.flow import ConditionalFlow
 
-__all__ = ["ModelConfig", "VisionFlow", "pose_features", "POSE_FEATURES"]
+__all__ = ["ModelConfig", "VisionFlow", "SceneCode", "pose_features", "POSE_FEATURES"]
 
 POSE_FEATURES = 12
 _POSITION_CENTRE = (0.0, 0.0, 0.35)
@@ -47,6 +47,10 @@ class ModelConfig:
     clamp: float = 2.0
     flag_noise: float = 0.01
     pad_noise: float = 2.0
+    #: "mbconv": h from the paper's MBConv image encoder; "field": h from the scene
+    #: field's distance grid (:class:`SceneCode`), which carries the workcell's geometry.
+    pathway: str = "mbconv"
+    grid_shape: tuple[int, int, int] = (43, 43, 31)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -67,6 +71,28 @@ def pose_features(pose: torch.Tensor) -> torch.Tensor:
     return torch.cat([(pose[:, :3] - centre) / _POSITION_SCALE, _quat_to_rotation(pose[:, 3:])], dim=-1)
 
 
+class SceneCode(nn.Module):
+    """(S, X, Y, Z) distance grid (metres) -> (S, F) scene code h for the flow.
+
+    The grid is turned into a soft "within ``band`` of an obstacle" occupancy,
+    o = sigmoid((band - d) / 0.02), average-pooled by ``pool`` in every axis and projected
+    linearly: a fixed-size summary of where the obstacles are, in the base frame.
+    """
+
+    def __init__(self, grid_shape: tuple[int, int, int], feature_dim: int, pool: int = 4, band: float = 0.05) -> None:
+        super().__init__()
+        self.pool, self.band = pool, band
+        pooled = 1
+        for n in grid_shape:
+            pooled *= -(-n // pool)
+        self.project = nn.Linear(pooled, feature_dim)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        occupancy = torch.sigmoid((self.band - grid) / 0.02)[:, None]
+        pooled = nn.functional.avg_pool3d(occupancy, self.pool, self.pool, ceil_mode=True)
+        return self.project(pooled.flatten(1))
+
+
 class VisionFlow(nn.Module):
     """Image encoder + fusion + latent flow + main coupling flow.
 
@@ -81,7 +107,12 @@ class VisionFlow(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.encoder = ImageEncoder(c.views, c.feature_dim)
+        if c.pathway == "field":
+            self.encoder = SceneCode(tuple(c.grid_shape), c.feature_dim)
+        elif c.pathway == "mbconv":
+            self.encoder = ImageEncoder(c.views, c.feature_dim)
+        else:
+            raise ValueError(f"unknown image pathway {c.pathway!r}: 'mbconv' or 'field'")
         self.fusion = nn.Sequential(
             nn.Linear(POSE_FEATURES + c.feature_dim, 256), nn.SiLU(), nn.Linear(256, 2 * c.latent_dim)
         )
@@ -91,7 +122,7 @@ class VisionFlow(nn.Module):
                                     c.subnet_layers, seed=0)
 
     def image_feature(self, images: torch.Tensor) -> torch.Tensor:
-        """(S, V, 3, H, W) uint8 -> (S, feature_dim)."""
+        """(S, V, 3, H, W) uint8 images ("mbconv") or (S, X, Y, Z) distance grids ("field") -> (S, feature_dim)."""
         return self.encoder(images)
 
     def condition(self, h: torch.Tensor, pose: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:

@@ -42,6 +42,10 @@ __all__ = [
     "scene_hash",
     "default_training_scenes",
     "unseen_test_scenes",
+    "generate_workcell",
+    "workcell_scenes",
+    "WORKCELL_TRAIN_SEEDS",
+    "WORKCELL_TEST_SEEDS",
 ]
 
 SCENE_FORMAT_VERSION = 1
@@ -443,3 +447,88 @@ def unseen_test_scenes() -> list[Scene]:
     clutters: tuple[ClutterLevel, ...] = ("medium", "low", "medium", "low", "medium")
     return [generate_scene(f, 9000 + i, c, name=f"unseen-{f}-{9000 + i}")
             for i, (f, c) in enumerate(zip(FAMILIES, clutters))]
+
+
+# ---------------------------------------------------------------------------------------
+# Randomised workcells: the scene field's training and evaluation scenes.
+
+#: Seeds of the scene field's training workcells and of the held-out evaluation ones; the
+#: ranges do not overlap, so no evaluation workcell is ever trained on.
+WORKCELL_TRAIN_SEEDS = range(0, 100_000)
+WORKCELL_TEST_SEEDS = range(900_000, 1_000_000)
+
+
+def _random_colour(rng: np.random.Generator, base: list[float] | None = None) -> list[float]:
+    if base is None or rng.random() < 0.4:
+        return [float(c) for c in rng.uniform(0.1, 0.95, 3)]
+    return [float(c) for c in np.clip(np.asarray(base) + rng.normal(0, 0.12, 3), 0.05, 1.0)]
+
+
+def _workcell_extras(rng: np.random.Generator) -> list[dict]:
+    """What a real cell adds: walls present, absent or moved; floating and thin parts."""
+    parts = []
+    wall_colour = _random_colour(rng, _COLOURS["wall"])
+    if rng.random() < 0.55:  # back wall, moved and turned
+        x, yaw = rng.uniform(-0.75, -0.32), rng.uniform(-0.35, 0.35)
+        parts.append(_box("back_wall", (x, rng.uniform(-0.3, 0.3), rng.uniform(0.4, 0.8)),
+                          (0.05, rng.uniform(1.0, 1.8), rng.uniform(0.8, 1.6)), wall_colour, yaw))
+    for side in (-1, 1):  # side walls, sometimes
+        if rng.random() < 0.2:
+            parts.append(_box(f"side_wall{side}", (rng.uniform(-0.2, 0.5), side * rng.uniform(0.55, 0.95),
+                                                    rng.uniform(0.3, 0.7)),
+                              (rng.uniform(0.6, 1.4), 0.04, rng.uniform(0.6, 1.4)), wall_colour, rng.uniform(-0.2, 0.2)))
+    for i in range(int(rng.integers(0, 3))):  # floating boxes: no support to infer them from
+        r, a = rng.uniform(0.3, 0.8), rng.uniform(-math.pi, math.pi)
+        size = rng.uniform(0.05, 0.2, 3)
+        parts.append(_box(f"floating{i}", (r * math.cos(a), r * math.sin(a), rng.uniform(0.15, 0.9)), size,
+                          _random_colour(rng), rng.uniform(0, math.pi)))
+    if rng.random() < 0.3:  # a thin board or beam across part of the cell
+        r, a = rng.uniform(0.35, 0.75), rng.uniform(-math.pi, math.pi)
+        size = (rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6), rng.uniform(0.015, 0.03))
+        if rng.random() < 0.5:
+            size = (size[0], size[2], size[1])  # standing on edge
+        parts.append(_box("board", (r * math.cos(a), r * math.sin(a), rng.uniform(0.1, 0.9)), size,
+                          _random_colour(rng, _COLOURS["wood"]), rng.uniform(0, math.pi)))
+    for i in range(int(rng.integers(0, 6))):  # loose items anywhere on the table
+        parts.append(_random_item(rng, f"loose{i}", (-0.8, 1.0), (-0.9, 0.9), 0.0))
+    return parts
+
+
+def generate_workcell(seed: int, name: str | None = None) -> Scene:
+    """A randomised workcell: any family and clutter, the surroundings randomised.
+
+    Families as :func:`generate_scene` builds them, then recoloured (each colour perturbed
+    or replaced), plus a back wall that is present, absent or moved, side walls, floating
+    boxes, thin boards and loose items. The table under the robot is always there (its top
+    is z = 0). Seeds in :data:`WORKCELL_TRAIN_SEEDS` train, :data:`WORKCELL_TEST_SEEDS`
+    evaluate.
+
+    Example:
+        >>> generate_workcell(900_000).name
+        'workcell-900000'
+    """
+    rng = np.random.default_rng([seed, 7])
+    family = FAMILIES[int(rng.integers(len(FAMILIES)))] if rng.random() < 0.85 else None
+    clutter: ClutterLevel = ("low", "medium", "high")[int(rng.choice(3, p=[0.4, 0.4, 0.2]))]
+    parts = _FAMILY_BUILDERS[family](rng, clutter) if family else []
+    palette: dict[tuple, list[float]] = {}
+    for part in parts:
+        key = tuple(part["color"])
+        palette.setdefault(key, _random_colour(rng, part["color"]))
+        part["color"] = palette[key]
+    parts += _workcell_extras(rng)
+    table = _mount_table()
+    table["color"] = _random_colour(rng, _COLOURS["table"])
+    obstacles = [table] + [o for o in parts if _clear_of_base(o) and _clear_of_robot(o)]
+    return Scene(name=name or f"workcell-{seed}", family=family or "open", clutter=clutter, obstacles=obstacles)
+
+
+def _clear_of_robot(obstacle: dict) -> bool:
+    # Nothing floats through the column the robot's first links occupy.
+    x, y, z = obstacle["position"]
+    return math.hypot(x, y) > 0.3 or z < 0.0
+
+
+def workcell_scenes(seeds: range | list[int]) -> list[Scene]:
+    """:func:`generate_workcell` for each seed."""
+    return [generate_workcell(int(s)) for s in seeds]

@@ -1,0 +1,76 @@
+"""Environment-collision scores of configurations from a distance grid and link spheres.
+
+For a configuration q with link spheres (c_s(q), r_s) (:mod:`viik.spheres`, the links
+that can touch the environment) and a signed-distance grid D of the workcell (predicted
+from the images by :mod:`viik.scene_field`, or exact), the score is the largest predicted
+penetration, in metres:
+
+    score(q) = max_s ( r_s + margin - D(c_s(q)) )          < 0: predicted free
+
+with D read by trilinear interpolation of the grid's nodes (outside the grid the distance
+is taken as its truncation: nothing is known to be there). ``margin`` trades the recall of
+free configurations against the collisions among those called free; the model card holds
+the value chosen on validation scenes. A calibrated probability is
+sigmoid(score / temperature), also from the model card.
+
+Example:
+    >>> from viik.scene_field import GridSpec
+    >>> spec = GridSpec((-1.0, -1.0, -0.1), 0.05, (43, 43, 31))
+    >>> free_space = np.full(spec.shape, 0.15, np.float32)
+    >>> float(environment_scores(free_space, spec, np.zeros((1, 7)), margin=0.0)[0]) < 0
+    True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from viik.scene_field import GridSpec
+from viik.spheres import SphereModel, load_sphere_model
+
+__all__ = ["interpolate_grid", "environment_scores", "ENV_SPHERE_LINKS"]
+
+#: Links scored against the environment: all but panda_link0, which is bolted to the table.
+ENV_SPHERE_LINKS = tuple(range(1, 11))
+
+
+def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:
+    """Trilinear interpolation of grid (X, Y, Z) at points (..., 3); ``outside`` beyond the grid."""
+    shape = np.array(spec.shape)
+    f = (np.asarray(points, np.float64) - np.array(spec.lo)) / spec.step
+    flat = f.reshape(-1, 3)
+    i0 = np.clip(np.floor(flat).astype(np.int64), 0, shape - 2)
+    w = np.clip(flat - i0, 0.0, 1.0)
+    g = np.asarray(grid, np.float32)
+    sx, sy = shape[1] * shape[2], shape[2]
+    base = i0[:, 0] * sx + i0[:, 1] * sy + i0[:, 2]
+    gf = g.reshape(-1)
+    out = np.zeros(len(flat))
+    for dx in (0, 1):
+        wx = w[:, 0] if dx else 1 - w[:, 0]
+        for dy in (0, 1):
+            wy = w[:, 1] if dy else 1 - w[:, 1]
+            for dz in (0, 1):
+                wz = w[:, 2] if dz else 1 - w[:, 2]
+                out += wx * wy * wz * gf[base + dx * sx + dy * sy + dz]
+    if outside is not None:
+        beyond = ((flat < 0) | (flat > shape - 1)).any(-1)
+        out[beyond] = outside
+    return out.reshape(np.shape(points)[:-1])
+
+
+def environment_scores(grid: np.ndarray, spec: GridSpec, q: np.ndarray, margin: float = 0.0,
+                       spheres: SphereModel | None = None, outside: float = 0.15,
+                       transforms: np.ndarray | None = None) -> np.ndarray:
+    """(N,) scores (metres, < 0 predicted free) of (N, 7) configurations; see the module docstring.
+
+    ``transforms`` (N, L, 4, 4), when the caller already has the link frames, skips FK.
+    """
+    spheres = spheres or load_sphere_model()
+    idx = spheres.subset(ENV_SPHERE_LINKS)
+    if transforms is None:
+        centres = spheres.world_centres(q)[:, idx]
+    else:
+        centres = spheres.world_centres_from_transforms(transforms)[:, idx]
+    d = interpolate_grid(grid, spec, centres, outside)
+    return (spheres.radii[idx] + margin - d).max(-1)

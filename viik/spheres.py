@@ -1,0 +1,142 @@
+"""A sphere model of the robot's links, fitted to their meshes, and its world placement.
+
+Each link is covered by a few spheres (cuRobo's Panda model is the reference for what a
+good one looks like; ours is fitted to our own meshes). Fitting, per link: Lloyd's k-means
+on points sampled from the mesh surface gives the centres; each sphere's radius is the
+largest distance to the surface points assigned to it, so every sampled surface point lies
+in at least one sphere (a covering, slightly conservative). The model is frozen in
+``viik/assets/panda_spheres.json`` (``viik.spheres.fit_sphere_model`` re-derives it) so
+that scores do not change when sampling would.
+
+Two users:
+- the environment score: a configuration collides when some sphere's centre is closer to
+  an obstacle than its radius plus a margin, read from the scene field's distance grid;
+- the self-collision broad phase: two links whose spheres do not overlap (plus a safety
+  inflation for the gaps between surface samples) cannot collide, so FCL's narrow phase
+  runs only for the rest.
+
+Example:
+    >>> model = load_sphere_model()
+    >>> centres = model.world_centres(np.zeros((2, 7)))     # (2, S, 3)
+    >>> centres.shape[1] == len(model.radii)
+    True
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from viik.chain import UrdfChain
+from viik.robot import LINK_NAMES, URDF_PATH
+
+__all__ = ["SphereModel", "load_sphere_model", "fit_sphere_model", "SPHERES_PER_LINK", "SPHERE_MODEL_PATH"]
+
+SPHERE_MODEL_PATH = Path(__file__).parent / "assets" / "panda_spheres.json"
+
+#: Spheres per link, in LINK_NAMES order: more where links are long or oddly shaped.
+SPHERES_PER_LINK = {
+    "panda_link0": 4, "panda_link1": 5, "panda_link2": 5, "panda_link3": 5, "panda_link4": 5,
+    "panda_link5": 7, "panda_link6": 5, "panda_link7": 4, "panda_hand": 6,
+    "panda_leftfinger": 2, "panda_rightfinger": 2,
+}
+
+
+@dataclass(frozen=True)
+class SphereModel:
+    """Spheres fixed in link frames: ``link`` (S,) index into ``links``, ``centre`` (S, 3), ``radii`` (S,)."""
+
+    links: tuple[str, ...]
+    link: np.ndarray
+    centre: np.ndarray
+    radii: np.ndarray
+
+    @functools.cached_property
+    def _chain(self) -> UrdfChain:
+        return UrdfChain.from_file(URDF_PATH)
+
+    @functools.cached_property
+    def _groups(self) -> list[tuple[int, np.ndarray]]:
+        return [(int(li), np.flatnonzero(self.link == li)) for li in np.unique(self.link)]
+
+    def world_centres_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
+        """(N, S, 3) sphere centres from (N, L, 4, 4) link transforms in ``links`` order."""
+        out = np.empty((len(transforms), len(self.radii), 3))
+        for li, idx in self._groups:
+            # one batched (N, 3, 3) @ (3, k) product per link
+            out[:, idx] = (transforms[:, li, :3, :3] @ self.centre[idx].T).transpose(0, 2, 1) + \
+                transforms[:, li, None, :3, 3]
+        return out
+
+    def world_centres(self, q: np.ndarray) -> np.ndarray:
+        """(N, S, 3) sphere centres of (N, 7) configurations."""
+        return self.world_centres_from_transforms(self._chain.link_transforms(q, self.links))
+
+    def subset(self, links: tuple[int, ...]) -> np.ndarray:
+        """Indices of the spheres on the given link indices."""
+        return np.flatnonzero(np.isin(self.link, links))
+
+    def to_json(self) -> dict:
+        return {"links": list(self.links), "spheres": [
+            {"link": self.links[i], "centre": [round(float(v), 5) for v in c], "radius": round(float(r), 5)}
+            for i, c, r in zip(self.link, self.centre, self.radii)]}
+
+    @classmethod
+    def from_json(cls, data: dict) -> SphereModel:
+        links = tuple(data["links"])
+        spheres = data["spheres"]
+        return cls(links, np.array([links.index(s["link"]) for s in spheres]),
+                   np.array([s["centre"] for s in spheres], float), np.array([s["radius"] for s in spheres], float))
+
+
+@functools.cache
+def load_sphere_model(path: Path = SPHERE_MODEL_PATH) -> SphereModel:
+    """The frozen sphere model shipped with the package."""
+    return SphereModel.from_json(json.loads(Path(path).read_text()))
+
+
+def _kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 50) -> np.ndarray:
+    # k-means++ seeding, then Lloyd iterations.
+    centres = [points[rng.integers(len(points))]]
+    for _ in range(k - 1):
+        d = np.min(np.linalg.norm(points[:, None] - np.array(centres)[None], axis=-1), axis=1) ** 2
+        centres.append(points[rng.choice(len(points), p=d / d.sum())])
+    centres = np.array(centres)
+    for _ in range(iterations):
+        assign = np.linalg.norm(points[:, None] - centres[None], axis=-1).argmin(1)
+        centres = np.array([points[assign == j].mean(0) if (assign == j).any() else centres[j] for j in range(k)])
+    return centres
+
+
+def fit_sphere_model(samples: int = 4000, seed: int = 0) -> SphereModel:
+    """Fit the covering described in the module docstring to every link's mesh."""
+    import trimesh
+
+    from viik.collision import link_mesh
+
+    rng = np.random.default_rng(seed)
+    link_index, centres, radii = [], [], []
+    for li, name in enumerate(LINK_NAMES):
+        mesh = link_mesh(name)
+        surface, _ = trimesh.sample.sample_surface(mesh, samples, seed=int(rng.integers(2**31)))
+        points = np.concatenate([surface, mesh.vertices])
+        c = _kmeans(points, SPHERES_PER_LINK[name], rng)
+        # Pull the centres towards the link's interior axis a little: the surface centroid
+        # of a thin shell lies inside, but the covering radius is what matters.
+        d = np.linalg.norm(points[:, None] - c[None], axis=-1)
+        assign = d.argmin(1)
+        r = np.array([d[assign == j, j].max() if (assign == j).any() else 0.0 for j in range(len(c))])
+        keep = r > 0
+        link_index += [li] * int(keep.sum())
+        centres.append(c[keep])
+        radii.append(r[keep])
+    return SphereModel(LINK_NAMES, np.array(link_index), np.concatenate(centres), np.concatenate(radii))
+
+
+if __name__ == "__main__":  # python -m viik.spheres: refit and write the frozen model
+    SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model().to_json(), indent=1) + "\n")
+    print(f"wrote {SPHERE_MODEL_PATH}")

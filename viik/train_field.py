@@ -1,0 +1,200 @@
+"""Training of the scene field by direct supervision, resumable and time-boxed.
+
+Each step draws ``sets`` image sets and ``points`` of each one's query points
+(:mod:`viik.field_data`) and minimises a weighted L1 error of the truncated distance,
+
+    L = mean_i w_i | d_hat(X_i) - clip(d(X_i), -T, T) |,   w_i = 1 + 3 [ |d(X_i)| < 0.1 m ]
+
+(the band where a link sphere's radius plus margin decides collision counts more), with
+photometric jitter of every view (gain, offset) so that the lighting of a real cell does
+not have to match the renderer's. AdamW with warm-up and cosine decay over
+``total_steps``; a checkpoint every few minutes and at the end, so a killed run resumes
+where it stopped. Validation (held-out workcells, the last ``val_scenes`` of the dataset's
+randomised ones) reports the L1 error, occupancy IoU and, on the grid the service would
+compute, the ROC-AUC of the sphere score for the scenes' FCL-labelled configurations.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from viik.field_data import FIELD_BOX, FieldData, load_field_data
+from viik.render import DEFAULT_RIG, CameraRig
+from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
+
+__all__ = ["FieldTrainConfig", "train_field", "load_field_checkpoint", "GRID_STEP"]
+
+#: Grid spacing of the service's distance grid (metres).
+GRID_STEP = 0.05
+
+
+@dataclass
+class FieldTrainConfig:
+    data: str
+    out: str
+    minutes: float = 60.0
+    total_steps: int = 12_000
+    sets: int = 4
+    points: int = 2048
+    lr: float = 1.5e-3
+    min_lr: float = 3e-5
+    weight_decay: float = 1e-4
+    warmup_steps: int = 300
+    seed: int = 0
+    threads: int = 2
+    device: str = "cpu"
+    validate_every: int = 1000
+    val_scenes: int = 40
+    checkpoint_minutes: float = 3.0
+    model: dict = field(default_factory=dict)
+
+
+def _lr(step: int, cfg: FieldTrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.total_steps - cfg.warmup_steps))
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
+
+
+def load_field_checkpoint(path: Path) -> tuple[SceneField, dict]:
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    model = SceneField(CameraRig.from_json(ckpt["rig"]), SceneFieldConfig(**ckpt["model_config"]))
+    model.load_state_dict(ckpt["model"])
+    return model, ckpt
+
+
+def _jitter(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Per-view photometric gain and offset on uint8 images -> float in [0, 255]."""
+    s, v = images.shape[:2]
+    gain = 1 + 0.15 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
+    offset = 12 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
+    return (images.float() * gain + offset).clamp(0, 255)
+
+
+def _split(data: FieldData, val_scenes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Image-set indices for training and validation: validation holds the last randomised workcells."""
+    workcells = [i for i, s in enumerate(data.scenes) if '"name":"workcell-' in s]
+    val = set(workcells[-val_scenes:]) if val_scenes else set()
+    is_val = np.array([s in val for s in data.image_scene])
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+@torch.no_grad()
+def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: int = 12) -> dict:
+    """L1 (mm), IoU of d < 0 above the table, and per-scene sphere-score AUC on the grid."""
+    from viik.env_score import environment_scores
+    from viik.metrics import roc_auc
+
+    model.eval()
+    l1, inter, union = [], 0, 0
+    for i in sets:
+        images = torch.from_numpy(data.images[i:i + 1])
+        pts = torch.from_numpy(data.points[i:i + 1].astype(np.float32))
+        d = torch.from_numpy(data.distance[i].astype(np.float32)).clamp(-model.config.truncation, model.config.truncation)
+        pred = model(images, pts)[0]
+        l1.append((pred - d).abs().mean().item())
+        above = pts[0, :, 2] > 0.01
+        inter += int(((pred < 0) & (d < 0) & above).sum())
+        union += int((((pred < 0) | (d < 0)) & above).sum())
+    spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
+    aucs, seen = [], set()
+    for i in sets:
+        scene = int(data.image_scene[i])
+        if scene in seen or len(seen) >= max_grids:
+            continue
+        seen.add(scene)
+        grid = model.grid(torch.from_numpy(data.images[i:i + 1]), spec)[0].numpy()
+        rows = data.label_scene == scene
+        scores = environment_scores(grid, spec, data.q[rows].astype(np.float64))
+        aucs.append(roc_auc(scores, data.env_flag[rows]))
+    model.train()
+    return {"val_l1_mm": 1000 * float(np.mean(l1)), "val_iou": inter / max(union, 1),
+            "val_auc_uniform": float(np.nanmean(aucs)) if aucs else float("nan")}
+
+
+def train_field(cfg: FieldTrainConfig, log=print) -> dict:
+    """Train (or resume) the scene field into ``cfg.out``; returns the final summary."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "field-checkpoint.pt"
+    data = load_field_data(Path(cfg.data))
+    train_sets, val_sets = _split(data, cfg.val_scenes)
+    log(f"{len(data.images)} image sets ({len(train_sets)} train, {len(val_sets)} validation), "
+        f"{len(data.scenes)} scenes")
+    if ckpt_path.exists():
+        model, ckpt = load_field_checkpoint(ckpt_path)
+        step, wall, history = ckpt["step"], ckpt["wall_seconds"], ckpt["history"]
+        log(f"resuming {ckpt_path} at step {step} ({wall / 60:.1f} min trained)")
+    else:
+        torch.manual_seed(cfg.seed)
+        model, ckpt, step, wall, history = SceneField(DEFAULT_RIG, SceneFieldConfig(**cfg.model)), None, 0, 0.0, []
+    model.to(cfg.device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng([cfg.seed, step])
+    gen = torch.Generator().manual_seed(cfg.seed * 7919 + step)
+    if ckpt is not None:
+        optimiser.load_state_dict(ckpt["optimiser"])
+        rng.bit_generator.state = ckpt["rng"]["numpy"]
+        gen.set_state(ckpt["rng"]["torch"])
+    n_params = sum(p.numel() for p in model.parameters())
+    log(f"scene field: {n_params / 1e6:.3f} M parameters")
+
+    def checkpoint() -> None:
+        payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
+                   "wall_seconds": wall, "model_config": model.config.to_dict(), "rig": model.rig_json,
+                   "train_config": asdict(cfg), "history": history,
+                   "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
+        tmp = ckpt_path.with_name(ckpt_path.name + ".tmp")
+        torch.save(payload, tmp)
+        os.replace(tmp, ckpt_path)
+
+    T = model.config.truncation
+    deadline = time.time() + cfg.minutes * 60
+    last_ckpt, t_prev, ema = time.time(), time.time(), None
+    model.train()
+    while step < cfg.total_steps and time.time() < deadline:
+        sets = rng.choice(train_sets, cfg.sets, replace=False)
+        rows = rng.integers(0, data.points.shape[1], (cfg.sets, cfg.points))
+        images = _jitter(torch.from_numpy(data.images[sets]), gen)
+        pts = torch.from_numpy(np.take_along_axis(data.points[sets], rows[..., None], 1).astype(np.float32))
+        d = torch.from_numpy(np.take_along_axis(data.distance[sets], rows, 1).astype(np.float32))
+        for group in optimiser.param_groups:
+            group["lr"] = _lr(step, cfg)
+        pred = model(images.to(cfg.device), pts.to(cfg.device))
+        d = d.to(cfg.device)
+        weight = 1 + 3 * (d.abs() < 0.1).float()
+        loss = (weight * (pred - d.clamp(-T, T)).abs()).mean()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimiser.step()
+        step += 1
+        now = time.time()
+        wall += now - t_prev
+        t_prev = now
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        if step % 100 == 0:
+            log(json.dumps({"step": step, "loss_mm": round(1000 * ema, 2), "lr": _lr(step, cfg),
+                            "wall_min": round(wall / 60, 2)}))
+        if step % cfg.validate_every == 0 and len(val_sets):
+            metrics = {"step": step, "wall_min": round(wall / 60, 2), "train_loss_mm": 1000 * ema,
+                       **validate(model.cpu(), data, val_sets)}
+            model.to(cfg.device)
+            history.append(metrics)
+            log(json.dumps(metrics))
+        if now - last_ckpt > cfg.checkpoint_minutes * 60:
+            checkpoint()
+            last_ckpt = now
+    checkpoint()
+    summary = {"step": step, "wall_minutes": wall / 60, "last": history[-1] if history else None}
+    log(json.dumps(summary))
+    return summary
