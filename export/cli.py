@@ -10,7 +10,7 @@ from export.onnx_export import export_model, parity_check
 from viik.model import count_parameters
 from viik.train import CheckpointError, load_checkpoint
 
-__all__ = ["export_checkpoint", "PARITY_TOLERANCE"]
+__all__ = ["export_checkpoint", "field_card_section", "PARITY_TOLERANCE"]
 
 PARITY_TOLERANCE = 1e-4
 
@@ -21,7 +21,6 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
         return None, None, None
     from viik.field_data import FIELD_BOX
     from viik.scene_field import GridSpec
-    from viik.spheres import load_sphere_model
     from viik.train_field import GRID_STEP, load_field_checkpoint
 
     path = Path(field_checkpoint or ckpt.get("train_config", {}).get("field_checkpoint", ""))
@@ -31,20 +30,27 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
     field, fckpt = load_field_checkpoint(path)
     spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
     history = fckpt.get("history", [])
-    section = {
+    training = {"steps": fckpt["step"], "wall_minutes": round(fckpt["wall_seconds"] / 60, 1),
+                "dataset": fckpt.get("train_config", {}).get("data"), "last_validation": history[-1] if history else None,
+                "hardware": "2-core CPU (no GPU)"}
+    return field, spec, field_card_section(field, spec, training, env_margin)
+
+
+def field_card_section(field, spec, training: dict, env_margin: float) -> dict:
+    """The model card's ``scene_field`` entry: grid, score definition and margin, the sphere model."""
+    from viik.spheres import load_sphere_model
+
+    return {
         "grid": spec.to_json(),
         "truncation_m": field.config.truncation,
         "architecture": field.config.to_dict(),
         "parameters": sum(p.numel() for p in field.parameters()),
-        "training": {"steps": fckpt["step"], "wall_minutes": round(fckpt["wall_seconds"] / 60, 1),
-                     "dataset": fckpt.get("train_config", {}).get("data"), "last_validation": history[-1] if history else None,
-                     "hardware": "2-core CPU (no GPU)"},
+        "training": training,
         "score": {"margin_m": env_margin, "probability_scale_m": 0.01,
                   "definition": "max over link spheres of (radius + margin - distance); < 0 predicted free; "
                                 "probability = sigmoid(score / probability_scale_m)"},
         "spheres": load_sphere_model().to_json(),
     }
-    return field, spec, section
 
 
 def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,

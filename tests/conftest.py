@@ -14,14 +14,24 @@ torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED_MODEL = REPO / "models" / "viik-panda-default"
-TINY_CONFIG = {"blocks": 2, "hidden": 32, "latent_blocks": 1, "latent_hidden": 32, "latent_dim": 8, "feature_dim": 16}
+TINY_CONFIG = {"blocks": 2, "hidden": 32, "latent_blocks": 1, "latent_hidden": 32, "latent_dim": 8, "feature_dim": 16,
+               "pathway": "field"}
+TINY_FIELD = {"width": 8, "view_features": 8, "hidden": 16, "frequencies": 2}
 
 
-def tiny_model(seed: int = 0):
+def tiny_field(seed: int = 0):
+    from viik.render import DEFAULT_RIG
+    from viik.scene_field import SceneField, SceneFieldConfig
+
+    torch.manual_seed(seed)
+    return SceneField(DEFAULT_RIG, SceneFieldConfig(**TINY_FIELD))
+
+
+def tiny_model(seed: int = 0, **overrides):
     from viik.model import ModelConfig, VisionFlow
 
     torch.manual_seed(seed)
-    model = VisionFlow(ModelConfig(**TINY_CONFIG))
+    model = VisionFlow(ModelConfig(**{**TINY_CONFIG, **overrides}))
     # Zero-initialised output layers make a new flow the identity: perturb every weight so
     # that parity and invertibility are tested on a non-trivial map.
     with torch.no_grad():
@@ -33,15 +43,21 @@ def tiny_model(seed: int = 0):
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory) -> Path:
     from export import export_model, parity_check, write_model_card
+    from export.cli import field_card_section
+    from viik.field_data import FIELD_BOX
     from viik.render import DEFAULT_RIG
+    from viik.scene_field import GridSpec
+    from viik.train_field import GRID_STEP
 
-    model = tiny_model()
+    model, field = tiny_model(), tiny_field()
+    spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
     out = tmp_path_factory.mktemp("tiny-model")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        files = export_model(model, out)
+        files = export_model(model, out, field, spec)
     write_model_card(out, "tiny-test-model", files, model.config.to_dict(), DEFAULT_RIG.to_json(),
-                     {"steps": 0}, None, parity_check(model, out))
+                     {"steps": 0}, None, parity_check(model, out, field=field, spec=spec),
+                     scene_field=field_card_section(field, spec, {"steps": 0}, 0.0))
     return out
 
 

@@ -8,6 +8,8 @@ import pytest
 import torch
 
 from tests.conftest import TINY_CONFIG
+
+MBCONV_CONFIG = {**TINY_CONFIG, "pathway": "mbconv"}
 from viik.dataset import DatasetError, DatasetSpec, generate_dataset, load_dataset
 from viik.scenes import load_scene
 from viik.train import CheckpointError, TrainConfig, load_checkpoint, train
@@ -63,7 +65,7 @@ def test_corrupt_and_missing_shards_are_named(tiny_dataset, tmp_path):
 def test_train_resume_and_bad_checkpoint(tiny_dataset, tmp_path):
     out, _ = tiny_dataset
     cfg = TrainConfig(data=str(out), out=str(tmp_path / "run"), minutes=5, total_steps=6, batch=64, threads=1,
-                      validate_every=3, warmup_steps=2, model=TINY_CONFIG)
+                      validate_every=3, warmup_steps=2, model=MBCONV_CONFIG)
     first = train(cfg, log=lambda *_: None)
     assert first["step"] == 6 and first["last"]["val_nll"] == first["last"]["val_nll"]  # finite, not NaN
     model, ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
@@ -81,7 +83,8 @@ def test_train_resume_and_bad_checkpoint(tiny_dataset, tmp_path):
 def test_training_lowers_the_loss(tiny_dataset, tmp_path):
     out, _ = tiny_dataset
     cfg = TrainConfig(data=str(out), out=str(tmp_path / "run"), minutes=5, total_steps=120, batch=128, threads=1,
-                      validate_every=60, warmup_steps=10, lr=3e-3, model=TINY_CONFIG)
+                      validate_every=60, warmup_steps=10, lr=3e-3, model=MBCONV_CONFIG)
     summary = train(cfg, log=lambda *_: None)
     _, ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
-    assert ckpt["history"][-1]["val_nll"] < ckpt["history"][0]["val_nll"] or summary["step"] < 120
+    assert summary["step"] == 120
+    assert ckpt["history"][-1]["val_nll"] < ckpt["history"][0]["val_nll"]

@@ -4,27 +4,53 @@ import json
 
 import numpy as np
 
-from viik.evaluate import diversity, evaluate_model, iou
+from viik.evaluate import diversity, evaluate_model, held_out_workcells
+from viik.metrics import free_set_figures, roc_auc
 
 
-def test_diversity_and_iou():
+def test_diversity():
     q = np.zeros((4, 7))
     q[1, 0] = 0.004   # same 0.01 rad cell as row 0
     q[2, 0] = 0.02
     q[3, 6] = 1.0
     assert diversity(q) == 0.75
-    assert iou(np.array([True, True, False]), np.array([True, False, False])) == 0.5
-    assert iou(np.zeros(3, bool), np.zeros(3, bool)) == 1.0
+
+
+def test_roc_auc_against_pair_counting():
+    rng = np.random.default_rng(0)
+    scores = rng.normal(size=200).round(1)            # ties on purpose
+    labels = rng.random(200) < 0.3
+    pos, neg = scores[labels], scores[~labels]
+    pairs = (pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean()
+    assert abs(roc_auc(scores, labels) - pairs) < 1e-12
+    assert roc_auc(labels.astype(float), labels) == 1.0
+    assert roc_auc(-labels.astype(float), labels) == 0.0
+    assert np.isnan(roc_auc(scores, np.zeros(200, bool)))
+
+
+def test_free_set_figures():
+    f = free_set_figures(np.array([True, True, False, False]), np.array([True, False, False, True]))
+    assert f == {"collision_all": 0.5, "collision_predicted_free": 0.5, "predicted_free_share": 0.5, "kept_free": 0.5}
+
+
+def test_held_out_workcells_cover_every_family_with_and_without_walls():
+    scenes = held_out_workcells(12)
+    assert len(scenes) == 12
+    assert {s.family for s in scenes} == {"table", "bookshelf", "bin", "cage", "kitchen", "open"}
+    walls = [any(o.name == "back_wall" for o in s.obstacles) for s in scenes]
+    assert any(walls) and not all(walls)
 
 
 def test_evaluate_writes_json_and_markdown(tiny_model_dir, tmp_path):
-    result = evaluate_model(tiny_model_dir, tmp_path, poses=2, samples=60, threads=1, scenes=["env-8"], unseen=False)
-    row = result["scenes"][0]
-    for key in ("position_error_mm_mean", "angular_error_deg_mean", "refined_within_1mm_0.5deg_pct",
-                "self_collision_pred_free_pct", "env_collision_pred_free_pct", "base_env_collision_pct",
-                "self_iou", "env_iou", "diversity_pct", "sample_ms_per_1000", "refine_ms_per_1000"):
+    result = evaluate_model(tiny_model_dir, tmp_path, poses=2, samples=40, threads=1, scenes=["env-8"], unseen=1)
+    row = result["builtin"][0]
+    for key in ("auc_mean", "env_all_pct", "env_pred_free_pct", "kept_free_pct", "base_env_pct", "flow_auc_mean",
+                "other_env_pred_free_pct", "blank_env_pred_free_pct", "cfo_min_returned", "encode_ms",
+                "score_ms_per_1000", "refined_ok_pct"):
         assert key in row
-    assert 0 <= row["refined_within_1mm_0.5deg_pct"] <= 100 and row["position_error_mm_mean"] > 0
+    assert row["other_images"] != "env-8"
+    assert 0 <= row["refined_ok_pct"] <= 100 and row["poses"] == 2
     stored = json.loads((tmp_path / "evaluation.json").read_text())
-    assert stored["summary"]["protocol"]["samples_per_pose"] == 60
-    assert "| env-8 |" in (tmp_path / "evaluation.md").read_text()
+    assert stored["protocol"]["samples"] == 40 and len(stored["unseen"]) == 1
+    text = (tmp_path / "evaluation.md").read_text()
+    assert "| env-8 |" in text and "**Ablation**" in text

@@ -10,16 +10,27 @@ import torch
 
 from export import export_model, load_model_card, parity_check
 from export.cli import export_checkpoint
-from tests.conftest import tiny_model
+from tests.conftest import tiny_field, tiny_model
 
 
-def test_parity_within_1e4(tmp_path):
-    model = tiny_model(seed=3)
+@pytest.mark.parametrize("pathway", ["field", "mbconv"])
+def test_parity_within_1e4(tmp_path, pathway):
+    from viik.field_data import FIELD_BOX
+    from viik.scene_field import GridSpec
+
+    model = tiny_model(seed=3, pathway=pathway)
+    field = tiny_field(seed=3) if pathway == "field" else None
+    spec = GridSpec.over_box(*FIELD_BOX, 0.05) if field else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        export_model(model, tmp_path)
-    parity = parity_check(model, tmp_path, batch=200)
+        export_model(model, tmp_path, field, spec)
+    parity = parity_check(model, tmp_path, batch=200, field=field, spec=spec)
     assert parity["encoder_max_abs_diff"] <= 1e-4 and parity["sampler_max_abs_diff"] <= 1e-4
+
+
+def test_field_model_without_its_field_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="scene field"):
+        export_model(tiny_model(), tmp_path)
 
 
 def test_dynamic_batch(tiny_model_dir):
@@ -49,7 +60,7 @@ def test_export_checkpoint_cli_and_bad_checkpoints(tmp_path):
     from viik.render import DEFAULT_RIG
     from viik.train import CheckpointError
 
-    model = tiny_model()
+    model = tiny_model(pathway="mbconv")
     ckpt = tmp_path / "checkpoint.pt"
     torch.save({"model": model.state_dict(), "model_config": model.config.to_dict(), "step": 7, "wall_seconds": 60.0,
                 "rig": DEFAULT_RIG.to_json(), "train_config": {"batch": 8}}, ckpt)

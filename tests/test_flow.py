@@ -36,7 +36,7 @@ def test_log_det_matches_autograd_jacobian():
 
 
 def test_vision_flow_sample_inverts_normalising_direction():
-    model = tiny_model().eval()
+    model = tiny_model(pathway="mbconv").eval()
     images = torch.randint(0, 256, (1, 4, 3, 128, 128), dtype=torch.uint8)
     pose = torch.tensor([[0.4, 0.1, 0.5, 0.0, 1.0, 0.0, 0.0]]).repeat(32, 1)
     eps = torch.randn(32, model.config.latent_dim)
@@ -51,7 +51,7 @@ def test_vision_flow_sample_inverts_normalising_direction():
 
 
 def test_seeded_sampling_is_reproducible():
-    model = tiny_model().eval()
+    model = tiny_model(pathway="mbconv").eval()
     images = torch.zeros(1, 4, 3, 128, 128, dtype=torch.uint8)
     pose = torch.tensor([[0.4, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]]).repeat(8, 1)
 
@@ -64,11 +64,18 @@ def test_seeded_sampling_is_reproducible():
     assert torch.equal(draw(3), draw(3)) and not torch.equal(draw(3), draw(4))
 
 
-def test_image_feature_depends_on_images_only():
+def test_scene_code_reads_the_grid():
+    """The flow's scene code must move with the obstacles, by a margin, not by round-off."""
+    from viik.finetune import blank_grid
+
     model = tiny_model().eval()
-    a = torch.randint(0, 256, (1, 4, 3, 128, 128), dtype=torch.uint8)
+    empty = torch.from_numpy(blank_grid())[None]
+    wall = empty.clone()
+    wall[:, :8] = -0.05          # a slab of obstacle across the back of the grid
     with torch.no_grad():
-        assert not torch.equal(model.image_feature(a), model.image_feature(255 - a))
+        torch.nn.init.normal_(model.encoder.project.weight)
+        a, b = model.image_feature(empty), model.image_feature(wall)
+    assert (a - b).abs().max() > 0.1 * a.abs().max()
 
 
 def test_targets_and_split():

@@ -71,8 +71,11 @@ def test_solve_shapes_timings_and_request_id(engine, images):
     res = data["results"][0]
     assert np.asarray(res["configurations"]).shape == (120, 7)
     assert len(res["self_collision_score"]) == len(res["env_collision_score"]) == 120
-    assert res["requested"] == res["found"] == 120 and "self_collision" not in res
-    assert set(data["timings_ms"]) == {"decode", "encode", "sample", "refine", "verify", "total"}
+    assert res["requested"] == res["found"] == 120 and "env_collision" not in res
+    # exact self-collision for every returned configuration, even without refine or verify
+    assert len(res["self_collision"]) == 120 and all(isinstance(v, bool) for v in res["self_collision"])
+    assert len(res["env_collision_probability"]) == len(res["flow_env_collision_score"]) == 120
+    assert set(data["timings_ms"]) == {"decode", "encode", "sample", "refine", "score", "verify", "total"}
     assert call(engine, "POST", "/solve", json=body(images)).headers["x-request-id"]
 
 
@@ -131,7 +134,14 @@ def test_collision_free_only_returns_only_free_solutions(engine, images):
                                                   verify=True, scene_id="env-3")).json()["results"][0]
     assert r["requested"] == 30 and 0 < r["found"] <= 30
     assert not any(r["self_collision"]) and not any(r["env_collision"])
-    assert all(s < 0 for s in r["self_collision_score"]) and all(s < 0 for s in r["env_collision_score"])
+    # with a scene the exact checks decide: the scores only order the candidates
+    assert r["env_collision_score"] == sorted(r["env_collision_score"])
+
+
+def test_collision_free_only_without_scene_uses_scores_and_exact_self(engine, images):
+    r = call(engine, "POST", "/solve", json=body(images, num_solutions=30, collision_free_only=True,
+                                                  refine=True)).json()["results"][0]
+    assert not any(r["self_collision"]) and all(s < 0 for s in r["env_collision_score"])
 
 
 def test_multiple_poses_in_order(engine, images):

@@ -39,7 +39,7 @@ from viik.render import SceneRenderer, stack_views
 from viik.robot import panda, sample_configurations
 from viik.scenes import Scene, builtin_scene_ids, generate_workcell, load_scene
 
-__all__ = ["evaluate_model", "EvaluationError", "diversity", "test_workcells", "markdown_tables"]
+__all__ = ["evaluate_model", "EvaluationError", "diversity", "held_out_workcells", "markdown_tables"]
 
 
 class EvaluationError(RuntimeError):
@@ -52,7 +52,7 @@ def diversity(q: np.ndarray, grid: float = 0.01) -> float:
     return len(np.unique(cells, axis=0)) / max(len(q), 1)
 
 
-def test_workcells(n: int = 24) -> list[Scene]:
+def held_out_workcells(n: int = 24) -> list[Scene]:
     """n held-out workcells: the first test seeds, taken so that every family (and "open",
     no family) appears about equally often and both with and without a back wall."""
     from viik.scenes import FAMILIES, WORKCELL_TEST_SEEDS
@@ -309,7 +309,7 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
         builtin = [load_scene(s) for s in (scenes if scenes is not None else builtin_scene_ids())]
     except ValueError as exc:
         raise EvaluationError(str(exc)) from None
-    workcells = test_workcells(unseen) if unseen else []
+    workcells = held_out_workcells(unseen) if unseen else []
     result: dict = {"model": engine.model_id, "protocol": {"poses": poses, "samples": samples, "seed": seed,
                                                          "threads": threads}, "builtin": [], "unseen": []}
     started = time.time()

@@ -51,6 +51,7 @@ class FinetuneConfig:
     seed: int = 0
     threads: int = 2
     validate_every: int = 500
+    val_scenes: int = 40
     checkpoint_minutes: float = 3.0
 
 
@@ -133,7 +134,7 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     ckpt_path = out / "checkpoint.pt"
     data = load_field_data(Path(cfg.data))
     grids = _grids(Path(cfg.field_checkpoint), data.images, out / "grids.npy", log)
-    train_sets, val_sets = _split(data, 40)
+    train_sets, val_sets = _split(data, cfg.val_scenes)
     if ckpt_path.exists():
         model, ckpt = load_checkpoint(ckpt_path)
         step, wall, history = ckpt["step"], ckpt["wall_seconds"], ckpt["history"]

@@ -1,0 +1,125 @@
+"""The scene field: projection into the rig, data generation, training, conditioning the flow."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import tiny_field
+from viik.field_data import FIELD_BOX, FieldDataSpec, generate_field_data, load_field_data, sample_query_points
+from viik.render import DEFAULT_RIG, render_views
+from viik.scene_field import GridSpec, SceneField
+from viik.scenes import Scene, generate_workcell
+from viik.sdf import scene_distance
+
+FOLDED = np.array([0.0, -1.5, 0.0, -2.9, 0.0, 1.5, 0.8])
+
+
+def test_projection_lands_on_the_rendered_object():
+    """A red ball rendered by MuJoCo is where the field's camera model projects its centre."""
+    centre = [0.5, 0.3, 0.4]
+    scene = Scene(obstacles=[{"type": "sphere", "radius": 0.05, "position": centre, "color": [1, 0, 0]}])
+    views = render_views(scene, FOLDED)
+    uv, inside, depth = SceneField(DEFAULT_RIG)._project(torch.tensor([[centre]], dtype=torch.float32))
+    for k, name in enumerate(DEFAULT_RIG.names):
+        red = (views[name][..., 0] > 150) & (views[name][..., 1] < 80)
+        ys, xs = np.nonzero(red)
+        pixel = (uv[0, k, 0].numpy() + 1) / 2 * 128
+        assert inside[0, k, 0] == 1 and len(xs) > 5
+        assert abs(pixel[0] - (xs.mean() + 0.5)) < 1.5 and abs(pixel[1] - (ys.mean() + 0.5)) < 1.5, name
+    behind = SceneField(DEFAULT_RIG)._project(torch.tensor([[[3.0, 0.0, 1.0]]]))[1]   # behind the front camera
+    assert behind[0, 0, 0] == 0
+
+
+def test_query_points_mix_where_the_service_asks():
+    scene = generate_workcell(3)
+    points = sample_query_points(scene, np.random.default_rng(0), 1200, FOLDED)
+    lo, hi = FIELD_BOX
+    assert points.shape == (1200, 3) and (points >= lo).all() and (points <= hi).all()
+    near = np.abs(scene_distance(scene, points)) < 0.06
+    assert near.mean() > 0.3   # a uniform draw in the box gives far fewer
+
+
+@pytest.fixture(scope="module")
+def field_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("field-data")
+    spec = FieldDataSpec(scenes=3, builtin_image_sets=0, image_sets=2, points=512, n_labels=300, scenes_per_shard=2,
+                         processes=1)
+    generate_field_data(out, spec, log=lambda *_: None)
+    return out, spec
+
+
+def test_field_data_is_deterministic_and_resumes(field_data, tmp_path):
+    out, spec = field_data
+    data = load_field_data(out)
+    assert data.images.shape == (6, 4, 3, 128, 128) and data.points.shape == (6, 512, 3)
+    assert len(data.scenes) == 3 and data.q.shape == (900, 7) and set(data.image_scene) == {0, 1, 2}
+    scene = Scene.model_validate_json(data.scenes[1])
+    exact = scene_distance(scene, data.points[2].astype(np.float64))
+    np.testing.assert_allclose(data.distance[2], np.clip(exact, -0.5, 0.5), atol=2e-3)
+    # a second run into a fresh directory with one shard pre-made gives identical shards
+    again = tmp_path / "again"
+    again.mkdir()
+    (again / "shard-0000.npz").write_bytes((out / "shard-0000.npz").read_bytes())
+    generate_field_data(again, spec, log=lambda *_: None)
+    with np.load(out / "shard-0001.npz") as a, np.load(again / "shard-0001.npz") as b:
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+    with pytest.raises(ValueError, match="other settings"):
+        generate_field_data(again, FieldDataSpec(scenes=4, builtin_image_sets=0), log=lambda *_: None)
+
+
+def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
+    from viik.train_field import FieldTrainConfig, load_field_checkpoint, train_field
+
+    out, _ = field_data
+    cfg = FieldTrainConfig(data=str(out), out=str(tmp_path / "run"), total_steps=60, sets=2, points=256, threads=1,
+                           validate_every=30, val_scenes=1, warmup_steps=5, lr=3e-3,
+                           model={"width": 8, "view_features": 8, "hidden": 32, "frequencies": 2})
+    summary = train_field(cfg, log=lambda *_: None)
+    _, ckpt = load_field_checkpoint(tmp_path / "run" / "field-checkpoint.pt")
+    assert summary["step"] == 60 and len(ckpt["history"]) == 2
+    assert ckpt["history"][1]["val_l1_mm"] < ckpt["history"][0]["val_l1_mm"] + 1e-9 or \
+        ckpt["history"][1]["train_loss_mm"] < ckpt["history"][0]["train_loss_mm"]
+    cfg.total_steps = 70
+    assert train_field(cfg, log=lambda *_: None)["step"] == 70
+
+
+def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):
+    """Warm start: the scene code is initialised to the old constant feature, so every grid
+    gives the old model's likelihood before training; training then moves it."""
+    from tests.conftest import tiny_model
+    from viik.finetune import FinetuneConfig, _warm_start, blank_grid, condition_on_field
+    from viik.train import load_checkpoint
+
+    out, _ = field_data
+    old = tiny_model(pathway="mbconv")
+    torch.save({"model": old.state_dict(), "model_config": old.config.to_dict(), "step": 5, "wall_seconds": 1.0,
+                "rig": DEFAULT_RIG.to_json()}, tmp_path / "flow.pt")
+    field = tiny_field()
+    torch.save({"model": field.state_dict(), "model_config": field.config.to_dict(), "rig": field.rig_json,
+                "step": 0, "wall_seconds": 0.0, "history": []}, tmp_path / "field.pt")
+    new, _ = _warm_start(tmp_path / "flow.pt")
+    x, pose = torch.randn(16, 10), torch.tensor([[0.4, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]]).repeat(16, 1)
+    eps = torch.randn(16, old.config.latent_dim)
+    with torch.no_grad():
+        h_old = old.image_feature(torch.zeros(1, 4, 3, 128, 128, dtype=torch.uint8))
+        wall = torch.from_numpy(blank_grid())[None] - 0.1
+        for grid in (torch.from_numpy(blank_grid())[None], wall):
+            torch.testing.assert_close(new.log_prob(x, new.image_feature(grid), pose, eps),
+                                       old.log_prob(x, h_old, pose, eps))
+    cfg = FinetuneConfig(flow_checkpoint=str(tmp_path / "flow.pt"), field_checkpoint=str(tmp_path / "field.pt"),
+                         data=str(out), out=str(tmp_path / "ft"), total_steps=8, batch=32, threads=1,
+                         validate_every=4, warmup_steps=2, val_scenes=1)
+    assert condition_on_field(cfg, log=lambda *_: None)["step"] == 8
+    model, ckpt = load_checkpoint(tmp_path / "ft" / "checkpoint.pt")
+    assert model.config.pathway == "field" and ckpt["step"] == 8
+    assert model.encoder.project.weight.abs().max() > 0   # the scene code now reads the grid
+    assert json.loads(json.dumps(ckpt["history"]))[0]["base_steps"] == 5
+
+
+def test_grid_covers_the_box():
+    spec = GridSpec.over_box(*FIELD_BOX, 0.05)
+    assert spec.shape == (43, 43, 31)
+    assert GridSpec.from_json(spec.to_json()) == spec

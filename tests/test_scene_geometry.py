@@ -1,0 +1,140 @@
+"""Exact geometry under the scene field: signed distances, the numpy chain, link spheres, grid scores."""
+
+import numpy as np
+import pytest
+import torch
+
+from viik.chain import UrdfChain
+from viik.collision import CollisionChecker
+from viik.env_score import environment_scores, interpolate_grid
+from viik.field_data import FIELD_BOX
+from viik.robot import LINK_NAMES, URDF_PATH, panda, sample_configurations
+from viik.scene_field import GridSpec, grid_points
+from viik.scenes import Scene, load_scene
+from viik.sdf import obstacle_distance, scene_distance
+from viik.spheres import fit_sphere_model, load_sphere_model
+
+ROTATED = {"w": 0.8535534, "x": 0.1464466, "y": 0.3535534, "z": 0.3535534}   # 45° about z then x
+
+
+def _shapes():
+    return Scene(obstacles=[
+        {"type": "box", "size": [0.3, 0.2, 0.1], "position": [0.5, 0.1, 0.3], "orientation": ROTATED},
+        {"type": "sphere", "radius": 0.08, "position": [0.3, -0.4, 0.5], "orientation": ROTATED},
+        {"type": "cylinder", "radius": 0.05, "length": 0.4, "position": [-0.2, 0.5, 0.4], "orientation": ROTATED},
+        {"type": "capsule", "radius": 0.04, "length": 0.3, "position": [0.6, -0.3, 0.2], "orientation": ROTATED},
+    ]).obstacles
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_signed_distance_matches_fcl(index):
+    """Against FCL's own distance for points as tiny spheres: an independent implementation."""
+    import fcl
+
+    from viik.collision import _obstacle_geometry
+
+    obstacle = _shapes()[index]
+    geom, _ = _obstacle_geometry(obstacle)
+    T = obstacle.transform()
+    target = fcl.CollisionObject(geom, fcl.Transform(T[:3, :3], T[:3, 3]))
+    rng = np.random.default_rng(index)
+    points = T[:3, 3] + rng.normal(0, 0.25, (200, 3))
+    ours = obstacle_distance(obstacle, points)
+    outside = ours > 1e-3
+    theirs = np.array([fcl.distance(fcl.CollisionObject(fcl.Sphere(1e-6), fcl.Transform(p)), target,
+                                    fcl.DistanceRequest(), fcl.DistanceResult()) for p in points[outside]])
+    np.testing.assert_allclose(ours[outside], theirs, atol=2e-4)
+    inside = points[ours < -1e-3]
+    assert len(inside) and all(fcl.collide(fcl.CollisionObject(fcl.Sphere(1e-6), fcl.Transform(p)), target,
+                                           fcl.CollisionRequest(), fcl.CollisionResult()) for p in inside)
+
+
+def test_scene_distance_is_the_union():
+    scene = Scene(obstacles=[{"type": "sphere", "radius": 0.1, "position": [0, 0, 0]},
+                             {"type": "sphere", "radius": 0.1, "position": [1, 0, 0]}])
+    d = scene_distance(scene, np.array([[0.5, 0, 0], [0.95, 0, 0], [5, 0, 0]]))
+    np.testing.assert_allclose(d, [0.4, -0.05, 3.9])
+    assert np.isinf(scene_distance(Scene(), np.zeros((1, 3)))).all()
+
+
+def test_numpy_chain_matches_pytorch_kinematics():
+    q = sample_configurations(300, 5)
+    ours = UrdfChain.from_file(URDF_PATH).link_transforms(q, LINK_NAMES)
+    ref = panda(torch.float64).link_transforms(q).numpy()
+    np.testing.assert_allclose(ours, ref, atol=1e-6)
+    with pytest.raises(KeyError, match="nowhere"):
+        UrdfChain.from_file(URDF_PATH).link_transforms(q[:1], ["nowhere"])
+
+
+def test_spheres_cover_the_link_meshes():
+    """Every point of every link's surface lies inside some sphere of that link, to within a
+    few mm on samples the fit never saw: far inside the broad phase's inflation."""
+    import trimesh
+
+    from viik.collision import BROAD_PHASE_INFLATION_M, link_mesh
+
+    model = load_sphere_model()
+    for li, name in enumerate(LINK_NAMES):
+        surface, _ = trimesh.sample.sample_surface(link_mesh(name), 3000, seed=123)  # other samples than the fit
+        idx = np.flatnonzero(model.link == li)
+        gap = (np.linalg.norm(surface[:, None] - model.centre[idx][None], axis=-1) - model.radii[idx]).min(1)
+        assert gap.max() < BROAD_PHASE_INFLATION_M / 3, f"{name}: a surface point is {gap.max() * 1000:.1f} mm outside its spheres"
+
+
+def test_frozen_sphere_model_is_what_the_fit_gives():
+    fitted, frozen = fit_sphere_model(), load_sphere_model()
+    np.testing.assert_allclose(fitted.radii, frozen.radii, atol=1e-4)
+    np.testing.assert_allclose(fitted.centre, frozen.centre, atol=1e-4)
+
+
+def test_broad_phase_keeps_checks_exact_with_rotated_primitives():
+    """The sphere broad phase prunes FCL calls, never their verdicts: compare with all pairs."""
+    from viik.collision import ENV_LINKS, SELF_COLLISION_PAIRS
+
+    scene = Scene(obstacles=_shapes())
+    checker = CollisionChecker(scene)
+    q = sample_configurations(600, 11)
+    T = checker.link_transforms(q)
+    env = checker.env_collision_from_transforms(T)
+    selfc = checker.self_collision_from_transforms(T)
+    brute_env = np.array([any(checker._collide(checker._place(li, T[k, li]), o) for li in ENV_LINKS
+                              for o in checker._obstacles) for k in range(len(q))])
+    brute_self = np.array([any(checker._collide(checker._place(a, T[k, a]), checker._place(b, T[k, b]))
+                               for a, b in SELF_COLLISION_PAIRS) for k in range(len(q))])
+    assert env.any() and selfc.any()
+    np.testing.assert_array_equal(env, brute_env)
+    np.testing.assert_array_equal(selfc, brute_self)
+
+
+def test_rotated_sphere_collides_like_an_unrotated_one():
+    q = sample_configurations(2000, 2)
+    rates = []
+    for orientation in ({"w": 1, "x": 0, "y": 0, "z": 0}, {"w": 0.9238795, "x": 0, "y": 0, "z": 0.3826834}):
+        scene = Scene(obstacles=[{"type": "sphere", "radius": 0.2, "position": [0.4, 0.0, 0.4],
+                                  "orientation": orientation}])
+        rates.append(CollisionChecker(scene).check(q).env_collision)
+    np.testing.assert_array_equal(*rates)
+
+
+def test_interpolation_is_exact_for_linear_fields():
+    spec = GridSpec((-1.0, -1.0, 0.0), 0.1, (21, 21, 11))
+    nodes = grid_points(spec)
+    grid = (0.3 * nodes[:, 0] - 0.2 * nodes[:, 1] + 0.5 * nodes[:, 2]).reshape(spec.shape)
+    p = np.random.default_rng(0).uniform([-1, -1, 0], [1, 1, 1], (500, 3))
+    np.testing.assert_allclose(interpolate_grid(grid, spec, p), 0.3 * p[:, 0] - 0.2 * p[:, 1] + 0.5 * p[:, 2],
+                               atol=1e-6)
+    assert interpolate_grid(grid, spec, np.array([[5.0, 0, 0]]), outside=0.15)[0] == 0.15
+
+
+def test_scores_from_the_exact_grid_rank_fcl_collisions():
+    """The sphere score on the exact distance grid: the ceiling the learned field aims at."""
+    from viik.metrics import roc_auc
+
+    scene = load_scene("env-1")
+    spec = GridSpec.over_box(*FIELD_BOX, 0.05)
+    grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape)
+    q = sample_configurations(1500, 3)
+    scores = environment_scores(grid, spec, q)
+    env = CollisionChecker(scene).check(q).env_collision
+    assert roc_auc(scores, env) > 0.98
+    assert env[scores < 0].mean() < 0.01 and (scores < 0)[~env].mean() > 0.7
