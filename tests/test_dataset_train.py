@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from tests.conftest import TINY_CONFIG
-
-MBCONV_CONFIG = {**TINY_CONFIG, "pathway": "mbconv"}
 from viik.dataset import DatasetError, DatasetSpec, generate_dataset, load_dataset
 from viik.scenes import load_scene
 from viik.train import CheckpointError, TrainConfig, load_checkpoint, train
+
+MBCONV_CONFIG = {**TINY_CONFIG, "pathway": "mbconv"}
 
 
 @pytest.fixture(scope="module")

@@ -75,10 +75,11 @@ def test_spheres_cover_the_link_meshes():
 
     model = load_sphere_model()
     for li, name in enumerate(LINK_NAMES):
-        surface, _ = trimesh.sample.sample_surface(link_mesh(name), 3000, seed=123)  # other samples than the fit
+        # other samples than the fit's
+        surface, _ = trimesh.sample.sample_surface(link_mesh(name), 3000, seed=123)
         idx = np.flatnonzero(model.link == li)
         gap = (np.linalg.norm(surface[:, None] - model.centre[idx][None], axis=-1) - model.radii[idx]).min(1)
-        assert gap.max() < BROAD_PHASE_INFLATION_M / 3, f"{name}: a surface point is {gap.max() * 1000:.1f} mm outside its spheres"
+        assert gap.max() < BROAD_PHASE_INFLATION_M / 3, f"{name}: a point is {gap.max() * 1000:.1f} mm outside"
 
 
 def test_frozen_sphere_model_is_what_the_fit_gives():
