@@ -9,7 +9,8 @@ export PYOPENGL_PLATFORM ?= egl
 # Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
-.PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean
+.PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
+	field-data field-train condition calibrate
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -49,8 +50,23 @@ data: install
 train: install
 	$(BIN)/viik train --data data/default --out runs/default --minutes 100
 
+# The shipped model's recipe (README, "The default model"): scene-field data, the field,
+# the flow conditioned on it (warm start from the first flow), export, margin, evaluation.
+field-data: install
+	$(BIN)/viik field data --out data/field --scenes 1000 --builtin-image-sets 8 --image-sets 2 --labels 4000
+
+field-train: install
+	$(BIN)/viik field train --data data/field --out runs/field --minutes 60 --total-steps 11000
+
+condition: install
+	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt --field-checkpoint runs/field/field-checkpoint.pt \
+	  --data data/field --out runs/conditioned --minutes 25 --total-steps 4000 --lr 1e-4
+
 export: install
-	$(BIN)/viik export --checkpoint runs/default/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default --temperature 0.6
+	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default --temperature 0.6
+
+calibrate: install
+	$(BIN)/viik calibrate --model models/viik-panda-default --write-card
 
 evaluate: install
 	$(BIN)/viik evaluate --model models/viik-panda-default --out docs/evaluation --write-card

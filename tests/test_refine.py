@@ -26,15 +26,57 @@ def test_closed_form_recovers_the_configuration_and_every_branch_is_exact():
     assert (ok >= JOINT_LOWER - 1e-9).all() and (ok <= JOINT_UPPER + 1e-9).all()
 
 
-def test_nearest_solution_keeps_q7():
+def test_nearest_solution_keeps_q7_where_it_can():
     q = sample_configurations(50, 1)
     noisy = q + np.random.default_rng(0).normal(0, 0.1, q.shape)
-    out, found = nearest_analytic_solution(_targets(q), noisy, q7_offsets=(0.0,), sweep=0)
-    assert found.mean() > 0.8
-    np.testing.assert_allclose(out[found, 6], np.clip(noisy[found, 6], JOINT_LOWER[6], JOINT_UPPER[6]))
-    # Retrying at nearby q7 values finds a solution for (nearly) every reachable pose.
-    _, found_all = nearest_analytic_solution(_targets(q), noisy)
-    assert found_all.mean() > 0.97 and (found_all >= found).all()
+    noisy[:, 6] = np.clip(noisy[:, 6], JOINT_LOWER[6], JOINT_UPPER[6])
+    out, found = nearest_analytic_solution(_targets(q), noisy)
+    assert found.all()
+    solutions, valid = analytic_ik(_targets(q), noisy[:, 6])
+    own = valid.any(1)
+    assert own.mean() > 0.8
+    np.testing.assert_allclose(out[own, 6], noisy[own, 6])
+
+
+def _hard_reachable_configurations(n: int, seed: int) -> np.ndarray:
+    """Uniform configurations plus stretched arms (workspace boundary), poses behind and above."""
+    rng = np.random.default_rng(seed)
+    q = sample_configurations(n, rng)
+    q[: n // 4, 3] = rng.uniform(JOINT_UPPER[3] - 0.15, JOINT_UPPER[3], n // 4)       # elbow straight: boundary
+    q[n // 4: n // 2, 0] = rng.choice([-1, 1], n // 4) * rng.uniform(2.4, 2.89, n // 4)  # behind the robot
+    q[n // 2: 3 * n // 4, 1] = rng.uniform(-0.3, 0.3, n // 4)                            # above the shoulder
+    q[n // 2: 3 * n // 4, 3] = rng.uniform(-0.6, -0.07, n // 4)
+    return q
+
+
+def test_every_reachable_pose_is_projected_exactly():
+    """Issue 9's target: 100 % of samples within 1 mm / 0.5 deg for every reachable pose, even
+    from seeds drawn uniformly (most with a q7 at which the pose is unreachable)."""
+    from viik.refine import refine_samples
+
+    q = _hard_reachable_configurations(120, 4)
+    targets = _targets(q)
+    rng = np.random.default_rng(5)
+    for T in targets:
+        seeds = sample_configurations(60, rng)
+        r = refine_samples(seeds, T, lm_iterations=0)
+        ok = (r.position_error_m <= 1e-3) & (r.angular_error_rad <= np.radians(0.5))
+        assert ok.all(), f"{(~ok).sum()} of 60 seeds missed a reachable pose"
+        assert len(np.unique(np.round(r.q, 6), axis=0)) >= 55      # distinct seeds stay distinct
+
+
+def test_narrow_q7_band_is_found():
+    from viik.analytic_ik import feasible_q7
+
+    q = _hard_reachable_configurations(200, 6)
+    bands = []
+    for T in _targets(q):
+        _, _, valid = feasible_q7(T)
+        bands.append(valid.any(1).mean())
+    assert min(bands) > 0      # each of these reachable poses has a feasible q7 on the sweep
+    far = np.eye(4)
+    far[:3, 3] = [3.0, 0.0, 0.5]
+    assert not feasible_q7(far)[2].any()
 
 
 def test_levenberg_marquardt_converges_from_nearby_seeds():

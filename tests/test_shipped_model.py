@@ -38,3 +38,79 @@ def test_rendered_request_gets_1000_refined_solutions(rendered_views):
     assert len(result.configurations) == 1000
     fk_error = np.array([np.linalg.norm(reference_tcp(q)[:3, 3] - position) for q in result.configurations])
     assert (fk_error <= 1e-3).mean() >= 0.95
+
+
+# -- ablations on the shipped image pathway: each fails when the images are ignored ------
+
+@pytest.fixture(scope="module")
+def shipped():
+    from service.engine import Engine
+
+    return Engine(SHIPPED_MODEL, threads=2, cache_size=0)
+
+
+@pytest.fixture(scope="module")
+def codes(shipped):
+    """Image codes of env-1, env-5 and env-1 with its obstacles removed (table only)."""
+    from viik.render import render_views, stack_views
+    from viik.scenes import Scene, load_scene
+
+    q_robot = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    scenes = {"env-1": load_scene("env-1"), "env-5": load_scene("env-5")}
+    scenes["blank"] = Scene(obstacles=[o for o in scenes["env-1"].obstacles if o.name == "table"])
+    out = {}
+    for name, scene in scenes.items():
+        out[name] = shipped.encode_images(stack_views(render_views(scene, q_robot, shipped.rig, seed=7), shipped.rig))
+    return out, scenes
+
+
+def test_shipped_field_puts_obstacles_where_they_are(shipped, codes):
+    """Grid nodes inside env-1's obstacles read near or inside in the field from env-1's images, and
+    far from them in the field from the table-only images: a blind pathway cannot do both."""
+    from viik.scene_field import grid_points
+    from viik.sdf import scene_distance
+
+    code, scenes = codes
+    nodes = grid_points(shipped.field_spec)
+    exact = scene_distance(scenes["env-1"], nodes)
+    inside = (exact < -0.02) & (nodes[:, 2] > 0.02)          # obstacles, not the table top
+    free = exact > 0.12
+    own, blank = code["env-1"].grid.reshape(-1), code["blank"].grid.reshape(-1)
+    assert inside.sum() > 100
+    assert (own[inside] < 0.05).mean() > 0.8
+    assert (blank[inside] < 0.05).mean() < 0.2
+    assert (own[free] > 0.05).mean() > 0.9
+
+
+def test_shipped_scores_rank_exact_collisions_and_need_the_right_images(shipped, codes):
+    from viik.collision import CollisionChecker
+    from viik.metrics import roc_auc
+    from viik.robot import sample_configurations
+
+    code, scenes = codes
+    q = sample_configurations(1500, 21)
+    env = CollisionChecker(scenes["env-1"]).check(q).env_collision
+    own = shipped.env_scores(code["env-1"], q)
+    other = shipped.env_scores(code["env-5"], q)
+    blank = shipped.env_scores(code["blank"], q)
+    assert roc_auc(own, env) > 0.93
+    assert roc_auc(own, env) > roc_auc(other, env) + 0.1 and roc_auc(own, env) > roc_auc(blank, env) + 0.1
+    # the predicted-free share changes when the obstacles are removed
+    assert (blank < 0).mean() > (own < 0).mean() + 0.15
+    assert env[own < 0].mean() < 0.5 * env[blank < 0].mean()
+
+
+def test_shipped_flow_feature_depends_on_the_scene(shipped, codes):
+    """The flow's condition differs between scenes by a margin against its size, and the flow's
+    samples move with it (same noise, different images)."""
+    from service.engine import pose_matrix
+
+    code, _ = codes
+    h1, h5, hb = (code[k].feature[0] for k in ("env-1", "env-5", "blank"))
+    size = np.linalg.norm(h1)
+    assert np.linalg.norm(h1 - h5) > 0.02 * size and np.linalg.norm(h1 - hb) > 0.02 * size
+    T = pose_matrix([0.45, 0.1, 0.35], [0.0, 1.0, 0.0, 0.0])
+    q1, _, e1 = shipped.sample(code["env-1"], T, 500, np.random.default_rng(0))
+    qb, _, eb = shipped.sample(code["blank"], T, 500, np.random.default_rng(0))
+    assert np.abs(q1 - qb).mean() > 0.05 * q1.std()
+    assert abs((e1 < 0).mean() - (eb < 0).mean()) > 0.02 or np.abs(e1 - eb).mean() > 0.05

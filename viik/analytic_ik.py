@@ -24,7 +24,7 @@ import numpy as np
 
 from viik.robot import JOINT_LOWER, JOINT_UPPER
 
-__all__ = ["analytic_ik", "nearest_analytic_solution"]
+__all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reflect_into", "Q7_SWEEP_STEP"]
 
 D1, D3, D5, A3, A6, D_FLANGE, TCP_OFFSET = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107, 0.1034
 # Step 3 constants: u = S - O4, v = O6 - O4 in frame 3.
@@ -118,9 +118,6 @@ def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return full, real & within
 
 
-Q7_OFFSETS = (0.0, 0.05, -0.05, 0.15, -0.15, 0.4, -0.4, 0.8, -0.8)
-
-
 def reflect_into(q: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
     """Mirror values at the bounds into [lo, hi] (a triangle wave).
 
@@ -132,34 +129,77 @@ def reflect_into(q: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) 
     return lo + np.where(u > span, 2 * span - u, u)
 
 
-def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray, q7_offsets: tuple[float, ...] = Q7_OFFSETS,
-                              sweep: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """For each seed (N, 7): the closed-form solution nearest to the seed (L1 in joint space).
+#: Spacing (rad) of the dense sweep over joint 7: a pose's feasible q7 set is a union of
+#: intervals, some only a few hundredths of a radian wide; this grid lands in each of them.
+Q7_SWEEP_STEP = 0.004
 
-    The seed's own q7 is tried first; a pose can be unreachable at that q7 (each pose has
-    a feasible q7 interval), so seeds without a solution retry at q7 + offset for the
-    offsets in turn, and then at ``sweep`` further offsets spread over joint 7's whole
-    range (mirrored at the limits, so every seed keeps its own q7 and distinct seeds give
-    distinct solutions). Returns (N, 7) configurations (the seed itself where every try
-    failed) and an (N,) mask of the seeds that got an analytic solution.
+
+def feasible_q7(T_tcp: np.ndarray, step: float = Q7_SWEEP_STEP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense sweep of joint 7's whole range for one TCP target (4, 4).
+
+    Returns the q7 grid (K,), the solutions (K, 8, 7) and their validity (K, 8): the
+    feasible (q7, branch) set at the grid's resolution. No valid entry: the pose is
+    unreachable (to within the grid spacing).
+    """
+    lo, hi = JOINT_LOWER[6], JOINT_UPPER[6]
+    q7 = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
+    solutions, valid = analytic_ik(np.broadcast_to(np.asarray(T_tcp, float), (len(q7), 4, 4)), q7)
+    return q7, solutions, valid
+
+
+def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Seeds (M, 7) whose own q7 has no solution for one target T: the nearest solution of the
+    dense sweep (L1 in joint space), then moved within its grid cell by the seed's own
+    sub-cell offset so that distinct seeds stay distinct (the cell's q7 if that leaves the band)."""
+    q7, solutions, valid = feasible_q7(T)
+    if not valid.any():
+        return seeds.copy(), np.zeros(len(seeds), bool)
+    k_idx, b_idx = np.nonzero(valid)
+    candidates = solutions[k_idx, b_idx]                                    # (C, 7)
+    dist = np.abs(seeds[:, None, :] - candidates[None]).sum(-1)             # (M, C)
+    best = dist.argmin(1)
+    out = candidates[best].copy()
+    step = q7[1] - q7[0]
+    frac = np.mod((seeds[:, 6] - JOINT_LOWER[6]) / step, 1.0) - 0.5        # in [-0.5, 0.5)
+    pending = np.ones(len(seeds), bool)
+    # At a band's edge half the cell is infeasible: try the offset mirrored, then smaller.
+    for scale in (1.0, -1.0, 0.25, -0.25):
+        idx = np.flatnonzero(pending)
+        if len(idx) == 0:
+            break
+        shifted = np.clip(q7[k_idx[best[idx]]] + scale * frac[idx] * step, JOINT_LOWER[6], JOINT_UPPER[6])
+        moved, ok = analytic_ik(np.broadcast_to(T, (len(idx), 4, 4)), shifted)
+        branch = b_idx[best[idx]]
+        same = ok[np.arange(len(idx)), branch]
+        out[idx[same]] = moved[np.arange(len(idx)), branch][same]
+        pending[idx[same]] = False
+    return out, np.ones(len(seeds), bool)
+
+
+def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each seed (N, 7): a closed-form solution near the seed, for targets (N, 4, 4) or one (4, 4).
+
+    The seed's own q7 is tried first, nearest branch (L1 in joint space); it keeps the
+    sampler's diversity. A pose is reachable only on part of joint 7's range, so a seed
+    whose q7 has no solution is projected onto the pose's feasible (q7, branch) set found by
+    a dense sweep of joint 7's whole range (:func:`feasible_q7`), one sweep per distinct
+    target. Returns (N, 7) configurations (the seed itself where the pose has no solution)
+    and an (N,) mask of the seeds that got an analytic solution.
     """
     q_seed = np.asarray(q_seed, float).reshape(-1, 7)
     T = np.asarray(T_tcp, float)
     if T.ndim == 2:
         T = np.broadcast_to(T, (len(q_seed), 4, 4))
     out = q_seed.copy()
-    found = np.zeros(len(q_seed), bool)
-    span = JOINT_UPPER[6] - JOINT_LOWER[6]
-    sweep_offsets = [sign * span * k / sweep for k in range(1, sweep // 2 + 1) for sign in (1, -1)]
-    for offset in list(q7_offsets) + sweep_offsets:
-        todo = np.flatnonzero(~found)
-        if len(todo) == 0:
-            break
-        q7 = reflect_into(q_seed[todo, 6] + offset, JOINT_LOWER[6], JOINT_UPPER[6])
-        solutions, valid = analytic_ik(T[todo], q7)
-        dist = np.where(valid, np.abs(solutions - q_seed[todo, None]).sum(-1), np.inf)
-        best = dist.argmin(1)
-        ok = np.isfinite(dist[np.arange(len(todo)), best])
-        out[todo[ok]] = solutions[np.arange(len(todo)), best][ok]
-        found[todo[ok]] = True
+    solutions, valid = analytic_ik(T, q_seed[:, 6])
+    dist = np.where(valid, np.abs(solutions - q_seed[:, None]).sum(-1), np.inf)
+    best = dist.argmin(1)
+    found = np.isfinite(dist[np.arange(len(q_seed)), best])
+    out[found] = solutions[np.arange(len(q_seed)), best][found]
+    rest = np.flatnonzero(~found)
+    if len(rest):
+        targets, inverse = np.unique(T[rest].reshape(len(rest), 16), axis=0, return_inverse=True)
+        for t, target in enumerate(targets):
+            members = rest[inverse.reshape(-1) == t]
+            out[members], found[members] = _project_by_sweep(target.reshape(4, 4), q_seed[members])
     return out, found

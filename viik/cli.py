@@ -204,6 +204,18 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    from viik.evaluate import calibrate_margin
+
+    result = calibrate_margin(Path(args.model), poses=args.poses, samples=args.samples, threads=args.threads,
+                              write_card=args.write_card)
+    for row in result["sweep"]:
+        mark = "  <- chosen" if row == result["chosen"] else ""
+        print(f"margin {1000 * row['margin_m']:+5.0f} mm: {row['collision_predicted_free_pct']:5.1f} % colliding "
+              f"among predicted-free, {row['kept_free_pct']:5.1f} % of the free kept{mark}")
+    return 0
+
+
 def cmd_serve(args) -> int:
     import uvicorn
 
@@ -332,6 +344,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unseen", type=int, default=24, help="held-out randomised workcells (every family, 0: none)")
     p.add_argument("--write-card", action="store_true", help="store the summary in the model's model.json")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("calibrate", help="choose the env score's safety margin on the calibration workcells")
+    p.add_argument("--model", required=True, help="model directory (model.json + ONNX)")
+    p.add_argument("--poses", type=int, default=10, help="targets per calibration workcell")
+    p.add_argument("--samples", type=int, default=500, help="solutions per target")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--write-card", action="store_true", help="store the chosen margin in the model's model.json")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("serve", help="serve a model over HTTP (POST /solve)")
     p.add_argument("--model", default=None, help="model directory (default: VIIK_MODEL_DIR or the shipped model)")

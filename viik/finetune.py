@@ -52,6 +52,7 @@ class FinetuneConfig:
     threads: int = 2
     validate_every: int = 500
     val_scenes: int = 40
+    sets_per_scene: int = 1           # image sets per scene used (0: all)
     checkpoint_minutes: float = 3.0
 
 
@@ -62,7 +63,7 @@ def blank_grid(truncation: float = 0.15) -> np.ndarray:
     return np.clip(z, -truncation, truncation).reshape(spec.shape).astype(np.float32)
 
 
-def _grids(field_ckpt: Path, images: np.ndarray, path: Path, log) -> np.ndarray:
+def _grids(field_ckpt: Path, images: np.ndarray, path: Path, log, only: np.ndarray | None = None) -> np.ndarray:
     spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
     if path.exists():
         grids = np.load(path, mmap_mode="r+")
@@ -71,7 +72,8 @@ def _grids(field_ckpt: Path, images: np.ndarray, path: Path, log) -> np.ndarray:
         grids[:] = np.nan
     field, _ = load_field_checkpoint(field_ckpt)
     field.eval()
-    todo = [i for i in range(len(images)) if not np.isfinite(grids[i, 0, 0, 0])]
+    wanted = range(len(images)) if only is None else only
+    todo = [int(i) for i in wanted if not np.isfinite(grids[i, 0, 0, 0])]
     started = time.time()
     with torch.no_grad():
         for n, i in enumerate(todo):
@@ -133,8 +135,18 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     data = load_field_data(Path(cfg.data))
-    grids = _grids(Path(cfg.field_checkpoint), data.images, out / "grids.npy", log)
     train_sets, val_sets = _split(data, cfg.val_scenes)
+    if cfg.sets_per_scene:
+        # The flow learns from the scene, not from one view of it: a few image sets per
+        # scene are enough, and each grid costs a field evaluation.
+        order = np.argsort(data.image_scene, kind="stable")
+        rank = np.empty(len(order), int)
+        first = np.searchsorted(data.image_scene[order], data.image_scene[order])
+        rank[order] = np.arange(len(order)) - first
+        chosen = rank < cfg.sets_per_scene
+        train_sets, val_sets = train_sets[chosen[train_sets]], val_sets[chosen[val_sets]]
+    grids = _grids(Path(cfg.field_checkpoint), data.images, out / "grids.npy", log,
+                   np.concatenate([train_sets, val_sets]))
     if ckpt_path.exists():
         model, ckpt = load_checkpoint(ckpt_path)
         step, wall, history = ckpt["step"], ckpt["wall_seconds"], ckpt["history"]

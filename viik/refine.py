@@ -21,13 +21,14 @@ count about alike.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from viik.analytic_ik import nearest_analytic_solution, reflect_into
-from viik.robot import JOINT_LOWER, JOINT_UPPER, PandaKinematics, panda, pose_errors
+from viik.robot import JOINT_LOWER, JOINT_UPPER, TCP_LINK, URDF_PATH, PandaKinematics, panda, pose_errors
 
 __all__ = ["RefineResult", "refine_configurations", "refine_samples", "pose_error_vectors"]
 
@@ -39,6 +40,13 @@ class RefineResult:
     angular_error_rad: np.ndarray  # (N,)
     converged: np.ndarray         # (N,) within both tolerances
     iterations: int
+
+
+@functools.cache
+def _tcp_chain():
+    from viik.chain import UrdfChain
+
+    return UrdfChain.from_file(URDF_PATH)
 
 
 def _rotation_log(R: torch.Tensor) -> torch.Tensor:
@@ -135,8 +143,7 @@ def refine_samples(q: np.ndarray, target: np.ndarray, lm_iterations: int = 10, p
         out, found = nearest_analytic_solution(T, out)
     else:
         found = np.zeros(len(q), bool)
-    with torch.no_grad():
-        pos, ang = pose_errors(kin.tcp_transform(out).numpy(), T)
+    pos, ang = pose_errors(_tcp_chain().link_transforms(out, (TCP_LINK,))[:, 0], T)
     ok = found & (pos <= position_tolerance) & (ang <= angular_tolerance)
     iterations = 0
     if not ok.all():

@@ -27,6 +27,8 @@ class PoseResult(BaseModel):
     configurations: list[list[float]]
     self_collision_score: list[float]
     env_collision_score: list[float]
+    env_collision_probability: list[float] | None = None
+    flow_env_collision_score: list[float] | None = None
     position_error_m: list[float] | None = None
     angular_error_rad: list[float] | None = None
     self_collision: list[bool] | None = None
@@ -35,9 +37,11 @@ class PoseResult(BaseModel):
     found: int
 
     def predicted_free(self) -> list[list[float]]:
-        """Configurations the model predicts free (both scores < 0)."""
-        return [q for q, s, e in zip(self.configurations, self.self_collision_score, self.env_collision_score)
-                if s < 0 and e < 0]
+        """Configurations exactly free of self-collision and predicted free of the environment
+        (``env_collision_score`` < 0, from the images); the flow's self score where an older
+        server sends no exact ``self_collision``."""
+        exact_self = self.self_collision or [s >= 0 for s in self.self_collision_score]
+        return [q for q, s, e in zip(self.configurations, exact_self, self.env_collision_score) if not s and e < 0]
 
     def collision_free(self, max_position_error_m: float = 1e-3) -> list[list[float]]:
         """Verified collision-free configurations within the position tolerance (needs verify)."""
