@@ -227,7 +227,8 @@ class Engine:
         part.env_probability = 1 / (1 + np.exp(-np.clip(part.env_score / self.env_probability_scale, -50, 50)))
         checker = checker_for(None)
         with checker_lock(checker):
-            part.self_collision = checker.self_collision_from_transforms(frames[:, :len(LINK_NAMES)])
+            part.self_collision = checker.self_collision_from_transforms(frames[:, :len(LINK_NAMES)],
+                                                                         part.configurations)
         timings["score"] += time.perf_counter() - t0
         if verify:
             t0 = time.perf_counter()

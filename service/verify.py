@@ -75,7 +75,7 @@ def verify_configurations(q: np.ndarray, target: np.ndarray, scene: Scene | None
         with checker_lock(checker):
             transforms = checker.link_transforms(q[idx]) if links is None else links[idx]
             if self_collision is None:
-                self_flags[idx] = checker.self_collision_from_transforms(transforms)
+                self_flags[idx] = checker.self_collision_from_transforms(transforms, q[idx])
             if scene is not None:
                 env_flags[idx] = checker.env_collision_from_transforms(transforms)
     return Verification(pos, ang, self_flags, env_flags)

@@ -139,3 +139,27 @@ def test_scores_from_the_exact_grid_rank_fcl_collisions():
     env = CollisionChecker(scene).check(q).env_collision
     assert roc_auc(scores, env) > 0.98
     assert env[scores < 0].mean() < 0.01 and (scores < 0)[~env].mean() > 0.7
+
+
+def test_wrist_table_never_hides_a_collision():
+    """Configurations anywhere inside clear cells: FCL finds no contact of the wrist pairs, and
+    self-collision verdicts with the table equal those without it."""
+    from viik.wrist_table import WRIST_PAIRS, load_wrist_table
+
+    table = load_wrist_table()
+    assert table is not None and 0.3 < table.clear_cells.mean() < 1.0
+    checker = CollisionChecker(None)
+    rng = np.random.default_rng(8)
+    q = sample_configurations(4000, rng)
+    # push half of them towards the wrist's contact region (q6 small or large)
+    q[::2, 5] = rng.choice([-0.0175, 3.7525], 2000) + rng.normal(0, 0.3, 2000)
+    q[:, 5] = np.clip(q[:, 5], -0.0175, 3.7525)
+    T = checker.link_transforms(q)
+    with_table = checker.self_collision_from_transforms(T, q)
+    without = checker.self_collision_from_transforms(T)
+    np.testing.assert_array_equal(with_table, without)
+    clear = table.clear(q)
+    assert clear.any() and (~clear).any()
+    for k in np.flatnonzero(clear)[:400]:
+        for a, b in WRIST_PAIRS:
+            assert not checker._collide(checker._place(a, T[k, a]), checker._place(b, T[k, b]))

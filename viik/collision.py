@@ -32,6 +32,7 @@ import trimesh
 
 from viik.robot import LINK_NAMES, sample_configurations
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
+from viik.wrist_table import load_wrist_table
 
 __all__ = [
     "SELF_COLLISION_PAIRS",
@@ -159,6 +160,10 @@ class CollisionChecker:
             ia, ib = np.flatnonzero(self.spheres.link == a), np.flatnonzero(self.spheres.link == b)
             reach = (self._radii[ia][:, None] + self._radii[ib][None]) ** 2
             self._sphere_pairs.append((ia, ib, reach))
+        from viik.wrist_table import WRIST_PAIRS
+
+        self._wrist_columns = np.array([p for p, pair in enumerate(map(tuple, self.self_pairs)) if pair in WRIST_PAIRS],
+                                       dtype=int)
         self._request = fcl.CollisionRequest()
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
@@ -200,12 +205,19 @@ class CollisionChecker:
             near[:, p] = (np.einsum("nabk,nabk->nab", d, d) < reach).any((1, 2))
         return near
 
-    def self_collision_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
-        """(N,) self-collision flags from (N, L, 4, 4) link transforms."""
+    def self_collision_from_transforms(self, transforms: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+        """(N,) self-collision flags from (N, L, 4, 4) link transforms.
+
+        With the configurations ``q`` (N, 7) as well, the wrist pairs of configurations in a
+        clear cell of :mod:`viik.wrist_table` skip the narrow phase (exact by its bound).
+        """
         out = np.zeros(len(transforms), dtype=bool)
         if len(self.self_pairs) == 0:
             return out
         near = self.self_pair_candidates(transforms)
+        if q is not None and self._wrist_columns.size and (table := load_wrist_table()) is not None:
+            clear = table.clear(np.asarray(q, float))
+            near[np.ix_(clear, self._wrist_columns)] = False
         for k in np.flatnonzero(near.any(1)):
             for p in np.flatnonzero(near[k]):
                 a, b = self.self_pairs[p]
@@ -272,7 +284,7 @@ class CollisionChecker:
         """Self- and environment-collision flags of (N, 7) configurations (radians)."""
         transforms = self.link_transforms(q)
         env = self.env_collision_from_transforms(transforms) if self.scene is not None else None
-        return CollisionLabels(self.self_collision_from_transforms(transforms), env)
+        return CollisionLabels(self.self_collision_from_transforms(transforms, q), env)
 
 
 # ---------------------------------------------------------------------------------------
