@@ -59,8 +59,13 @@ field-train: install
 	$(BIN)/viik field train --data data/field --out runs/field --minutes 60 --total-steps 11000
 
 condition: install
-	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt --field-checkpoint runs/field/field-checkpoint.pt \
-	  --data data/field --out runs/conditioned --minutes 25 --total-steps 4000 --lr 1e-4
+	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
+	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
+	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
+	  --minutes 15 --total-steps 5000 --lr 1e-4
+	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
+	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
+	  --minutes 19 --total-steps 33000 --lr 1e-4 --free-weight 4
 
 export: install
 	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default --temperature 0.6

@@ -13,7 +13,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parent.parent
-SHIPPED_MODEL = REPO / "models" / "viik-panda-default"
+# VIIK_TEST_MODEL_DIR lets a candidate model stand in for the shipped one before it replaces it.
+SHIPPED_MODEL = Path(os.environ.get("VIIK_TEST_MODEL_DIR", REPO / "models" / "viik-panda-default"))
 TINY_CONFIG = {"blocks": 2, "hidden": 32, "latent_blocks": 1, "latent_hidden": 32, "latent_dim": 8, "feature_dim": 16,
                "pathway": "field"}
 TINY_FIELD = {"width": 8, "view_features": 8, "hidden": 16, "frequencies": 2}

@@ -35,6 +35,9 @@ def test_scenes_render_writes_views_and_index(rendered_views):
     (["scenes", "render", "env-1", "--out", "d", "--config", "1 2 3"], "7 finite numbers"),
     (["scenes", "render", "env-1", "--out", "d", "--config", "0 0 0 0 0 0 0"], "outside the joint limits"),
     (["evaluate", "--model", "/nonexistent", "--out", "d"], "model.json"),
+    (["field", "train", "--data", "/nonexistent", "--out", "d"], "no shard"),
+    (["field", "condition", "--flow-checkpoint", "f.pt", "--field-checkpoint", "g.pt", "--data", "/nonexistent",
+      "--out", "d"], "no shard"),
 ])
 def test_bad_arguments_name_the_value(argv, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

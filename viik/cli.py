@@ -20,7 +20,7 @@ def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:
     q = sample_configurations(samples, seed)
     transforms = CollisionChecker.link_transforms(q)
     rows = []
-    self_flags = CollisionChecker(None).self_collision_from_transforms(transforms)
+    self_flags = CollisionChecker(None).self_collision_from_transforms(transforms, q)
     for sid in scene_ids:
         scene = load_scene(sid)
         env = CollisionChecker(scene).env_collision_from_transforms(transforms)
@@ -170,7 +170,7 @@ def cmd_field_condition(args) -> int:
 
     cfg = FinetuneConfig(flow_checkpoint=args.flow_checkpoint, field_checkpoint=args.field_checkpoint, data=args.data,
                          out=args.out, minutes=args.minutes, total_steps=args.total_steps, batch=args.batch, lr=args.lr,
-                         seed=args.seed, threads=args.threads)
+                         seed=args.seed, threads=args.threads, free_weight=args.free_weight)
     try:
         condition_on_field(cfg)
     except (FileNotFoundError, CheckpointError) as exc:
@@ -317,6 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-steps", type=int, default=6000)
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--free-weight", type=float, default=1.0,
+                   help="draw collision-free configurations this many times as often (tilts the proposals)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.set_defaults(func=cmd_field_condition)

@@ -351,8 +351,10 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     The score shifts one-for-one with the margin, so one pass of solutions (refined, checked
     exactly) serves every candidate. The chosen margin is the smallest (the one that keeps
     the most free configurations) whose collision share among predicted-free returned
-    configurations is at most ``target_collision`` while keeping at least ``min_kept`` of
-    the truly free; if none does both, the largest margin that still keeps ``min_kept``.
+    configurations is at most ``target_collision`` and at most a third of the share among
+    all returned (the score must remove two thirds of the collisions, not merely ride on a
+    low base rate), while keeping at least ``min_kept`` of the truly free; if none does all
+    three, the largest margin that still keeps ``min_kept``.
     """
     from export.model_card import MODEL_CARD
     from service.engine import Engine
@@ -372,17 +374,19 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
             colliding.append(sol.env_collision)
         log(f"calibration {scene.name}: {len(targets)} targets")
     s0, env = np.concatenate(scores), np.concatenate(colliding)
+    limit = min(target_collision, float(env.mean()) / 3)
     sweep = []
     for margin in np.round(np.arange(-0.04, 0.0401, 0.005), 4):
         fig = free_set_figures(s0 + margin < 0, env)
         sweep.append({"margin_m": float(margin), "collision_predicted_free_pct": _pct(fig["collision_predicted_free"]),
                       "kept_free_pct": _pct(fig["kept_free"])})
-    good = [r for r in sweep if r["collision_predicted_free_pct"] <= 100 * target_collision
+    good = [r for r in sweep if r["collision_predicted_free_pct"] <= 100 * limit
             and r["kept_free_pct"] >= 100 * min_kept]
     keeping = [r for r in sweep if r["kept_free_pct"] >= 100 * min_kept]
     chosen = good[0] if good else (keeping[-1] if keeping else sweep[0])
     result = {"chosen": chosen, "sweep": sweep, "scenes": [f"workcell-{i}" for i in CALIBRATION_SEEDS],
-              "poses": poses, "samples": samples, "target_collision_pct": 100 * target_collision,
+              "poses": poses, "samples": samples, "target_collision_pct": 100 * limit,
+              "collision_all_returned_pct": 100 * float(env.mean()),
               "min_kept_pct": 100 * min_kept}
     if write_card:
         card_path = Path(model_dir) / MODEL_CARD

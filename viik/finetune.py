@@ -8,6 +8,12 @@ and can only gain by reading the scene. Then ViIK's loss, the NLL of the Padding
 targets of FCL-labelled configurations, one image set per step (as in the paper), with
 the image set's grid predicted by the frozen scene field from its images.
 
+With ``free_weight`` > 1 the configurations of each scene are drawn with the free ones
+``free_weight`` times as likely: the flow then models p(x | p, I) tilted towards the scene's
+free space, so its raw proposals avoid the obstacles the images show (with uniform
+configurations only the flags could depend on the scene: q's distribution is the same in
+every workcell).
+
 Grids are computed once for every image set of the dataset and stored beside the
 checkpoint (``grids.npy``, float16), so a resumed run does not recompute them.
 Validation: held-out workcells' NLL with their own grid and with a blank (table-only)
@@ -17,7 +23,6 @@ grid; the difference is how much the flow uses the scene.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -30,6 +35,7 @@ from viik.dequantize import build_targets
 from viik.field_data import FIELD_BOX, load_field_data
 from viik.model import ModelConfig, VisionFlow
 from viik.scene_field import GridSpec, grid_points
+from viik.schedule import warmup_cosine
 from viik.train import load_checkpoint
 from viik.train_field import GRID_STEP, _split, load_field_checkpoint
 
@@ -53,6 +59,7 @@ class FinetuneConfig:
     validate_every: int = 500
     val_scenes: int = 40
     sets_per_scene: int = 1           # image sets per scene used (0: all)
+    free_weight: float = 1.0          # draw collision-free configurations this many times as often
     checkpoint_minutes: float = 3.0
 
 
@@ -86,10 +93,7 @@ def _grids(field_ckpt: Path, images: np.ndarray, path: Path, log, only: np.ndarr
 
 
 def _lr(step: int, cfg: FinetuneConfig) -> float:
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.total_steps - cfg.warmup_steps))
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
+    return warmup_cosine(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.total_steps)
 
 
 def _warm_start(flow_ckpt: Path) -> tuple[VisionFlow, dict]:
@@ -163,6 +167,11 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
         rng.bit_generator.state = ckpt["rng"]["numpy"]
         gen.set_state(ckpt["rng"]["torch"])
     rows_of = {int(s): np.flatnonzero(data.label_scene == s) for s in np.unique(data.label_scene)}
+    # Tilting the training distribution towards this scene's free configurations makes the
+    # flow's proposals themselves avoid its obstacles (the flags keep saying which collide).
+    free = ~(data.self_flag | data.env_flag)
+    p_of = {s: np.where(free[r], cfg.free_weight, 1.0) / np.where(free[r], cfg.free_weight, 1.0).sum()
+            for s, r in rows_of.items()}
     if step == 0:
         history.append({"step": 0, **_validate(model, data, grids, val_sets, gen)})
         log(json.dumps(history[-1]))
@@ -184,7 +193,8 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     model.train()
     while step < cfg.total_steps and time.time() < deadline:
         i = int(rng.choice(train_sets))
-        rows = rng.choice(rows_of[int(data.image_scene[i])], cfg.batch)
+        scene = int(data.image_scene[i])
+        rows = rng.choice(rows_of[scene], cfg.batch, p=p_of[scene])
         q, pose = torch.from_numpy(data.q[rows]), torch.from_numpy(data.pose[rows])
         x = build_targets(q, torch.from_numpy(data.self_flag[rows]), torch.from_numpy(data.env_flag[rows]),
                           model.config.flag_noise, model.config.pad_noise, gen)

@@ -12,7 +12,6 @@ end, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -25,6 +24,7 @@ from viik.dataset import TrainingData, load_dataset
 from viik.dequantize import build_targets, split_samples
 from viik.model import ModelConfig, VisionFlow, count_parameters
 from viik.robot import denormalize_joints, panda, pose_errors
+from viik.schedule import warmup_cosine
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "CheckpointError"]
 
@@ -56,10 +56,7 @@ class TrainConfig:
 
 def learning_rate(step: int, cfg: TrainConfig) -> float:
     """Linear warm-up to ``lr``, then cosine decay to ``min_lr`` at ``total_steps``."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.total_steps - cfg.warmup_steps))
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
+    return warmup_cosine(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.total_steps)
 
 
 def load_checkpoint(path: Path, map_location: str = "cpu") -> tuple[VisionFlow, dict]:

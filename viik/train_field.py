@@ -17,7 +17,6 @@ compute, the ROC-AUC of the sphere score for the scenes' FCL-labelled configurat
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -29,6 +28,7 @@ import torch
 from viik.field_data import FIELD_BOX, FieldData, load_field_data
 from viik.render import DEFAULT_RIG, CameraRig
 from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
+from viik.schedule import warmup_cosine
 
 __all__ = ["FieldTrainConfig", "train_field", "load_field_checkpoint", "GRID_STEP"]
 
@@ -58,10 +58,7 @@ class FieldTrainConfig:
 
 
 def _lr(step: int, cfg: FieldTrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.total_steps - cfg.warmup_steps))
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
+    return warmup_cosine(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.total_steps)
 
 
 def load_field_checkpoint(path: Path) -> tuple[SceneField, dict]:
