@@ -45,7 +45,12 @@ from viik.scene_field import GridSpec
 from viik.scenes import Scene
 from viik.spheres import SphereModel, load_sphere_model
 
-__all__ = ["Engine", "PoseSolution", "FeatureCache", "ImageCode"]
+__all__ = ["Engine", "PoseSolution", "FeatureCache", "ImageCode", "SOLUTION_POSITION_TOLERANCE_M",
+           "SOLUTION_ANGULAR_TOLERANCE_RAD"]
+
+#: What counts as a solution of the target after refinement (the service's 1 mm / 0.5° claim).
+SOLUTION_POSITION_TOLERANCE_M = 1e-3
+SOLUTION_ANGULAR_TOLERANCE_RAD = float(np.radians(0.5))
 
 
 class FeatureCache:
@@ -96,6 +101,7 @@ class PoseSolution:
     self_collision: np.ndarray | None = None   # (n,) exact (FCL), always
     env_collision: np.ndarray | None = None    # (n,) exact (FCL), with a scene and verify
     requested: int = 0
+    drawn: int = 0                             # samples drawn over all rounds
 
 
 def pose_matrix(position, wxyz) -> np.ndarray:
@@ -267,6 +273,10 @@ class Engine:
                 part = self._candidates(code, T, m, rng, temperature, refine, verify, scene, timings)
                 order = np.arange(m)
                 keep = np.ones(m, bool)
+                on_target = None
+                if part.position_error_m is not None:
+                    on_target = (part.position_error_m <= SOLUTION_POSITION_TOLERANCE_M) & \
+                        (part.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
                 if collision_free_only:
                     keep = ~part.self_collision
                     if exact_env:
@@ -274,13 +284,17 @@ class Engine:
                         order = np.argsort(part.env_score, kind="stable")
                     else:
                         keep &= part.env_score < 0
+                    if on_target is not None:
+                        keep &= on_target   # a free configuration off the target is no solution
                 drawn += m
                 accepted += int(keep.sum())
                 idx = order[keep[order]][:shortfall]
                 kept.append(_select(part, idx))
                 have += len(idx)
+                if collision_free_only and on_target is not None and not on_target.any():
+                    break   # refinement reached the target nowhere: the pose is unreachable, more rounds cannot help
             result = _concat(kept)
-            result.requested = n
+            result.requested, result.drawn = n, drawn
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
 

@@ -14,7 +14,7 @@ import torch
 from PIL import Image
 
 from service import Settings, create_app
-from service.engine import Engine
+from service.engine import Engine, pose_matrix
 from service.verify import verify_configurations
 from tests.test_robot import reference_tcp
 from viik.scenes import load_scene
@@ -262,3 +262,14 @@ def test_temperature_controls_the_spread(engine, images):
 
     assert spread(0.05) < spread(1.5)
     assert call(engine, "POST", "/solve", json=body(images, temperature=0)).status_code == 422
+
+
+def test_collision_free_only_gives_up_at_once_on_an_unreachable_pose(engine, images):
+    far = {"position": [3.0, 0.0, 0.5], "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
+    r = call(engine, "POST", "/solve", json=body(images, poses=[far], num_solutions=50, collision_free_only=True,
+                                                  refine=True)).json()
+    assert r["results"][0]["found"] == 0
+    [result], _ = engine.solve(engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8)),
+                               [pose_matrix(far["position"], (1.0, 0.0, 0.0, 0.0))], 50, refine=True, verify=False,
+                               scene=None, seed=0, collision_free_only=True)
+    assert len(result.configurations) == 0 and result.drawn == 100   # one round, not eight
