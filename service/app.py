@@ -271,6 +271,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                 "env_collision_probability": np.round(s.env_probability, 6).tolist(),
                 "flow_env_collision_score": np.round(s.flow_env_score, 6).tolist(),
                 "self_collision": s.self_collision.tolist(),
+                "target_env_score": None if s.target_env_score is None else round(s.target_env_score, 6),
                 "requested": s.requested,
                 "found": int(len(s.configurations)),
             }

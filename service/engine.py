@@ -37,7 +37,7 @@ from service.verify import checker_for, checker_lock, verify_configurations
 from viik.analytic_ik import reflect_into
 from viik.chain import UrdfChain
 from viik.dequantize import FLOW_DIM
-from viik.env_score import environment_scores
+from viik.env_score import ARM_LINKS, ENV_SPHERE_LINKS, HAND_LINKS, environment_scores
 from viik.refine import refine_samples
 from viik.render import CameraRig
 from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES, TCP_LINK, URDF_PATH, quaternion_to_matrix
@@ -100,7 +100,9 @@ class PoseSolution:
     angular_error_rad: np.ndarray | None = None
     self_collision: np.ndarray | None = None   # (n,) exact (FCL), always
     env_collision: np.ndarray | None = None    # (n,) exact (FCL), with a scene and verify
+    arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-7 alone
     requested: int = 0
+    target_env_score: float | None = None      # the hand and fingers at the target, predicted
     drawn: int = 0                             # samples drawn over all rounds
 
 
@@ -205,13 +207,21 @@ class Engine:
         return self._chain.link_transforms(q, self._frames)
 
     def env_scores(self, code: ImageCode, q: np.ndarray, frames: np.ndarray | None = None,
-                   margin: float | None = None) -> np.ndarray | None:
+                   margin: float | None = None, links: tuple[int, ...] = ENV_SPHERE_LINKS) -> np.ndarray | None:
         """Predicted environment scores (N,) of configurations (N, 7) from the code's grid; None without a field."""
         if code.grid is None:
             return None
         frames = self.link_frames(q) if frames is None else frames
         return environment_scores(code.grid, self.field_spec, q, self.env_margin if margin is None else margin,
-                                  self.spheres, self.field_truncation, transforms=frames[:, :len(LINK_NAMES)])
+                                  self.spheres, self.field_truncation, transforms=frames[:, :len(LINK_NAMES)],
+                                  links=links)
+
+    def target_score(self, code: ImageCode, T: np.ndarray) -> float:
+        """Predicted env score (m) of the hand and fingers with the TCP at T: common to every solution."""
+        frames = self.link_frames(np.zeros((1, 7)))
+        # Hand and fingers are rigid with the TCP: move them from where q = 0 puts them to T.
+        frames[0] = T @ np.linalg.inv(frames[0, len(LINK_NAMES)]) @ frames[0]
+        return float(self.env_scores(code, np.zeros((1, 7)), frames, links=HAND_LINKS)[0])
 
     def _candidates(self, code: ImageCode, T: np.ndarray, m: int, rng, temperature, refine: bool, verify: bool,
                     scene: Scene | None, timings: dict) -> PoseSolution:
@@ -227,9 +237,10 @@ class Engine:
             timings["refine"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         frames = self.link_frames(part.configurations)
-        predicted = self.env_scores(code, part.configurations, frames)
-        if predicted is not None:
-            part.env_score = predicted
+        arm = self.env_scores(code, part.configurations, frames, links=ARM_LINKS)
+        if arm is not None:
+            hand = self.env_scores(code, part.configurations, frames, links=HAND_LINKS)
+            part.env_score, part.arm_env_score = np.maximum(arm, hand), arm
         part.env_probability = 1 / (1 + np.exp(-np.clip(part.env_score / self.env_probability_scale, -50, 50)))
         checker = checker_for(None)
         with checker_lock(checker):
@@ -282,6 +293,10 @@ class Engine:
                     if exact_env:
                         keep &= ~part.env_collision
                         order = np.argsort(part.env_score, kind="stable")
+                    elif refine and part.arm_env_score is not None:
+                        # Refined solutions share the hand's pose (the target's): the hand is
+                        # judged once per target (target_env_score), the arm per solution.
+                        keep &= part.arm_env_score < 0
                     else:
                         keep &= part.env_score < 0
                     if on_target is not None:
@@ -295,12 +310,14 @@ class Engine:
                     break   # refinement reached the target nowhere: the pose is unreachable, more rounds cannot help
             result = _concat(kept)
             result.requested, result.drawn = n, drawn
+            if code.grid is not None:
+                result.target_env_score = self.target_score(code, T)
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
 
 
 _FIELDS = ("configurations", "self_score", "env_score", "flow_env_score", "env_probability", "position_error_m",
-           "angular_error_rad", "self_collision", "env_collision")
+           "angular_error_rad", "self_collision", "env_collision", "arm_env_score")
 
 
 def _select(p: PoseSolution, idx: np.ndarray) -> PoseSolution:

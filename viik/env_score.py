@@ -28,10 +28,14 @@ import numpy as np
 from viik.scene_field import GridSpec
 from viik.spheres import SphereModel, load_sphere_model
 
-__all__ = ["interpolate_grid", "environment_scores", "ENV_SPHERE_LINKS"]
+__all__ = ["interpolate_grid", "environment_scores", "ENV_SPHERE_LINKS", "ARM_LINKS", "HAND_LINKS"]
 
 #: Links scored against the environment: all but panda_link0, which is bolted to the table.
 ENV_SPHERE_LINKS = tuple(range(1, 11))
+#: The arm (links 1-7) differs between the IK solutions of one target; the hand and fingers
+#: sit at the target in every one of them, so they are judged once per target.
+ARM_LINKS = tuple(range(1, 8))
+HAND_LINKS = (8, 9, 10)
 
 
 def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:
@@ -61,13 +65,14 @@ def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outsi
 
 def environment_scores(grid: np.ndarray, spec: GridSpec, q: np.ndarray, margin: float = 0.0,
                        spheres: SphereModel | None = None, outside: float = 0.15,
-                       transforms: np.ndarray | None = None) -> np.ndarray:
+                       transforms: np.ndarray | None = None, links: tuple[int, ...] = ENV_SPHERE_LINKS) -> np.ndarray:
     """(N,) scores (metres, < 0 predicted free) of (N, 7) configurations; see the module docstring.
 
-    ``transforms`` (N, L, 4, 4), when the caller already has the link frames, skips FK.
+    ``transforms`` (N, L, 4, 4), when the caller already has the link frames, skips FK;
+    ``links`` restricts the score to some links (indices into the sphere model's links).
     """
     spheres = spheres or load_sphere_model()
-    idx = spheres.subset(ENV_SPHERE_LINKS)
+    idx = spheres.subset(links)
     if transforms is None:
         centres = spheres.world_centres(q)[:, idx]
     else:

@@ -216,6 +216,7 @@ def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int
         "blank_auc_mean": _mean(variants["blank"]["auc"]),
         "blank_env_pred_free_pct": _figures(variants["blank"])["env_pred_free_pct"],
         "cfo_min_returned": int(min(cfo_counts)),
+        "cfo_at_least_100_pct": _pct(float(np.mean([c >= 100 for c in cfo_counts]))),
         "cfo_mean_returned": float(np.mean(cfo_counts)),
         "cfo_env_pct": _pct(float(np.concatenate(cfo_env).mean())) if cfo_env else float("nan"),
         "encode_ms": encode_ms,
@@ -228,7 +229,8 @@ def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int
 _KEYS = ("auc_mean", "auc_median", "env_all_pct", "env_pred_free_pct", "self_pred_free_pct", "kept_free_pct",
          "base_env_pct", "flow_auc_mean", "flow_env_pred_free_pct", "other_auc_mean", "other_env_pred_free_pct",
          "blank_auc_mean", "blank_env_pred_free_pct", "cfo_mean_returned", "cfo_env_pct", "refined_ok_pct",
-         "diversity_pct", "encode_ms", "fk_ms_per_1000", "score_ms_per_1000", "collisions_removed_pct")
+         "diversity_pct", "encode_ms", "fk_ms_per_1000", "score_ms_per_1000", "collisions_removed_pct",
+         "cfo_at_least_100_pct")
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -258,7 +260,7 @@ def markdown_tables(result: dict) -> str:
     lines = []
     header = ("| scene | env AUC mean / median | env-coll. returned: all / pred-free | free kept | base rate | "
               "self-coll. pred-free | flow flag: AUC / pred-free coll. | hard targets: n, coll. removed | "
-              "cfo no scene: min / mean returned, coll. |")
+              "cfo no scene: min / mean returned, targets ≥ 100, coll. |")
     for group, title in (("builtin", "Built-in scenes"), ("unseen", "Unseen workcells")):
         rows = result[group]
         if not rows:
@@ -273,7 +275,8 @@ def markdown_tables(result: dict) -> str:
                 f"{_fmt(r['base_env_pct'])} % | {_fmt(r['self_pred_free_pct'])} % | "
                 f"{_fmt(r['flow_auc_mean'], '{:.3f}')} / {_fmt(r['flow_env_pred_free_pct'])} % | "
                 f"{r.get('hard_targets', '')}, {_fmt(hard_removed)} % | "
-                f"{r['cfo_min_returned']} / {_fmt(r['cfo_mean_returned'], '{:.0f}')}, {_fmt(r['cfo_env_pct'])} % |")
+                f"{r['cfo_min_returned']} / {_fmt(r['cfo_mean_returned'], '{:.0f}')}, "
+                f"{_fmt(r['cfo_at_least_100_pct'], '{:.0f}')} %, {_fmt(r['cfo_env_pct'])} % |")
         lines.append("")
     lines += ["**Ablation** (same targets, judged against the true scene: env-collision share among returned "
               "predicted-free, and mean per-pose AUC)", "",

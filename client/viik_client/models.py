@@ -33,6 +33,7 @@ class PoseResult(BaseModel):
     angular_error_rad: list[float] | None = None
     self_collision: list[bool] | None = None
     env_collision: list[bool] | None = None
+    target_env_score: float | None = None
     requested: int
     found: int
 
