@@ -100,7 +100,7 @@ class PoseSolution:
     angular_error_rad: np.ndarray | None = None
     self_collision: np.ndarray | None = None   # (n,) exact (FCL), always
     env_collision: np.ndarray | None = None    # (n,) exact (FCL), with a scene and verify
-    arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-7 alone
+    arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-6 alone
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
     drawn: int = 0                             # samples drawn over all rounds
@@ -219,7 +219,7 @@ class Engine:
     def target_score(self, code: ImageCode, T: np.ndarray) -> float:
         """Predicted env score (m) of the hand and fingers with the TCP at T: common to every solution."""
         frames = self.link_frames(np.zeros((1, 7)))
-        # Hand and fingers are rigid with the TCP: move them from where q = 0 puts them to T.
+        # Link 7, hand and fingers are rigid with the TCP: move them from where q = 0 puts them to T.
         frames[0] = T @ np.linalg.inv(frames[0, len(LINK_NAMES)]) @ frames[0]
         return float(self.env_scores(code, np.zeros((1, 7)), frames, links=HAND_LINKS)[0])
 

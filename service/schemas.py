@@ -90,7 +90,7 @@ class PoseResult(BaseModel):
     self_collision: list[bool] | None = Field(None, description="exact (FCL), for every returned configuration")
     env_collision: list[bool] | None = Field(None, description="verified (FCL) with verify; null when no scene was given")
     target_env_score: float | None = Field(
-        None, description="predicted environment collision of the hand and fingers at the target pose (metres, "
+        None, description="predicted environment collision of link 7, the hand and the fingers at the target pose (metres, "
                           "< 0 predicted free): the same for every solution of the target, so collision_free_only "
                           "without a scene judges the arm per solution and leaves the hand to this number")
     requested: int

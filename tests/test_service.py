@@ -273,3 +273,18 @@ def test_collision_free_only_gives_up_at_once_on_an_unreachable_pose(engine, ima
                                [pose_matrix(far["position"], (1.0, 0.0, 0.0, 0.0))], 50, refine=True, verify=False,
                                scene=None, seed=0, collision_free_only=True)
     assert len(result.configurations) == 0 and result.drawn == 100   # one round, not eight
+
+
+def test_target_score_is_the_hand_of_every_refined_solution(engine):
+    """Link 7, the hand and the fingers are rigid with the TCP: for refined solutions their score is
+    the target's, which the response states once."""
+    from viik.env_score import HAND_LINKS
+
+    code = engine.encode_images(np.random.default_rng(0).integers(0, 256, (4, 3, 128, 128), dtype=np.uint8))
+    T = pose_matrix([0.45, 0.1, 0.35], (0.0, 1.0, 0.0, 0.0))
+    [s], _ = engine.solve(code, [T], 80, refine=True, verify=False, scene=None, seed=1)
+    on_target = s.position_error_m < 1e-4
+    hand = engine.env_scores(code, s.configurations[on_target], links=HAND_LINKS)
+    assert on_target.sum() > 40
+    np.testing.assert_allclose(hand, s.target_env_score, atol=2e-3)
+    assert (s.env_score >= s.arm_env_score - 1e-12).all()

@@ -32,10 +32,11 @@ __all__ = ["interpolate_grid", "environment_scores", "ENV_SPHERE_LINKS", "ARM_LI
 
 #: Links scored against the environment: all but panda_link0, which is bolted to the table.
 ENV_SPHERE_LINKS = tuple(range(1, 11))
-#: The arm (links 1-7) differs between the IK solutions of one target; the hand and fingers
-#: sit at the target in every one of them, so they are judged once per target.
-ARM_LINKS = tuple(range(1, 8))
-HAND_LINKS = (8, 9, 10)
+#: The arm (links 1-6) differs between the IK solutions of one target; link 7, the hand and
+#: the fingers are rigid with the TCP, so they sit at the target in every solution and are
+#: judged once per target.
+ARM_LINKS = tuple(range(1, 7))
+HAND_LINKS = (7, 8, 9, 10)
 
 
 def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:

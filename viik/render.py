@@ -201,8 +201,10 @@ class SceneRenderer:
     """Renders one scene from every view of a rig; compile once, render many.
 
     Example:
+        >>> from viik.scenes import load_scene
         >>> renderer = SceneRenderer(load_scene("env-3"))
-        >>> views = renderer.render(np.zeros(7))   # {"front": (128, 128, 3) uint8, ...}
+        >>> renderer.render(np.zeros(7))["front"].shape
+        (128, 128, 3)
     """
 
     def __init__(self, scene: Scene, rig: CameraRig = DEFAULT_RIG) -> None:
