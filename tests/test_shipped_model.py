@@ -16,6 +16,7 @@ def test_card_and_hashes():
     card = load_model_card(SHIPPED_MODEL)
     assert card["model_id"] == "viik-panda-default"
     assert card["training"]["steps"] > 0 and card["evaluation"]
+    assert card["architecture"]["pathway"] == "field" and card["scene_field"]["score"]["calibration"]
     for entry in card["files"].values():
         assert (SHIPPED_MODEL / entry["path"]).stat().st_size < 50 * 1024 * 1024
 
