@@ -23,7 +23,6 @@ grid; the difference is how much the flow uses the scene.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -36,7 +35,7 @@ from viik.field_data import FIELD_BOX, load_field_data
 from viik.model import ModelConfig, VisionFlow
 from viik.scene_field import GridSpec, grid_points
 from viik.schedule import warmup_cosine
-from viik.train import load_checkpoint
+from viik.train import load_checkpoint, save_checkpoint
 from viik.train_field import GRID_STEP, _split, load_field_checkpoint
 
 __all__ = ["FinetuneConfig", "condition_on_field", "blank_grid"]
@@ -184,9 +183,7 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
                    "dataset": {"path": cfg.data, "scenes": len(data.scenes), "image_sets": int(len(data.images)),
                                "configurations": int(len(data.q))},
                    "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
-        tmp = ckpt_path.with_name(ckpt_path.name + ".tmp")
-        torch.save(payload, tmp)
-        os.replace(tmp, ckpt_path)
+        save_checkpoint(ckpt_path, payload)
 
     deadline = time.time() + cfg.minutes * 60
     last_ckpt, t_prev, ema = time.time(), time.time(), None

@@ -26,7 +26,7 @@ from viik.model import ModelConfig, VisionFlow, count_parameters
 from viik.robot import denormalize_joints, panda, pose_errors
 from viik.schedule import warmup_cosine
 
-__all__ = ["TrainConfig", "train", "load_checkpoint", "CheckpointError"]
+__all__ = ["TrainConfig", "train", "load_checkpoint", "save_checkpoint", "CheckpointError"]
 
 
 class CheckpointError(RuntimeError):
@@ -77,7 +77,8 @@ def load_checkpoint(path: Path, map_location: str = "cpu") -> tuple[VisionFlow, 
     return model, ckpt
 
 
-def _save(path: Path, payload: dict) -> None:
+def save_checkpoint(path: Path, payload: dict) -> None:
+    """torch.save through a temporary file and a rename: a killed run never leaves half a checkpoint."""
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -166,7 +167,7 @@ def train(cfg: TrainConfig, log=print) -> dict:
         f"{len(data.q)} scenes")
 
     def checkpoint():
-        _save(ckpt_path, {
+        save_checkpoint(ckpt_path, {
             "model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
             "wall_seconds": wall, "model_config": model.config.to_dict(), "train_config": asdict(cfg),
             "history": history, "lr_scale": lr_scale, "dataset": {

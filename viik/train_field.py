@@ -17,7 +17,6 @@ compute, the ROC-AUC of the sphere score for the scenes' FCL-labelled configurat
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ from viik.field_data import FIELD_BOX, FieldData, load_field_data
 from viik.render import DEFAULT_RIG, CameraRig
 from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
 from viik.schedule import warmup_cosine
+from viik.train import save_checkpoint
 
 __all__ = ["FieldTrainConfig", "train_field", "load_field_checkpoint", "GRID_STEP"]
 
@@ -150,9 +150,7 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
                    "wall_seconds": wall, "model_config": model.config.to_dict(), "rig": model.rig_json,
                    "train_config": asdict(cfg), "history": history,
                    "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
-        tmp = ckpt_path.with_name(ckpt_path.name + ".tmp")
-        torch.save(payload, tmp)
-        os.replace(tmp, ckpt_path)
+        save_checkpoint(ckpt_path, payload)
 
     T = model.config.truncation
     deadline = time.time() + cfg.minutes * 60
