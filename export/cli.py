@@ -38,7 +38,7 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
 
 def field_card_section(field, spec, training: dict, env_margin: float) -> dict:
     """The model card's ``scene_field`` entry: grid, score definition and margin, the sphere model."""
-    from viik.spheres import load_sphere_model
+    from viik.spheres import SCORING_SPHERE_MODEL_PATH, load_sphere_model
 
     return {
         "grid": spec.to_json(),
@@ -49,7 +49,7 @@ def field_card_section(field, spec, training: dict, env_margin: float) -> dict:
         "score": {"margin_m": env_margin, "probability_scale_m": 0.01,
                   "definition": "max over link spheres of (radius + margin - distance); < 0 predicted free; "
                                 "probability = sigmoid(score / probability_scale_m)"},
-        "spheres": load_sphere_model().to_json(),
+        "spheres": load_sphere_model(SCORING_SPHERE_MODEL_PATH).to_json(),
     }
 
 

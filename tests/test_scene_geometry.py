@@ -66,14 +66,16 @@ def test_numpy_chain_matches_pytorch_kinematics():
         UrdfChain.from_file(URDF_PATH).link_transforms(q[:1], ["nowhere"])
 
 
-def test_spheres_cover_the_link_meshes():
+@pytest.mark.parametrize("scoring", [False, True])
+def test_spheres_cover_the_link_meshes(scoring):
     """Every point of every link's surface lies inside some sphere of that link, to within a
     few mm on samples the fit never saw: far inside the broad phase's inflation."""
     import trimesh
 
     from viik.collision import BROAD_PHASE_INFLATION_M, link_mesh
+    from viik.spheres import SCORING_SPHERE_MODEL_PATH
 
-    model = load_sphere_model()
+    model = load_sphere_model(SCORING_SPHERE_MODEL_PATH) if scoring else load_sphere_model()
     for li, name in enumerate(LINK_NAMES):
         # other samples than the fit's
         surface, _ = trimesh.sample.sample_surface(link_mesh(name), 3000, seed=123)
@@ -82,10 +84,16 @@ def test_spheres_cover_the_link_meshes():
         assert gap.max() < BROAD_PHASE_INFLATION_M / 3, f"{name}: a point is {gap.max() * 1000:.1f} mm outside"
 
 
-def test_frozen_sphere_model_is_what_the_fit_gives():
-    fitted, frozen = fit_sphere_model(), load_sphere_model()
-    np.testing.assert_allclose(fitted.radii, frozen.radii, atol=1e-4)
-    np.testing.assert_allclose(fitted.centre, frozen.centre, atol=1e-4)
+def test_frozen_sphere_models_are_what_the_fit_gives():
+    from viik.spheres import SCORING_SPHERE_MODEL_PATH
+
+    for fitted, frozen in ((fit_sphere_model(), load_sphere_model()),
+                           (fit_sphere_model(multiplier=2, minimax=True), load_sphere_model(SCORING_SPHERE_MODEL_PATH))):
+        np.testing.assert_allclose(fitted.radii, frozen.radii, atol=1e-4)
+        np.testing.assert_allclose(fitted.centre, frozen.centre, atol=1e-4)
+    # the scoring model is the tighter one: about 1.5 cm less on the arm's big links
+    coarse, fine = load_sphere_model(), load_sphere_model(SCORING_SPHERE_MODEL_PATH)
+    assert fine.radii[np.isin(fine.link, (1, 2, 3, 4))].mean() < coarse.radii[np.isin(coarse.link, (1, 2, 3, 4))].mean() - 0.01
 
 
 def test_broad_phase_keeps_checks_exact_with_rotated_primitives():

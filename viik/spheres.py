@@ -34,9 +34,14 @@ import numpy as np
 from viik.chain import UrdfChain
 from viik.robot import LINK_NAMES, URDF_PATH
 
-__all__ = ["SphereModel", "load_sphere_model", "fit_sphere_model", "SPHERES_PER_LINK", "SPHERE_MODEL_PATH"]
+__all__ = ["SphereModel", "load_sphere_model", "fit_sphere_model", "SPHERES_PER_LINK", "SPHERE_MODEL_PATH",
+           "SCORING_SPHERE_MODEL_PATH"]
 
 SPHERE_MODEL_PATH = Path(__file__).parent / "assets" / "panda_spheres.json"
+#: The finer model the environment score uses (twice the spheres, minimax centres: radii about
+#: 2 cm smaller on the big links, so fewer false alarms near obstacles); the broad phase keeps
+#: the coarse one, whose fewer sphere pairs are cheaper to test.
+SCORING_SPHERE_MODEL_PATH = Path(__file__).parent / "assets" / "panda_spheres_scoring.json"
 
 #: Spheres per link, in LINK_NAMES order: more where links are long or oddly shaped.
 SPHERES_PER_LINK = {
@@ -112,8 +117,22 @@ def _kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iterations: in
     return centres
 
 
-def fit_sphere_model(samples: int = 4000, seed: int = 0) -> SphereModel:
-    """Fit the covering described in the module docstring to every link's mesh."""
+def _minimax_centre(points: np.ndarray, iterations: int = 200) -> np.ndarray:
+    """Approximate centre of the smallest enclosing sphere (Badoiu & Clarkson, 2003): step
+    towards the farthest point by 1/(t+1)."""
+    x = points.mean(0)
+    for t in range(1, iterations):
+        far = points[np.linalg.norm(points - x, axis=1).argmax()]
+        x = x + (far - x) / (t + 1)
+    return x
+
+
+def fit_sphere_model(samples: int = 4000, seed: int = 0, multiplier: int = 1, minimax: bool = False) -> SphereModel:
+    """Fit the covering described in the module docstring to every link's mesh.
+
+    ``multiplier`` scales :data:`SPHERES_PER_LINK`; ``minimax`` moves each cluster's centre to
+    its smallest enclosing sphere's (smaller radii than the cluster mean's).
+    """
     import trimesh
 
     from viik.collision import link_mesh
@@ -124,7 +143,10 @@ def fit_sphere_model(samples: int = 4000, seed: int = 0) -> SphereModel:
         mesh = link_mesh(name)
         surface, _ = trimesh.sample.sample_surface(mesh, samples, seed=int(rng.integers(2**31)))
         points = np.concatenate([surface, mesh.vertices])
-        c = _kmeans(points, SPHERES_PER_LINK[name], rng)
+        c = _kmeans(points, multiplier * SPHERES_PER_LINK[name], rng)
+        if minimax:
+            assign = np.linalg.norm(points[:, None] - c[None], axis=-1).argmin(1)
+            c = np.array([_minimax_centre(points[assign == j]) if (assign == j).any() else c[j] for j in range(len(c))])
         # Pull the centres towards the link's interior axis a little: the surface centroid
         # of a thin shell lies inside, but the covering radius is what matters.
         d = np.linalg.norm(points[:, None] - c[None], axis=-1)
@@ -137,6 +159,8 @@ def fit_sphere_model(samples: int = 4000, seed: int = 0) -> SphereModel:
     return SphereModel(LINK_NAMES, np.array(link_index), np.concatenate(centres), np.concatenate(radii))
 
 
-if __name__ == "__main__":  # python -m viik.spheres: refit and write the frozen model
+if __name__ == "__main__":  # python -m viik.spheres: refit and write both frozen models
     SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model().to_json(), indent=1) + "\n")
-    print(f"wrote {SPHERE_MODEL_PATH}")
+    SCORING_SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model(multiplier=2, minimax=True).to_json(), indent=1)
+                                         + "\n")
+    print(f"wrote {SPHERE_MODEL_PATH} and {SCORING_SPHERE_MODEL_PATH}")
