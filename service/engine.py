@@ -37,7 +37,7 @@ from service.verify import checker_for, checker_lock, verify_configurations
 from viik.analytic_ik import reflect_into
 from viik.chain import UrdfChain
 from viik.dequantize import FLOW_DIM
-from viik.env_score import ARM_LINKS, ENV_SPHERE_LINKS, HAND_LINKS, environment_scores
+from viik.env_score import ARM_LINKS, ENV_SPHERE_LINKS, HAND_LINKS, environment_scores, sphere_penetrations
 from viik.refine import refine_samples
 from viik.render import CameraRig
 from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES, TCP_LINK, URDF_PATH, quaternion_to_matrix
@@ -237,10 +237,11 @@ class Engine:
             timings["refine"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         frames = self.link_frames(part.configurations)
-        arm = self.env_scores(code, part.configurations, frames, links=ARM_LINKS)
-        if arm is not None:
-            hand = self.env_scores(code, part.configurations, frames, links=HAND_LINKS)
-            part.env_score, part.arm_env_score = np.maximum(arm, hand), arm
+        if code.grid is not None:
+            pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :len(LINK_NAMES)], self.env_margin,
+                                            self.spheres, self.field_truncation)
+            part.env_score = pen.max(1)
+            part.arm_env_score = pen[:, np.isin(link, ARM_LINKS)].max(1)
         part.env_probability = 1 / (1 + np.exp(-np.clip(part.env_score / self.env_probability_scale, -50, 50)))
         checker = checker_for(None)
         with checker_lock(checker):

@@ -28,7 +28,8 @@ import numpy as np
 from viik.scene_field import GridSpec
 from viik.spheres import SphereModel, load_sphere_model
 
-__all__ = ["interpolate_grid", "environment_scores", "ENV_SPHERE_LINKS", "ARM_LINKS", "HAND_LINKS"]
+__all__ = ["interpolate_grid", "environment_scores", "sphere_penetrations", "ENV_SPHERE_LINKS", "ARM_LINKS",
+           "HAND_LINKS"]
 
 #: Links scored against the environment: all but panda_link0, which is bolted to the table.
 ENV_SPHERE_LINKS = tuple(range(1, 11))
@@ -42,15 +43,15 @@ HAND_LINKS = (7, 8, 9, 10)
 def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:
     """Trilinear interpolation of grid (X, Y, Z) at points (..., 3); ``outside`` beyond the grid."""
     shape = np.array(spec.shape)
-    f = (np.asarray(points, np.float64) - np.array(spec.lo)) / spec.step
+    f = (np.asarray(points, np.float32) - np.asarray(spec.lo, np.float32)) / np.float32(spec.step)
     flat = f.reshape(-1, 3)
     i0 = np.clip(np.floor(flat).astype(np.int64), 0, shape - 2)
-    w = np.clip(flat - i0, 0.0, 1.0)
+    w = np.clip(flat - i0, 0.0, 1.0).astype(np.float32)
     g = np.asarray(grid, np.float32)
     sx, sy = shape[1] * shape[2], shape[2]
     base = i0[:, 0] * sx + i0[:, 1] * sy + i0[:, 2]
     gf = g.reshape(-1)
-    out = np.zeros(len(flat))
+    out = np.zeros(len(flat), np.float32)
     for dx in (0, 1):
         wx = w[:, 0] if dx else 1 - w[:, 0]
         for dy in (0, 1):
@@ -58,10 +59,21 @@ def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outsi
             for dz in (0, 1):
                 wz = w[:, 2] if dz else 1 - w[:, 2]
                 out += wx * wy * wz * gf[base + dx * sx + dy * sy + dz]
+    out = out.astype(np.float64)
     if outside is not None:
         beyond = ((flat < 0) | (flat > shape - 1)).any(-1)
         out[beyond] = outside
     return out.reshape(np.shape(points)[:-1])
+
+
+def sphere_penetrations(grid: np.ndarray, spec: GridSpec, transforms: np.ndarray, margin: float,
+                        spheres: SphereModel, outside: float = 0.15,
+                        links: tuple[int, ...] = ENV_SPHERE_LINKS) -> tuple[np.ndarray, np.ndarray]:
+    """(N, S') predicted penetrations r_s + margin - D(c_s) of the spheres on ``links``, and their
+    link indices (S',): one grid lookup per sphere, from which any subset's score is a max."""
+    idx = spheres.subset(links)
+    centres = spheres.world_centres_from_transforms(transforms)[:, idx]
+    return spheres.radii[idx] + margin - interpolate_grid(grid, spec, centres, outside), spheres.link[idx]
 
 
 def environment_scores(grid: np.ndarray, spec: GridSpec, q: np.ndarray, margin: float = 0.0,
