@@ -66,6 +66,11 @@ condition: install
 	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
 	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
 	  --minutes 19 --total-steps 33000 --lr 1e-4 --free-weight 4
+	# the 19-minute budget ended that schedule early (the shipped run: step 23 139); anneal 4500 more steps
+	step=$$($(BIN)/python -c "import torch; print(torch.load('runs/conditioned/checkpoint.pt', weights_only=False)['step'])"); \
+	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
+	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
+	  --minutes 6 --total-steps $$((step + 4500)) --lr 1e-4 --free-weight 4
 
 export: install
 	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default --temperature 0.6
