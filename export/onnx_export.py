@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from viik.dequantize import FLOW_DIM, split_samples
+from viik.dequantize import flow_dim, split_samples
 from viik.model import VisionFlow
-from viik.robot import denormalize_joints
+from viik.robot import Robot, robot_by_name
 
 __all__ = ["ENCODER_FILE", "SAMPLER_FILE", "OPSET", "export_model", "parity_check", "SamplerGraph", "FieldEncoderGraph"]
 
@@ -32,14 +32,15 @@ OPSET = 17
 class SamplerGraph(nn.Module):
     """The generative direction with joint de-normalisation, as one graph."""
 
-    def __init__(self, model: VisionFlow) -> None:
+    def __init__(self, model: VisionFlow, robot: Robot | None = None) -> None:
         super().__init__()
         self.model = model
+        self.robot = robot or robot_by_name(model.config.robot)
 
     def forward(self, image_feature, pose, z, eps):
         x = self.model.sample(image_feature, pose, z, eps)
         q_norm, self_score, env_score = split_samples(x)
-        return denormalize_joints(q_norm), self_score, env_score
+        return self.robot.denormalize(q_norm), self_score, env_score
 
 
 class FieldEncoderGraph(nn.Module):
@@ -66,7 +67,7 @@ def _example_inputs(model: VisionFlow, batch: int = 3):
     c = model.config
     images = torch.zeros((1, c.views, 3, c.image_size, c.image_size), dtype=torch.uint8)
     pose = torch.tensor([[0.4, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]]).repeat(batch, 1)
-    z = torch.randn(batch, FLOW_DIM, generator=torch.Generator().manual_seed(0))
+    z = torch.randn(batch, flow_dim(c.dof), generator=torch.Generator().manual_seed(0))
     eps = torch.randn(batch, c.latent_dim, generator=torch.Generator().manual_seed(1))
     return images, pose, z, eps
 
@@ -102,17 +103,15 @@ def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 
     """Max |torch - onnxruntime| of both graphs on the same random images, poses and noise."""
     import onnxruntime as ort
 
-    from viik.robot import matrix_to_quaternion, panda, sample_configurations
+    from viik.geometry import pose7
 
     model = model.eval().cpu()
     rng = np.random.default_rng(seed)
     c = model.config
     images = rng.integers(0, 256, (2, c.views, 3, c.image_size, c.image_size), dtype=np.uint8)
-    q = sample_configurations(batch, rng)
-    with torch.no_grad():
-        T = panda(torch.float64).tcp_transform(q).numpy()
-    pose = np.concatenate([T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3])], 1).astype(np.float32)
-    z = rng.standard_normal((batch, FLOW_DIM)).astype(np.float32)
+    robot = robot_by_name(c.robot)
+    pose = pose7(robot.tcp_transform(robot.sample_configurations(batch, rng))).astype(np.float32)
+    z = rng.standard_normal((batch, flow_dim(c.dof))).astype(np.float32)
     eps = rng.standard_normal((batch, c.latent_dim)).astype(np.float32)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1

@@ -39,7 +39,7 @@ from viik.chain import UrdfChain
 from viik.dequantize import FLOW_DIM
 from viik.env_score import ARM_LINKS, ENV_SPHERE_LINKS, HAND_LINKS, environment_scores, sphere_penetrations
 from viik.refine import refine_samples
-from viik.render import CameraRig
+from viik.rig import CameraRig
 from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES, TCP_LINK, URDF_PATH, quaternion_to_matrix
 from viik.scene_field import GridSpec
 from viik.scenes import Scene

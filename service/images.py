@@ -16,7 +16,7 @@ import io
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from viik.render import CameraRig
+from viik.rig import CameraRig
 
 __all__ = ["ImageError", "decode_base64_views", "decode_views", "cache_key"]
 

@@ -1,6 +1,7 @@
-"""Exact collision checking of Panda configurations with python-fcl.
+"""Exact collision checking of robot configurations with python-fcl.
 
-Each link's triangle mesh (rtb-data's Panda meshes, MIT licence, loaded by trimesh) is an
+Each link's triangle mesh (the robot description's; for the Panda rtb-data's meshes, MIT
+licence, loaded by trimesh) is an
 FCL BVH model. A configuration is checked in two stages:
 
 1. a vectorised broad phase over all N configurations at once: bounding spheres of the
@@ -10,16 +11,15 @@ FCL BVH model. A configuration is checked in two stages:
    ``setTransform`` and pairs checked one by one (python-fcl's broad-phase managers call
    back into Python per pair and are slower).
 
-Self-collision checks only :data:`SELF_COLLISION_PAIRS`: every link pair except the
+Self-collision checks only the robot's ``self_collision_pairs``: every link pair except the
 allowed-collision list, which, as MoveIt's setup assistant does for an SRDF, excludes
 adjacent links and pairs that collide in every or in no sampled configuration (see
-:func:`compute_allowed_collisions`). ``panda_link0`` is excluded from environment checks:
-it is bolted to the table and never moves.
+:func:`compute_allowed_collisions`). The robot's static links (the Panda's ``panda_link0``,
+bolted to the table) are excluded from environment checks.
 """
 
 from __future__ import annotations
 
-import functools
 import multiprocessing as mp
 import os
 from dataclasses import dataclass
@@ -27,10 +27,9 @@ from pathlib import Path
 
 import fcl
 import numpy as np
-import torch
 import trimesh
 
-from viik.robot import LINK_NAMES, sample_configurations
+from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 from viik.wrist_table import load_wrist_table
 
@@ -44,56 +43,23 @@ __all__ = [
     "mesh_path",
 ]
 
-_MESH_FILES = {
-    "panda_link0": "link0.stl",
-    "panda_link1": "link1.stl",
-    "panda_link2": "link2.stl",
-    "panda_link3": "link3.stl",
-    "panda_link4": "link4.stl",
-    "panda_link5": "link5.stl",
-    "panda_link6": "link6.stl",
-    "panda_link7": "link7.stl",
-    "panda_hand": "hand.stl",
-    "panda_leftfinger": "finger.stl",
-    "panda_rightfinger": "finger.stl",
-}
-
-#: Link index pairs (into LINK_NAMES) checked for self-collision. Produced by
-#: ``compute_allowed_collisions(n=5000, seed=0)`` and frozen here so that labels do not
-#: change when sampling would; ``tests/test_collision.py`` re-derives it on fewer samples.
-SELF_COLLISION_PAIRS: tuple[tuple[int, int], ...] = (
-    (0, 5), (0, 6), (0, 7), (0, 8), (0, 9), (0, 10),
-    (1, 5), (1, 6), (1, 7), (1, 8), (1, 9), (1, 10),
-    (2, 5), (2, 6), (2, 7), (2, 8), (2, 9), (2, 10),
-    (5, 8), (5, 9), (5, 10),
-)
-
-ENV_LINKS = tuple(range(1, len(LINK_NAMES)))
+#: The Panda's self-collision pairs (link index pairs into its link_names); see viik.robot.
+SELF_COLLISION_PAIRS: tuple[tuple[int, int], ...] = PANDA.self_collision_pairs
+ENV_LINKS = PANDA.env_links
 
 #: Added to every sphere radius in the broad phase: the spheres cover the surface samples
 #: they were fitted to, and this covers the surface between samples with room to spare.
 BROAD_PHASE_INFLATION_M = 0.01
 
 
-@functools.cache
-def _chain():
-    from viik.chain import UrdfChain
-    from viik.robot import URDF_PATH
-
-    return UrdfChain.from_file(URDF_PATH)
+def mesh_path(link: str, robot: Robot = PANDA) -> Path:
+    """Path of a link's mesh file (the Panda's: inside the installed rtb-data package)."""
+    return robot.mesh_file(link)
 
 
-def mesh_path(link: str) -> Path:
-    """Path of a link's mesh inside the installed rtb-data package."""
-    import rtbdata
-
-    return Path(rtbdata.__file__).parent / "meshes" / "FRANKA-EMIKA" / "Panda" / _MESH_FILES[link]
-
-
-@functools.cache
-def link_mesh(link: str) -> trimesh.Trimesh:
+def link_mesh(link: str, robot: Robot = PANDA) -> trimesh.Trimesh:
     """The link's triangle mesh in the link frame (metres)."""
-    return trimesh.load(mesh_path(link), force="mesh")
+    return robot.link_mesh(link)
 
 
 def _bvh(vertices: np.ndarray, faces: np.ndarray) -> fcl.BVHModel:
@@ -143,17 +109,17 @@ class CollisionChecker:
         >>> labels = checker.check(np.zeros((3, 7)))
     """
 
-    def __init__(self, scene: Scene | None = None, self_pairs=None) -> None:
-        from viik.spheres import load_sphere_model
-
-        self.self_pairs = np.array(self_pairs if self_pairs is not None else SELF_COLLISION_PAIRS, dtype=int)
+    def __init__(self, scene: Scene | None = None, self_pairs=None, robot: Robot = PANDA) -> None:
+        self.robot = robot
+        pairs = self_pairs if self_pairs is not None else robot.self_collision_pairs
+        self.self_pairs = np.array(pairs, dtype=int).reshape(-1, 2)
         self._link_objects = []
-        for name in LINK_NAMES:
-            mesh = link_mesh(name)
+        for name in robot.link_names:
+            mesh = robot.link_mesh(name)
             self._link_objects.append(fcl.CollisionObject(_bvh(mesh.vertices, mesh.faces), fcl.Transform()))
         # Broad phase: the fitted sphere model, inflated to cover the gaps between the
         # surface samples it was fitted to (mm); a pair whose spheres are all apart cannot touch.
-        self.spheres = load_sphere_model()
+        self.spheres = robot.sphere_model()
         self._radii = self.spheres.radii + BROAD_PHASE_INFLATION_M
         self._sphere_pairs = []
         for a, b in self.self_pairs:
@@ -162,8 +128,10 @@ class CollisionChecker:
             self._sphere_pairs.append((ia, ib, reach))
         from viik.wrist_table import WRIST_PAIRS
 
-        self._wrist_columns = np.array([p for p, pair in enumerate(map(tuple, self.self_pairs)) if pair in WRIST_PAIRS],
-                                       dtype=int)
+        # The wrist table is the Panda's (link indices of its description); other robots check FCL throughout.
+        self._wrist_table = load_wrist_table(robot.wrist_table_path) if robot.wrist_table_path else None
+        self._wrist_columns = np.array([p for p, pair in enumerate(map(tuple, self.self_pairs)) if pair in WRIST_PAIRS]
+                                       if self._wrist_table is not None else [], dtype=int)
         self._request = fcl.CollisionRequest()
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
@@ -175,15 +143,15 @@ class CollisionChecker:
             lo.append(world.min(0))
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
-        env_spheres = np.flatnonzero(np.isin(self.spheres.link, ENV_LINKS))
+        self.env_links = robot.env_links
+        env_spheres = np.flatnonzero(np.isin(self.spheres.link, self.env_links))
         self._env_spheres = env_spheres
-        self._env_sphere_link = np.searchsorted(np.array(ENV_LINKS), self.spheres.link[env_spheres])
+        self._env_sphere_link = np.searchsorted(np.array(self.env_links), self.spheres.link[env_spheres])
 
     # -- helpers ---------------------------------------------------------------------
-    @staticmethod
-    def link_transforms(q: np.ndarray) -> np.ndarray:
-        """(N, L, 4, 4) float64 link transforms of (N, 7) configurations (numpy FK)."""
-        return _chain().link_transforms(np.asarray(q, float), LINK_NAMES)
+    def link_transforms(self, q: np.ndarray) -> np.ndarray:
+        """(N, L, 4, 4) float64 link transforms of (N, dof) configurations (numpy FK)."""
+        return self.robot.link_transforms(q)
 
     def _place(self, link: int, T: np.ndarray) -> fcl.CollisionObject:
         obj = self._link_objects[link]
@@ -215,8 +183,8 @@ class CollisionChecker:
         if len(self.self_pairs) == 0:
             return out
         near = self.self_pair_candidates(transforms)
-        if q is not None and self._wrist_columns.size and (table := load_wrist_table()) is not None:
-            clear = table.clear(np.asarray(q, float))
+        if q is not None and self._wrist_columns.size:
+            clear = self._wrist_table.clear(np.asarray(q, float))
             near[np.ix_(clear, self._wrist_columns)] = False
         for k in np.flatnonzero(near.any(1)):
             for p in np.flatnonzero(near[k]):
@@ -227,7 +195,7 @@ class CollisionChecker:
         return out
 
     def _env_candidates(self, transforms: np.ndarray) -> np.ndarray:
-        """(N, L', O) mask: an inflated sphere of link ENV_LINKS[l] reaches obstacle o.
+        """(N, L', O) mask: an inflated sphere of link env_links[l] reaches obstacle o.
 
         First against the obstacle's world AABB, then, for primitives, against its exact
         signed distance (:mod:`viik.sdf`): a sphere that covers part of a link and stays
@@ -241,7 +209,7 @@ class CollisionChecker:
         nearest = np.clip(c[:, :, None, :], self._aabb_lo, self._aabb_hi)
         gap = c[:, :, None, :] - nearest
         touch = np.einsum("nsok,nsok->nso", gap, gap) < (r ** 2)[None, :, None]   # (N, S', O)
-        out = np.zeros((n, len(ENV_LINKS), len(self._obstacles)), bool)
+        out = np.zeros((n, len(self.env_links), len(self._obstacles)), bool)
         for o, obstacle in enumerate(self.scene.obstacles if self.scene is not None else []):
             k, sph = np.nonzero(touch[:, :, o])
             if len(k) and not isinstance(obstacle, Mesh):
@@ -258,7 +226,7 @@ class CollisionChecker:
         near = self._env_candidates(transforms)
         for k in np.flatnonzero(near.any((1, 2))):
             for li, o in zip(*np.nonzero(near[k])):
-                link = ENV_LINKS[li]
+                link = self.env_links[li]
                 if self._collide(self._place(link, transforms[k, link]), self._obstacles[o]):
                     out[k] = True
                     break
@@ -273,7 +241,7 @@ class CollisionChecker:
         out = np.full(len(transforms), np.inf)
         request = fcl.DistanceRequest()
         for k in range(len(transforms)):
-            for link in ENV_LINKS:
+            for link in self.env_links:
                 obj = self._place(link, transforms[k, link])
                 for obstacle in self._obstacles:
                     d = fcl.distance(obj, obstacle, request, fcl.DistanceResult())
@@ -281,7 +249,7 @@ class CollisionChecker:
         return out
 
     def check(self, q: np.ndarray) -> CollisionLabels:
-        """Self- and environment-collision flags of (N, 7) configurations (radians)."""
+        """Self- and environment-collision flags of (N, dof) configurations (radians)."""
         transforms = self.link_transforms(q)
         env = self.env_collision_from_transforms(transforms) if self.scene is not None else None
         return CollisionLabels(self.self_collision_from_transforms(transforms, q), env)
@@ -294,7 +262,6 @@ _WORKER: dict = {}
 
 
 def _init_worker(scene_json: str | None) -> None:
-    torch.set_num_threads(1)
     scene = Scene.model_validate_json(scene_json) if scene_json else None
     _WORKER["checker"] = CollisionChecker(scene)
 
@@ -346,20 +313,22 @@ def label_configurations(q: np.ndarray, scene: Scene | None, processes: int | No
         return pool.label(q)
 
 
-def compute_allowed_collisions(n: int = 20000, seed: int = 0, always: float = 0.95) -> list[tuple[int, int]]:
+def compute_allowed_collisions(n: int = 20000, seed: int = 0, always: float = 0.95,
+                               robot: Robot = PANDA) -> list[tuple[int, int]]:
     """The self-collision pairs to check, derived as MoveIt's setup assistant does.
 
     Samples ``n`` uniform configurations and drops a pair when the links are adjacent in
     the chain, when they collide in at least ``always`` of the samples, or when they never
-    collide. Returns the remaining (i, j) index pairs into :data:`LINK_NAMES`.
+    collide. Returns the remaining (i, j) index pairs into the robot's ``link_names``.
     """
-    all_pairs = [(i, j) for i in range(len(LINK_NAMES)) for j in range(i + 1, len(LINK_NAMES))]
-    checker = CollisionChecker(None, self_pairs=all_pairs)
-    transforms = checker.link_transforms(sample_configurations(n, seed))
+    links = robot.link_names
+    all_pairs = [(i, j) for i in range(len(links)) for j in range(i + 1, len(links))]
+    checker = CollisionChecker(None, self_pairs=all_pairs, robot=robot)
+    transforms = checker.link_transforms(robot.sample_configurations(n, seed))
     counts = np.zeros(len(all_pairs))
     for k in range(n):
         for p, (a, b) in enumerate(all_pairs):
             counts[p] += checker._collide(checker._place(a, transforms[k, a]), checker._place(b, transforms[k, b]))
-    adjacent = {(i, i + 1) for i in range(8)} | {(8, 9), (8, 10)}
+    adjacent = robot.chain.adjacent_pairs(links)
     return [pair for pair, c in zip(all_pairs, counts)
-            if pair not in adjacent and 0 < c < always * n]
+            if frozenset((links[pair[0]], links[pair[1]])) not in adjacent and 0 < c < always * n]

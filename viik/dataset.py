@@ -15,9 +15,7 @@ result is byte-identical to an uninterrupted run.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viik.files import atomic_write, atomic_write_text, sha256_file
 from viik.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
 from viik.robot import matrix_to_quaternion, panda, sample_configurations
 from viik.scenes import Scene, scene_hash
@@ -48,11 +47,6 @@ class DatasetSpec:
     processes: int = 2
 
 
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file: names shards in the manifest and model files in the card."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def tcp_poses(q: np.ndarray) -> np.ndarray:
     """(N, 7) float64 [x, y, z, qw, qx, qy, qz] TCP poses of (N, 7) configurations."""
     out = []
@@ -64,9 +58,7 @@ def tcp_poses(q: np.ndarray) -> np.ndarray:
 
 
 def _atomic_save(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: np.savez(tmp, **arrays), suffix=".tmp.npz")
 
 
 def _progress(total: int, desc: str):
@@ -160,9 +152,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 @dataclass

@@ -14,7 +14,7 @@ the value chosen on validation scenes. A calibrated probability is
 sigmoid(score / temperature), also from the model card.
 
 Example:
-    >>> from viik.scene_field import GridSpec
+    >>> from viik.grid import GridSpec
     >>> spec = GridSpec((-1.0, -1.0, -0.1), 0.05, (43, 43, 31))
     >>> free_space = np.full(spec.shape, 0.15, np.float32)
     >>> float(environment_scores(free_space, spec, np.zeros((1, 7)), margin=0.0)[0]) < 0
@@ -25,19 +25,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from viik.scene_field import GridSpec
-from viik.spheres import SphereModel, load_sphere_model
+from viik.grid import GridSpec
+from viik.robot import PANDA, Robot
+from viik.spheres import SphereModel
 
 __all__ = ["interpolate_grid", "environment_scores", "sphere_penetrations", "ENV_SPHERE_LINKS", "ARM_LINKS",
            "HAND_LINKS"]
 
-#: Links scored against the environment: all but panda_link0, which is bolted to the table.
-ENV_SPHERE_LINKS = tuple(range(1, 11))
+#: The Panda's links scored against the environment: all but panda_link0, bolted to the table
+#: (a robot's ``env_links``).
+ENV_SPHERE_LINKS = PANDA.env_links
 #: The arm (links 1-6) differs between the IK solutions of one target; link 7, the hand and
 #: the fingers are rigid with the TCP, so they sit at the target in every solution and are
-#: judged once per target.
-ARM_LINKS = tuple(range(1, 7))
-HAND_LINKS = (7, 8, 9, 10)
+#: judged once per target (a robot's ``arm_links`` and ``tcp_rigid_links``).
+ARM_LINKS = PANDA.arm_links
+HAND_LINKS = PANDA.tcp_rigid_links
 
 
 def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:
@@ -78,16 +80,17 @@ def sphere_penetrations(grid: np.ndarray, spec: GridSpec, transforms: np.ndarray
 
 def environment_scores(grid: np.ndarray, spec: GridSpec, q: np.ndarray, margin: float = 0.0,
                        spheres: SphereModel | None = None, outside: float = 0.15,
-                       transforms: np.ndarray | None = None, links: tuple[int, ...] = ENV_SPHERE_LINKS) -> np.ndarray:
-    """(N,) scores (metres, < 0 predicted free) of (N, 7) configurations; see the module docstring.
+                       transforms: np.ndarray | None = None, links: tuple[int, ...] = ENV_SPHERE_LINKS,
+                       robot: Robot = PANDA) -> np.ndarray:
+    """(N,) scores (metres, < 0 predicted free) of (N, dof) configurations; see the module docstring.
 
     ``transforms`` (N, L, 4, 4), when the caller already has the link frames, skips FK;
     ``links`` restricts the score to some links (indices into the sphere model's links).
     """
-    spheres = spheres or load_sphere_model()
+    spheres = spheres or robot.sphere_model()
     idx = spheres.subset(links)
     if transforms is None:
-        centres = spheres.world_centres(q)[:, idx]
+        centres = spheres.world_centres(q, robot)[:, idx]
     else:
         centres = spheres.world_centres_from_transforms(transforms)[:, idx]
     d = interpolate_grid(grid, spec, centres, outside)

@@ -27,12 +27,13 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from viik.files import atomic_write
 
 __all__ = ["FieldDataSpec", "FIELD_BOX", "generate_field_data", "load_field_data", "FieldData", "sample_query_points"]
 
@@ -155,9 +156,7 @@ def _make_shard(args: tuple[dict, int, str]) -> str:
         arrays["label_scene"].append(np.full(spec.n_labels, local, np.int32))
     stacked = {key: (np.stack(v) if key in ("images", "points", "distance", "robot_q") else
                      np.asarray(v) if key == "image_scene" else np.concatenate(v)) for key, v in arrays.items()}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, scenes=np.array(scenes_json), **stacked)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: np.savez(tmp, scenes=np.array(scenes_json), **stacked), suffix=".tmp.npz")
     return path.name
 
 

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from viik.dequantize import FLOW_DIM
+from viik.dequantize import flow_dim
 from viik.encoder import ImageEncoder
 from viik.flow import ConditionalFlow
 
@@ -51,6 +51,10 @@ class ModelConfig:
     #: field's distance grid (:class:`SceneCode`), which carries the workcell's geometry.
     pathway: str = "mbconv"
     grid_shape: tuple[int, int, int] = (43, 43, 31)
+    #: The robot description (:func:`viik.robot.robot_by_name`) and its joint count: the flow
+    #: has dof + 3 dimensions.
+    robot: str = "franka_panda"
+    dof: int = 7
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -118,7 +122,7 @@ class VisionFlow(nn.Module):
         )
         self.latent_flow = ConditionalFlow(c.latent_dim, POSE_FEATURES, c.latent_blocks, c.latent_hidden,
                                            c.clamp, seed=1)
-        self.flow = ConditionalFlow(FLOW_DIM, POSE_FEATURES + c.latent_dim, c.blocks, c.hidden, c.clamp,
+        self.flow = ConditionalFlow(flow_dim(c.dof), POSE_FEATURES + c.latent_dim, c.blocks, c.hidden, c.clamp,
                                     c.subnet_layers, seed=0)
 
     def image_feature(self, images: torch.Tensor) -> torch.Tensor:
@@ -134,12 +138,12 @@ class VisionFlow(nn.Module):
         return torch.cat([f, z1], dim=-1)
 
     def log_prob(self, x: torch.Tensor, h: torch.Tensor, pose: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-        """log p(x | p, I) (B,) of flow targets x (B, 10), up to the reparameterisation noise."""
+        """log p(x | p, I) (B,) of flow targets x (B, dof + 3), up to the reparameterisation noise."""
         z, logdet = self.flow(x, self.condition(h, pose, eps))
-        return -0.5 * (z * z).sum(-1) - 0.5 * FLOW_DIM * torch.log(torch.tensor(2 * torch.pi)) + logdet
+        return -0.5 * (z * z).sum(-1) - 0.5 * flow_dim(self.config.dof) * torch.log(torch.tensor(2 * torch.pi)) + logdet
 
     def sample(self, h: torch.Tensor, pose: torch.Tensor, z: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-        """Flow outputs x (B, 10) for noise z (B, 10) (already scaled by the temperature)."""
+        """Flow outputs x (B, dof + 3) for noise z (B, dof + 3) (already scaled by the temperature)."""
         return self.flow.inverse(z, self.condition(h, pose, eps))
 
 

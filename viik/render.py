@@ -1,10 +1,6 @@
 """Multi-view RGB rendering of a scene with the robot, offscreen with MuJoCo.
 
-The camera rig is part of the model: :data:`DEFAULT_RIG` has four views around the
-workspace at 128x128. Camera frames follow MuJoCo/OpenGL: x right, y up, the camera looks
-along its -z axis. ``extrinsics`` is the 4x4 camera-to-base transform ``T_base_camera``;
-``intrinsics`` is the pinhole matrix K (pixels, origin top-left, fx = fy =
-(H / 2) / tan(fovy / 2)) of the image as returned (rows top to bottom).
+The camera rig (:mod:`viik.rig`) says where the views are; this module makes the pixels.
 
 Robot links are MuJoCo mocap bodies placed from :mod:`viik.robot`'s FK, so the images and
 the collision labels share one kinematic model. Anti-aliasing is off: renders are
@@ -14,20 +10,16 @@ byte-identical for the same inputs.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from viik.collision import mesh_path  # noqa: E402
-from viik.robot import LINK_NAMES, matrix_to_quaternion, panda, quaternion_to_matrix  # noqa: E402
-from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere  # noqa: E402
+from viik.geometry import matrix_to_quaternion, quaternion_to_matrix
+from viik.rig import DEFAULT_RIG, CameraRig, CameraView
+from viik.robot import PANDA, Robot
+from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 
 __all__ = [
     "CameraView",
@@ -41,80 +33,6 @@ __all__ = [
     "contact_sheet",
 ]
 
-
-@dataclass(frozen=True)
-class CameraView:
-    """One pinhole camera looking from ``position`` at ``target`` (base frame, metres)."""
-
-    name: str
-    position: tuple[float, float, float]
-    target: tuple[float, float, float]
-    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    fovy_deg: float = 60.0
-
-    def rotation(self) -> np.ndarray:
-        """3x3 camera-to-base rotation; columns are the camera's x, y, z axes."""
-        forward = np.subtract(self.target, self.position).astype(float)
-        forward /= np.linalg.norm(forward)
-        x = np.cross(forward, self.up)
-        x /= np.linalg.norm(x)
-        y = np.cross(x, forward)
-        return np.stack([x, y, -forward], axis=1)
-
-    def extrinsics(self) -> np.ndarray:
-        """4x4 ``T_base_camera``."""
-        out = np.eye(4)
-        out[:3, :3] = self.rotation()
-        out[:3, 3] = self.position
-        return out
-
-    def intrinsics(self, width: int, height: int) -> np.ndarray:
-        f = (height / 2) / math.tan(math.radians(self.fovy_deg) / 2)
-        return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-
-
-@dataclass(frozen=True)
-class CameraRig:
-    views: tuple[CameraView, ...]
-    width: int = 128
-    height: int = 128
-
-    @property
-    def names(self) -> list[str]:
-        return [v.name for v in self.views]
-
-    def to_json(self) -> dict:
-        """The rig as the model card stores it."""
-        return {
-            "width": self.width,
-            "height": self.height,
-            "views": [
-                {
-                    **asdict(v),
-                    "intrinsics": v.intrinsics(self.width, self.height).round(6).tolist(),
-                    "extrinsics_T_base_camera": v.extrinsics().round(6).tolist(),
-                }
-                for v in self.views
-            ],
-        }
-
-    @classmethod
-    def from_json(cls, data: dict) -> CameraRig:
-        views = tuple(
-            CameraView(v["name"], tuple(v["position"]), tuple(v["target"]), tuple(v["up"]), v["fovy_deg"])
-            for v in data["views"]
-        )
-        return cls(views, int(data["width"]), int(data["height"]))
-
-
-DEFAULT_RIG = CameraRig(
-    (
-        CameraView("front", (1.7, 0.0, 1.0), (0.3, 0.0, 0.3)),
-        CameraView("left", (0.5, 1.5, 1.0), (0.3, 0.0, 0.35)),
-        CameraView("right", (0.5, -1.5, 1.0), (0.3, 0.0, 0.35)),
-        CameraView("top", (0.9, 0.0, 2.2), (0.25, 0.0, 0.2), up=(1.0, 0.0, 0.0)),
-    )
-)
 
 ROBOT_COLOUR = "0.93 0.93 0.93 1"
 HAND_COLOUR = "0.25 0.25 0.28 1"
@@ -156,19 +74,38 @@ def _geom_xml(obstacle, index: int) -> tuple[str, str]:
     raise TypeError(f"unsupported obstacle type {type(obstacle).__name__}")
 
 
-def build_mjcf(scene: Scene, rig: CameraRig = DEFAULT_RIG) -> str:
+def _link_assets(robot: Robot) -> tuple[list[str], list[str]]:
+    """(mesh assets, mesh name per link): a mesh file once per file, other geometry inline."""
+    assets, names, files = [], [], {}
+    for i, link in enumerate(robot.link_names):
+        path = robot.mesh_file(link)
+        g = robot.geometry[link]
+        if path is not None and np.allclose(g.origin, np.eye(4)) and np.allclose(g.scale, 1):
+            if path not in files:
+                files[path] = f"robotmesh{len(files)}"
+                assets.append(f'<mesh name="{files[path]}" file="{path}"/>')
+            names.append(files[path])
+        else:
+            mesh = robot.link_mesh(link)
+            names.append(f"robotlink{i}")
+            assets.append(f'<mesh name="robotlink{i}" vertex="{_fmt(mesh.vertices.ravel())}" '
+                          f'face="{_fmt(mesh.faces.ravel())}"/>')
+    return assets, names
+
+
+def build_mjcf(scene: Scene, rig: CameraRig = DEFAULT_RIG, robot: Robot = PANDA) -> str:
     """MJCF of the scene, the robot's links as mocap bodies and the rig's cameras."""
-    assets, geoms = [], []
-    for name in dict.fromkeys(mesh_path(link).name for link in LINK_NAMES):
-        assets.append(f'<mesh name="{name[:-4]}" file="{mesh_path("panda_link0").parent / name}"/>')
+    assets, meshes = _link_assets(robot)
+    geoms = []
     for i, obstacle in enumerate(scene.obstacles):
         asset, geom = _geom_xml(obstacle, i)
         assets.append(asset)
         geoms.append(geom)
     bodies = []
-    for link in LINK_NAMES:
-        colour = HAND_COLOUR if link in ("panda_hand", "panda_leftfinger", "panda_rightfinger") else ROBOT_COLOUR
-        mesh = mesh_path(link).name[:-4]
+    # The end effector (the TCP-rigid links past the flange link) is drawn dark, as on the real arm.
+    dark = set(robot.tcp_rigid_links[1:])
+    for i, (link, mesh) in enumerate(zip(robot.link_names, meshes)):
+        colour = HAND_COLOUR if i in dark else ROBOT_COLOUR
         bodies.append(
             f'<body name="{link}" mocap="true"><geom type="mesh" mesh="{mesh}" rgba="{colour}" '
             f'contype="0" conaffinity="0"/></body>'
@@ -207,9 +144,9 @@ class SceneRenderer:
         (128, 128, 3)
     """
 
-    def __init__(self, scene: Scene, rig: CameraRig = DEFAULT_RIG) -> None:
-        self.scene, self.rig = scene, rig
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(scene, rig))
+    def __init__(self, scene: Scene, rig: CameraRig = DEFAULT_RIG, robot: Robot = PANDA) -> None:
+        self.scene, self.rig, self.robot = scene, rig, robot
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(scene, rig, robot))
         self.data = mujoco.MjData(self.model)
         self._renderer = mujoco.Renderer(self.model, rig.height, rig.width)
         self._cam_pos = self.model.cam_pos.copy()
@@ -221,8 +158,7 @@ class SceneRenderer:
         self._renderer.close()
 
     def _pose_robot(self, q: np.ndarray) -> None:
-        with torch.no_grad():
-            T = panda(torch.float64).link_transforms(np.asarray(q, float).reshape(1, 7)).numpy()[0]
+        T = self.robot.link_transforms(np.asarray(q, float).reshape(1, self.robot.dof))[0]
         self.data.mocap_pos[:] = T[:, :3, 3]
         self.data.mocap_quat[:] = matrix_to_quaternion(T[:, :3, :3])
 

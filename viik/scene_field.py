@@ -23,7 +23,7 @@ links. The service evaluates d once per image set on a regular grid over
 by their link spheres against it (:mod:`viik.env_score`).
 
 Example:
-    >>> from viik.render import DEFAULT_RIG
+    >>> from viik.rig import DEFAULT_RIG
     >>> field = SceneField(DEFAULT_RIG, SceneFieldConfig(width=8))
     >>> images = torch.zeros(1, 4, 3, 128, 128, dtype=torch.uint8)
     >>> field(images, torch.zeros(1, 5, 3)).shape
@@ -38,7 +38,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from viik.render import CameraRig
+from viik.grid import GridSpec, grid_points
+from viik.rig import CameraRig
 
 __all__ = ["SceneFieldConfig", "SceneField", "grid_points", "GridSpec"]
 
@@ -53,33 +54,6 @@ class SceneFieldConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-@dataclass(frozen=True)
-class GridSpec:
-    """Grid nodes lo + i * step for i = 0..shape-1 along each axis (metres)."""
-
-    lo: tuple[float, float, float]
-    step: float
-    shape: tuple[int, int, int]
-
-    @classmethod
-    def over_box(cls, lo: np.ndarray, hi: np.ndarray, step: float) -> GridSpec:
-        shape = tuple(int(round((top - bottom) / step)) + 1 for bottom, top in zip(lo, hi))
-        return cls(tuple(float(v) for v in lo), float(step), shape)
-
-    def to_json(self) -> dict:
-        return {"lo": list(self.lo), "step": self.step, "shape": list(self.shape)}
-
-    @classmethod
-    def from_json(cls, data: dict) -> GridSpec:
-        return cls(tuple(data["lo"]), float(data["step"]), tuple(data["shape"]))
-
-
-def grid_points(spec: GridSpec) -> np.ndarray:
-    """(X*Y*Z, 3) node positions of the grid, x slowest, z fastest (C order of (X, Y, Z))."""
-    axes = [spec.lo[i] + spec.step * np.arange(spec.shape[i]) for i in range(3)]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
 def _norm(channels: int) -> nn.GroupNorm:

@@ -31,11 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.chain import UrdfChain
-from viik.robot import LINK_NAMES, URDF_PATH
+from viik.robot import PANDA, Robot
 
 __all__ = ["SphereModel", "load_sphere_model", "fit_sphere_model", "SPHERES_PER_LINK", "SPHERE_MODEL_PATH",
-           "SCORING_SPHERE_MODEL_PATH"]
+           "SCORING_SPHERE_MODEL_PATH", "spheres_for_link"]
 
 SPHERE_MODEL_PATH = Path(__file__).parent / "assets" / "panda_spheres.json"
 #: The finer model the environment score uses (twice the spheres, minimax centres: radii about
@@ -43,7 +42,7 @@ SPHERE_MODEL_PATH = Path(__file__).parent / "assets" / "panda_spheres.json"
 #: the coarse one, whose fewer sphere pairs are cheaper to test.
 SCORING_SPHERE_MODEL_PATH = Path(__file__).parent / "assets" / "panda_spheres_scoring.json"
 
-#: Spheres per link, in LINK_NAMES order: more where links are long or oddly shaped.
+#: Spheres per link of the Panda, in its link order: more where links are long or oddly shaped.
 SPHERES_PER_LINK = {
     "panda_link0": 4, "panda_link1": 5, "panda_link2": 5, "panda_link3": 5, "panda_link4": 5,
     "panda_link5": 7, "panda_link6": 5, "panda_link7": 4, "panda_hand": 6,
@@ -61,10 +60,6 @@ class SphereModel:
     radii: np.ndarray
 
     @functools.cached_property
-    def _chain(self) -> UrdfChain:
-        return UrdfChain.from_file(URDF_PATH)
-
-    @functools.cached_property
     def _groups(self) -> list[tuple[int, np.ndarray]]:
         return [(int(li), np.flatnonzero(self.link == li)) for li in np.unique(self.link)]
 
@@ -77,9 +72,9 @@ class SphereModel:
                 transforms[:, li, None, :3, 3]
         return out
 
-    def world_centres(self, q: np.ndarray) -> np.ndarray:
-        """(N, S, 3) sphere centres of (N, 7) configurations."""
-        return self.world_centres_from_transforms(self._chain.link_transforms(q, self.links))
+    def world_centres(self, q: np.ndarray, robot: Robot = PANDA) -> np.ndarray:
+        """(N, S, 3) sphere centres of (N, dof) configurations of ``robot``."""
+        return self.world_centres_from_transforms(robot.chain.link_transforms(np.asarray(q, float), self.links))
 
     def subset(self, links: tuple[int, ...]) -> np.ndarray:
         """Indices of the spheres on the given link indices."""
@@ -127,23 +122,31 @@ def _minimax_centre(points: np.ndarray, iterations: int = 200) -> np.ndarray:
     return x
 
 
-def fit_sphere_model(samples: int = 4000, seed: int = 0, multiplier: int = 1, minimax: bool = False) -> SphereModel:
+def spheres_for_link(robot: Robot, name: str) -> int:
+    """Spheres for one link: :data:`SPHERES_PER_LINK` for the Panda, else one per 6 cm of the
+    mesh's longest extent (2 to 8)."""
+    if name in SPHERES_PER_LINK:
+        return SPHERES_PER_LINK[name]
+    extent = float(np.ptp(robot.link_mesh(name).vertices, axis=0).max())
+    return int(np.clip(round(extent / 0.06), 2, 8))
+
+
+def fit_sphere_model(robot: Robot = PANDA, samples: int = 4000, seed: int = 0, multiplier: int = 1,
+                     minimax: bool = False) -> SphereModel:
     """Fit the covering described in the module docstring to every link's mesh.
 
-    ``multiplier`` scales :data:`SPHERES_PER_LINK`; ``minimax`` moves each cluster's centre to
+    ``multiplier`` scales :func:`spheres_for_link`; ``minimax`` moves each cluster's centre to
     its smallest enclosing sphere's (smaller radii than the cluster mean's).
     """
     import trimesh
 
-    from viik.collision import link_mesh
-
     rng = np.random.default_rng(seed)
     link_index, centres, radii = [], [], []
-    for li, name in enumerate(LINK_NAMES):
-        mesh = link_mesh(name)
+    for li, name in enumerate(robot.link_names):
+        mesh = robot.link_mesh(name)
         surface, _ = trimesh.sample.sample_surface(mesh, samples, seed=int(rng.integers(2**31)))
         points = np.concatenate([surface, mesh.vertices])
-        c = _kmeans(points, multiplier * SPHERES_PER_LINK[name], rng)
+        c = _kmeans(points, multiplier * spheres_for_link(robot, name), rng)
         if minimax:
             assign = np.linalg.norm(points[:, None] - c[None], axis=-1).argmin(1)
             c = np.array([_minimax_centre(points[assign == j]) if (assign == j).any() else c[j] for j in range(len(c))])
@@ -156,7 +159,7 @@ def fit_sphere_model(samples: int = 4000, seed: int = 0, multiplier: int = 1, mi
         link_index += [li] * int(keep.sum())
         centres.append(c[keep])
         radii.append(r[keep])
-    return SphereModel(LINK_NAMES, np.array(link_index), np.concatenate(centres), np.concatenate(radii))
+    return SphereModel(robot.link_names, np.array(link_index), np.concatenate(centres), np.concatenate(radii))
 
 
 if __name__ == "__main__":  # python -m viik.spheres: refit and write both frozen models

@@ -12,7 +12,6 @@ end, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 
 from viik.dataset import TrainingData, load_dataset
 from viik.dequantize import build_targets, split_samples
+from viik.files import atomic_write
 from viik.model import ModelConfig, VisionFlow, count_parameters
 from viik.robot import denormalize_joints, panda, pose_errors
 from viik.schedule import warmup_cosine
@@ -79,9 +79,7 @@ def load_checkpoint(path: Path, map_location: str = "cpu") -> tuple[VisionFlow, 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
     """torch.save through a temporary file and a rename: a killed run never leaves half a checkpoint."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 class _Batches:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from viik.field_data import FIELD_BOX, FieldData, load_field_data
-from viik.render import DEFAULT_RIG, CameraRig
+from viik.rig import DEFAULT_RIG, CameraRig
 from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
 from viik.schedule import warmup_cosine
 from viik.train import save_checkpoint
