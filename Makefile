@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml client/pyproject.toml | $(SYSTEM_STAMP)
 	$(BIN)/pip install -q --upgrade pip
 	# torch first and pinned: its CPU wheel; an unpinned torch would pull a CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,bench,examples]' -e ./client
+	$(BIN)/pip install -q -e '.[serve,train,dev,bench,examples]' -e ./client
 	touch $@
 
 install: $(SYSTEM_STAMP) $(STAMP)
@@ -86,7 +86,7 @@ docs: install
 	$(BIN)/python -m bench.figures
 
 openapi: install
-	$(BIN)/python -m service.openapi
+	$(BIN)/python -m viik.service.openapi
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

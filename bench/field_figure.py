@@ -22,8 +22,8 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from service.engine import Engine
     from viik.evaluate import held_out_workcells
+    from viik.inference.engine import Engine
     from viik.render import render_views, stack_views
     from viik.scene_field import grid_points
     from viik.sdf import scene_distance

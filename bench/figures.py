@@ -39,11 +39,11 @@ def main(argv: list[str] | None = None) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from viik.service.settings import DEFAULT_MODEL_DIR
 
-    from service.engine import Engine
-    from service.settings import DEFAULT_MODEL_DIR
-    from service.verify import verify_configurations
     from viik.collision import CollisionChecker
+    from viik.inference.engine import Engine
+    from viik.inference.verify import verify_configurations
     from viik.refine import refine_samples
     from viik.render import SceneRenderer, stack_views
     from viik.robot import panda, sample_configurations

@@ -28,10 +28,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     import pytracik
+    from viik.service.settings import DEFAULT_MODEL_DIR
 
-    from service.engine import Engine
-    from service.settings import DEFAULT_MODEL_DIR
-    from service.verify import checker_for, verify_configurations
+    from viik.inference.engine import Engine
+    from viik.inference.verify import checker_for, verify_configurations
     from viik.refine import refine_samples
     from viik.render import SceneRenderer, stack_views
     from viik.robot import JOINT_LOWER, JOINT_UPPER, URDF_PATH, matrix_to_quaternion, panda, sample_configurations

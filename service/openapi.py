@@ -6,8 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from service.app import create_app
-from service.settings import Settings
+from viik.service.app import create_app
+from viik.service.settings import Settings
 
 __all__ = ["openapi_document", "main"]
 

@@ -2,45 +2,27 @@
 
 from __future__ import annotations
 
-import math
-from typing import Annotated
-
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from viik.geometry import Finite, Orientation, Pose
 from viik.scenes import Scene
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+__all__ = ["Finite", "Orientation", "Pose", "TargetPose", "SolveOptions", "SolveRequest", "PoseResult", "Timings",
+           "SolveResponse", "ErrorItem", "ErrorResponse", "Health", "Readiness"]
 
+# Responses forbid undeclared fields: the service validates every body it sends against
+# these models, so a field added in code but not here fails the tests instead of drifting.
+_RESPONSE = ConfigDict(extra="forbid")
 
-class Orientation(BaseModel):
-    """Unit quaternion with named fields; non-unit ones are normalised, zero ones rejected."""
-
-    model_config = ConfigDict(extra="forbid")
-    w: Finite
-    x: Finite
-    y: Finite
-    z: Finite
-
-    @model_validator(mode="after")
-    def _normalise(self) -> Orientation:
-        norm = math.sqrt(self.w**2 + self.x**2 + self.y**2 + self.z**2)
-        if not norm > 1e-9:
-            raise ValueError("quaternion must not be zero")
-        self.w, self.x, self.y, self.z = self.w / norm, self.x / norm, self.y / norm, self.z / norm
-        return self
-
-
-class TargetPose(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    position: tuple[Finite, Finite, Finite] = Field(description="[x, y, z] in metres, robot base frame")
-    orientation: Orientation
+#: A target pose on the wire (:class:`viik.geometry.Pose`): position [x, y, z] m, orientation {w, x, y, z}.
+TargetPose = Pose
 
 
 class SolveOptions(BaseModel):
     """Everything of a solve request except the images."""
 
     model_config = ConfigDict(extra="forbid")
-    poses: list[TargetPose] = Field(min_length=1, max_length=64)
+    poses: list[Pose] = Field(min_length=1, max_length=64)
     num_solutions: int = Field(1000, ge=1, le=10000)
     collision_free_only: bool = False
     refine: bool = False
@@ -72,6 +54,7 @@ class SolveRequest(SolveOptions):
 
 
 class PoseResult(BaseModel):
+    model_config = _RESPONSE
     configurations: list[list[float]] = Field(description="n x 7 joint angles, radians")
     self_collision_score: list[float] = Field(
         description="the flow's self-collision flag output for the raw sample (the paper's score); < 0 means "
@@ -98,6 +81,7 @@ class PoseResult(BaseModel):
 
 
 class Timings(BaseModel):
+    model_config = _RESPONSE
     decode: float
     encode: float
     sample: float
@@ -108,6 +92,7 @@ class Timings(BaseModel):
 
 
 class SolveResponse(BaseModel):
+    model_config = _RESPONSE
     model: str
     results: list[PoseResult]
     timings_ms: Timings
@@ -115,10 +100,23 @@ class SolveResponse(BaseModel):
 
 
 class ErrorItem(BaseModel):
+    model_config = _RESPONSE
     field: str
     message: str
 
 
 class ErrorResponse(BaseModel):
+    model_config = _RESPONSE
     error: str
     detail: list[ErrorItem]
+
+
+class Health(BaseModel):
+    model_config = _RESPONSE
+    status: str = Field(description="'alive' while the process serves requests")
+
+
+class Readiness(BaseModel):
+    model_config = _RESPONSE
+    status: str = Field(description="'ready' once the model is loaded and warmed up")
+    model: str

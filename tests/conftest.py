@@ -43,8 +43,9 @@ def tiny_model(seed: int = 0, **overrides):
 
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory) -> Path:
-    from export import export_model, parity_check, write_model_card
-    from export.cli import field_card_section
+    from viik.export import export_model, parity_check, write_model_card
+    from viik.export.cli import field_card_section
+
     from viik.field_data import FIELD_BOX
     from viik.render import DEFAULT_RIG
     from viik.scene_field import GridSpec

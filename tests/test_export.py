@@ -7,9 +7,9 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from viik.export import export_model, load_model_card, parity_check
+from viik.export.cli import export_checkpoint
 
-from export import export_model, load_model_card, parity_check
-from export.cli import export_checkpoint
 from tests.conftest import tiny_field, tiny_model
 
 
@@ -34,7 +34,7 @@ def test_field_model_without_its_field_is_refused(tmp_path):
 
 
 def test_dynamic_batch(tiny_model_dir):
-    card = load_model_card(tiny_model_dir)
+    card = load_model_card(tiny_model_dir).to_json()
     sampler = ort.InferenceSession(str(tiny_model_dir / card["files"]["sampler"]["path"]))
     encoder = ort.InferenceSession(str(tiny_model_dir / card["files"]["encoder"]["path"]))
     h = encoder.run(None, {"images": np.zeros((3, 4, 3, 128, 128), np.uint8)})[0]
@@ -47,9 +47,9 @@ def test_dynamic_batch(tiny_model_dir):
 
 
 def test_model_card_contents(tiny_model_dir):
-    card = load_model_card(tiny_model_dir)
+    card = load_model_card(tiny_model_dir).to_json()
     for key in ("model_id", "rig", "normalisation", "robot", "architecture", "files", "training", "parity"):
-        assert key in card
+        assert card[key] or key == "parity"
     assert card["robot"]["tcp"]["link"] == "panda_hand_tcp" and len(card["robot"]["joint_names"]) == 7
     assert len(card["rig"]["views"]) == 4 and card["rig"]["views"][0]["intrinsics"][0][2] == 64
     assert all(len(f["sha256"]) == 64 for f in card["files"].values())

@@ -1,6 +1,6 @@
 """openapi.json at the repository root is what the app generates (regenerate: make openapi)."""
 
-from service.openapi import DEFAULT_PATH, openapi_document
+from viik.service.openapi import DEFAULT_PATH, openapi_document
 
 
 def test_committed_openapi_is_current():
@@ -11,6 +11,6 @@ def test_solve_documents_both_content_types():
     import json
 
     spec = json.loads(openapi_document())
-    content = spec["paths"]["/solve"]["post"]["requestBody"]["content"]
+    content = spec["paths"]["/v1/solve"]["post"]["requestBody"]["content"]
     assert {"application/json", "multipart/form-data"} <= set(content)
     assert "SolveRequest" in spec["components"]["schemas"]

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from viik.service import Settings, create_app
 
-from service import Settings, create_app
-from service.engine import Engine, pose_matrix
-from service.verify import verify_configurations
 from tests.test_robot import reference_tcp
+from viik.inference.engine import Engine, pose_matrix
+from viik.inference.verify import verify_configurations
 from viik.scenes import load_scene
 
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
@@ -241,7 +241,7 @@ def test_multipart_without_request_part_is_named(engine, images):
 def test_model_hash_mismatch_is_refused(tiny_model_dir, tmp_path):
     import shutil
 
-    from export.model_card import ModelCardError
+    from viik.inference.model_card import ModelCardError
 
     copy = tmp_path / "m"
     shutil.copytree(tiny_model_dir, copy)

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
+from viik.export import load_model_card
 
-from export import load_model_card
 from tests.conftest import SHIPPED_MODEL
 from tests.test_robot import reference_tcp
 
@@ -13,7 +13,7 @@ pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL / "model.json").exists(), rea
 
 
 def test_card_and_hashes():
-    card = load_model_card(SHIPPED_MODEL)
+    card = load_model_card(SHIPPED_MODEL).to_json()
     assert card["model_id"] == "viik-panda-default"
     assert card["training"]["steps"] > 0 and card["evaluation"]
     assert card["architecture"]["pathway"] == "field" and card["scene_field"]["score"]["calibration"]
@@ -22,8 +22,9 @@ def test_card_and_hashes():
 
 
 def test_rendered_request_gets_1000_refined_solutions(rendered_views):
-    from service.engine import Engine, pose_matrix
-    from service.images import cache_key, decode_views
+    from viik.service.images import cache_key, decode_views
+
+    from viik.inference.engine import Engine, pose_matrix
 
     engine = Engine(SHIPPED_MODEL, threads=1)
     meta = json.loads((rendered_views / "views.json").read_text())
@@ -45,7 +46,7 @@ def test_rendered_request_gets_1000_refined_solutions(rendered_views):
 
 @pytest.fixture(scope="module")
 def shipped():
-    from service.engine import Engine
+    from viik.inference.engine import Engine
 
     return Engine(SHIPPED_MODEL, threads=2, cache_size=0)
 

@@ -14,11 +14,11 @@ __all__ = ["main"]
 
 def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:
     from viik.collision import CollisionChecker
-    from viik.robot import sample_configurations
+    from viik.robot import PANDA
     from viik.scenes import load_scene
 
-    q = sample_configurations(samples, seed)
-    transforms = CollisionChecker.link_transforms(q)
+    q = PANDA.sample_configurations(samples, seed)
+    transforms = PANDA.link_transforms(q)
     rows = []
     self_flags = CollisionChecker(None).self_collision_from_transforms(transforms, q)
     for sid in scene_ids:
@@ -179,7 +179,7 @@ def cmd_field_condition(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from export.cli import export_checkpoint
+    from viik.export.cli import export_checkpoint
     from viik.train import CheckpointError
 
     try:
@@ -219,15 +219,13 @@ def cmd_calibrate(args) -> int:
 def cmd_serve(args) -> int:
     import uvicorn
 
-    from export.model_card import ModelCardError
-    from service import Settings, create_app
+    from viik.inference import ModelCardError, load_model_card
+    from viik.service import Settings, create_app
 
     overrides = {"model_dir": Path(args.model)} if args.model else {}
     settings = Settings(**overrides)
     try:
-        from export.model_card import load_model_card
-
-        load_model_card(settings.model_dir)
+        load_model_card(settings.model_dir).robot_description(settings.model_dir)
     except ModelCardError as exc:
         raise SystemExit(f"error: {exc}") from None
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning", access_log=False)

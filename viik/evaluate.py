@@ -31,12 +31,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from viik.collision import CollisionChecker
+from viik.files import atomic_write_text
 from viik.metrics import free_set_figures, roc_auc
 from viik.render import SceneRenderer, stack_views
-from viik.robot import panda, sample_configurations
+from viik.robot import PANDA, sample_configurations
 from viik.scenes import Scene, builtin_scene_ids, generate_workcell, load_scene
 
 __all__ = ["evaluate_model", "EvaluationError", "diversity", "held_out_workcells", "markdown_tables",
@@ -178,8 +178,7 @@ def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int
     codes = {"own": engine.encode_images(images["own"])}
     encode_ms = 1000 * (time.perf_counter() - t0)
     codes["other"], codes["blank"] = engine.encode_images(images["other"]), engine.encode_images(images["blank"])
-    with torch.no_grad():
-        targets = panda(torch.float64).tcp_transform(targets_q).numpy()
+    targets = engine.robot.tcp_transform(targets_q)
     base = CollisionChecker(scene).check(sample_configurations(5000, rng))
     variants = {name: _variant(engine, code, scene, targets, samples, seed) for name, code in codes.items()}
     own = variants["own"]
@@ -304,8 +303,8 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
                    threads: int = 2, scenes: list[str] | None = None, unseen: int = 24, write_card: bool = False,
                    log=print) -> dict:
     """Run the protocol of the module docstring; writes evaluation.json and evaluation.md into ``out``."""
-    from export.model_card import MODEL_CARD, ModelCardError
-    from service.engine import Engine
+    from viik.inference.engine import Engine
+    from viik.inference.model_card import MODEL_CARD, ModelCardError
 
     try:
         engine = Engine(Path(model_dir), threads=threads, cache_size=0)
@@ -342,7 +341,7 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
         card_path = Path(model_dir) / MODEL_CARD
         card = json.loads(card_path.read_text())
         card["evaluation"] = result["summary"]
-        card_path.write_text(json.dumps(card, indent=1) + "\n")
+        atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
     return result
 
 
@@ -359,8 +358,8 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     low base rate), while keeping at least ``min_kept`` of the truly free; if none does all
     three, the largest margin that still keeps ``min_kept``.
     """
-    from export.model_card import MODEL_CARD
-    from service.engine import Engine
+    from viik.inference.engine import Engine
+    from viik.inference.model_card import MODEL_CARD
 
     engine = Engine(Path(model_dir), threads=threads, cache_size=0)
     rng = np.random.default_rng(seed)
@@ -369,8 +368,7 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
         scene = generate_workcell(i)
         targets_q = _free_targets(scene, poses + 1, rng)
         code = engine.encode_images(_image_set(scene, engine.rig, rng, targets_q[0]))
-        with torch.no_grad():
-            targets = panda(torch.float64).tcp_transform(targets_q[1:]).numpy()
+        targets = PANDA.tcp_transform(targets_q[1:])
         for k, T in enumerate(targets):
             (sol,), _ = engine.solve(code, [T], samples, refine=True, verify=True, scene=scene, seed=seed + k)
             scores.append(engine.env_scores(code, sol.configurations, margin=0.0))
@@ -396,5 +394,5 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
         card = json.loads(card_path.read_text())
         card["scene_field"]["score"]["margin_m"] = chosen["margin_m"]
         card["scene_field"]["score"]["calibration"] = result
-        card_path.write_text(json.dumps(card, indent=1) + "\n")
+        atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
     return result

@@ -125,16 +125,15 @@ class Orientation(BaseModel):
 
     @model_validator(mode="after")
     def _normalise(self) -> Orientation:
-        parts = (self.w, self.x, self.y, self.z)
-        big = max(abs(v) for v in parts)
-        if not big > 0:
+        try:
+            norm = math.sqrt(self.w * self.w + self.x * self.x + self.y * self.y + self.z * self.z)
+        except OverflowError:
+            norm = math.inf
+        if math.isinf(norm):   # squares of components near 1e154 overflow; hypot scales internally
+            norm = math.hypot(self.w, self.x, self.y, self.z)
+        if not norm > 1e-9:
             raise ValueError("quaternion must not be zero")
-        # Scale by the largest component first: squaring 1e200 would overflow to inf.
-        scaled = [v / big for v in parts]
-        norm = math.sqrt(sum(v * v for v in scaled))
-        if big * norm < 1e-9:
-            raise ValueError("quaternion must not be zero")
-        self.w, self.x, self.y, self.z = (v / norm for v in scaled)
+        self.w, self.x, self.y, self.z = self.w / norm, self.x / norm, self.y / norm, self.z / norm
         return self
 
     def as_wxyz(self) -> np.ndarray:

@@ -25,6 +25,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from viik.geometry import Finite, Orientation, pose_matrix
+
 __all__ = [
     "Orientation",
     "Box",
@@ -53,48 +55,30 @@ DATA_DIR = Path(__file__).parent / "scenes_data"
 FAMILIES = ("table", "bookshelf", "bin", "cage", "kitchen")
 ClutterLevel = Literal["low", "medium", "high"]
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 Colour = Annotated[list[Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]], Field(min_length=3, max_length=4)]
 
 
-class Orientation(BaseModel):
-    """A quaternion with named fields; normalised on input, rejected when zero."""
+class ShapeOrientation(Orientation):
+    """A shape's orientation: :class:`viik.geometry.Orientation` whose fields default to the identity."""
 
-    model_config = ConfigDict(extra="forbid")
     w: Finite = 1.0
     x: Finite = 0.0
     y: Finite = 0.0
     z: Finite = 0.0
-
-    @model_validator(mode="after")
-    def _normalise(self) -> Orientation:
-        norm = math.sqrt(self.w**2 + self.x**2 + self.y**2 + self.z**2)
-        if norm < 1e-9:
-            raise ValueError("orientation quaternion must not be zero")
-        self.w, self.x, self.y, self.z = self.w / norm, self.x / norm, self.y / norm, self.z / norm
-        return self
-
-    def as_wxyz(self) -> np.ndarray:
-        return np.array([self.w, self.x, self.y, self.z])
 
 
 class _Shape(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str | None = None
     position: Vec3 = (0.0, 0.0, 0.0)
-    orientation: Orientation = Field(default_factory=Orientation)
+    orientation: ShapeOrientation = Field(default_factory=ShapeOrientation)
     color: Colour = Field(default_factory=lambda: [0.6, 0.6, 0.6])
 
     def transform(self) -> np.ndarray:
         """4x4 pose of the shape's frame in the base frame."""
-        from viik.robot import quaternion_to_matrix
-
-        out = np.eye(4)
-        out[:3, :3] = quaternion_to_matrix(self.orientation.as_wxyz()[None])[0]
-        out[:3, 3] = self.position
-        return out
+        return pose_matrix(self.position, self.orientation.as_wxyz())
 
 
 class Box(_Shape):

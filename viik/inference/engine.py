@@ -1,7 +1,8 @@
 """The inference engine: ONNX sessions, the image cache, sampling, refine, scores, verify.
 
-Plain functions and one class, no web framework: the routes in :mod:`service.app` are
-thin wrappers, and tests call the engine directly.
+Plain functions and one class, no web framework: the routes of :mod:`viik.service` are
+thin wrappers, evaluation and the benchmarks call the engine directly, and none of it
+needs torch. Everything robot-specific comes from the model card's robot description.
 
 Per image set the encoder gives an :class:`ImageCode`: the flow's image feature and, for
 models with a scene field, the workcell's predicted distance grid; both are cached by a
@@ -30,23 +31,18 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
-import torch
 
-from export.model_card import load_model_card
-from service.verify import checker_for, checker_lock, verify_configurations
 from viik.analytic_ik import reflect_into
-from viik.chain import UrdfChain
-from viik.dequantize import FLOW_DIM
-from viik.env_score import ARM_LINKS, ENV_SPHERE_LINKS, HAND_LINKS, environment_scores, sphere_penetrations
+from viik.env_score import environment_scores, sphere_penetrations
+from viik.geometry import pose7, pose_matrix
+from viik.inference.model_card import load_model_card
+from viik.inference.verify import checker_for, checker_lock, verify_configurations
 from viik.refine import refine_samples
-from viik.rig import CameraRig
-from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES, TCP_LINK, URDF_PATH, quaternion_to_matrix
-from viik.scene_field import GridSpec
 from viik.scenes import Scene
-from viik.spheres import SphereModel, load_sphere_model
+from viik.spheres import SphereModel
 
 __all__ = ["Engine", "PoseSolution", "FeatureCache", "ImageCode", "SOLUTION_POSITION_TOLERANCE_M",
-           "SOLUTION_ANGULAR_TOLERANCE_RAD"]
+           "SOLUTION_ANGULAR_TOLERANCE_RAD", "pose_matrix"]
 
 #: What counts as a solution of the target after refinement (the service's 1 mm / 0.5° claim).
 SOLUTION_POSITION_TOLERANCE_M = 1e-3
@@ -91,7 +87,7 @@ class ImageCode:
 
 @dataclass
 class PoseSolution:
-    configurations: np.ndarray          # (n, 7)
+    configurations: np.ndarray          # (n, dof)
     self_score: np.ndarray              # (n,) the flow's self-collision flag output (paper)
     env_score: np.ndarray               # (n,) predicted env score of the returned configuration
     flow_env_score: np.ndarray | None = None   # (n,) the flow's env flag output (paper), of the raw sample
@@ -106,44 +102,40 @@ class PoseSolution:
     drawn: int = 0                             # samples drawn over all rounds
 
 
-def pose_matrix(position, wxyz) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = quaternion_to_matrix(np.asarray(wxyz, float)[None])[0]
-    out[:3, 3] = position
-    return out
-
-
 class Engine:
     """A loaded model: ``encode`` images once, ``solve`` poses many times."""
 
     def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8) -> None:
         self.model_dir = Path(model_dir)
         self.card = load_model_card(self.model_dir)
-        self.model_id = self.card["model_id"]
-        self.rig = CameraRig.from_json(self.card["rig"])
-        self.latent_dim = int(self.card["onnx"]["latent_dim"])
+        self.model_id = self.card.model_id
+        # The robot and its limits are the model's (the card's), never a module constant.
+        self.robot = self.card.robot_description(self.model_dir)
+        if self.card.flow_dim != self.robot.dof + 3:
+            raise ValueError(f"{self.model_dir}: flow_dim {self.card.flow_dim} does not fit {self.robot.dof} joints")
+        self.rig = self.card.camera_rig()
+        self.latent_dim = self.card.onnx.latent_dim
         self.max_rounds = max_rounds
         # Scale of the flow's base noise z ~ N(0, T^2 I): lower T trades diversity for
         # raw accuracy (IKFlow's latent-scale knob). The model card sets the default.
-        self.temperature = float(self.card.get("sampling", {}).get("temperature", 1.0))
-        field = self.card.get("scene_field")
-        self.field_spec = GridSpec.from_json(field["grid"]) if field else None
-        self.env_margin = float(field["score"]["margin_m"]) if field else 0.0
-        self.env_probability_scale = float(field["score"].get("probability_scale_m", 0.01)) if field else 0.01
-        self.field_truncation = float(field["truncation_m"]) if field else 0.15
-        self.spheres = SphereModel.from_json(field["spheres"]) if field else load_sphere_model()
+        self.temperature = self.card.sampling.temperature
+        field = self.card.scene_field
+        self.field_spec = self.card.grid_spec()
+        self.env_margin = field.score.margin_m if field else 0.0
+        self.env_probability_scale = field.score.probability_scale_m if field else 0.01
+        self.field_truncation = field.truncation_m if field else 0.15
+        self.spheres = SphereModel.from_json(field.spheres) if field and field.spheres else \
+            self.robot.sphere_model(scoring=True)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        files = self.card["files"]
-        self._encoder = ort.InferenceSession(str(self.model_dir / files["encoder"]["path"]), options,
+        files = self.card.files
+        self._encoder = ort.InferenceSession(str(self.model_dir / files["encoder"].path), options,
                                              providers=["CPUExecutionProvider"])
-        self._sampler = ort.InferenceSession(str(self.model_dir / files["sampler"]["path"]), options,
+        self._sampler = ort.InferenceSession(str(self.model_dir / files["sampler"].path), options,
                                              providers=["CPUExecutionProvider"])
-        torch.set_num_threads(threads)
         self.cache = FeatureCache(cache_size)
-        self._chain = UrdfChain.from_file(URDF_PATH)
-        self._frames = LINK_NAMES + (TCP_LINK,)
+        self._n_links = len(self.robot.link_names)
         self.ready = False
 
     @property
@@ -154,7 +146,7 @@ class Engine:
         """One encode and one full solve, so the first request pays no lazy initialisation."""
         images = np.zeros((len(self.rig.views), 3, self.rig.height, self.rig.width), np.uint8)
         code = self.encode_images(images)
-        T = pose_matrix([0.4, 0.0, 0.4], [0.0, 1.0, 0.0, 0.0])
+        T = self.robot.tcp_transform(self.robot.ready[None])[0]
         self.solve(code, [T], 16, refine=True, verify=True, scene=None, seed=0)
         self.ready = True
 
@@ -184,44 +176,44 @@ class Engine:
     # -- sampling ------------------------------------------------------------------------
     def sample(self, code: ImageCode | np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,
                temperature: float | None = None):
-        """n flow samples for one target transform (4, 4): (q (n, 7), flow self score, flow env score)."""
-        from viik.robot import matrix_to_quaternion
-
+        """n flow samples for one target transform (4, 4): (q (n, dof), flow self score, flow env score)."""
         h = code.feature if isinstance(code, ImageCode) else code
-        pose = np.concatenate([T[:3, 3], matrix_to_quaternion(T[None, :3, :3])[0]]).astype(np.float32)
+        pose = pose7(T).astype(np.float32)
         scale = self.temperature if temperature is None else temperature
-        z = rng.standard_normal((n, FLOW_DIM), dtype=np.float32) * np.float32(scale)
+        z = rng.standard_normal((n, self.card.flow_dim), dtype=np.float32) * np.float32(scale)
         eps = rng.standard_normal((n, self.latent_dim), dtype=np.float32)
         q, s_self, s_env = self._sampler.run(None, {"image_feature": h.astype(np.float32),
                                                     "pose": np.broadcast_to(pose, (n, 7)).copy(), "z": z, "eps": eps})
         # A flow can map tail noise outside the joint box: mirror it back inside (clipping
         # would collapse all such samples onto the limit, one solution), and read a
         # non-finite score as "colliding".
-        q = reflect_into(np.nan_to_num(q.astype(np.float64)), JOINT_LOWER, JOINT_UPPER)
+        q = reflect_into(np.nan_to_num(q.astype(np.float64)), self.robot.lower, self.robot.upper)
         s_self = np.nan_to_num(s_self.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
         s_env = np.nan_to_num(s_env.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
         return q, s_self, s_env
 
     def link_frames(self, q: np.ndarray) -> np.ndarray:
-        """(N, L + 1, 4, 4): the links of LINK_NAMES, then the TCP."""
-        return self._chain.link_transforms(q, self._frames)
+        """(N, L + 1, 4, 4): the robot's links, then the TCP."""
+        return self.robot.frames(q)
 
     def env_scores(self, code: ImageCode, q: np.ndarray, frames: np.ndarray | None = None,
-                   margin: float | None = None, links: tuple[int, ...] = ENV_SPHERE_LINKS) -> np.ndarray | None:
-        """Predicted environment scores (N,) of configurations (N, 7) from the code's grid; None without a field."""
+                   margin: float | None = None, links: tuple[int, ...] | None = None) -> np.ndarray | None:
+        """Predicted environment scores (N,) of configurations (N, dof) from the code's grid; None without a field."""
         if code.grid is None:
             return None
         frames = self.link_frames(q) if frames is None else frames
         return environment_scores(code.grid, self.field_spec, q, self.env_margin if margin is None else margin,
-                                  self.spheres, self.field_truncation, transforms=frames[:, :len(LINK_NAMES)],
-                                  links=links)
+                                  self.spheres, self.field_truncation, transforms=frames[:, :self._n_links],
+                                  links=self.robot.env_links if links is None else links, robot=self.robot)
 
     def target_score(self, code: ImageCode, T: np.ndarray) -> float:
-        """Predicted env score (m) of the hand and fingers with the TCP at T: common to every solution."""
-        frames = self.link_frames(np.zeros((1, 7)))
-        # Link 7, hand and fingers are rigid with the TCP: move them from where q = 0 puts them to T.
-        frames[0] = T @ np.linalg.inv(frames[0, len(LINK_NAMES)]) @ frames[0]
-        return float(self.env_scores(code, np.zeros((1, 7)), frames, links=HAND_LINKS)[0])
+        """Predicted env score (m) of the TCP-rigid links (the Panda's link 7, hand and fingers)
+        with the TCP at T: common to every solution."""
+        q0 = self.robot.ready[None]
+        frames = self.link_frames(q0)
+        # Those links are rigid with the TCP: move them from where the ready pose puts them to T.
+        frames[0] = T @ np.linalg.inv(frames[0, self._n_links]) @ frames[0]
+        return float(self.env_scores(code, q0, frames, links=self.robot.tcp_rigid_links)[0])
 
     def _candidates(self, code: ImageCode, T: np.ndarray, m: int, rng, temperature, refine: bool, verify: bool,
                     scene: Scene | None, timings: dict) -> PoseSolution:
@@ -231,26 +223,28 @@ class Engine:
         part = PoseSolution(q, s_self, s_env, flow_env_score=s_env)
         if refine:
             t0 = time.perf_counter()
-            r = refine_samples(q, T)
+            r = refine_samples(q, T, robot=self.robot)
             part.configurations, part.position_error_m, part.angular_error_rad = r.q, r.position_error_m, \
                 r.angular_error_rad
             timings["refine"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         frames = self.link_frames(part.configurations)
         if code.grid is not None:
-            pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :len(LINK_NAMES)], self.env_margin,
-                                            self.spheres, self.field_truncation)
+            pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :self._n_links], self.env_margin,
+                                            self.spheres, self.field_truncation, links=self.robot.env_links)
             part.env_score = pen.max(1)
-            part.arm_env_score = pen[:, np.isin(link, ARM_LINKS)].max(1)
+            arm = np.isin(link, self.robot.arm_links)
+            part.arm_env_score = pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf)
         part.env_probability = 1 / (1 + np.exp(-np.clip(part.env_score / self.env_probability_scale, -50, 50)))
-        checker = checker_for(None)
+        checker = checker_for(None, self.robot)
         with checker_lock(checker):
-            part.self_collision = checker.self_collision_from_transforms(frames[:, :len(LINK_NAMES)],
+            part.self_collision = checker.self_collision_from_transforms(frames[:, :self._n_links],
                                                                          part.configurations)
         timings["score"] += time.perf_counter() - t0
         if verify:
             t0 = time.perf_counter()
-            v = verify_configurations(part.configurations, T, scene, frames=frames, self_collision=part.self_collision)
+            v = verify_configurations(part.configurations, T, scene, frames=frames, self_collision=part.self_collision,
+                                      robot=self.robot)
             timings["verify"] += time.perf_counter() - t0
             part.position_error_m, part.angular_error_rad = v.position_error_m, v.angular_error_rad
             part.env_collision = v.env_collision

@@ -12,10 +12,10 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from viik.collision import CollisionChecker
-from viik.robot import LINK_NAMES, panda, pose_errors
+from viik.geometry import pose_errors
+from viik.robot import PANDA, Robot
 from viik.scenes import Scene, scene_hash
 
 __all__ = ["Verification", "verify_configurations", "checker_for", "checker_lock"]
@@ -32,16 +32,20 @@ class Verification:
     env_collision: np.ndarray | None
 
 
+_ROBOTS: dict[int, Robot] = {}
+
+
 @functools.lru_cache(maxsize=16)
-def _checker(key: str, scene_json: str | None) -> CollisionChecker:
-    return CollisionChecker(Scene.model_validate_json(scene_json) if scene_json else None)
+def _checker(key: str, scene_json: str | None, robot_key: int) -> CollisionChecker:
+    return CollisionChecker(Scene.model_validate_json(scene_json) if scene_json else None, robot=_ROBOTS[robot_key])
 
 
-def checker_for(scene: Scene | None) -> CollisionChecker:
-    """A cached checker per scene (building the link BVHs costs tens of milliseconds)."""
+def checker_for(scene: Scene | None, robot: Robot = PANDA) -> CollisionChecker:
+    """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds)."""
+    _ROBOTS[id(robot)] = robot
     if scene is None:
-        return _checker("none", None)
-    return _checker(scene_hash(scene), scene.model_dump_json())
+        return _checker("none", None, id(robot))
+    return _checker(scene_hash(scene), scene.model_dump_json(), id(robot))
 
 
 def checker_lock(checker: CollisionChecker) -> threading.Lock:
@@ -52,28 +56,26 @@ def checker_lock(checker: CollisionChecker) -> threading.Lock:
 
 def verify_configurations(q: np.ndarray, target: np.ndarray, scene: Scene | None,
                           only: np.ndarray | None = None, frames: np.ndarray | None = None,
-                          self_collision: np.ndarray | None = None) -> Verification:
-    """FK errors of (N, 7) configurations against a (4, 4) target, and FCL collision flags.
+                          self_collision: np.ndarray | None = None, robot: Robot = PANDA) -> Verification:
+    """FK errors of (N, dof) configurations against a (4, 4) target, and FCL collision flags.
 
     ``only`` restricts the collision checks to a subset (the others read False); errors
     are always computed for all. ``frames`` (N, L + 1, 4, 4), the links then the TCP, and
     ``self_collision`` (N,) skip the FK and the self check when the caller has them.
     """
     q = np.asarray(q, float)
+    n_links = len(robot.link_names)
     if frames is None:
-        with torch.no_grad():
-            T = panda(torch.float64).tcp_transform(q).numpy()
-        links = None
-    else:
-        T, links = frames[:, len(LINK_NAMES)], frames[:, :len(LINK_NAMES)]
+        frames = robot.frames(q)
+    T, links = frames[:, n_links], frames[:, :n_links]
     pos, ang = pose_errors(T, np.broadcast_to(target, T.shape))
     idx = np.arange(len(q)) if only is None else np.flatnonzero(only)
-    checker = checker_for(scene)
+    checker = checker_for(scene, robot)
     self_flags = np.zeros(len(q), bool) if self_collision is None else np.asarray(self_collision, bool)
     env_flags = np.zeros(len(q), bool) if scene is not None else None
     if len(idx):
         with checker_lock(checker):
-            transforms = checker.link_transforms(q[idx]) if links is None else links[idx]
+            transforms = links[idx]
             if self_collision is None:
                 self_flags[idx] = checker.self_collision_from_transforms(transforms, q[idx])
             if scene is not None:

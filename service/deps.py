@@ -1,0 +1,137 @@
+"""Dependencies (``Depends``) of the routes: settings, the engine, the bearer check, parsed inputs.
+
+The app keeps its settings, engine and metrics on ``app.state``; routes reach them only
+through these functions, so a test can build an app around any engine.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi import Depends, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from viik.service.errors import ServiceError, validation_detail
+from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
+from viik.service.schemas import SolveOptions, SolveRequest
+from viik.service.settings import Settings
+
+from viik.inference import Engine
+from viik.scenes import Scene, load_scene
+
+__all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer"]
+
+#: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
+bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_metrics(request: Request):
+    return request.app.state.metrics
+
+
+def get_engine(request: Request) -> Engine:
+    """The loaded, warmed-up engine; 503 while the model is loading."""
+    engine = request.app.state.engine
+    if engine is None or not engine.ready:
+        raise ServiceError(503, "not_ready", [("model", "model is loading")], {"Retry-After": "1"})
+    return engine
+
+
+def require_api_key(credentials: HTTPAuthorizationCredentials | None = Security(bearer),
+                    settings: Settings = Depends(get_settings)) -> None:
+    """401 unless the request carries the configured key (no key configured: open)."""
+    if not settings.api_key:
+        return
+    given = credentials.credentials if credentials is not None else ""
+    if not secrets.compare_digest(given.encode(), settings.api_key.encode()):
+        raise ServiceError(401, "unauthorized", [("Authorization", "missing or wrong bearer token")],
+                           {"WWW-Authenticate": "Bearer"})
+
+
+@dataclass
+class SolveInput:
+    """A parsed ``POST /solve``: options, the images (or a thunk on a cache hit), their cache key."""
+
+    options: SolveOptions
+    images: object
+    key: str
+    decode_s: float
+    scene: Scene | None
+    targets: list[np.ndarray]
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ServiceError(413, "body_too_large", [("body", f"over the limit of {limit} bytes")])
+        chunks.append(chunk)
+    body = b"".join(chunks)
+    request._body = body  # Starlette's form() and body() read this cached copy
+    return body
+
+
+async def _decode(engine: Engine, decoder, payload) -> tuple[object, str, float]:
+    """(images or a thunk, cache key, seconds). On a cache hit the pixels are not decoded:
+    the same bytes were decoded and validated when the feature was cached."""
+    t0 = time.perf_counter()
+    try:
+        key = cache_key(payload, engine.rig, base64_encoded=decoder is decode_base64_views)
+        if engine.has_feature(key):
+            # Decoded only if the entry is evicted before the encoder looks it up.
+            return (lambda: decoder(payload, engine.rig)), key, time.perf_counter() - t0
+        images = await run_in_threadpool(decoder, payload, engine.rig)
+    except ImageError as exc:
+        raise ServiceError(422, "invalid_image", [(exc.field, exc.message)]) from None
+    return images, key, time.perf_counter() - t0
+
+
+async def solve_input(request: Request, engine: Engine = Depends(get_engine),
+                      settings: Settings = Depends(get_settings)) -> SolveInput:
+    """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view)."""
+    content_type = request.headers.get("content-type", "")
+    limit = settings.max_body_bytes
+    if content_type.startswith("multipart/form-data"):
+        await _read_body(request, limit)  # enforce the size limit on chunked uploads too
+        try:
+            form = await request.form(max_files=64, max_fields=64, max_part_size=limit)
+        except Exception as exc:
+            raise ServiceError(400, "bad_multipart", [("body", f"unreadable multipart body: {exc}")]) from None
+        if "request" not in form:
+            raise ServiceError(422, "invalid_request", [("request", "missing the 'request' part (JSON options)")])
+        raw_options = form["request"]
+        text = raw_options if isinstance(raw_options, str) else (await raw_options.read()).decode("utf-8", "replace")
+        try:
+            options = SolveOptions.model_validate_json(text)
+        except ValidationError as exc:
+            raise ServiceError(422, "invalid_request", validation_detail(exc, ("request",))) from None
+        files = {}
+        for name, value in form.multi_items():
+            if name == "request":
+                continue
+            files[name] = value.encode() if isinstance(value, str) else await value.read()
+        images, key, seconds = await _decode(engine, decode_views, files)
+    else:
+        if content_type and not content_type.startswith("application/json"):
+            raise ServiceError(415, "unsupported_media_type",
+                               [("Content-Type", f"{content_type!r}; send application/json or multipart/form-data")])
+        body = await _read_body(request, limit)
+        try:
+            options = SolveRequest.model_validate_json(body)
+        except ValidationError as exc:
+            kinds = {e["type"] for e in exc.errors()}
+            if "json_invalid" in kinds:
+                raise ServiceError(400, "invalid_json", [("body", exc.errors()[0]["msg"])]) from None
+            raise ServiceError(422, "invalid_request", validation_detail(exc)) from None
+        images, key, seconds = await _decode(engine, decode_base64_views, options.images)
+    scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
+    return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses])

@@ -1,0 +1,24 @@
+"""Liveness and readiness probes: never authenticated, never in the inference thread pool."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from viik.service.errors import error_response
+from viik.service.schemas import ErrorResponse, Health, Readiness
+
+router = APIRouter(tags=["health"])
+
+
+# async: a probe must answer while every worker thread is busy with inference.
+@router.get("/healthz", summary="liveness", response_model=Health)
+async def healthz() -> Health:
+    return Health(status="alive")
+
+
+@router.get("/readyz", summary="model loaded and warmed up", response_model=Readiness,
+            responses={503: {"model": ErrorResponse}})
+async def readyz(request: Request):
+    engine = request.app.state.engine
+    if engine is None or not engine.ready:
+        return error_response(503, "not_ready", [("model", "model is loading")], {"Retry-After": "1"})
+    return Readiness(status="ready", model=engine.model_id)

@@ -1,0 +1,25 @@
+"""The served model's card and the Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from viik.service.deps import get_engine, get_metrics
+
+from viik.inference import Engine, ModelCard
+
+router = APIRouter(tags=["model"])
+
+
+@router.get("/model", summary="the model card (model.json)", response_model=ModelCard)
+async def model_card(engine: Engine = Depends(get_engine)) -> ModelCard:
+    return engine.card
+
+
+metrics_router = APIRouter(tags=["model"])
+
+
+@metrics_router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def prometheus(metrics=Depends(get_metrics)) -> Response:
+    return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

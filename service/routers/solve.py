@@ -1,0 +1,82 @@
+"""``POST /solve``: many IK solutions per target pose from the workcell's images."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
+from viik.service.deps import SolveInput, get_engine, get_metrics, solve_input
+from viik.service.schemas import ErrorResponse, SolveResponse
+
+from viik.inference import Engine
+
+router = APIRouter(tags=["solve"])
+
+REQUEST_BODY_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/SolveRequest"}},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {"request": {"type": "string", "description": "SolveOptions as JSON"}},
+                    "additionalProperties": {"type": "string", "format": "binary",
+                                             "description": "one PNG/JPEG file part per view, named by the view"},
+                    "required": ["request"],
+                }
+            },
+        },
+    }
+}
+_ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 413, 415, 422, 503)}
+
+
+def _result(s, options) -> dict:
+    # 1e-7 rad / 1e-6 score resolution: far below the refinement tolerance, and the shorter
+    # numbers make encoding and parsing 1000 x 7 floats markedly cheaper.
+    item = {
+        "configurations": np.round(s.configurations, 7).tolist(),
+        "self_collision_score": np.round(s.self_score, 6).tolist(),
+        "env_collision_score": np.round(s.env_score, 6).tolist(),
+        "env_collision_probability": np.round(s.env_probability, 6).tolist(),
+        "flow_env_collision_score": np.round(s.flow_env_score, 6).tolist(),
+        "self_collision": s.self_collision.tolist(),
+        "target_env_score": None if s.target_env_score is None else round(s.target_env_score, 6),
+        "requested": s.requested,
+        "found": int(len(s.configurations)),
+    }
+    if options.refine or options.verify:
+        item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
+        item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
+    if options.verify:
+        item["env_collision"] = None if s.env_collision is None else s.env_collision.tolist()
+    return item
+
+
+@router.post("/solve", summary="IK solutions for target poses from the workcell's images",
+             response_model=SolveResponse, openapi_extra=REQUEST_BODY_DOC, responses=_ERRORS)
+async def solve(request: Request, inputs: SolveInput = Depends(solve_input), engine: Engine = Depends(get_engine),
+                metrics=Depends(get_metrics)) -> Response:
+    started = request.state.started
+    options = inputs.options
+    t0 = time.perf_counter()
+    code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
+    t_encode = time.perf_counter() - t0
+    (metrics.cache_hits if hit else metrics.cache_misses).inc()
+    solutions, timings = await run_in_threadpool(
+        engine.solve, code, inputs.targets, options.num_solutions, options.refine, options.verify, inputs.scene,
+        options.seed, options.collision_free_only, options.temperature)
+    results = [_result(s, options) for s in solutions]
+    metrics.solutions.inc(sum(len(s.configurations) for s in solutions))
+    timing = {"decode": inputs.decode_s * 1000, "encode": t_encode * 1000, **timings}
+    timing["total"] = (time.perf_counter() - started) * 1000
+    timing = {k: round(v, 3) for k, v in timing.items()}
+    request.state.timings = timing
+    # Checked against the declared schema (extra fields forbidden), then encoded by pydantic.
+    body = SolveResponse.model_validate({"model": engine.model_id, "results": results, "timings_ms": timing,
+                                         "image_cache_hit": hit})
+    return Response(body.model_dump_json(exclude_unset=True), media_type="application/json")
