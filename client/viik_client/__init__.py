@@ -10,6 +10,9 @@ Example:
 
 from viik_client.client import AsyncClient, Client
 from viik_client.errors import ViikError
-from viik_client.models import ModelCard, Pose, PoseResult, SolveResult, load_views
+from viik_client.models import ModelCard, Pose, PoseResult, SolveResult, Timings, load_views
 
-__all__ = ["Client", "AsyncClient", "ViikError", "Pose", "PoseResult", "SolveResult", "ModelCard", "load_views"]
+__version__ = "0.2.0"
+
+__all__ = ["Client", "AsyncClient", "ViikError", "Pose", "PoseResult", "SolveResult", "Timings", "ModelCard",
+           "load_views", "__version__"]

@@ -1,4 +1,8 @@
-"""``Client`` (sync) and ``AsyncClient`` over httpx, with timeouts by default."""
+"""``Client`` (sync) and ``AsyncClient`` over httpx, sharing one base (httpx's own pattern).
+
+The base builds requests and reads responses; the twins only send them, so the two can
+never disagree on a field, a path or an error.
+"""
 
 from __future__ import annotations
 
@@ -9,38 +13,56 @@ import httpx
 from viik_client.errors import ViikError
 from viik_client.models import ModelCard, Pose, SolveResult, encode_images
 
+__all__ = ["Client", "AsyncClient", "DEFAULT_TIMEOUT", "API_PREFIX"]
+
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
+API_PREFIX = "/v1"
 
 
-def _body(images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int, collision_free_only: bool,
-          refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None) -> dict:
-    body = {"images": encode_images(images), "poses": [p.to_json() for p in poses], "num_solutions": num_solutions,
-            "collision_free_only": collision_free_only, "refine": refine, "verify": verify}
-    if scene is not None:
-        body["scene"] = scene
-    if scene_id is not None:
-        body["scene_id"] = scene_id
-    if seed is not None:
-        body["seed"] = seed
-    return body
+class _BaseClient:
+    """What the sync and async clients share: base URL, auth header, request bodies, parsing."""
+
+    def __init__(self, base_url: str, api_key: str | None) -> None:
+        self.base_url = base_url
+        self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+
+    @staticmethod
+    def _solve_body(images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int, collision_free_only: bool,
+                    refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
+                    temperature: float | None) -> dict:
+        for i, p in enumerate(poses):
+            if not isinstance(p, Pose):
+                raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
+        body = {"images": encode_images(images), "poses": [p.to_json() for p in poses],
+                "num_solutions": num_solutions, "collision_free_only": collision_free_only, "refine": refine,
+                "verify": verify}
+        optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature}
+        body.update({k: v for k, v in optional.items() if v is not None})
+        return body
+
+    @staticmethod
+    def _check(response: httpx.Response) -> httpx.Response:
+        if response.status_code >= 400:
+            raise ViikError.from_response(response)
+        return response
+
+    @staticmethod
+    def _parse(model, response: httpx.Response):
+        try:
+            return model.model_validate_json(response.content)
+        except ValueError as exc:   # not JSON, or not this model: a wrong URL or an incompatible server
+            raise ViikError(response.status_code, "unexpected_response",
+                            [{"field": "", "message": f"not a viik {model.__name__}: {str(exc)[:200]}"}],
+                            response.headers.get("x-request-id")) from None
 
 
-def _headers(api_key: str | None) -> dict:
-    return {"Authorization": f"Bearer {api_key}"} if api_key else {}
-
-
-def _check(response: httpx.Response) -> httpx.Response:
-    if response.status_code >= 400:
-        raise ViikError.from_response(response)
-    return response
-
-
-class Client:
+class Client(_BaseClient):
     """Synchronous client. Use as a context manager or call ``close()``."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
                  timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.BaseTransport | None = None):
-        self._http = httpx.Client(base_url=base_url, headers=_headers(api_key), timeout=timeout, transport=transport)
+        super().__init__(base_url, api_key)
+        self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
         return self
@@ -53,40 +75,43 @@ class Client:
 
     def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
         try:
-            return _check(self._http.request(method, path, **kwargs))
+            return self._check(self._http.request(method, path, **kwargs))
         except httpx.TransportError as exc:
             raise ViikError(0, f"transport error: {exc}") from exc
 
     def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
               collision_free_only: bool = False, refine: bool = False, verify: bool = False,
-              scene: dict | None = None, scene_id: str | None = None, seed: int | None = None) -> SolveResult:
-        """POST /solve. ``images``: PNG/JPEG bytes per view name of the model's rig."""
-        body = _body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id, seed)
-        return SolveResult.model_validate_json(self._request("POST", "/solve", json=body).content)
+              scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
+              temperature: float | None = None) -> SolveResult:
+        """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig."""
+        body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
+                                seed, temperature)
+        return self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve", json=body))
 
     def model(self) -> ModelCard:
-        return ModelCard.model_validate_json(self._request("GET", "/v1/model").content)
+        """GET /v1/model: the served model's card."""
+        return self._parse(ModelCard, self._request("GET", f"{API_PREFIX}/model"))
 
     def healthy(self) -> bool:
         try:
-            return self._http.get("/healthz").status_code == 200
+            return self._http.get(f"{API_PREFIX}/healthz").status_code == 200
         except httpx.TransportError:
             return False
 
     def ready(self) -> bool:
         try:
-            return self._http.get("/readyz").status_code == 200
+            return self._http.get(f"{API_PREFIX}/readyz").status_code == 200
         except httpx.TransportError:
             return False
 
 
-class AsyncClient:
+class AsyncClient(_BaseClient):
     """Asynchronous client with the same methods as :class:`Client`."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
                  timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.AsyncBaseTransport | None = None):
-        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(api_key), timeout=timeout,
-                                       transport=transport)
+        super().__init__(base_url, api_key)
+        self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     async def __aenter__(self) -> AsyncClient:
         return self
@@ -99,27 +124,30 @@ class AsyncClient:
 
     async def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
         try:
-            return _check(await self._http.request(method, path, **kwargs))
+            return self._check(await self._http.request(method, path, **kwargs))
         except httpx.TransportError as exc:
             raise ViikError(0, f"transport error: {exc}") from exc
 
     async def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
                     collision_free_only: bool = False, refine: bool = False, verify: bool = False,
-                    scene: dict | None = None, scene_id: str | None = None, seed: int | None = None) -> SolveResult:
-        body = _body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id, seed)
-        return SolveResult.model_validate_json((await self._request("POST", "/solve", json=body)).content)
+                    scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
+                    temperature: float | None = None) -> SolveResult:
+        """POST /v1/solve (see :meth:`Client.solve`)."""
+        body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
+                                seed, temperature)
+        return self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve", json=body))
 
     async def model(self) -> ModelCard:
-        return ModelCard.model_validate_json((await self._request("GET", "/v1/model")).content)
+        return self._parse(ModelCard, await self._request("GET", f"{API_PREFIX}/model"))
 
     async def healthy(self) -> bool:
         try:
-            return (await self._http.get("/healthz")).status_code == 200
+            return (await self._http.get(f"{API_PREFIX}/healthz")).status_code == 200
         except httpx.TransportError:
             return False
 
     async def ready(self) -> bool:
         try:
-            return (await self._http.get("/readyz")).status_code == 200
+            return (await self._http.get(f"{API_PREFIX}/readyz")).status_code == 200
         except httpx.TransportError:
             return False

@@ -1,21 +1,43 @@
-"""Typed request and response objects of the viik API."""
+"""Typed request and response objects of the viik API.
+
+Their fields are the service's (``openapi.json``): ``tests/test_sdk_contract.py`` fails when
+a field exists on one side only.
+"""
 
 from __future__ import annotations
 
 import base64
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["Pose", "PoseResult", "Timings", "SolveResult", "ModelCard", "load_views", "encode_images"]
 
 
 @dataclass(frozen=True)
 class Pose:
-    """A TCP target in the robot base frame: position [x, y, z] (m), quaternion (w, x, y, z)."""
+    """A TCP target in the robot base frame: position [x, y, z] (m), quaternion (w, x, y, z).
+
+    Checked on construction: three finite position values, four finite quaternion values, not
+    all zero (the service normalises it).
+    """
 
     position: tuple[float, float, float]
     orientation: tuple[float, float, float, float]
+
+    def __post_init__(self) -> None:
+        position, orientation = tuple(self.position), tuple(self.orientation)
+        if len(position) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in position):
+            raise ValueError(f"Pose.position must be 3 finite numbers [x, y, z], got {self.position!r}")
+        if len(orientation) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in orientation):
+            raise ValueError(f"Pose.orientation must be 4 finite numbers (w, x, y, z), got {self.orientation!r}")
+        if not any(orientation):
+            raise ValueError("Pose.orientation must not be the zero quaternion")
+        object.__setattr__(self, "position", tuple(map(float, position)))
+        object.__setattr__(self, "orientation", tuple(map(float, orientation)))
 
     def to_json(self) -> dict:
         w, x, y, z = self.orientation
@@ -53,19 +75,35 @@ class PoseResult(BaseModel):
                 if not s and not c and p <= max_position_error_m]
 
 
+class Timings(BaseModel):
+    """Milliseconds per stage of one request."""
+
+    model_config = ConfigDict(extra="allow")
+    decode: float
+    encode: float
+    sample: float
+    refine: float
+    score: float = 0.0
+    verify: float
+    total: float
+
+
 class SolveResult(BaseModel):
     model_config = ConfigDict(extra="allow")
     model: str
     results: list[PoseResult]
-    timings_ms: dict[str, float]
+    timings_ms: Timings
     image_cache_hit: bool
 
 
 class ModelCard(BaseModel):
+    """The served model's card (``GET /v1/model``); the sections a client reads are typed."""
+
     model_config = ConfigDict(extra="allow", protected_namespaces=())
     model_id: str
     rig: dict
     robot: dict
+    sampling: dict = Field(default_factory=dict)
 
     @property
     def view_names(self) -> list[str]:
