@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from viik.service.settings import DEFAULT_MODEL_DIR
+    from viik.shipped_models import DEFAULT_MODEL_DIR
 
     from viik.collision import CollisionChecker
     from viik.inference.engine import Engine
@@ -62,7 +62,9 @@ def main(argv: list[str] | None = None) -> int:
         if not labels.self_collision[0] and not labels.env_collision[0] and T[2, 3] > 0.15:
             break
     renderer = SceneRenderer(scene, engine.rig)
-    home = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    from viik.robot import PANDA
+
+    home = PANDA.ready
     views = renderer.render(home)
     renderer.close()
     h, _ = engine.encode(stack_views(views, engine.rig), "figure")

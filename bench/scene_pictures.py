@@ -7,20 +7,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 from PIL import Image
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "scenes"
-READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
 
 def main() -> int:
     from viik.render import contact_sheet, render_views
+    from viik.robot import PANDA
     from viik.scenes import builtin_scene_ids, load_scene
 
     OUT.mkdir(parents=True, exist_ok=True)
     for sid in builtin_scene_ids():
-        sheet = contact_sheet(render_views(load_scene(sid), READY))
+        sheet = contact_sheet(render_views(load_scene(sid), PANDA.ready))
         Image.fromarray(sheet).save(OUT / f"{sid}.png", optimize=True)
         print(f"wrote {OUT / sid}.png")
     return 0

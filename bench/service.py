@@ -12,10 +12,6 @@ from __future__ import annotations
 import argparse
 import base64
 import json
-import os
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -24,13 +20,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from viik.server_process import ServerProcess
+
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _views(scene: str) -> dict[str, str]:
@@ -46,7 +38,7 @@ def _time(client: httpx.Client, body: bytes, n: int) -> tuple[np.ndarray, list[d
     latencies, timings = [], []
     for _ in range(n):
         t0 = time.perf_counter()
-        r = client.post("/solve", content=body, headers={"Content-Type": "application/json"})
+        r = client.post("/v1/solve", content=body, headers={"Content-Type": "application/json"})
         latencies.append(time.perf_counter() - t0)
         r.raise_for_status()
         timings.append(r.json()["timings_ms"])
@@ -61,23 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
-    port = _port()
-    env = dict(os.environ, VIIK_THREADS=str(args.threads), VIIK_LOG_REQUESTS="false")
-    cmd = [sys.executable, "-m", "viik.cli", "serve", "--port", str(port)] + (["--model", args.model] if args.model else [])
-    proc = subprocess.Popen(cmd, env=env)
-    url = f"http://127.0.0.1:{port}"
+    server = ServerProcess(args.model, env={"VIIK_THREADS": str(args.threads), "VIIK_LOG_REQUESTS": "false"}).start()
+    url = server.url
     try:
         with httpx.Client(base_url=url, timeout=60) as client:
-            deadline = time.time() + 120
-            while True:
-                try:
-                    if client.get("/readyz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.time() > deadline or proc.poll() is not None:
-                    raise RuntimeError("server did not become ready")
-                time.sleep(0.3)
             images = _views(args.scene)
             base = {"images": images, "poses": [POSE], "num_solutions": 1000, "seed": 0}
             modes = {
@@ -98,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             def worker():
                 with httpx.Client(base_url=url, timeout=60) as c:
                     for _ in range(args.requests // 2):
-                        r = c.post("/solve", content=payload, headers={"Content-Type": "application/json"})
+                        r = c.post("/v1/solve", content=payload, headers={"Content-Type": "application/json"})
                         (done if r.status_code == 200 else errors).append(1)
 
             t0 = time.perf_counter()
@@ -112,8 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                                      "requests_per_second": len(done) / elapsed,
                                      "solutions_per_second": 1000 * len(done) / elapsed}
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        server.stop()
     print(f"POST /solve, 1 pose, 1000 solutions, {args.scene}, VIIK_THREADS={args.threads}, loopback:")
     for name in modes:
         r = rows[name]

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     import pytracik
-    from viik.service.settings import DEFAULT_MODEL_DIR
+    from viik.shipped_models import DEFAULT_MODEL_DIR
 
     from viik.inference.engine import Engine
     from viik.inference.verify import checker_for, verify_configurations

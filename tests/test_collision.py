@@ -3,9 +3,10 @@
 import numpy as np
 
 from viik.collision import SELF_COLLISION_PAIRS, CollisionChecker, compute_allowed_collisions, label_configurations
+from viik.robot import PANDA
 from viik.scenes import Box, Scene, Sphere
 
-READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])  # the Panda's "ready" pose
+READY = PANDA.ready  # the Panda's "ready" pose
 # Elbow folded so that the hand swings back into the base and shoulder (links 0-2).
 FOLDED = np.array([0.0, 0.2, 0.0, -3.0, 0.0, 0.2, 0.0])
 

@@ -9,9 +9,9 @@ import json
 
 import httpx
 import pytest
+from viik_client import AsyncClient, Client, ModelCard, Pose, PoseResult, SolveResult, Timings, ViikError, __version__
 
 from tests.conftest import REPO
-from viik_client import AsyncClient, Client, ModelCard, Pose, PoseResult, SolveResult, Timings, ViikError, __version__
 
 SPEC = json.loads((REPO / "openapi.json").read_text())
 SCHEMAS = SPEC["components"]["schemas"]

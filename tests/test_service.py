@@ -10,13 +10,13 @@ import json
 import httpx
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 from viik.service import Settings, create_app
 
 from tests.test_robot import reference_tcp
 from viik.inference.engine import Engine, pose_matrix
 from viik.inference.verify import verify_configurations
+from viik.robot import PANDA
 from viik.scenes import load_scene
 
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
@@ -119,7 +119,7 @@ def test_verify_with_scene_id_and_inline_scene(engine, images):
 
 
 def test_verify_flags_planted_colliding_configurations():
-    ready = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    ready = PANDA.ready
     folded = np.array([0.0, 0.2, 0.0, -3.0, 0.0, 0.2, 0.0])          # hand in the base: self-collision
     into_table = np.array([0.0, 1.7, 0.0, -0.1, 0.0, 1.5, 0.0])       # arm through the table top
     target = reference_tcp(ready)
@@ -251,8 +251,12 @@ def test_model_hash_mismatch_is_refused(tiny_model_dir, tmp_path):
         Engine(copy)
 
 
-def test_torch_threads_are_set(engine):
-    assert torch.get_num_threads() >= 1
+@pytest.mark.parametrize("threads", [1, 2])
+def test_onnxruntime_threads_follow_the_setting(tiny_model_dir, threads):
+    engine = Engine(tiny_model_dir, threads=threads)
+    for session in (engine._encoder, engine._sampler):
+        options = session.get_session_options()
+        assert options.intra_op_num_threads == threads and options.inter_op_num_threads == 1
 
 
 def test_temperature_controls_the_spread(engine, images):

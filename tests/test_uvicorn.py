@@ -1,45 +1,24 @@
 """The service as a real uvicorn process on loopback, driven by the client SDK."""
 
 import asyncio
-import os
-import socket
-import subprocess
-import sys
-import time
+import json
 
 import numpy as np
 import pytest
 from viik_client import AsyncClient, Client, Pose, ViikError, load_views
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from viik.robot import PANDA
+from viik.server_process import ServerProcess, free_port
 
 
 @pytest.fixture(scope="module")
 def server(tiny_model_dir):
-    port = _free_port()
-    env = dict(os.environ, VIIK_MODEL_DIR=str(tiny_model_dir), VIIK_THREADS="1", VIIK_API_KEY="k3y")
-    proc = subprocess.Popen([sys.executable, "-m", "viik.cli", "serve", "--port", str(port)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    url = f"http://127.0.0.1:{port}"
-    client = Client(url, api_key="k3y", timeout=10)
-    deadline = time.time() + 90
-    while not client.ready():
-        if proc.poll() is not None or time.time() > deadline:
-            proc.kill()
-            raise RuntimeError(f"server did not start: {proc.stderr.read()[-2000:]}")
-        time.sleep(0.3)
-    yield url, proc
-    client.close()
-    proc.terminate()
-    proc.wait(timeout=20)
+    with ServerProcess(env={"VIIK_MODEL_DIR": str(tiny_model_dir), "VIIK_THREADS": "1", "VIIK_API_KEY": "k3y"}) as srv:
+        yield srv.url, srv
 
 
 def test_client_solves_over_loopback(server, rendered_views):
-    url, proc = server
+    url, _ = server
     pose = Pose((0.45, 0.1, 0.35), (0.0, 1.0, 0.0, 0.0))
     with Client(url, api_key="k3y") as client:
         assert client.model().view_names == ["front", "left", "right", "top"]
@@ -48,8 +27,11 @@ def test_client_solves_over_loopback(server, rendered_views):
         res = result.results[0]
         assert res.found == 1000 and len(res.configurations) == 1000
         free = res.collision_free()
-        assert all(len(q) == 7 for q in free)
-        assert len(res.predicted_free()) <= 1000
+        ok = [i for i in range(1000) if not res.self_collision[i] and not res.env_collision[i]
+              and res.position_error_m[i] <= 1e-3]
+        assert free == [res.configurations[i] for i in ok] and 0 < len(free) < 1000
+        predicted = [i for i in range(1000) if not res.self_collision[i] and res.env_collision_score[i] < 0]
+        assert res.predicted_free() == [res.configurations[i] for i in predicted]
         with pytest.raises(ViikError) as info:
             client.solve(load_views(rendered_views), [pose], num_solutions=0)
         assert info.value.status == 422 and info.value.detail[0]["field"] == "num_solutions"
@@ -59,21 +41,39 @@ def test_client_solves_over_loopback(server, rendered_views):
 
 
 def test_async_client_and_access_log(server, rendered_views):
-    url, proc = server
+    url, srv = server
 
     async def go():
         async with AsyncClient(url, api_key="k3y") as client:
             assert await client.ready()
-            r = await client.solve(load_views(rendered_views), [Pose((0.3, 0.2, 0.5), (1.0, 0.0, 0.0, 0.0))],
-                                   num_solutions=10)
-            return r
+            views = {name: data + b"" for name, data in load_views(rendered_views).items()}
+            views["top"] = _png(np.full((128, 128, 3), 7, np.uint8))   # an image set no earlier test sent
+            pose = [Pose((0.3, 0.2, 0.5), (1.0, 0.0, 0.0, 0.0))]
+            first = await client.solve(views, pose, num_solutions=10, seed=3)
+            again = await client.solve(views, pose, num_solutions=10, seed=3)
+            return first, again
 
-    result = asyncio.run(go())
-    assert result.results[0].found == 10 and result.image_cache_hit in (True, False)
+    first, again = asyncio.run(go())
+    assert first.results[0].found == 10 and not first.image_cache_hit and again.image_cache_hit
+    assert again.results[0].configurations == first.results[0].configurations
+    # one JSON access-log line per request, with the stage timings of the solve
+    lines = [json.loads(line) for line in srv.log().splitlines() if line.startswith("{")]
+    solves = [e for e in lines if e["path"] == "/v1/solve" and e["status"] == 200]
+    assert len(solves) >= 2 and all(len(e["request_id"]) == 32 and e["timings_ms"]["total"] > 0 for e in solves)
+
+
+def _png(pixels: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(pixels).save(buf, format="PNG")
+    return buf.getvalue()
 
 
 def test_transport_errors_are_viik_errors():
-    with Client(f"http://127.0.0.1:{_free_port()}", timeout=1) as client, pytest.raises(ViikError) as info:
+    with Client(f"http://127.0.0.1:{free_port()}", timeout=1) as client, pytest.raises(ViikError) as info:
         client.model()
     assert info.value.status == 0
 
@@ -86,4 +86,4 @@ def test_planner_example_plans_to_a_service_goal(server, rendered_views):
                   views_dir=rendered_views)
     assert result["goals_found"] > 0
     assert result["solved"] and len(result["path"]) >= 2
-    assert np.allclose(result["path"][0], [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], atol=1e-9)
+    assert np.allclose(result["path"][0], PANDA.ready, atol=1e-9)

@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-READY = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+from viik.robot import PANDA
+
+READY = PANDA.ready.tolist()
 
 
 def plan(url: str, scene_id: str, target: list[float], start: list[float] = READY, goals: int = 200,
@@ -32,7 +34,6 @@ def plan(url: str, scene_id: str, target: list[float], start: list[float] = READ
     from viik_client import Client, Pose, load_views
 
     from viik.collision import CollisionChecker
-    from viik.robot import JOINT_LOWER, JOINT_UPPER
     from viik.scenes import load_scene
 
     if views_dir is None:
@@ -54,8 +55,8 @@ def plan(url: str, scene_id: str, target: list[float], start: list[float] = READ
     space = ob.RealVectorStateSpace(7)
     bounds = ob.RealVectorBounds(7)
     for i in range(7):
-        bounds.setLow(i, float(JOINT_LOWER[i]))
-        bounds.setHigh(i, float(JOINT_UPPER[i]))
+        bounds.setLow(i, float(PANDA.lower[i]))
+        bounds.setHigh(i, float(PANDA.upper[i]))
     space.setBounds(bounds)
     setup = og.SimpleSetup(space)
 
