@@ -4,13 +4,11 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 SYSTEM_STAMP := $(VENV)/.system-packages
-export MUJOCO_GL ?= egl
-export PYOPENGL_PLATFORM ?= egl
 # Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train condition calibrate
+	field-data field-train condition calibrate wheel
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -88,5 +86,10 @@ docs: install
 openapi: install
 	$(BIN)/python -m viik.service.openapi
 
+# The distribution: one import root (viik), the default model as package data, no checkpoints.
+wheel: install
+	$(BIN)/pip wheel -q --no-deps --no-build-isolation -w dist .
+	@ls dist/viik-*.whl
+
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache build dist

@@ -39,31 +39,23 @@ def main(argv: list[str] | None = None) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from viik.shipped_models import DEFAULT_MODEL_DIR
 
-    from viik.collision import CollisionChecker
+    from viik.collision import free_configurations
     from viik.inference.engine import Engine
     from viik.inference.verify import verify_configurations
     from viik.refine import refine_samples
     from viik.render import SceneRenderer, stack_views
-    from viik.robot import panda, sample_configurations
+    from viik.robot import PANDA
     from viik.scenes import load_scene
+    from viik.shipped_models import DEFAULT_MODEL_DIR
 
     torch.set_num_threads(2)
     scene = load_scene(args.scene)
     engine = Engine(Path(args.model) if args.model else DEFAULT_MODEL_DIR, threads=2, cache_size=2)
     rng = np.random.default_rng(args.seed)
-    checker = CollisionChecker(scene)
-    while True:
-        q_goal = sample_configurations(1, rng)
-        labels = checker.check(q_goal)
-        with torch.no_grad():
-            T = panda(torch.float64).tcp_transform(q_goal).numpy()[0]
-        if not labels.self_collision[0] and not labels.env_collision[0] and T[2, 3] > 0.15:
-            break
+    q_goal = free_configurations(scene, 1, rng, accept=lambda q, T: T[:, 2, 3] > 0.15)
+    T = PANDA.tcp_transform(q_goal)[0]
     renderer = SceneRenderer(scene, engine.rig)
-    from viik.robot import PANDA
-
     home = PANDA.ready
     views = renderer.render(home)
     renderer.close()
@@ -71,10 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     q, s_self, s_env = engine.sample(h, T, 1000, rng)
     refined = refine_samples(q, T)
     verified = verify_configurations(refined.q, T, scene)
-    kin = panda(torch.float64)
-    with torch.no_grad():
-        tcp = kin.tcp_transform(q).numpy()[:, :3, 3]
-        elbow = kin.link_transforms(refined.q).numpy()[:, 4, :3, 3]
+    tcp = PANDA.tcp_transform(q)[:, :3, 3]
+    elbow = PANDA.link_transforms(refined.q)[:, 4, :3, 3]
     view = next(v for v in engine.rig.views if v.name == args.view)
     K, E = view.intrinsics(engine.rig.width, engine.rig.height), view.extrinsics()
     predicted_free = (s_self < 0) & (s_env < 0)

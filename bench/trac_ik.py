@@ -28,32 +28,26 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     import pytracik
-    from viik.shipped_models import DEFAULT_MODEL_DIR
 
+    from viik.collision import free_configurations
+    from viik.geometry import matrix_to_quaternion
     from viik.inference.engine import Engine
-    from viik.inference.verify import checker_for, verify_configurations
+    from viik.inference.verify import verify_configurations
     from viik.refine import refine_samples
     from viik.render import SceneRenderer, stack_views
-    from viik.robot import JOINT_LOWER, JOINT_UPPER, URDF_PATH, matrix_to_quaternion, panda, sample_configurations
+    from viik.robot import PANDA, URDF_PATH
     from viik.scenes import load_scene
+    from viik.shipped_models import DEFAULT_MODEL_DIR
 
     scene = load_scene(args.scene)
-    checker = checker_for(scene)
     rng = np.random.default_rng(0)
-    q_targets = []
-    while len(q_targets) < args.poses:
-        q = sample_configurations(1, rng)
-        labels = checker.check(q)
-        if not labels.self_collision[0] and not labels.env_collision[0]:
-            q_targets.append(q[0])
-    with torch.no_grad():
-        targets = panda(torch.float64).tcp_transform(np.array(q_targets)).numpy()
+    targets = PANDA.tcp_transform(free_configurations(scene, args.poses, rng))
 
     solver = pytracik.TRAC_IK("panda_link0", "panda_hand_tcp", URDF_PATH.read_text(), 0.005, 1e-3,
                               pytracik.SolveType.Speed)
     engine = Engine(Path(args.model) if args.model else DEFAULT_MODEL_DIR, threads=1, cache_size=4)
     renderer = SceneRenderer(scene, engine.rig)
-    images = stack_views(renderer.render(sample_configurations(1, rng)[0]), engine.rig)
+    images = stack_views(renderer.render(PANDA.sample_configurations(1, rng)[0]), engine.rig)
     renderer.close()
     h, _ = engine.encode(images, hashlib.sha256(images.tobytes()).hexdigest())
     rows = []
@@ -64,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         attempts = 0
         while len(found) < args.solutions and attempts < 5 * args.solutions:
             attempts += 1
-            seed = rng.uniform(JOINT_LOWER, JOINT_UPPER)
+            seed = rng.uniform(PANDA.lower, PANDA.upper)
             r = pytracik.ik(solver, seed, T[0, 3], T[1, 3], T[2, 3], qx, qy, qz, qw)
             if r[0] >= 0:
                 found.append(r[1:])

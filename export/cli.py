@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 from viik.export.onnx_export import export_model, parity_check
-
 from viik.inference.model_card import write_model_card
 from viik.model import count_parameters
 from viik.train import CheckpointError, load_checkpoint

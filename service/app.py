@@ -22,14 +22,14 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.concurrency import run_in_threadpool
+
+from viik import __version__
+from viik.inference import Engine
 from viik.service.deps import require_api_key
 from viik.service.errors import ServiceError, error_response, validation_detail
 from viik.service.routers import health, model, solve
 from viik.service.schemas import SolveRequest
 from viik.service.settings import Settings
-
-from viik import __version__
-from viik.inference import Engine
 
 __all__ = ["create_app", "API_PREFIX"]
 

@@ -15,13 +15,13 @@ from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+
+from viik.inference import Engine
+from viik.scenes import Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail
 from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
 from viik.service.schemas import SolveOptions, SolveRequest
 from viik.service.settings import Settings
-
-from viik.inference import Engine
-from viik.scenes import Scene, load_scene
 
 __all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer"]
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
 from viik.shipped_models import DEFAULT_MODEL_DIR  # package data: found in a wheel as in a checkout
 
 

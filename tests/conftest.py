@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 import torch
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -45,7 +44,6 @@ def tiny_model(seed: int = 0, **overrides):
 def tiny_model_dir(tmp_path_factory) -> Path:
     from viik.export import export_model, parity_check, write_model_card
     from viik.export.cli import field_card_section
-
     from viik.field_data import FIELD_BOX
     from viik.render import DEFAULT_RIG
     from viik.scene_field import GridSpec

@@ -7,6 +7,7 @@ import importlib
 import pkgutil
 
 import pytest
+
 import viik.export
 import viik.service
 

@@ -7,10 +7,10 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
-from viik.export import export_model, load_model_card, parity_check
-from viik.export.cli import export_checkpoint
 
 from tests.conftest import tiny_field, tiny_model
+from viik.export import export_model, load_model_card, parity_check
+from viik.export.cli import export_checkpoint
 
 
 @pytest.mark.parametrize("pathway", ["field", "mbconv"])

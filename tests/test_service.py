@@ -11,13 +11,13 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
-from viik.service import Settings, create_app
 
 from tests.test_robot import reference_tcp
 from viik.inference.engine import Engine, pose_matrix
 from viik.inference.verify import verify_configurations
 from viik.robot import PANDA
 from viik.scenes import load_scene
+from viik.service import Settings, create_app
 
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
 

@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 import pytest
-from viik.export import load_model_card
 
 from tests.conftest import SHIPPED_MODEL
 from tests.test_robot import reference_tcp
+from viik.export import load_model_card
 
 pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL / "model.json").exists(), reason="no shipped model yet")
 
@@ -22,9 +22,8 @@ def test_card_and_hashes():
 
 
 def test_rendered_request_gets_1000_refined_solutions(rendered_views):
-    from viik.service.images import cache_key, decode_views
-
     from viik.inference.engine import Engine, pose_matrix
+    from viik.service.images import cache_key, decode_views
 
     engine = Engine(SHIPPED_MODEL, threads=1)
     meta = json.loads((rendered_views / "views.json").read_text())

@@ -1,8 +1,11 @@
 """viik: vision inverse kinematics for the Franka Panda (the ViIK method).
 
-Modules, one concept each: robot (kinematics), collision (FCL), scenes (format and
-built-ins), render (MuJoCo views), dataset, encoder, flow, dequantize, model, train,
-analytic_ik, refine, evaluate, cli.
+One import root. The core (numpy, no web framework): robot (the Robot description),
+chain (URDF FK and Jacobians), geometry, collision (FCL), spheres, sdf, scenes, rig, grid,
+env_score, analytic_ik, refine. The runtime: viik.inference (model card, engine, verify).
+The web layer: viik.service (the repository's service/ folder). Training and export:
+render (MuJoCo), dataset, field_data, scene_field, train_field, encoder, flow, dequantize,
+model, train, finetune, torch_kinematics, viik.export (export/). viik.cli imports them all.
 """
 
 import os

@@ -40,6 +40,7 @@ __all__ = [
     "label_configurations",
     "LabelPool",
     "compute_allowed_collisions",
+    "free_configurations",
     "mesh_path",
 ]
 
@@ -311,6 +312,39 @@ def label_configurations(q: np.ndarray, scene: Scene | None, processes: int | No
     """Collision labels of many configurations, in parallel over ``processes`` workers."""
     with LabelPool(scene, processes) as pool:
         return pool.label(q)
+
+
+def free_configurations(scene: Scene | None, n: int, rng: np.random.Generator | int, robot: Robot = PANDA,
+                        accept=None, max_draws: int = 1_000_000) -> np.ndarray:
+    """(n, dof) uniformly drawn configurations free of self- and (with a scene) environment collision.
+
+    The one rejection loop behind every "random collision-free target" (evaluation,
+    benchmarks, examples). ``accept``, given (q (m, dof), TCP transforms (m, 4, 4)), may
+    demand more (e.g. a TCP above the table). Raises ValueError after ``max_draws`` draws.
+
+    Example:
+        >>> q = free_configurations(None, 3, 0)
+        >>> q.shape
+        (3, 7)
+    """
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    checker = CollisionChecker(scene, robot=robot)
+    chosen, have, drawn = [], 0, 0
+    while have < n:
+        if drawn >= max_draws:
+            raise ValueError(f"only {have} of {n} free configurations in {drawn} draws")
+        m = max(4 * (n - have), 16)
+        q = robot.sample_configurations(m, rng)
+        drawn += m
+        labels = checker.check(q)
+        keep = ~labels.self_collision
+        if labels.env_collision is not None:
+            keep &= ~labels.env_collision
+        if accept is not None:
+            keep &= np.asarray(accept(q, robot.tcp_transform(q)), bool)
+        chosen.append(q[keep])
+        have += int(keep.sum())
+    return np.concatenate(chosen)[:n]
 
 
 def compute_allowed_collisions(n: int = 20000, seed: int = 0, always: float = 0.95,

@@ -21,11 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from viik.files import atomic_write, atomic_write_text, sha256_file
+from viik.geometry import pose7
 from viik.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
-from viik.robot import matrix_to_quaternion, panda, sample_configurations
+from viik.robot import PANDA, sample_configurations
 from viik.scenes import Scene, scene_hash
 
 __all__ = ["DatasetSpec", "generate_dataset", "TrainingData", "load_dataset", "DatasetError", "sha256_file"]
@@ -49,11 +49,7 @@ class DatasetSpec:
 
 def tcp_poses(q: np.ndarray) -> np.ndarray:
     """(N, 7) float64 [x, y, z, qw, qx, qy, qz] TCP poses of (N, 7) configurations."""
-    out = []
-    with torch.no_grad():
-        for i in range(0, len(q), 20000):
-            T = panda(torch.float64).tcp_transform(q[i:i + 20000]).numpy()
-            out.append(np.concatenate([T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3])], axis=1))
+    out = [pose7(PANDA.tcp_transform(q[i:i + 20000])) for i in range(0, len(q), 20000)]
     return np.concatenate(out) if out else np.zeros((0, 7))
 
 

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.collision import CollisionChecker
+from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
 from viik.metrics import free_set_figures, roc_auc
 from viik.render import SceneRenderer, stack_views
@@ -83,13 +83,7 @@ def held_out_workcells(n: int = 24) -> list[Scene]:
 
 
 def _free_targets(scene: Scene, n: int, rng: np.random.Generator) -> np.ndarray:
-    checker = CollisionChecker(scene)
-    chosen = []
-    while sum(len(c) for c in chosen) < n:
-        q = sample_configurations(4 * n, rng)
-        labels = checker.check(q)
-        chosen.append(q[~labels.self_collision & ~labels.env_collision])
-    return np.concatenate(chosen)[:n]
+    return free_configurations(scene, n, rng)
 
 
 def _image_set(scene: Scene, rig, rng: np.random.Generator, robot_q: np.ndarray | None = None) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
+
 from viik.service.errors import error_response
 from viik.service.schemas import ErrorResponse, Health, Readiness
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from viik.service.deps import get_engine, get_metrics
 
 from viik.inference import Engine, ModelCard
+from viik.service.deps import get_engine, get_metrics
 
 router = APIRouter(tags=["model"])
 

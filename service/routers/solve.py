@@ -8,10 +8,10 @@ import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
-from viik.service.deps import SolveInput, get_engine, get_metrics, solve_input
-from viik.service.schemas import ErrorResponse, SolveResponse
 
 from viik.inference import Engine
+from viik.service.deps import SolveInput, get_engine, get_metrics, solve_input
+from viik.service.schemas import ErrorResponse, SolveResponse
 
 router = APIRouter(tags=["solve"])
 
