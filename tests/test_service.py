@@ -292,3 +292,32 @@ def test_target_score_is_the_hand_of_every_refined_solution(engine):
     assert on_target.sum() > 40
     np.testing.assert_allclose(hand, s.target_env_score, atol=2e-3)
     assert (s.env_score >= s.arm_env_score - 1e-12).all()
+
+
+def test_engine_uses_the_model_cards_robot_and_limits(tiny_model_dir, tmp_path, images):
+    import shutil
+
+    from viik.inference.model_card import ModelCardError
+
+    copy = tmp_path / "narrow"
+    shutil.copytree(tiny_model_dir, copy)
+    card = json.loads((copy / "model.json").read_text())
+    card["robot"]["joint_lower"][0], card["robot"]["joint_upper"][0] = -0.5, 0.5
+    (copy / "model.json").write_text(json.dumps(card))
+    narrow = Engine(copy)
+    assert narrow.robot.lower[0] == -0.5 and narrow.robot.upper[0] == 0.5
+    code = narrow.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    T = PANDA.tcp_transform(PANDA.ready[None])[0]
+    q, _, _ = narrow.sample(code, T, 500, np.random.default_rng(0))
+    assert (np.abs(q[:, 0]) <= 0.5 + 1e-9).all() and np.abs(q[:, 0]).max() > 0.3
+    wide = Engine(tiny_model_dir)
+    q_wide, _, _ = wide.sample(wide.encode_images(np.zeros((4, 3, 128, 128), np.uint8)), T, 500,
+                               np.random.default_rng(0))
+    assert np.abs(q_wide[:, 0]).max() > 0.5       # the ablation: with the URDF's limits they do leave that band
+    for key, value, match in (("joint_upper", [9.0] * 7, "exceed"), ("name", "ur5", "unknown robot"),
+                              ("joint_names", ["a"] * 7, "does not match")):
+        bad = json.loads((tiny_model_dir / "model.json").read_text())
+        bad["robot"][key] = value
+        (copy / "model.json").write_text(json.dumps(bad))
+        with pytest.raises(ModelCardError, match=match):
+            Engine(copy)

@@ -114,3 +114,18 @@ def test_flow_dimensions_follow_the_robot(toy):
     q_norm, s_self, s_env = split_samples(model.sample(h, pose, torch.randn(5, 6), torch.zeros(5, 4)))
     assert q_norm.shape == (5, 3) and s_self.shape == s_env.shape == (5,)
     np.testing.assert_allclose(toy.denormalize(toy.normalize(q.numpy())), q.numpy())
+
+
+def test_rendering_draws_the_toy_robot(toy):
+    from viik.render import SceneRenderer
+
+    table = Scene.model_validate({"name": "table", "obstacles": [
+        {"type": "box", "position": [0.0, 0.0, -0.02], "size": [1.6, 1.6, 0.04]}]})
+    renderer = SceneRenderer(table, robot=toy)
+    try:
+        upright = renderer.render(np.zeros(3))["front"].astype(int)
+        bent = renderer.render(np.array([0.0, 1.5, 0.5]))["front"].astype(int)
+    finally:
+        renderer.close()
+    assert upright.shape == (128, 128, 3)
+    assert (np.abs(upright - bent).sum(-1) > 30).sum() > 100     # the arm moved in the picture
