@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from viik.geometry import Finite, Orientation, Pose
@@ -76,8 +78,14 @@ class PoseResult(BaseModel):
         None, description="predicted environment collision of link 7, the hand and the fingers at the target pose (metres, "
                           "< 0 predicted free): the same for every solution of the target, so collision_free_only "
                           "without a scene judges the arm per solution and leaves the hand to this number")
+    valid: list[bool] = Field(
+        description="per configuration: within 1 mm / 0.5 deg of the target, exactly free of self-collision and, "
+                    "where checked (a scene and verify), of the environment")
+    status: Literal["ok", "partial", "unreachable"] = Field(
+        description="ok: `found` reached `requested`; partial: fewer valid solutions; unreachable: the target is out "
+                    "of the robot's reach (proved by the closed form's sweep of joint 7)")
     requested: int
-    found: int
+    found: int = Field(description="how many returned configurations are valid")
 
 
 class Timings(BaseModel):

@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from tests.test_robot import reference_tcp
+from viik.geometry import pose_errors
 from viik.inference.engine import Engine, pose_matrix
 from viik.inference.verify import verify_configurations
 from viik.robot import PANDA
@@ -71,7 +72,9 @@ def test_solve_shapes_timings_and_request_id(engine, images):
     res = data["results"][0]
     assert np.asarray(res["configurations"]).shape == (120, 7)
     assert len(res["self_collision_score"]) == len(res["env_collision_score"]) == 120
-    assert res["requested"] == res["found"] == 120 and "env_collision" not in res
+    # raw flow samples of a random tiny model are not exact solutions: none is valid
+    assert len(res["valid"]) == 120 and res["requested"] == 120 and res["found"] == sum(res["valid"]) == 0
+    assert res["status"] == "partial" and "env_collision" not in res and "position_error_m" not in res
     # exact self-collision for every returned configuration, even without refine or verify
     assert len(res["self_collision"]) == 120 and all(isinstance(v, bool) for v in res["self_collision"])
     assert len(res["env_collision_probability"]) == len(res["flow_env_collision_score"]) == 120
@@ -272,11 +275,18 @@ def test_collision_free_only_gives_up_at_once_on_an_unreachable_pose(engine, ima
     far = {"position": [3.0, 0.0, 0.5], "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
     r = call(engine, "POST", "/solve", json=body(images, poses=[far], num_solutions=50, collision_free_only=True,
                                                   refine=True)).json()
-    assert r["results"][0]["found"] == 0
-    [result], _ = engine.solve(engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8)),
-                               [pose_matrix(far["position"], (1.0, 0.0, 0.0, 0.0))], 50, refine=True, verify=False,
-                               scene=None, seed=0, collision_free_only=True)
-    assert len(result.configurations) == 0 and result.drawn == 100   # one round, not eight
+    assert r["results"][0]["found"] == 0 and r["results"][0]["status"] == "unreachable"
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    T_far = pose_matrix(far["position"], (1.0, 0.0, 0.0, 0.0))
+    [result], timings = engine.solve(code, [T_far], 50, refine=True, verify=False, scene=None, seed=0,
+                                     collision_free_only=True)
+    # proved unreachable by the closed form's sweep before any sampling: no round at all
+    assert len(result.configurations) == 0 and result.drawn == 0 and result.status == "unreachable"
+    assert timings["sample"] == timings["refine"] == 0
+    # without collision_free_only the samples come back, all invalid, and none is refined
+    [result], timings = engine.solve(code, [T_far], 50, refine=True, verify=True, scene=None, seed=0)
+    assert len(result.configurations) == 50 and not result.valid.any() and result.status == "unreachable"
+    assert timings["refine"] == 0 and (result.position_error_m > 1.0).all()
 
 
 def test_target_score_is_the_hand_of_every_refined_solution(engine):
@@ -321,3 +331,38 @@ def test_engine_uses_the_model_cards_robot_and_limits(tiny_model_dir, tmp_path, 
         (copy / "model.json").write_text(json.dumps(bad))
         with pytest.raises(ModelCardError, match=match):
             Engine(copy)
+
+
+def test_status_and_validity_of_every_solution(engine, images):
+    """valid = on target (1 mm / 0.5 deg) and exactly free where checked; found counts them; status follows."""
+    reachable = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
+    far = {"position": [0.0, 0.0, 1.6], "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
+    r = call(engine, "POST", "/solve", json=body(images, poses=[reachable, far], num_solutions=200, refine=True,
+                                                  verify=True, scene_id="env-3")).json()
+    near, unreachable = r["results"]
+    pos, ang = np.asarray(near["position_error_m"]), np.asarray(near["angular_error_rad"])
+    expected = (pos <= 1e-3) & (ang <= np.radians(0.5)) & ~np.asarray(near["self_collision"]) & \
+        ~np.asarray(near["env_collision"])
+    np.testing.assert_array_equal(near["valid"], expected)
+    assert near["found"] == expected.sum() and 0 < near["found"] < 200 and near["status"] == "partial"
+    assert unreachable["status"] == "unreachable" and unreachable["found"] == 0 and not any(unreachable["valid"])
+    # collision_free_only with a scene and verify: every returned solution is valid, and n of them
+    r = call(engine, "POST", "/solve", json=body(images, poses=[reachable], num_solutions=40, refine=True,
+                                                  verify=True, scene_id="env-3", collision_free_only=True)).json()
+    res = r["results"][0]
+    assert res["status"] == "ok" and res["found"] == 40 and all(res["valid"]) and len(res["valid"]) == 40
+    # the flags agree with an independent check of the returned configurations
+    v = verify_configurations(np.asarray(res["configurations"]), pose_matrix(reachable["position"], (0, 1, 0, 0)),
+                              load_scene("env-3"))
+    assert not v.self_collision.any() and not v.env_collision.any() and (v.position_error_m <= 1e-3).all()
+
+
+def test_poses_are_batched_and_answered_in_order(engine):
+    """Many poses in one call go through the stages together; each result stays its own target's."""
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    q = PANDA.sample_configurations(6, 7)
+    targets = list(PANDA.tcp_transform(q))
+    results, _ = engine.solve(code, targets, 30, refine=True, verify=False, scene=None, seed=2)
+    for T, res in zip(targets, results):
+        pos, _ = pose_errors(PANDA.tcp_transform(res.configurations), np.broadcast_to(T, (30, 4, 4)))
+        assert (pos <= 1e-3).all() and len(res.configurations) == 30

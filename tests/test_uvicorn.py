@@ -25,7 +25,9 @@ def test_client_solves_over_loopback(server, rendered_views):
         result = client.solve(load_views(rendered_views), [pose], num_solutions=1000, refine=True, verify=True,
                               scene_id="env-3", seed=5)
         res = result.results[0]
-        assert res.found == 1000 and len(res.configurations) == 1000
+        assert len(res.configurations) == len(res.valid) == 1000 and res.requested == 1000
+        assert res.found == sum(res.valid) and res.status == ("ok" if res.found == 1000 else "partial")
+        assert res.valid_configurations() == res.collision_free()
         free = res.collision_free()
         ok = [i for i in range(1000) if not res.self_collision[i] and not res.env_collision[i]
               and res.position_error_m[i] <= 1e-3]
@@ -54,7 +56,8 @@ def test_async_client_and_access_log(server, rendered_views):
             return first, again
 
     first, again = asyncio.run(go())
-    assert first.results[0].found == 10 and not first.image_cache_hit and again.image_cache_hit
+    assert len(first.results[0].configurations) == 10 and first.results[0].found == 0   # raw samples: not exact
+    assert not first.image_cache_hit and again.image_cache_hit
     assert again.results[0].configurations == first.results[0].configurations
     # one JSON access-log line per request, with the stage timings of the solve
     lines = [json.loads(line) for line in srv.log().splitlines() if line.startswith("{")]

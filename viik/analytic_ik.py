@@ -24,7 +24,7 @@ import numpy as np
 
 from viik.robot import JOINT_LOWER, JOINT_UPPER
 
-__all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reflect_into", "Q7_SWEEP_STEP"]
+__all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reachable", "reflect_into", "Q7_SWEEP_STEP"]
 
 D1, D3, D5, A3, A6, D_FLANGE, TCP_OFFSET = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107, 0.1034
 # Step 3 constants: u = S - O4, v = O6 - O4 in frame 3.
@@ -145,6 +145,20 @@ def feasible_q7(T_tcp: np.ndarray, step: float = Q7_SWEEP_STEP) -> tuple[np.ndar
     q7 = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
     solutions, valid = analytic_ik(np.broadcast_to(np.asarray(T_tcp, float), (len(q7), 4, 4)), q7)
     return q7, solutions, valid
+
+
+def reachable(T_tcp: np.ndarray) -> bool:
+    """Whether any (q7, branch) of the dense sweep reaches the TCP target (4, 4): about 4 ms.
+
+    Example:
+        >>> from viik.robot import PANDA
+        >>> T = PANDA.tcp_transform(PANDA.ready[None])[0]
+        >>> far = T.copy()
+        >>> far[2, 3] += 3.0
+        >>> reachable(T), reachable(far)
+        (True, False)
+    """
+    return bool(feasible_q7(T_tcp)[2].any())
 
 
 def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -144,7 +144,8 @@ class Robot:
     Link indices (``self_collision_pairs``, ``static_links``, sphere models) index
     ``link_names``. ``closed_form_ik`` names ``module:function`` with the signature of
     :func:`viik.analytic_ik.nearest_analytic_solution`; without one, refinement is
-    Levenberg-Marquardt alone.
+    Levenberg-Marquardt alone. ``reachability_test`` names a test ``f(T) -> bool`` that
+    proves a pose unreachable (:func:`viik.analytic_ik.reachable`).
     """
 
     name: str
@@ -159,6 +160,7 @@ class Robot:
     static_links: tuple[int, ...]
     ready: np.ndarray
     closed_form_ik: str | None = None
+    reachability_test: str | None = None
     sphere_model_path: Path | None = None
     scoring_sphere_model_path: Path | None = None
     wrist_table_path: Path | None = None
@@ -287,10 +289,11 @@ class Robot:
 
     def closed_form(self) -> Callable | None:
         """The closed-form IK function, or None."""
-        if self.closed_form_ik is None:
-            return None
-        module, _, func = self.closed_form_ik.partition(":")
-        return getattr(importlib.import_module(module), func)
+        return _resolve(self.closed_form_ik)
+
+    def reachability(self) -> Callable | None:
+        """The closed form's reachability test ``f(T (4, 4)) -> bool``, or None."""
+        return _resolve(self.reachability_test)
 
     # -- joint space -----------------------------------------------------------------
     def normalize(self, q):
@@ -342,6 +345,13 @@ class Robot:
                 "joint_upper": self.upper.tolist(), "tcp": {"link": self.tcp_link, "description": self.description},
                 "link_names": list(self.link_names), "ready": self.ready.tolist(),
                 "closed_form_ik": self.closed_form_ik}
+
+
+def _resolve(name: str | None) -> Callable | None:
+    if name is None:
+        return None
+    module, _, func = name.partition(":")
+    return getattr(importlib.import_module(module), func)
 
 
 class _LazyMeshes(dict):
@@ -401,6 +411,7 @@ PANDA = Robot.from_urdf(
     self_collision_pairs=_PANDA_SELF_PAIRS, static_links=("panda_link0",),
     ready=(0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
     closed_form_ik="viik.analytic_ik:nearest_analytic_solution",
+    reachability_test="viik.analytic_ik:reachable",
     sphere_model_path=ASSETS / "panda_spheres.json", scoring_sphere_model_path=ASSETS / "panda_spheres_scoring.json",
     wrist_table_path=ASSETS / "wrist_clearance.npz",
     description=f"panda_hand + 0.1034 m along its z axis; fingers fixed at {FINGER_OPENING_M} m each",

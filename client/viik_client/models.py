@@ -56,8 +56,14 @@ class PoseResult(BaseModel):
     self_collision: list[bool] | None = None
     env_collision: list[bool] | None = None
     target_env_score: float | None = None
+    valid: list[bool] = Field(default_factory=list)
+    status: str = "ok"
     requested: int
     found: int
+
+    def valid_configurations(self) -> list[list[float]]:
+        """The configurations the service marked valid (on target, self-free, env-free where checked)."""
+        return [q for q, v in zip(self.configurations, self.valid) if v]
 
     def predicted_free(self) -> list[list[float]]:
         """Configurations exactly free of self-collision and predicted free of the environment

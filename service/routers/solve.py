@@ -46,10 +46,12 @@ def _result(s, options) -> dict:
         "flow_env_collision_score": np.round(s.flow_env_score, 6).tolist(),
         "self_collision": s.self_collision.tolist(),
         "target_env_score": None if s.target_env_score is None else round(s.target_env_score, 6),
+        "valid": s.valid.tolist(),
+        "status": s.status,
         "requested": s.requested,
-        "found": int(len(s.configurations)),
+        "found": s.found,
     }
-    if options.refine or options.verify:
+    if s.position_error_m is not None:
         item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
         item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
     if options.verify:

@@ -18,7 +18,13 @@ hash of the image bytes. Per target pose the engine then
 
 ``collision_free_only`` keeps, without a scene, configurations predicted env-free and
 exactly self-free; with a scene and ``verify``, exactly free ones: predictions then only
-order the candidates (lowest score first), they never exclude a verifiably free one.
+order the candidates (lowest score first), they never exclude a verifiably free one, and
+only as many are checked as the shortfall needs.
+
+Every returned configuration carries ``valid`` (on target within 1 mm / 0.5 deg, exactly
+self-free, and env-free where checked); ``found`` counts the valid ones and ``status`` says
+``ok``, ``partial`` or ``unreachable``. Samples of all target poses go through each stage
+together (in chunks of at most :data:`ROW_CHUNK` rows).
 """
 
 from __future__ import annotations
@@ -34,9 +40,9 @@ import onnxruntime as ort
 
 from viik.analytic_ik import reflect_into
 from viik.env_score import environment_scores, sphere_penetrations
-from viik.geometry import pose7, pose_matrix
+from viik.geometry import pose7, pose_errors, pose_matrix
 from viik.inference.model_card import load_model_card
-from viik.inference.verify import checker_for, checker_lock, verify_configurations
+from viik.inference.verify import checker_for, checker_lock
 from viik.refine import refine_samples
 from viik.scenes import Scene
 from viik.spheres import SphereModel
@@ -97,9 +103,12 @@ class PoseSolution:
     self_collision: np.ndarray | None = None   # (n,) exact (FCL), always
     env_collision: np.ndarray | None = None    # (n,) exact (FCL), with a scene and verify
     arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-6 alone
+    valid: np.ndarray | None = None            # (n,) on target, self-free and, where checked, env-free
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
     drawn: int = 0                             # samples drawn over all rounds
+    found: int = 0                             # valid configurations
+    status: str = "partial"                    # "ok", "partial" or "unreachable"
 
 
 class Engine:
@@ -215,104 +224,194 @@ class Engine:
         frames[0] = T @ np.linalg.inv(frames[0, self._n_links]) @ frames[0]
         return float(self.env_scores(code, q0, frames, links=self.robot.tcp_rigid_links)[0])
 
-    def _candidates(self, code: ImageCode, T: np.ndarray, m: int, rng, temperature, refine: bool, verify: bool,
-                    scene: Scene | None, timings: dict) -> PoseSolution:
+    def reachable(self, T: np.ndarray) -> bool | None:
+        """Whether the TCP can reach T at all: the closed form's dense sweep of the redundant joint
+        (milliseconds); None for a robot without a closed-form reachability test."""
+        test = self.robot.reachability()
+        return None if test is None else bool(test(T))
+
+    # -- batched stages --------------------------------------------------------------
+    def _sample_rows(self, code: ImageCode, T_rows: np.ndarray, rng, temperature) -> tuple[np.ndarray, ...]:
+        """Flow samples for per-row targets (B, 4, 4), in chunks of :data:`ROW_CHUNK` rows."""
+        h = code.feature.astype(np.float32)
+        scale = np.float32(self.temperature if temperature is None else temperature)
+        poses = pose7(T_rows).astype(np.float32)
+        out = []
+        for i in range(0, len(T_rows), ROW_CHUNK):
+            rows = poses[i:i + ROW_CHUNK]
+            z = rng.standard_normal((len(rows), self.card.flow_dim), dtype=np.float32) * scale
+            eps = rng.standard_normal((len(rows), self.latent_dim), dtype=np.float32)
+            out.append(self._sampler.run(None, {"image_feature": h, "pose": rows, "z": z, "eps": eps}))
+        q, s_self, s_env = (np.concatenate([o[k] for o in out]) for k in range(3))
+        q = reflect_into(np.nan_to_num(q.astype(np.float64)), self.robot.lower, self.robot.upper)
+        s_self = np.nan_to_num(s_self.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
+        s_env = np.nan_to_num(s_env.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
+        return q, s_self, s_env
+
+    def _cheap_stage(self, code: ImageCode, T_rows: np.ndarray, refine_rows: np.ndarray, rng, temperature,
+                     timings: dict) -> PoseSolution:
+        """Everything but the exact collision checks, for all rows of all targets at once:
+        sampling, refinement (of ``refine_rows``), pose errors and predicted scores."""
         t0 = time.perf_counter()
-        q, s_self, s_env = self.sample(code, T, m, rng, temperature)
+        q, s_self, s_env = self._sample_rows(code, T_rows, rng, temperature)
         timings["sample"] += time.perf_counter() - t0
         part = PoseSolution(q, s_self, s_env, flow_env_score=s_env)
-        if refine:
+        if refine_rows.any():
             t0 = time.perf_counter()
-            r = refine_samples(q, T, robot=self.robot)
-            part.configurations, part.position_error_m, part.angular_error_rad = r.q, r.position_error_m, \
-                r.angular_error_rad
+            idx = np.flatnonzero(refine_rows)
+            r = refine_samples(q[idx], T_rows[idx], robot=self.robot)
+            part.configurations = q.copy()
+            part.configurations[idx] = r.q
             timings["refine"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        frames = self.link_frames(part.configurations)
-        if code.grid is not None:
-            pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :self._n_links], self.env_margin,
-                                            self.spheres, self.field_truncation, links=self.robot.env_links)
-            part.env_score = pen.max(1)
-            arm = np.isin(link, self.robot.arm_links)
-            part.arm_env_score = pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf)
-        part.env_probability = 1 / (1 + np.exp(-np.clip(part.env_score / self.env_probability_scale, -50, 50)))
+        n_links = self._n_links
+        pos, ang = np.empty(len(q)), np.empty(len(q))
+        env, arm_env = np.array(s_env), np.array(s_env)
+        arm = None
+        for i in range(0, len(q), ROW_CHUNK):
+            frames = self.link_frames(part.configurations[i:i + ROW_CHUNK])
+            pos[i:i + ROW_CHUNK], ang[i:i + ROW_CHUNK] = pose_errors(frames[:, n_links], T_rows[i:i + ROW_CHUNK])
+            if code.grid is not None:
+                pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :n_links], self.env_margin,
+                                                self.spheres, self.field_truncation, links=self.robot.env_links)
+                arm = np.isin(link, self.robot.arm_links) if arm is None else arm
+                env[i:i + ROW_CHUNK] = pen.max(1)
+                arm_env[i:i + ROW_CHUNK] = pen[:, arm].max(1) if arm.any() else -np.inf
+        part.env_score, part.arm_env_score = env, arm_env
+        part.position_error_m, part.angular_error_rad = pos, ang
+        part.env_probability = 1 / (1 + np.exp(-np.clip(env / self.env_probability_scale, -50, 50)))
+        timings["score"] += time.perf_counter() - t0
+        return part
+
+    def _exact(self, q: np.ndarray, scene: Scene | None, env: bool, timings: dict) -> tuple[np.ndarray, np.ndarray | None]:
+        """Exact self-collision (always) and, when ``env``, FCL environment collision of (m, dof) configurations."""
+        t0 = time.perf_counter()
+        transforms = self.robot.link_transforms(q)
         checker = checker_for(None, self.robot)
         with checker_lock(checker):
-            part.self_collision = checker.self_collision_from_transforms(frames[:, :self._n_links],
-                                                                         part.configurations)
+            self_hit = checker.self_collision_from_transforms(transforms, q)
         timings["score"] += time.perf_counter() - t0
-        if verify:
+        env_hit = None
+        if env:
             t0 = time.perf_counter()
-            v = verify_configurations(part.configurations, T, scene, frames=frames, self_collision=part.self_collision,
-                                      robot=self.robot)
+            checker = checker_for(scene, self.robot)
+            env_hit = np.zeros(len(q), bool)
+            with checker_lock(checker):
+                env_hit = checker.env_collision_from_transforms(transforms)
             timings["verify"] += time.perf_counter() - t0
-            part.position_error_m, part.angular_error_rad = v.position_error_m, v.angular_error_rad
-            part.env_collision = v.env_collision
-        return part
+        return self_hit, env_hit
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
               temperature: float | None = None) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / score / verify) n solutions for each target transform.
 
-        With ``collision_free_only`` the engine samples in rounds and keeps the free ones
-        (see the module docstring) until n are found or ``max_rounds`` rounds are spent;
-        each round draws twice the shortfall divided by the acceptance rate seen so far
-        (at least n, at most 10000).
+        All targets of a call are sampled, refined and scored together. Each returned
+        configuration gets ``valid``: within 1 mm / 0.5 deg of its target, exactly free of
+        self-collision and, where checked (a scene and ``verify``), of the environment; a
+        result's ``found`` counts the valid ones and its ``status`` is ``ok`` (n valid),
+        ``partial`` or ``unreachable`` (the closed form's sweep finds no solution at all: no
+        sampling is spent on it with ``collision_free_only``, no refinement without).
+
+        With ``collision_free_only`` the engine samples in rounds until n free ones are found
+        or ``max_rounds`` rounds are spent; each round draws twice the shortfall divided by
+        the acceptance rate seen so far (at least n, at most 10000). Within a round the
+        candidates are taken in the order of their predicted score and checked exactly in
+        chunks only until the shortfall is met: the learned prior decides what is checked
+        first, the exact checks what is kept.
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
         rng = np.random.default_rng(seed)
         timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
         exact_env = verify and scene is not None
-        out = []
-        for T in targets:
-            kept: list[PoseSolution] = []
-            have, drawn, accepted = 0, 0, 0
-            rounds = self.max_rounds if collision_free_only else 1
-            for _ in range(rounds):
-                shortfall = n - have
-                if shortfall <= 0:
-                    break
-                rate = accepted / drawn if drawn else 1.0
-                m = shortfall if not collision_free_only else int(min(10000, max(n, 2 * shortfall / max(rate, 0.02))))
-                part = self._candidates(code, T, m, rng, temperature, refine, verify, scene, timings)
-                order = np.arange(m)
-                keep = np.ones(m, bool)
-                on_target = None
-                if part.position_error_m is not None:
-                    on_target = (part.position_error_m <= SOLUTION_POSITION_TOLERANCE_M) & \
-                        (part.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
-                if collision_free_only:
-                    keep = ~part.self_collision
+        on_target_needed = refine or verify
+        reach = [self.reachable(T) for T in targets]
+        kept: list[list[PoseSolution]] = [[] for _ in targets]
+        have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
+        stop = [collision_free_only and r is False for r in reach]
+        for _ in range(self.max_rounds if collision_free_only else 1):
+            todo = [i for i in range(len(targets)) if not stop[i] and have[i] < n]
+            if not todo:
+                break
+            sizes = []
+            for i in todo:
+                shortfall = n - have[i]
+                rate = accepted[i] / drawn[i] if drawn[i] else 1.0
+                sizes.append(shortfall if not collision_free_only else
+                             int(min(10000, max(n, 2 * shortfall / max(rate, 0.02)))))
+            owner = np.repeat(np.arange(len(todo)), sizes)
+            T_rows = np.stack([targets[i] for i in todo])[owner]
+            refine_rows = np.array([refine and reach[i] is not False for i in todo])[owner]
+            part = self._cheap_stage(code, T_rows, refine_rows, rng, temperature, timings)
+            for j, i in enumerate(todo):
+                rows = np.flatnonzero(owner == j)
+                sub = _select(part, rows)
+                shortfall = n - have[i]
+                on_target = (sub.position_error_m <= SOLUTION_POSITION_TOLERANCE_M) & \
+                    (sub.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
+                any_on_target = bool(on_target.any())
+                if not collision_free_only:
+                    sub.self_collision, sub.env_collision = self._exact(sub.configurations, scene, exact_env, timings)
+                    take = rows
+                else:
+                    # Candidates that can be kept, best predicted first; exact checks in chunks.
                     if exact_env:
-                        keep &= ~part.env_collision
-                        order = np.argsort(part.env_score, kind="stable")
-                    elif refine and part.arm_env_score is not None:
-                        # Refined solutions share the hand's pose (the target's): the hand is
-                        # judged once per target (target_env_score), the arm per solution.
-                        keep &= part.arm_env_score < 0
+                        possible, score = np.ones(len(rows), bool), sub.env_score
+                    elif refine and sub.arm_env_score is not None and code.grid is not None:
+                        # Refined solutions share the hand's pose (the target's): the hand is judged
+                        # once per target (target_env_score), the arm per solution.
+                        possible, score = sub.arm_env_score < 0, sub.arm_env_score
                     else:
-                        keep &= part.env_score < 0
-                    if on_target is not None:
-                        keep &= on_target   # a free configuration off the target is no solution
-                drawn += m
-                accepted += int(keep.sum())
-                idx = order[keep[order]][:shortfall]
-                kept.append(_select(part, idx))
-                have += len(idx)
-                if collision_free_only and on_target is not None and not on_target.any():
-                    break   # refinement reached the target nowhere: the pose is unreachable, more rounds cannot help
-            result = _concat(kept)
-            result.requested, result.drawn = n, drawn
+                        possible, score = sub.env_score < 0, sub.env_score
+                    if on_target_needed:
+                        possible &= on_target
+                    order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
+                    free_found, checked = [], 0
+                    while len(free_found) < shortfall and checked < len(order):
+                        chunk = order[checked:checked + max(64, int(1.25 * (shortfall - len(free_found))))]
+                        checked += len(chunk)
+                        s_hit, e_hit = self._exact(sub.configurations[chunk], scene, exact_env, timings)
+                        free = ~s_hit if e_hit is None else ~s_hit & ~e_hit
+                        free_found += list(chunk[free])
+                    # The round's keepable count, estimated from the share of the checked that were free.
+                    accepted[i] += int(round(len(order) * len(free_found) / checked)) if checked else 0
+                    take = np.array(free_found[:shortfall], int)
+                    sub = _select(sub, take)
+                    sub.self_collision = np.zeros(len(take), bool)
+                    sub.env_collision = np.zeros(len(take), bool) if exact_env else None
+                    on_target = on_target[take]
+                    if on_target_needed and not any_on_target:
+                        stop[i] = True   # refinement reached the target nowhere: more rounds cannot help
+                drawn[i] += len(rows)
+                sub.valid = on_target & ~sub.self_collision
+                if sub.env_collision is not None:
+                    sub.valid &= ~sub.env_collision
+                kept[i].append(sub)
+                have[i] += len(take) if collision_free_only else len(rows)
+        out = []
+        for i, T in enumerate(targets):
+            result = _concat(kept[i]) if kept[i] else _empty(self.robot.dof)
+            result.requested, result.drawn = n, drawn[i]
+            result.found = int(result.valid.sum())
+            if reach[i] is False or (reach[i] is None and refine and result.found == 0 and
+                                     not (result.position_error_m <= SOLUTION_POSITION_TOLERANCE_M).any()):
+                result.status = "unreachable"
+            else:
+                result.status = "ok" if result.found >= n else "partial"
             if code.grid is not None:
                 result.target_env_score = self.target_score(code, T)
+            if not (refine or verify):
+                result.position_error_m = result.angular_error_rad = None   # raw mode reports no errors
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
 
 
+#: Rows per batched ONNX run and FK chunk: bounds memory for requests of many poses x solutions.
+ROW_CHUNK = 8192
+
 _FIELDS = ("configurations", "self_score", "env_score", "flow_env_score", "env_probability", "position_error_m",
-           "angular_error_rad", "self_collision", "env_collision", "arm_env_score")
+           "angular_error_rad", "self_collision", "env_collision", "arm_env_score", "valid")
 
 
 def _select(p: PoseSolution, idx: np.ndarray) -> PoseSolution:
@@ -325,3 +424,10 @@ def _concat(parts: list[PoseSolution]) -> PoseSolution:
         return None if any(v is None for v in values) else np.concatenate(values)
 
     return PoseSolution(**{f: cat(f) for f in _FIELDS})
+
+
+def _empty(dof: int) -> PoseSolution:
+    z = np.zeros(0)
+    return PoseSolution(np.zeros((0, dof)), z, z, flow_env_score=z, env_probability=z, position_error_m=z,
+                        angular_error_rad=z, self_collision=np.zeros(0, bool), env_collision=None, arm_env_score=z,
+                        valid=np.zeros(0, bool))
