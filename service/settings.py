@@ -12,7 +12,7 @@ from viik.shipped_models import DEFAULT_MODEL_DIR  # package data: found in a wh
 
 class Settings(BaseSettings):
     """``VIIK_MODEL_DIR``, ``VIIK_THREADS``, ``VIIK_CACHE_SIZE``, ``VIIK_MAX_BODY_BYTES``,
-    ``VIIK_API_KEY``, ``VIIK_MAX_ROUNDS``, ``VIIK_LOG_REQUESTS``."""
+    ``VIIK_API_KEY``, ``VIIK_MAX_ROUNDS``, ``VIIK_CHECK_PROCESSES``, ``VIIK_LOG_REQUESTS``."""
 
     model_config = SettingsConfigDict(env_prefix="VIIK_", protected_namespaces=())
 
@@ -22,4 +22,5 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
     api_key: str | None = Field(None, description="when set, requests need 'Authorization: Bearer <key>'")
     max_rounds: int = Field(8, ge=1, le=64, description="sampling rounds for collision_free_only")
+    check_processes: int = Field(2, ge=1, le=64, description="worker processes for the exact (FCL) collision checks")
     log_requests: bool = Field(True, description="one JSON access-log line per request")

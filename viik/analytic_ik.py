@@ -20,6 +20,8 @@ given q7.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from viik.robot import JOINT_LOWER, JOINT_UPPER
@@ -139,11 +141,21 @@ def feasible_q7(T_tcp: np.ndarray, step: float = Q7_SWEEP_STEP) -> tuple[np.ndar
 
     Returns the q7 grid (K,), the solutions (K, 8, 7) and their validity (K, 8): the
     feasible (q7, branch) set at the grid's resolution. No valid entry: the pose is
-    unreachable (to within the grid spacing).
+    unreachable (to within the grid spacing). The last few targets' sweeps are cached
+    (a request tests reachability, then projects onto the same sweep).
     """
+    T = np.ascontiguousarray(T_tcp, dtype=float)
+    return _sweep(T.tobytes(), float(step))
+
+
+@functools.lru_cache(maxsize=32)
+def _sweep(T_bytes: bytes, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    T_tcp = np.frombuffer(T_bytes, dtype=float).reshape(4, 4)
     lo, hi = JOINT_LOWER[6], JOINT_UPPER[6]
     q7 = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
     solutions, valid = analytic_ik(np.broadcast_to(np.asarray(T_tcp, float), (len(q7), 4, 4)), q7)
+    for a in (q7, solutions, valid):
+        a.setflags(write=False)   # shared through the cache
     return q7, solutions, valid
 
 

@@ -41,8 +41,8 @@ import onnxruntime as ort
 from viik.analytic_ik import reflect_into
 from viik.env_score import environment_scores, sphere_penetrations
 from viik.geometry import pose7, pose_errors, pose_matrix
+from viik.inference.check_pool import shared_pool
 from viik.inference.model_card import load_model_card
-from viik.inference.verify import checker_for, checker_lock
 from viik.refine import refine_samples
 from viik.scenes import Scene
 from viik.spheres import SphereModel
@@ -114,7 +114,8 @@ class PoseSolution:
 class Engine:
     """A loaded model: ``encode`` images once, ``solve`` poses many times."""
 
-    def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8) -> None:
+    def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8,
+                 check_processes: int = 1) -> None:
         self.model_dir = Path(model_dir)
         self.card = load_model_card(self.model_dir)
         self.model_id = self.card.model_id
@@ -145,6 +146,8 @@ class Engine:
                                              providers=["CPUExecutionProvider"])
         self.cache = FeatureCache(cache_size)
         self._n_links = len(self.robot.link_names)
+        # Exact checks of large batches run in worker processes (FCL holds the GIL).
+        self.checks = shared_pool(check_processes)
         self.ready = False
 
     @property
@@ -157,6 +160,7 @@ class Engine:
         code = self.encode_images(images)
         T = self.robot.tcp_transform(self.robot.ready[None])[0]
         self.solve(code, [T], 16, refine=True, verify=True, scene=None, seed=0)
+        self.checks.warm_up()
         self.ready = True
 
     # -- images --------------------------------------------------------------------------
@@ -284,22 +288,12 @@ class Engine:
         return part
 
     def _exact(self, q: np.ndarray, scene: Scene | None, env: bool, timings: dict) -> tuple[np.ndarray, np.ndarray | None]:
-        """Exact self-collision (always) and, when ``env``, FCL environment collision of (m, dof) configurations."""
+        """Exact self-collision (always) and, when ``env``, FCL environment collision of (m, dof)
+        configurations, over the check pool's processes for large batches."""
         t0 = time.perf_counter()
-        transforms = self.robot.link_transforms(q)
-        checker = checker_for(None, self.robot)
-        with checker_lock(checker):
-            self_hit = checker.self_collision_from_transforms(transforms, q)
-        timings["score"] += time.perf_counter() - t0
-        env_hit = None
-        if env:
-            t0 = time.perf_counter()
-            checker = checker_for(scene, self.robot)
-            env_hit = np.zeros(len(q), bool)
-            with checker_lock(checker):
-                env_hit = checker.env_collision_from_transforms(transforms)
-            timings["verify"] += time.perf_counter() - t0
-        return self_hit, env_hit
+        out = self.checks.check(q, scene, env, self.robot)
+        timings["verify" if env else "score"] += time.perf_counter() - t0
+        return out
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
@@ -314,8 +308,8 @@ class Engine:
         sampling is spent on it with ``collision_free_only``, no refinement without).
 
         With ``collision_free_only`` the engine samples in rounds until n free ones are found
-        or ``max_rounds`` rounds are spent; each round draws twice the shortfall divided by
-        the acceptance rate seen so far (at least n, at most 10000). Within a round the
+        or ``max_rounds`` rounds are spent; each round draws 1.25 times the shortfall divided
+        by the acceptance rate seen so far (at most 10000). Within a round the
         candidates are taken in the order of their predicted score and checked exactly in
         chunks only until the shortfall is met: the learned prior decides what is checked
         first, the exact checks what is kept.
@@ -338,8 +332,10 @@ class Engine:
             for i in todo:
                 shortfall = n - have[i]
                 rate = accepted[i] / drawn[i] if drawn[i] else 1.0
+                # Exact checks are lazy (only as many as the shortfall needs), so a surplus of
+                # candidates costs only the cheap stages: a quarter more than the expected need.
                 sizes.append(shortfall if not collision_free_only else
-                             int(min(10000, max(n, 2 * shortfall / max(rate, 0.02)))))
+                             int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02)))))
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
             refine_rows = np.array([refine and reach[i] is not False for i in todo])[owner]

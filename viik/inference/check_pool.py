@@ -1,0 +1,138 @@
+"""Exact collision checks spread over worker processes, one checker per scene in each.
+
+python-fcl holds the GIL through its narrow phase, so threads cannot use a second core;
+processes can. Each worker keeps an LRU of :class:`viik.collision.CollisionChecker` by scene
+hash, builds a scene's BVHs once, and checks the configurations it is sent (it does the FK
+itself: configurations are far smaller to send than link frames). Small batches are checked
+in the caller's process: below :data:`MIN_POOL_BATCH` the hand-off costs more than it saves.
+
+Example:
+    >>> pool = CheckPool(processes=1)          # one process: checks run inline
+    >>> self_hit, env_hit = pool.check(np.zeros((2, 7)), None, env=False)
+    >>> self_hit.tolist(), env_hit
+    ([False, False], None)
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import threading
+from collections import OrderedDict
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from viik.collision import CollisionChecker
+from viik.robot import PANDA, Robot, robot_by_name
+from viik.scenes import Scene, scene_hash
+
+__all__ = ["CheckPool", "shared_pool", "MIN_POOL_BATCH"]
+
+#: Batches smaller than this are checked inline.
+MIN_POOL_BATCH = 256
+_WORKER_CHECKERS = 8
+
+_checkers: OrderedDict = OrderedDict()
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker:
+    entry = (robot_name, key)
+    checker = _checkers.get(entry)
+    if checker is None:
+        scene = Scene.model_validate_json(scene_json) if scene_json else None
+        checker = _checkers[entry] = CollisionChecker(scene, robot=robot_by_name(robot_name))
+        while len(_checkers) > _WORKER_CHECKERS:
+            _checkers.popitem(last=False)
+    _checkers.move_to_end(entry)
+    return checker
+
+
+def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):
+    checker = _worker_checker(robot_name, key, scene_json)
+    transforms = checker.link_transforms(q)
+    self_hit = checker.self_collision_from_transforms(transforms, q)
+    env_hit = checker.env_collision_from_transforms(transforms) if env else None
+    return self_hit, env_hit
+
+
+class CheckPool:
+    """Self- and environment-collision checks of configuration batches over ``processes`` workers."""
+
+    def __init__(self, processes: int | None = None) -> None:
+        self.processes = processes or min(2, os.cpu_count() or 1)
+        self._executor = None
+        self._lock = threading.Lock()
+        self._inline: dict = {}
+
+    def _pool(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._executor is None:
+                self._executor = ProcessPoolExecutor(self.processes, mp_context=mp.get_context("spawn"),
+                                                     initializer=_worker_init)
+            return self._executor
+
+    def warm_up(self, scene: Scene | None = None) -> None:
+        """Start the workers and build the no-scene checker in each (the first request pays nothing)."""
+        if self.processes > 1:
+            self.check(np.tile(PANDA.ready, (MIN_POOL_BATCH * self.processes, 1)), scene, env=scene is not None)
+
+    def check(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA,
+              lock: threading.Lock | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(self-collision (m,), env collision (m,) or None) of configurations (m, dof)."""
+        q = np.asarray(q, float)
+        if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
+            return self._check_inline(q, scene, env, robot, lock)
+        key = scene_hash(scene) if scene is not None else "none"
+        scene_json = scene.model_dump_json() if scene is not None else None
+        parts = np.array_split(q, self.processes)
+        futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
+        results = [f.result() for f in futures]
+        self_hit = np.concatenate([r[0] for r in results])
+        env_hit = np.concatenate([r[1] for r in results]) if env else None
+        return self_hit, env_hit
+
+    def _check_inline(self, q, scene, env, robot, lock):
+        from viik.inference.verify import checker_for, checker_lock
+
+        transforms = robot.link_transforms(q)
+        checker = checker_for(None, robot)
+        with checker_lock(checker):
+            self_hit = checker.self_collision_from_transforms(transforms, q)
+        env_hit = None
+        if env:
+            checker = checker_for(scene, robot)
+            with checker_lock(checker):
+                env_hit = checker.env_collision_from_transforms(transforms)
+        return self_hit, env_hit
+
+    def close(self) -> None:
+        with self._lock:
+            if self._executor is not None:
+                self._executor.shutdown(wait=True, cancel_futures=True)
+                self._executor = None
+
+
+def _known(robot: Robot) -> bool:
+    # Workers rebuild the robot by name: only shipped descriptions with the same limits can go there.
+    try:
+        shipped = robot_by_name(robot.name)
+    except KeyError:
+        return False
+    return shipped.link_names == robot.link_names and shipped.self_collision_pairs == robot.self_collision_pairs
+
+
+_shared: dict[int, CheckPool] = {}
+_shared_lock = threading.Lock()
+
+
+def shared_pool(processes: int) -> CheckPool:
+    """One pool per process count for the whole process (engines share their workers)."""
+    with _shared_lock:
+        if processes not in _shared:
+            _shared[processes] = CheckPool(processes)
+        return _shared[processes]
