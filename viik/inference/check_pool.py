@@ -8,7 +8,7 @@ in the caller's process: below :data:`MIN_POOL_BATCH` the hand-off costs more th
 
 Example:
     >>> pool = CheckPool(processes=1)          # one process: checks run inline
-    >>> self_hit, env_hit = pool.check(np.zeros((2, 7)), None, env=False)
+    >>> self_hit, env_hit = pool.check(np.stack([PANDA.ready, PANDA.ready]), None, env=False)
     >>> self_hit.tolist(), env_hit
     ([False, False], None)
 """
