@@ -174,32 +174,47 @@ def reachable(T_tcp: np.ndarray) -> bool:
 
 
 def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Seeds (M, 7) whose own q7 has no solution for one target T: the nearest solution of the
-    dense sweep (L1 in joint space), then moved within its grid cell by the seed's own
-    sub-cell offset so that distinct seeds stay distinct (the cell's q7 if that leaves the band)."""
+    """Seeds (M, 7) whose own q7 has no solution for one target T: per branch, the feasible
+    q7 of the dense sweep nearest to the seed's q7 (on either side), then the nearest of
+    those (L1 in joint space), moved within its grid cell by the seed's own sub-cell offset
+    so that distinct seeds stay distinct (the cell's q7 if that leaves the band).
+
+    Looking only at the nearest feasible q7 of each branch keeps this O(M x 16): a search
+    over every feasible (q7, branch) pair would cost O(M x thousands) for narrow bands."""
     q7, solutions, valid = feasible_q7(T)
     if not valid.any():
         return seeds.copy(), np.zeros(len(seeds), bool)
-    k_idx, b_idx = np.nonzero(valid)
-    candidates = solutions[k_idx, b_idx]                                    # (C, 7)
-    dist = np.abs(seeds[:, None, :] - candidates[None]).sum(-1)             # (M, C)
-    best = dist.argmin(1)
-    out = candidates[best].copy()
+    m = len(seeds)
+    cand_k, cand_b = [], []
+    for b in range(valid.shape[1]):
+        ks = np.flatnonzero(valid[:, b])
+        if len(ks) == 0:
+            continue
+        pos = np.searchsorted(q7[ks], seeds[:, 6])
+        for side in (pos - 1, pos):
+            cand_k.append(ks[np.clip(side, 0, len(ks) - 1)])
+            cand_b.append(np.full(m, b))
+    cand_k, cand_b = np.stack(cand_k, 1), np.stack(cand_b, 1)              # (M, C) with C <= 16
+    candidates = solutions[cand_k, cand_b]                                  # (M, C, 7)
+    best = np.abs(candidates - seeds[:, None]).sum(-1).argmin(1)
+    rows = np.arange(m)
+    k_best, b_best = cand_k[rows, best], cand_b[rows, best]
+    out = solutions[k_best, b_best].copy()
     step = q7[1] - q7[0]
     frac = np.mod((seeds[:, 6] - JOINT_LOWER[6]) / step, 1.0) - 0.5        # in [-0.5, 0.5)
-    pending = np.ones(len(seeds), bool)
+    pending = np.ones(m, bool)
     # At a band's edge half the cell is infeasible: try the offset mirrored, then smaller.
     for scale in (1.0, -1.0, 0.25, -0.25):
         idx = np.flatnonzero(pending)
         if len(idx) == 0:
             break
-        shifted = np.clip(q7[k_idx[best[idx]]] + scale * frac[idx] * step, JOINT_LOWER[6], JOINT_UPPER[6])
+        shifted = np.clip(q7[k_best[idx]] + scale * frac[idx] * step, JOINT_LOWER[6], JOINT_UPPER[6])
         moved, ok = analytic_ik(np.broadcast_to(T, (len(idx), 4, 4)), shifted)
-        branch = b_idx[best[idx]]
+        branch = b_best[idx]
         same = ok[np.arange(len(idx)), branch]
         out[idx[same]] = moved[np.arange(len(idx)), branch][same]
         pending[idx[same]] = False
-    return out, np.ones(len(seeds), bool)
+    return out, np.ones(m, bool)
 
 
 def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -123,6 +123,16 @@ class CollisionChecker:
         self.spheres = robot.sphere_model()
         self._radii = self.spheres.radii + BROAD_PHASE_INFLATION_M
         self._sphere_pairs = []
+        # Per link, one sphere enclosing its inflated spheres (link frame): pairs of links whose
+        # enclosing spheres are apart skip the sphere-by-sphere test.
+        self._bound_centre = np.zeros((len(robot.link_names), 3))
+        self._bound_radius = np.zeros(len(robot.link_names))
+        for li in range(len(robot.link_names)):
+            idx = np.flatnonzero(self.spheres.link == li)
+            if len(idx):
+                self._bound_centre[li] = self.spheres.centre[idx].mean(0)
+                self._bound_radius[li] = (np.linalg.norm(self.spheres.centre[idx] - self._bound_centre[li], axis=1)
+                                          + self._radii[idx]).max()
         for a, b in self.self_pairs:
             ia, ib = np.flatnonzero(self.spheres.link == a), np.flatnonzero(self.spheres.link == b)
             reach = (self._radii[ia][:, None] + self._radii[ib][None]) ** 2
@@ -148,6 +158,22 @@ class CollisionChecker:
         env_spheres = np.flatnonzero(np.isin(self.spheres.link, self.env_links))
         self._env_spheres = env_spheres
         self._env_sphere_link = np.searchsorted(np.array(self.env_links), self.spheres.link[env_spheres])
+        # Two-level broad phase: one sphere per link enclosing its inflated spheres, tested first
+        # (N x links x obstacles), then the link's own spheres only where that one touches.
+        per_link = [np.flatnonzero(self.spheres.link == li) for li in self.env_links]
+        width = max((len(idx) for idx in per_link), default=0)
+        self._link_spheres = np.zeros((len(per_link), max(width, 1)), int)
+        self._link_sphere_mask = np.zeros((len(per_link), max(width, 1)), bool)
+        self._link_centre = np.zeros((len(per_link), 3))
+        self._link_radius = np.zeros(len(per_link))
+        for j, idx in enumerate(per_link):
+            if len(idx) == 0:
+                continue
+            self._link_spheres[j, :len(idx)] = idx
+            self._link_sphere_mask[j, :len(idx)] = True
+            centre = self.spheres.centre[idx].mean(0)
+            self._link_centre[j] = centre
+            self._link_radius[j] = (np.linalg.norm(self.spheres.centre[idx] - centre, axis=1) + self._radii[idx]).max()
 
     # -- helpers ---------------------------------------------------------------------
     def link_transforms(self, q: np.ndarray) -> np.ndarray:
@@ -163,27 +189,39 @@ class CollisionChecker:
         return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
 
     # -- public API ------------------------------------------------------------------
-    def self_pair_candidates(self, transforms: np.ndarray) -> np.ndarray:
+    def sphere_centres(self, transforms: np.ndarray) -> np.ndarray:
+        """(N, S, 3) world centres of the broad-phase spheres; pass them to the checks that follow."""
+        return self.spheres.world_centres_from_transforms(transforms)
+
+    def self_pair_candidates(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N, P) mask of the self-collision pairs whose inflated spheres overlap."""
         near = np.zeros((len(transforms), len(self.self_pairs)), bool)
         if not self._sphere_pairs:
             return near
-        c = self.spheres.world_centres_from_transforms(transforms)
+        c = self.sphere_centres(transforms) if centres is None else centres
+        bound = np.einsum("nlij,lj->nli", transforms[:, :, :3, :3], self._bound_centre) + transforms[:, :, :3, 3]
         for p, (ia, ib, reach) in enumerate(self._sphere_pairs):
-            d = c[:, ia, None, :] - c[:, None, ib, :]
-            near[:, p] = (np.einsum("nabk,nabk->nab", d, d) < reach).any((1, 2))
+            a, b = self.self_pairs[p]
+            gap = bound[:, a] - bound[:, b]
+            rows = np.flatnonzero((gap * gap).sum(-1) < (self._bound_radius[a] + self._bound_radius[b]) ** 2)
+            if len(rows) == 0 or len(ia) == 0 or len(ib) == 0:
+                continue
+            d = c[rows][:, ia, None, :] - c[rows][:, None, ib, :]
+            near[rows, p] = (np.einsum("nabk,nabk->nab", d, d) < reach).any((1, 2))
         return near
 
-    def self_collision_from_transforms(self, transforms: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+    def self_collision_from_transforms(self, transforms: np.ndarray, q: np.ndarray | None = None,
+                                       centres: np.ndarray | None = None) -> np.ndarray:
         """(N,) self-collision flags from (N, L, 4, 4) link transforms.
 
         With the configurations ``q`` (N, 7) as well, the wrist pairs of configurations in a
         clear cell of :mod:`viik.wrist_table` skip the narrow phase (exact by its bound).
+        ``centres`` (from :meth:`sphere_centres`) skips recomputing the sphere centres.
         """
         out = np.zeros(len(transforms), dtype=bool)
         if len(self.self_pairs) == 0:
             return out
-        near = self.self_pair_candidates(transforms)
+        near = self.self_pair_candidates(transforms, centres)
         if q is not None and self._wrist_columns.size:
             clear = self._wrist_table.clear(np.asarray(q, float))
             near[np.ix_(clear, self._wrist_columns)] = False
@@ -195,7 +233,7 @@ class CollisionChecker:
                     break
         return out
 
-    def _env_candidates(self, transforms: np.ndarray) -> np.ndarray:
+    def _env_candidates(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N, L', O) mask: an inflated sphere of link env_links[l] reaches obstacle o.
 
         First against the obstacle's world AABB, then, for primitives, against its exact
@@ -205,26 +243,46 @@ class CollisionChecker:
         from viik.sdf import obstacle_distance
 
         n = len(transforms)
-        c = self.spheres.world_centres_from_transforms(transforms)[:, self._env_spheres]
-        r = self._radii[self._env_spheres]
-        nearest = np.clip(c[:, :, None, :], self._aabb_lo, self._aabb_hi)
-        gap = c[:, :, None, :] - nearest
-        touch = np.einsum("nsok,nsok->nso", gap, gap) < (r ** 2)[None, :, None]   # (N, S', O)
         out = np.zeros((n, len(self.env_links), len(self._obstacles)), bool)
-        for o, obstacle in enumerate(self.scene.obstacles if self.scene is not None else []):
-            k, sph = np.nonzero(touch[:, :, o])
-            if len(k) and not isinstance(obstacle, Mesh):
-                reach = obstacle_distance(obstacle, c[k, sph]) < r[sph]
-                k, sph = k[reach], sph[reach]
-            out[k, self._env_sphere_link[sph], o] = True
+        if not self._obstacles:
+            return out
+        c = self.sphere_centres(transforms) if centres is None else centres
+        # Level 1: the enclosing sphere of each link against each obstacle's world AABB.
+        links = np.array(self.env_links)
+        T_links = transforms[:, links]
+        R, t = T_links[:, :, :3, :3], T_links[:, :, :3, 3]
+        link_c = np.einsum("nlij,lj->nli", R, self._link_centre) + t                    # (N, L', 3)
+        k, li, o = np.nonzero(_aabb_d2(link_c, self._aabb_lo, self._aabb_hi) < (self._link_radius ** 2)[None, :, None])
+        if len(k) == 0:
+            return out
+        # Level 2: that link's spheres against that obstacle's AABB, then its exact distance.
+        sph = self._link_spheres[li]                                                     # (P, W)
+        centres_p = c[k[:, None], sph]                                                  # (P, W, 3)
+        nearest = np.minimum(np.maximum(centres_p, self._aabb_lo[o][:, None]), self._aabb_hi[o][:, None])
+        gap = centres_p - nearest
+        r = self._radii[sph]
+        touch = ((gap * gap).sum(-1) < r * r) & self._link_sphere_mask[li]             # (P, W)
+        p_idx, w_idx = np.nonzero(touch)
+        if len(p_idx) == 0:
+            return out
+        reach = np.ones(len(p_idx), bool)
+        obstacles = self.scene.obstacles
+        for oi in np.unique(o[p_idx]):
+            if isinstance(obstacles[oi], Mesh):
+                continue
+            sel = np.flatnonzero(o[p_idx] == oi)
+            points = centres_p[p_idx[sel], w_idx[sel]]
+            reach[sel] = obstacle_distance(obstacles[oi], points) < r[p_idx[sel], w_idx[sel]]
+        p_idx = p_idx[reach]
+        out[k[p_idx], li[p_idx], o[p_idx]] = True
         return out
 
-    def env_collision_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
+    def env_collision_from_transforms(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N,) environment-collision flags from (N, L, 4, 4) link transforms."""
         out = np.zeros(len(transforms), dtype=bool)
         if not self._obstacles:
             return out
-        near = self._env_candidates(transforms)
+        near = self._env_candidates(transforms, centres)
         for k in np.flatnonzero(near.any((1, 2))):
             for li, o in zip(*np.nonzero(near[k])):
                 link = self.env_links[li]
@@ -249,11 +307,14 @@ class CollisionChecker:
                     out[k] = min(out[k], max(d, 0.0))
         return out
 
-    def check(self, q: np.ndarray) -> CollisionLabels:
-        """Self- and environment-collision flags of (N, dof) configurations (radians)."""
+    def check(self, q: np.ndarray, env: bool = True) -> CollisionLabels:
+        """Self- and (with a scene, unless ``env`` is False) environment-collision flags of (N, dof)
+        configurations (radians); FK and the sphere centres are computed once for both."""
+        q = np.asarray(q, float)
         transforms = self.link_transforms(q)
-        env = self.env_collision_from_transforms(transforms) if self.scene is not None else None
-        return CollisionLabels(self.self_collision_from_transforms(transforms, q), env)
+        centres = self.sphere_centres(transforms)
+        env_flags = self.env_collision_from_transforms(transforms, centres) if env and self.scene is not None else None
+        return CollisionLabels(self.self_collision_from_transforms(transforms, q, centres), env_flags)
 
 
 # ---------------------------------------------------------------------------------------
@@ -312,6 +373,16 @@ def label_configurations(q: np.ndarray, scene: Scene | None, processes: int | No
     """Collision labels of many configurations, in parallel over ``processes`` workers."""
     with LabelPool(scene, processes) as pool:
         return pool.label(q)
+
+
+def _aabb_d2(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N, M, O) squared distances from points (N, M, 3) to boxes [lo, hi] (O, 3), one axis at a time."""
+    d2 = np.zeros(points.shape[:2] + (len(lo),))
+    for axis in range(3):
+        x = points[:, :, axis, None]
+        gap = np.maximum(lo[:, axis] - x, 0.0) + np.maximum(x - hi[:, axis], 0.0)
+        d2 += gap * gap
+    return d2
 
 
 def free_configurations(scene: Scene | None, n: int, rng: np.random.Generator | int, robot: Robot = PANDA,

@@ -43,24 +43,16 @@ HAND_LINKS = PANDA.tcp_rigid_links
 
 
 def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:
-    """Trilinear interpolation of grid (X, Y, Z) at points (..., 3); ``outside`` beyond the grid."""
+    """Trilinear interpolation of grid (X, Y, Z) at points (..., 3); ``outside`` beyond the grid.
+
+    scipy's ``map_coordinates`` (order 1, edge values extended) in grid-index coordinates:
+    the same numbers as a gather of the eight corners, in half the time.
+    """
+    from scipy.ndimage import map_coordinates
+
     shape = np.array(spec.shape)
-    f = (np.asarray(points, np.float32) - np.asarray(spec.lo, np.float32)) / np.float32(spec.step)
-    flat = f.reshape(-1, 3)
-    i0 = np.clip(np.floor(flat).astype(np.int64), 0, shape - 2)
-    w = np.clip(flat - i0, 0.0, 1.0).astype(np.float32)
-    g = np.asarray(grid, np.float32)
-    sx, sy = shape[1] * shape[2], shape[2]
-    base = i0[:, 0] * sx + i0[:, 1] * sy + i0[:, 2]
-    gf = g.reshape(-1)
-    out = np.zeros(len(flat), np.float32)
-    for dx in (0, 1):
-        wx = w[:, 0] if dx else 1 - w[:, 0]
-        for dy in (0, 1):
-            wy = w[:, 1] if dy else 1 - w[:, 1]
-            for dz in (0, 1):
-                wz = w[:, 2] if dz else 1 - w[:, 2]
-                out += wx * wy * wz * gf[base + dx * sx + dy * sy + dz]
+    flat = (np.asarray(points, np.float32).reshape(-1, 3) - np.asarray(spec.lo, np.float32)) / np.float32(spec.step)
+    out = map_coordinates(np.asarray(grid, np.float32), flat.T, order=1, mode="nearest", prefilter=False)
     out = out.astype(np.float64)
     if outside is not None:
         beyond = ((flat < 0) | (flat > shape - 1)).any(-1)

@@ -53,11 +53,8 @@ def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> Collis
 
 
 def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):
-    checker = _worker_checker(robot_name, key, scene_json)
-    transforms = checker.link_transforms(q)
-    self_hit = checker.self_collision_from_transforms(transforms, q)
-    env_hit = checker.env_collision_from_transforms(transforms) if env else None
-    return self_hit, env_hit
+    labels = _worker_checker(robot_name, key, scene_json).check(q, env=env)
+    return labels.self_collision, labels.env_collision
 
 
 class CheckPool:
@@ -99,16 +96,10 @@ class CheckPool:
     def _check_inline(self, q, scene, env, robot, lock):
         from viik.inference.verify import checker_for, checker_lock
 
-        transforms = robot.link_transforms(q)
-        checker = checker_for(None, robot)
+        checker = checker_for(scene if env else None, robot)
         with checker_lock(checker):
-            self_hit = checker.self_collision_from_transforms(transforms, q)
-        env_hit = None
-        if env:
-            checker = checker_for(scene, robot)
-            with checker_lock(checker):
-                env_hit = checker.env_collision_from_transforms(transforms)
-        return self_hit, env_hit
+            labels = checker.check(q, env=env)
+        return labels.self_collision, labels.env_collision
 
     def close(self) -> None:
         with self._lock:

@@ -365,7 +365,11 @@ class Engine:
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
                     free_found, checked = [], 0
                     while len(free_found) < shortfall and checked < len(order):
-                        chunk = order[checked:checked + max(64, int(1.25 * (shortfall - len(free_found))))]
+                        # Best predicted first: most of the first chunk is free, so ask for little more
+                        # than the shortfall; later chunks grow with what the first ones showed.
+                        need = shortfall - len(free_found)
+                        rate = len(free_found) / checked if checked else 0.95
+                        chunk = order[checked:checked + max(64, int(1.05 * need / max(rate, 0.05)))]
                         checked += len(chunk)
                         s_hit, e_hit = self._exact(sub.configurations[chunk], scene, exact_env, timings)
                         free = ~s_hit if e_hit is None else ~s_hit & ~e_hit

@@ -1,0 +1,262 @@
+"""Map mode, side by side: time to K verified-free exact goals for one target pose and a scene.
+
+Three routes, on the same targets and the same FCL collision checker:
+
+(a) viik over HTTP: ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``
+    and the scene (image code cached: the workcell's images were sent once before);
+    VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2.
+(b) no learning: the Panda's closed-form IK at uniformly drawn q7, every branch, then the
+    exact checks in random order until K are free (checked in chunks, as viik does), in
+    one process; (b2) the same with the checks over the same two worker processes viik
+    uses, to separate what the prior buys from what the parallel checks buy.
+(c) TRAC-IK (pytracik: Speed, 5 ms, eps 1e-3, one random seed per solution) + the same
+    exact checks, one thread, until K are free.
+
+Coverage: a target's free solution set is a union of 1-D self-motion curves (q7 x branch).
+A dense closed-form sweep (q7 every 0.004 rad, all 8 branches) checked by FCL gives the
+reference free cells (q7 bins of 0.1 rad x branches); coverage is the share of those cells
+the K = 1000 goals of a route fall in.
+
+Run: ``python -m bench.map_mode [--targets 5] [--json docs/benchmarks.json]`` (``make bench``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from viik.analytic_ik import analytic_ik, feasible_q7
+from viik.collision import CollisionChecker, free_configurations
+from viik.files import atomic_write_text
+from viik.geometry import matrix_to_quaternion
+from viik.inference.check_pool import CheckPool
+from viik.robot import PANDA, URDF_PATH
+from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell, load_scene
+from viik.server_process import ServerProcess
+
+KS = (10, 100, 1000)
+Q7_BIN = 0.1
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _png_views(scene: Scene, q: np.ndarray) -> dict[str, str]:
+    from PIL import Image
+
+    from viik.render import SceneRenderer
+
+    renderer = SceneRenderer(scene)
+    try:
+        views = renderer.render(q)
+    finally:
+        renderer.close()
+    out = {}
+    for name, pixels in views.items():
+        buf = io.BytesIO()
+        Image.fromarray(pixels).save(buf, format="PNG")
+        out[name] = base64.b64encode(buf.getvalue()).decode()
+    return out
+
+
+def _closed_form_route(T: np.ndarray, k: int, check, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """(k free goals, candidates checked): closed form at uniform q7, all branches, random order."""
+    lo, hi = PANDA.lower[6], PANDA.upper[6]
+    free, checked = [], 0
+    while sum(len(f) for f in free) < k:
+        m = max(64, k)
+        solutions, valid = analytic_ik(np.broadcast_to(T, (m, 4, 4)), rng.uniform(lo, hi, m))
+        candidates = solutions[valid]
+        rng.shuffle(candidates)
+        i = 0
+        while sum(len(f) for f in free) < k and i < len(candidates):
+            need = k - sum(len(f) for f in free)
+            chunk = candidates[i:i + max(64, int(1.25 * need))]
+            i += len(chunk)
+            self_hit, env_hit = check(chunk)
+            checked += len(chunk)
+            free.append(chunk[~self_hit & ~env_hit])
+    return np.concatenate(free)[:k], checked
+
+
+def _trac_ik_route(T: np.ndarray, k: int, check, solver, rng: np.random.Generator) -> tuple[np.ndarray, int, int]:
+    """(k free goals, IK calls, solutions checked): TRAC-IK from random seeds, each checked."""
+    import pytracik
+
+    qw, qx, qy, qz = matrix_to_quaternion(T[None, :3, :3])[0]
+    free, calls, checked = [], 0, 0
+    while len(free) < k and calls < 30 * k:
+        batch = []
+        while len(batch) < max(16, k - len(free)) and calls < 30 * k:
+            calls += 1
+            r = pytracik.ik(solver, rng.uniform(PANDA.lower, PANDA.upper), T[0, 3], T[1, 3], T[2, 3], qx, qy, qz, qw)
+            if r[0] >= 0:
+                batch.append(np.asarray(r[1:], float))
+        if batch:
+            q = np.array(batch)
+            self_hit, env_hit = check(q)
+            checked += len(q)
+            free += list(q[~self_hit & ~env_hit])
+    return np.array(free[:k]).reshape(-1, 7), calls, checked
+
+
+def _cells(T: np.ndarray, q: np.ndarray) -> set[tuple[int, int]]:
+    """(q7 bin, branch) cells of configurations solving T (branch: the closed form's, at their q7)."""
+    if len(q) == 0:
+        return set()
+    solutions, valid = analytic_ik(np.broadcast_to(T, (len(q), 4, 4)), q[:, 6])
+    dist = np.where(valid, np.abs(solutions - q[:, None]).sum(-1), np.inf)
+    branch = dist.argmin(1)
+    ok = dist[np.arange(len(q)), branch] < 1e-2
+    bins = np.floor((q[:, 6] - PANDA.lower[6]) / Q7_BIN).astype(int)
+    return set(zip(bins[ok].tolist(), branch[ok].tolist()))
+
+
+def _reference_cells(T: np.ndarray, checker: CollisionChecker) -> set[tuple[int, int]]:
+    q7, solutions, valid = feasible_q7(T)
+    k_idx, b_idx = np.nonzero(valid)
+    q = solutions[k_idx, b_idx]
+    labels = checker.check(q)
+    free = ~labels.self_collision & ~labels.env_collision
+    bins = np.floor((q7[k_idx] - PANDA.lower[6]) / Q7_BIN).astype(int)
+    return set(zip(bins[free].tolist(), b_idx[free].tolist()))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default=None)
+    parser.add_argument("--targets", type=int, default=5)
+    parser.add_argument("--unseen-seed", type=int, default=WORKCELL_TEST_SEEDS[0] + 7)
+    parser.add_argument("--json", default=str(ROOT / "docs" / "benchmarks.json"))
+    parser.add_argument("--figure", default=str(ROOT / "docs" / "map-mode.png"))
+    args = parser.parse_args(argv)
+    import httpx
+    import pytracik
+
+    solver = pytracik.TRAC_IK("panda_link0", "panda_hand_tcp", URDF_PATH.read_text(), 0.005, 1e-3,
+                              pytracik.SolveType.Speed)
+    scenes = [("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
+              (f"workcell-{args.unseen_seed} (unseen)", generate_workcell(args.unseen_seed))]
+    pool = CheckPool(processes=2)
+    rows = []
+    env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
+    with ServerProcess(args.model, env=env) as server, httpx.Client(base_url=server.url, timeout=120) as http:
+        for label, scene in scenes:
+            rng = np.random.default_rng(0)
+            qs = free_configurations(scene, args.targets + 1, rng)
+            images = _png_views(scene, qs[0])
+            targets = PANDA.tcp_transform(qs[1:])
+            checker = CollisionChecker(scene)
+
+            def check_one(q, checker=checker):
+                labels = checker.check(q)
+                return labels.self_collision, labels.env_collision
+
+            def check_pool(q, scene=scene):
+                return pool.check(q, scene, env=True)
+
+            scene_json = scene.model_dump(mode="json")
+            check_pool(PANDA.sample_configurations(600, 0))          # warm: the workers build this scene's checker
+
+            def solve(T, k, scene_json=scene_json, images=images):
+                p = T[:3, 3].tolist()
+                w, x, y, z = matrix_to_quaternion(T[None, :3, :3])[0].tolist()
+                body = {"images": images, "poses": [{"position": p, "orientation": {"w": w, "x": x, "y": y, "z": z}}],
+                        "num_solutions": k, "collision_free_only": True, "refine": True, "verify": True,
+                        "scene": scene_json, "seed": 0}
+                r = http.post("/v1/solve", json=body)
+                r.raise_for_status()
+                data = r.json()
+                return {**data["results"][0], "timings_ms": data["timings_ms"]}
+
+            # Warm every route once on this scene (image code cached, checkers built in every process).
+            solve(targets[0], max(KS))
+            solve(targets[0], min(KS))
+            _closed_form_route(targets[0], 100, check_one, np.random.default_rng(99))
+            _closed_form_route(targets[0], 100, check_pool, np.random.default_rng(99))
+            for t, T in enumerate(targets):
+                reference = _reference_cells(T, checker)
+                for k in KS:
+                    t0 = time.perf_counter()
+                    res = solve(T, k)
+                    t_viik = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    q_b, checked_b = _closed_form_route(T, k, check_one, np.random.default_rng(t))
+                    t_b = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    q_b2, _ = _closed_form_route(T, k, check_pool, np.random.default_rng(t))
+                    t_b2 = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    q_c, calls_c, checked_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t))
+                    t_c = time.perf_counter() - t0
+                    row = {"scene": label, "target": t, "k": k, "viik_s": t_viik, "viik_found": res["found"],
+                           "viik_status": res["status"], "closed_form_s": t_b, "closed_form_checked": checked_b,
+                           "closed_form_pool_s": t_b2, "trac_ik_s": t_c, "trac_ik_found": len(q_c),
+                           "trac_ik_calls": calls_c, "reference_cells": len(reference),
+                           "viik_server_ms": res["timings_ms"]}
+                    if k == max(KS) and reference:
+                        q_a = np.asarray(res["configurations"])
+                        for name, q in (("viik", q_a), ("closed_form", q_b), ("trac_ik", q_c)):
+                            row[f"{name}_coverage"] = len(_cells(T, q) & reference) / len(reference)
+                    rows.append(row)
+                    print(f"{label:28} target {t} K={k:5d}: viik {1000 * t_viik:7.1f} ms ({res['found']} {res['status']})"
+                          f"  closed form {1000 * t_b:7.1f} ms ({checked_b} checked), with pool {1000 * t_b2:7.1f} ms"
+                          f"  TRAC-IK {1000 * t_c:8.1f} ms ({len(q_c)})", flush=True)
+                    if k == max(KS):
+                        print("    viik server ms:", {key: round(v, 1) for key, v in res["timings_ms"].items()})
+    pool.close()
+    summary = _summary(rows)
+    atomic_write_text(Path(args.json), json.dumps({"rows": rows, "summary": summary}, indent=1) + "\n")
+    _figure(summary, Path(args.figure))
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _summary(rows: list[dict]) -> dict:
+    out = {}
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        out[scene] = {}
+        for k in KS:
+            sel = [r for r in rows if r["scene"] == scene and r["k"] == k]
+            entry = {name: float(np.median([r[f"{name}_s"] for r in sel])) * 1000
+                     for name in ("viik", "closed_form", "closed_form_pool", "trac_ik")}
+            entry = {f"{name}_ms": v for name, v in entry.items()}
+            entry["all_found"] = all(r["viik_found"] == k for r in sel)
+            for name in ("viik", "closed_form", "trac_ik"):
+                cov = [r[f"{name}_coverage"] for r in sel if f"{name}_coverage" in r]
+                if cov:
+                    entry[f"{name}_coverage_pct"] = 100 * float(np.mean(cov))
+            out[scene][str(k)] = entry
+    return out
+
+
+def _figure(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(summary), figsize=(4.2 * len(summary), 3.4), sharey=True)
+    for ax, (scene, entry) in zip(np.atleast_1d(axes), summary.items()):
+        for name, style, label in (("viik", "o-", "(a) viik, HTTP"), ("closed_form", "s--", "(b) closed form + FCL"),
+                                   ("closed_form_pool", "s:", "(b2) closed form + FCL, 2 processes"),
+                                   ("trac_ik", "^-.", "(c) TRAC-IK + FCL")):
+            ax.plot(KS, [entry[str(k)][f"{name}_ms"] for k in KS], style, label=label)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(scene, fontsize=9)
+        ax.set_xlabel("K verified-free exact goals")
+        ax.grid(True, which="both", alpha=0.3)
+    np.atleast_1d(axes)[0].set_ylabel("median time per target (ms)")
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
