@@ -38,9 +38,9 @@ lint: install
 	$(BIN)/ruff check .
 
 bench: install
-	$(BIN)/python -m bench.collision
-	$(BIN)/python -m bench.service
-	$(BIN)/python -m bench.trac_ik
+	$(BIN)/python -m bench.collision --json docs/bench/collision.json
+	$(BIN)/python -m bench.service --json docs/bench/service.json
+	$(BIN)/python -m bench.map_mode --json docs/benchmarks.json --figure docs/map-mode.png
 
 data: install
 	$(BIN)/viik data generate --out data/default --configs 120000 --images 16 --shard-size 60000
