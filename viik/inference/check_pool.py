@@ -81,17 +81,19 @@ class CheckPool:
     def check(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA,
               lock: threading.Lock | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(self-collision (m,), env collision (m,) or None) of configurations (m, dof)."""
+        return self.submit(q, scene, env, robot).result()
+
+    def submit(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA) -> _Pending:
+        """Start the checks and return at once; ``.result()`` waits for them. Large batches run in
+        the workers meanwhile, so the caller can score while they check; small ones run here, now."""
         q = np.asarray(q, float)
         if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
-            return self._check_inline(q, scene, env, robot, lock)
+            return _Pending(done=self._check_inline(q, scene, env, robot, None))
         key = scene_hash(scene) if scene is not None else "none"
         scene_json = scene.model_dump_json() if scene is not None else None
         parts = np.array_split(q, self.processes)
         futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
-        results = [f.result() for f in futures]
-        self_hit = np.concatenate([r[0] for r in results])
-        env_hit = np.concatenate([r[1] for r in results]) if env else None
-        return self_hit, env_hit
+        return _Pending(futures=futures, env=env)
 
     def _check_inline(self, q, scene, env, robot, lock):
         from viik.inference.verify import checker_for, checker_lock
@@ -106,6 +108,20 @@ class CheckPool:
             if self._executor is not None:
                 self._executor.shutdown(wait=True, cancel_futures=True)
                 self._executor = None
+
+
+class _Pending:
+    """Checks under way in the workers (or already done inline)."""
+
+    def __init__(self, done=None, futures=None, env: bool = False) -> None:
+        self._done, self._futures, self._env = done, futures, env
+
+    def result(self) -> tuple[np.ndarray, np.ndarray | None]:
+        if self._done is None:
+            results = [f.result() for f in self._futures]
+            self._done = (np.concatenate([r[0] for r in results]),
+                          np.concatenate([r[1] for r in results]) if self._env else None)
+        return self._done
 
 
 def _known(robot: Robot) -> bool:

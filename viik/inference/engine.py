@@ -253,9 +253,12 @@ class Engine:
         return q, s_self, s_env
 
     def _cheap_stage(self, code: ImageCode, T_rows: np.ndarray, refine_rows: np.ndarray, rng, temperature,
-                     timings: dict) -> PoseSolution:
+                     timings: dict, on_final=None) -> PoseSolution:
         """Everything but the exact collision checks, for all rows of all targets at once:
-        sampling, refinement (of ``refine_rows``), pose errors and predicted scores."""
+        sampling, refinement (of ``refine_rows``), pose errors and predicted scores.
+
+        ``on_final(configurations)`` is called once the configurations are final, before the
+        scores: the exact checks can start there and run in the workers meanwhile."""
         t0 = time.perf_counter()
         q, s_self, s_env = self._sample_rows(code, T_rows, rng, temperature)
         timings["sample"] += time.perf_counter() - t0
@@ -267,6 +270,8 @@ class Engine:
             part.configurations = q.copy()
             part.configurations[idx] = r.q
             timings["refine"] += time.perf_counter() - t0
+        if on_final is not None:
+            on_final(part.configurations)
         t0 = time.perf_counter()
         n_links = self._n_links
         pos, ang = np.empty(len(q)), np.empty(len(q))
@@ -339,7 +344,19 @@ class Engine:
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
             refine_rows = np.array([refine and reach[i] is not False for i in todo])[owner]
-            part = self._cheap_stage(code, T_rows, refine_rows, rng, temperature, timings)
+            pending = {}
+            if not collision_free_only:
+                # Every row is checked: start the exact checks as soon as the rows are final, so the
+                # workers check while this process scores.
+                def start(q, pending=pending):
+                    pending["checks"] = self.checks.submit(q, scene, exact_env, self.robot)
+            else:
+                start = None
+            part = self._cheap_stage(code, T_rows, refine_rows, rng, temperature, timings, on_final=start)
+            if pending:
+                t0 = time.perf_counter()
+                all_self, all_env = pending["checks"].result()
+                timings["verify" if exact_env else "score"] += time.perf_counter() - t0
             for j, i in enumerate(todo):
                 rows = np.flatnonzero(owner == j)
                 sub = _select(part, rows)
@@ -348,7 +365,8 @@ class Engine:
                     (sub.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
                 any_on_target = bool(on_target.any())
                 if not collision_free_only:
-                    sub.self_collision, sub.env_collision = self._exact(sub.configurations, scene, exact_env, timings)
+                    sub.self_collision = all_self[rows]
+                    sub.env_collision = all_env[rows] if all_env is not None else None
                     take = rows
                 else:
                     # Candidates that can be kept, best predicted first; exact checks in chunks.
