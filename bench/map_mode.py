@@ -126,11 +126,34 @@ def _reference_cells(T: np.ndarray, checker: CollisionChecker) -> set[tuple[int,
     return set(zip(bins[free].tolist(), b_idx[free].tolist()))
 
 
+def _free_share(T: np.ndarray, checker: CollisionChecker) -> float:
+    """Share of the dense closed-form sweep's solutions (all q7, all branches) that are free."""
+    _, solutions, valid = feasible_q7(T)
+    labels = checker.check(solutions[valid])
+    return float((~labels.self_collision & ~labels.env_collision).mean())
+
+
+def _targets(scene: Scene, n: int, hard: bool, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(robot configuration for the images, (n, 4, 4) targets): TCP poses of free uniform
+    configurations; ``hard`` keeps those whose free share of the solution set is 2-50 %."""
+    robot_q = free_configurations(scene, 1, rng)[0]
+    if not hard:
+        return robot_q, PANDA.tcp_transform(free_configurations(scene, n, rng))
+    checker, chosen = CollisionChecker(scene), []
+    while len(chosen) < n:
+        for T in PANDA.tcp_transform(free_configurations(scene, 20, rng)):
+            if 0.02 <= _free_share(T, checker) <= 0.5:
+                chosen.append(T)
+    return robot_q, np.stack(chosen[:n])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", default=None)
     parser.add_argument("--targets", type=int, default=5)
     parser.add_argument("--unseen-seed", type=int, default=WORKCELL_TEST_SEEDS[0] + 7)
+    parser.add_argument("--hard", action="store_true",
+                        help="targets whose solution set is 2-50 %% free (where a prior can save checks)")
     parser.add_argument("--json", default=str(ROOT / "docs" / "benchmarks.json"))
     parser.add_argument("--figure", default=str(ROOT / "docs" / "map-mode.png"))
     args = parser.parse_args(argv)
@@ -147,9 +170,10 @@ def main(argv: list[str] | None = None) -> int:
     with ServerProcess(args.model, env=env) as server, httpx.Client(base_url=server.url, timeout=120) as http:
         for label, scene in scenes:
             rng = np.random.default_rng(0)
-            qs = free_configurations(scene, args.targets + 1, rng)
-            images = _png_views(scene, qs[0])
-            targets = PANDA.tcp_transform(qs[1:])
+            robot_q, targets = _targets(scene, args.targets, args.hard, rng)
+            images = _png_views(scene, robot_q)
+            if args.hard:
+                label = f"{label}, hard"
             checker = CollisionChecker(scene)
 
             def check_one(q, checker=checker):
@@ -193,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
                     t0 = time.perf_counter()
                     q_c, calls_c, checked_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t))
                     t_c = time.perf_counter() - t0
-                    row = {"scene": label, "target": t, "k": k, "viik_s": t_viik, "viik_found": res["found"],
+                    row = {"scene": label, "target": t, "k": k, "free_share": _free_share(T, checker),
+                           "viik_s": t_viik, "viik_found": res["found"],
                            "viik_status": res["status"], "closed_form_s": t_b, "closed_form_checked": checked_b,
                            "closed_form_pool_s": t_b2, "trac_ik_s": t_c, "trac_ik_found": len(q_c),
                            "trac_ik_calls": calls_c, "reference_cells": len(reference),

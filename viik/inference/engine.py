@@ -253,15 +253,20 @@ class Engine:
         return q, s_self, s_env
 
     def _cheap_stage(self, code: ImageCode, T_rows: np.ndarray, refine_rows: np.ndarray, rng, temperature,
-                     timings: dict, on_final=None) -> PoseSolution:
+                     timings: dict, on_final=None, explore_rows: np.ndarray | None = None) -> PoseSolution:
         """Everything but the exact collision checks, for all rows of all targets at once:
         sampling, refinement (of ``refine_rows``), pose errors and predicted scores.
 
         ``on_final(configurations)`` is called once the configurations are final, before the
-        scores: the exact checks can start there and run in the workers meanwhile."""
+        scores: the exact checks can start there and run in the workers meanwhile.
+        ``explore_rows`` get a uniformly drawn redundant joint (the last one) before refinement:
+        the flow still picks the branch, the closed form makes it exact at that q7.
+        """
         t0 = time.perf_counter()
         q, s_self, s_env = self._sample_rows(code, T_rows, rng, temperature)
         timings["sample"] += time.perf_counter() - t0
+        if explore_rows is not None and explore_rows.any():
+            q[explore_rows, -1] = rng.uniform(self.robot.lower[-1], self.robot.upper[-1], int(explore_rows.sum()))
         part = PoseSolution(q, s_self, s_env, flow_env_score=s_env)
         if refine_rows.any():
             t0 = time.perf_counter()
@@ -352,7 +357,15 @@ class Engine:
                     pending["checks"] = self.checks.submit(q, scene, exact_env, self.robot)
             else:
                 start = None
-            part = self._cheap_stage(code, T_rows, refine_rows, rng, temperature, timings, on_final=start)
+            explore_rows = None
+            if collision_free_only and refine and exact_env and self.robot.closed_form() is not None:
+                # A defensive mixture: a share of the candidates keeps the flow's branch but takes a
+                # uniform q7, so the free part of the self-motion manifold the flow under-samples is
+                # still reached; the share grows when the flow's own candidates are rarely free.
+                share = np.array([0.25 if not drawn[i] or accepted[i] >= 0.5 * drawn[i] else 0.6 for i in todo])
+                explore_rows = rng.random(len(owner)) < share[owner]
+            part = self._cheap_stage(code, T_rows, refine_rows, rng, temperature, timings, on_final=start,
+                                     explore_rows=explore_rows)
             if pending:
                 t0 = time.perf_counter()
                 all_self, all_env = pending["checks"].result()
