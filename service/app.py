@@ -22,14 +22,15 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from viik import __version__
 from viik.inference import Engine
-from viik.service.deps import require_api_key
+from viik.service.deps import Gate, require_api_key
 from viik.service.errors import ServiceError, error_response, validation_detail
 from viik.service.routers import health, model, solve
 from viik.service.schemas import SolveRequest
-from viik.service.settings import Settings
+from viik.service.settings import Settings, unknown_variables
 
 __all__ = ["create_app", "API_PREFIX"]
 
@@ -63,6 +64,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        for name in unknown_variables():
+            logging.getLogger("viik").warning("%s names no setting and is ignored (misspelt?)", name)
         if app.state.engine is None:
             app.state.engine = await run_in_threadpool(
                 Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
@@ -71,12 +74,13 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             await run_in_threadpool(app.state.engine.warm_up)
         yield
 
-    app = FastAPI(title="viik", version=__version__, lifespan=lifespan,
+    app = FastAPI(title="viik", version=__version__, lifespan=lifespan, redirect_slashes=False,
                   description="Vision inverse kinematics for the Franka Panda: many diverse IK solutions with "
                               "predicted collision scores from multi-view images, refined and verified on request.")
     app.state.settings = settings
     app.state.engine = engine
     app.state.metrics = metrics = _Metrics()
+    app.state.gate = Gate(settings.max_in_flight, settings.max_queue)
 
     secured = [Depends(require_api_key)]
     for prefix, in_schema in ((API_PREFIX, True), ("", False)):
@@ -100,6 +104,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         request.state.request_id = request_id
         request.state.timings = None
         request.state.started = started = time.perf_counter()
+        request.state.started_monotonic = time.monotonic()
         response = await _guarded(request, call_next)
         elapsed = time.perf_counter() - started
         response.headers["X-Request-ID"] = request_id
@@ -113,6 +118,10 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         return response
 
     async def _guarded(request: Request, call_next):
+        host = request.headers.get("host", "")
+        if not settings.host_allowed(host):
+            return error_response(400, "bad_host", [("Host", f"{host[:100]!r} is not an allowed host "
+                                                              "(VIIK_ALLOWED_HOSTS)")])
         length = request.headers.get("content-length")
         if length is not None:
             if not length.isdigit():
@@ -130,6 +139,15 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     @app.exception_handler(ServiceError)
     async def on_service_error(request: Request, exc: ServiceError):
         return error_response(exc.status, exc.error, exc.detail, exc.headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http_error(request: Request, exc: StarletteHTTPException):
+        codes = {404: "not_found", 405: "method_not_allowed"}
+        detail = {404: ("path", f"no route {request.url.path[:200]!r}; the API is under /v1 (see /openapi.json)"),
+                  405: ("method", f"{request.method} is not allowed on {request.url.path[:200]!r}")}
+        item = detail.get(exc.status_code, ("", str(exc.detail)[:200]))
+        return error_response(exc.status_code, codes.get(exc.status_code, "http_error"), [item],
+                              getattr(exc, "headers", None))
 
     @app.exception_handler(RequestValidationError)
     async def on_validation(request: Request, exc: RequestValidationError):

@@ -6,6 +6,9 @@ through these functions, so a test can build an app around any engine.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import json
 import secrets
 import time
 from dataclasses import dataclass
@@ -23,7 +26,7 @@ from viik.service.images import ImageError, cache_key, decode_base64_views, deco
 from viik.service.schemas import SolveOptions, SolveRequest
 from viik.service.settings import Settings
 
-__all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer"]
+__all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer", "Gate"]
 
 #: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
@@ -35,6 +38,34 @@ def get_settings(request: Request) -> Settings:
 
 def get_metrics(request: Request):
     return request.app.state.metrics
+
+
+class Gate:
+    """At most ``in_flight`` solves computing and ``queue`` waiting; beyond, 503 at once.
+
+    Shedding early keeps every admitted request within its deadline and the health probes
+    answered; the client retries after ``Retry-After``."""
+
+    def __init__(self, in_flight: int, queue: int) -> None:
+        self._semaphore = asyncio.Semaphore(in_flight)
+        self.in_flight, self.queue = in_flight, queue
+        self.waiting = 0
+
+    @contextlib.asynccontextmanager
+    async def admit(self):
+        if self._semaphore.locked() and self.waiting >= self.queue:
+            raise ServiceError(503, "overloaded", [("", f"{self.in_flight} requests in flight and {self.waiting} "
+                                                        "queued; retry after the Retry-After seconds")],
+                               {"Retry-After": "1"})
+        self.waiting += 1
+        try:
+            await self._semaphore.acquire()
+        finally:
+            self.waiting -= 1
+        try:
+            yield
+        finally:
+            self._semaphore.release()
 
 
 def get_engine(request: Request) -> Engine:
@@ -58,7 +89,8 @@ def require_api_key(credentials: HTTPAuthorizationCredentials | None = Security(
 
 @dataclass
 class SolveInput:
-    """A parsed ``POST /solve``: options, the images (or a thunk on a cache hit), their cache key."""
+    """A parsed ``POST /solve``: options, the images (or a thunk on a cache hit), their cache key,
+    and the request's deadline (a ``time.monotonic()`` instant)."""
 
     options: SolveOptions
     images: object
@@ -66,6 +98,39 @@ class SolveInput:
     decode_s: float
     scene: Scene | None
     targets: list[np.ndarray]
+    deadline: float = 0.0
+
+
+def _reject_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise ServiceError(422, "invalid_request", [(key, "appears twice in one JSON object")])
+        seen.add(key)
+    return dict(pairs)
+
+
+def _check_duplicates(body: bytes | str, where: tuple = ()) -> None:
+    """422 on a JSON object with a repeated key (parsers would silently keep the last one)."""
+    try:
+        json.loads(body, object_pairs_hook=_reject_duplicate_keys)
+    except ServiceError as exc:
+        exc.detail = [(".".join(where + (f,)), m) for f, m in exc.detail]
+        raise
+    except ValueError:
+        pass   # not JSON at all: the model's parser says so, with its position
+
+
+def _budget(options: SolveOptions, settings: Settings) -> None:
+    work = len(options.poses) * options.num_solutions
+    if work > settings.max_request_solutions:
+        raise ServiceError(422, "over_budget", [("num_solutions", (
+            f"{len(options.poses)} poses x {options.num_solutions} solutions = {work} is over this server's budget "
+            f"of {settings.max_request_solutions} per request (VIIK_MAX_REQUEST_SOLUTIONS); split the request"))])
+    if options.deadline_ms is not None and options.deadline_ms > settings.max_deadline_ms:
+        raise ServiceError(422, "invalid_request", [("deadline_ms", (
+            f"{options.deadline_ms} ms is over this server's maximum of {settings.max_deadline_ms} ms "
+            "(VIIK_MAX_DEADLINE_MS)"))])
 
 
 async def _read_body(request: Request, limit: int) -> bytes:
@@ -108,12 +173,18 @@ async def solve_input(request: Request, engine: Engine = Depends(get_engine),
             raise ServiceError(400, "bad_multipart", [("body", f"unreadable multipart body: {exc}")]) from None
         if "request" not in form:
             raise ServiceError(422, "invalid_request", [("request", "missing the 'request' part (JSON options)")])
+        names = [name for name, _ in form.multi_items()]
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            raise ServiceError(422, "invalid_request", [(n, "part appears more than once") for n in repeated])
         raw_options = form["request"]
         text = raw_options if isinstance(raw_options, str) else (await raw_options.read()).decode("utf-8", "replace")
+        _check_duplicates(text, ("request",))
         try:
             options = SolveOptions.model_validate_json(text)
         except ValidationError as exc:
             raise ServiceError(422, "invalid_request", validation_detail(exc, ("request",))) from None
+        _budget(options, settings)
         files = {}
         for name, value in form.multi_items():
             if name == "request":
@@ -125,13 +196,22 @@ async def solve_input(request: Request, engine: Engine = Depends(get_engine),
             raise ServiceError(415, "unsupported_media_type",
                                [("Content-Type", f"{content_type!r}; send application/json or multipart/form-data")])
         body = await _read_body(request, limit)
-        try:
-            options = SolveRequest.model_validate_json(body)
-        except ValidationError as exc:
-            kinds = {e["type"] for e in exc.errors()}
-            if "json_invalid" in kinds:
-                raise ServiceError(400, "invalid_json", [("body", exc.errors()[0]["msg"])]) from None
-            raise ServiceError(422, "invalid_request", validation_detail(exc)) from None
+        # Parsing and validating a large body takes milliseconds: off the event loop.
+        options = await run_in_threadpool(_parse_json_request, body)
+        _budget(options, settings)
         images, key, seconds = await _decode(engine, decode_base64_views, options.images)
     scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
-    return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses])
+    deadline_ms = options.deadline_ms or settings.default_deadline_ms
+    return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses],
+                      request.state.started_monotonic + deadline_ms / 1000)
+
+
+def _parse_json_request(body: bytes) -> SolveRequest:
+    _check_duplicates(body)
+    try:
+        return SolveRequest.model_validate_json(body)
+    except ValidationError as exc:
+        kinds = {e["type"] for e in exc.errors()}
+        if "json_invalid" in kinds:
+            raise ServiceError(400, "invalid_json", [("body", exc.errors()[0]["msg"])]) from None
+        raise ServiceError(422, "invalid_request", validation_detail(exc)) from None

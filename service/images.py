@@ -21,6 +21,8 @@ from viik.rig import CameraRig
 __all__ = ["ImageError", "decode_base64_views", "decode_views", "cache_key"]
 
 MAX_PIXELS = 4096 * 4096
+#: Pillow modes whose conversion to RGB is exact: 8 bits per channel (or 1-bit).
+_EIGHT_BIT_MODES = {"1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr", "La"}
 
 
 class ImageError(ValueError):
@@ -56,6 +58,15 @@ def _decode_one(raw: bytes, field: str, rig: CameraRig) -> np.ndarray:
             if (w, h) != (rig.width, rig.height):
                 raise ImageError(field, f"image is {w}x{h}; the model's rig needs {rig.width}x{rig.height} "
                                         "(images are not resized)")
+            if img.mode not in _EIGHT_BIT_MODES:
+                # 16-bit or float pixels: convert("RGB") would clip them, not scale them.
+                raise ImageError(field, f"image mode {img.mode!r} is not 8 bits per channel; send 8-bit RGB "
+                                        "(or greyscale, palette, RGBA, CMYK)")
+            orientation = img.getexif().get(0x0112, 1)
+            if orientation not in (None, 1):
+                # A rotated view would not match the rig's calibration: the camera's pixels are wanted.
+                raise ImageError(field, f"image has EXIF orientation {orientation}; send the camera's pixels "
+                                        "unrotated (orientation 1)")
             return np.asarray(img.convert("RGB"), dtype=np.uint8)
     except ImageError:
         raise
@@ -70,7 +81,9 @@ def cache_key(payload: dict, rig: CameraRig, base64_encoded: bool) -> str:
     The view names are checked here, so a bad set fails before any hashing or decoding.
     """
     _check_names(list(payload), rig, "images")
-    digest = hashlib.sha256()
+    # The encoding is part of the key: base64 text sent as a multipart file part must not hit the
+    # entry of the same text sent (and decoded) as JSON.
+    digest = hashlib.sha256(b"base64\0" if base64_encoded else b"raw\0")
     for name in rig.names:
         raw = payload[name]
         digest.update(name.encode() + b"\0")

@@ -25,13 +25,18 @@ class SolveOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     poses: list[Pose] = Field(min_length=1, max_length=64)
-    num_solutions: int = Field(1000, ge=1, le=10000)
-    collision_free_only: bool = False
-    refine: bool = False
-    verify: bool = False
+    # Strict: "1000" is not a number of solutions and "yes" is not true.
+    num_solutions: int = Field(1000, ge=1, le=10000, strict=True)
+    collision_free_only: bool = Field(False, strict=True)
+    refine: bool = Field(False, strict=True)
+    verify: bool = Field(False, strict=True)
     scene: Scene | None = None
     scene_id: str | None = None
-    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+    seed: int | None = Field(None, ge=0, le=2**63 - 1, strict=True)
+    deadline_ms: int | None = Field(None, ge=1, strict=True,
+                                    description="stop at the next batch boundary after this many milliseconds and "
+                                                "answer what was found (status `deadline`); default and maximum are "
+                                                "the server's (VIIK_DEFAULT_DEADLINE_MS, VIIK_MAX_DEADLINE_MS)")
     temperature: float | None = Field(None, gt=0, le=2, allow_inf_nan=False,
                                       description="scale of the flow's base noise; default from the model card")
 
@@ -81,9 +86,10 @@ class PoseResult(BaseModel):
     valid: list[bool] = Field(
         description="per configuration: within 1 mm / 0.5 deg of the target, exactly free of self-collision and, "
                     "where checked (a scene and verify), of the environment")
-    status: Literal["ok", "partial", "unreachable"] = Field(
+    status: Literal["ok", "partial", "unreachable", "deadline"] = Field(
         description="ok: `found` reached `requested`; partial: fewer valid solutions; unreachable: the target is out "
-                    "of the robot's reach (proved by the closed form's sweep of joint 7)")
+                    "of the robot's reach (proved by the closed form's sweep of joint 7); deadline: the request's "
+                    "deadline (or the client leaving) stopped the search first")
     requested: int
     found: int = Field(description="how many returned configurations are valid")
 

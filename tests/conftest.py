@@ -69,3 +69,23 @@ def rendered_views(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("views")
     assert main(["scenes", "render", "env-3", "--out", str(out), "--seed", "1"]) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_model_dir):
+    """The tiny model's engine, warmed up (one per test module)."""
+    from viik.inference import Engine
+
+    engine = Engine(tiny_model_dir, threads=1, cache_size=8)
+    engine.warm_up()
+    return engine
+
+
+@pytest.fixture(scope="module")
+def images(rendered_views) -> dict[str, str]:
+    """The rendered env-3 views as base64 text per view name."""
+    import base64
+    import json
+
+    meta = json.loads((rendered_views / "views.json").read_text())
+    return {name: base64.b64encode((rendered_views / f).read_bytes()).decode() for name, f in meta["views"].items()}

@@ -23,16 +23,10 @@ from viik.service import Settings, create_app
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
 
 
-@pytest.fixture(scope="module")
-def engine(tiny_model_dir):
-    engine = Engine(tiny_model_dir, threads=1, cache_size=8)
-    engine.warm_up()
-    return engine
-
-
 def _client(engine, **settings):
+    settings = {"allowed_hosts": "testserver", **settings}
     app = create_app(Settings(model_dir=engine.model_dir, threads=1, log_requests=False, **settings), engine=engine)
-    return httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test")
+    return httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://testserver")
 
 
 def call(engine, method, path, settings=None, **kwargs) -> httpx.Response:
@@ -42,11 +36,6 @@ def call(engine, method, path, settings=None, **kwargs) -> httpx.Response:
 
     return asyncio.run(go())
 
-
-@pytest.fixture(scope="module")
-def images(rendered_views) -> dict[str, str]:
-    meta = json.loads((rendered_views / "views.json").read_text())
-    return {name: base64.b64encode((rendered_views / f).read_bytes()).decode() for name, f in meta["views"].items()}
 
 
 def body(images, **over):

@@ -220,10 +220,16 @@ def cmd_serve(args) -> int:
     import uvicorn
 
     from viik.inference import ModelCardError, load_model_card
-    from viik.service import Settings, create_app
+    from viik.service import create_app
+    from viik.service.settings import SettingsError, load_settings, unknown_variables
 
     overrides = {"model_dir": Path(args.model)} if args.model else {}
-    settings = Settings(**overrides)
+    try:
+        settings = load_settings(**overrides)
+    except SettingsError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    for name in unknown_variables():
+        print(f"warning: {name} names no setting and is ignored (misspelt?)", file=sys.stderr)
     try:
         load_model_card(settings.model_dir).robot_description(settings.model_dir)
     except ModelCardError as exc:

@@ -33,6 +33,9 @@ __all__ = [
 
 #: A float that must be finite (NaN and +-inf are rejected with a message naming the field).
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: A target coordinate (metres): bounded so that every error and distance derived from it stays finite.
+MAX_TARGET_M = 1000.0
+TargetCoordinate = Annotated[float, Field(ge=-MAX_TARGET_M, le=MAX_TARGET_M, allow_inf_nan=False)]
 
 
 def quaternion_to_matrix(quaternions: np.ndarray) -> np.ndarray:
@@ -147,7 +150,8 @@ class Pose(BaseModel):
     """
 
     model_config = ConfigDict(extra="forbid")
-    position: tuple[Finite, Finite, Finite] = Field(description="[x, y, z] in metres, robot base frame")
+    position: tuple[TargetCoordinate, TargetCoordinate, TargetCoordinate] = Field(
+        description="[x, y, z] in metres, robot base frame (|value| <= 1000)")
     orientation: Orientation
 
     @classmethod

@@ -55,8 +55,16 @@ DATA_DIR = Path(__file__).parent / "scenes_data"
 FAMILIES = ("table", "bookshelf", "bin", "cage", "kitchen")
 ClutterLevel = Literal["low", "medium", "high"]
 
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-Vec3 = tuple[Finite, Finite, Finite]
+#: Every length and coordinate of a scene is bounded: a workcell is metres, not light years,
+#: and bounded numbers keep every derived quantity (corners, distances, FCL) finite.
+MAX_EXTENT_M = 100.0
+MAX_MESH_VERTICES = 100_000
+MAX_MESH_FACES = 200_000
+MAX_SCENE_FACES = 500_000
+
+Positive = Annotated[float, Field(gt=0, le=MAX_EXTENT_M, allow_inf_nan=False)]
+Coordinate = Annotated[float, Field(ge=-MAX_EXTENT_M, le=MAX_EXTENT_M, allow_inf_nan=False)]
+Vec3 = tuple[Coordinate, Coordinate, Coordinate]
 Colour = Annotated[list[Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]], Field(min_length=3, max_length=4)]
 
 
@@ -107,8 +115,8 @@ class Mesh(_Shape):
     """A triangle mesh: ``vertices`` + ``faces``, or base64 ``data`` of an STL/OBJ file."""
 
     type: Literal["mesh"] = "mesh"
-    vertices: list[Vec3] | None = None
-    faces: list[tuple[int, int, int]] | None = None
+    vertices: list[Vec3] | None = Field(None, max_length=MAX_MESH_VERTICES)
+    faces: list[tuple[int, int, int]] | None = Field(None, max_length=MAX_MESH_FACES)
     data: str | None = None
     format: Literal["stl", "obj"] | None = None
     scale: Positive = 1.0
@@ -132,6 +140,10 @@ class Mesh(_Shape):
             if self.data is None or self.format is None:
                 raise ValueError("mesh with data needs both data and format")
             self.triangles()  # decode now so that a bad file fails validation
+        vertices, _ = self.triangles()
+        if np.abs(vertices).max() > MAX_EXTENT_M:
+            raise ValueError(f"mesh vertices (scaled by {self.scale}) reach {np.abs(vertices).max():.3g} m, beyond the "
+                             f"{MAX_EXTENT_M:g} m a scene may extend")
         return self
 
     def triangles(self) -> tuple[np.ndarray, np.ndarray]:
@@ -141,7 +153,7 @@ class Mesh(_Shape):
         return _decode_mesh(self.data, self.format, self.scale)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=8)
 def _decode_mesh(data: str, fmt: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
@@ -156,6 +168,8 @@ def _decode_mesh(data: str, fmt: str, scale: float) -> tuple[np.ndarray, np.ndar
     vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
     if len(faces) == 0:
         raise ValueError(f"mesh data ({fmt.upper()}) has no faces")
+    if len(faces) > MAX_MESH_FACES or len(vertices) > 3 * MAX_MESH_FACES:
+        raise ValueError(f"mesh data has {len(faces)} faces; at most {MAX_MESH_FACES} per mesh")
     if not np.isfinite(vertices).all():
         raise ValueError("mesh data has non-finite vertices")
     return vertices * scale, faces
@@ -173,6 +187,13 @@ class Scene(BaseModel):
     family: str | None = None
     clutter: ClutterLevel | None = None
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=1000)
+
+    @model_validator(mode="after")
+    def _bounded(self) -> Scene:
+        faces = sum(len(o.triangles()[1]) for o in self.obstacles if isinstance(o, Mesh))
+        if faces > MAX_SCENE_FACES:
+            raise ValueError(f"scene meshes have {faces} faces in all; at most {MAX_SCENE_FACES}")
+        return self
 
     @field_validator("name")
     @classmethod

@@ -6,6 +6,8 @@ never disagree on a field, a path or an error.
 
 from __future__ import annotations
 
+import asyncio
+import time
 from collections.abc import Sequence
 
 import httpx
@@ -22,21 +24,33 @@ API_PREFIX = "/v1"
 class _BaseClient:
     """What the sync and async clients share: base URL, auth header, request bodies, parsing."""
 
-    def __init__(self, base_url: str, api_key: str | None) -> None:
+    def __init__(self, base_url: str, api_key: str | None, retries: int = 2, max_retry_wait_s: float = 5.0) -> None:
         self.base_url = base_url
         self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.retries, self.max_retry_wait_s = retries, max_retry_wait_s
+
+    def _retry_after(self, response: httpx.Response, attempt: int) -> float | None:
+        """Seconds to wait before retrying a shed request (503 + Retry-After), or None to give up."""
+        if response.status_code != 503 or attempt >= self.retries:
+            return None
+        try:
+            wait = float(response.headers.get("retry-after", "1"))
+        except ValueError:
+            wait = 1.0
+        return min(max(wait, 0.0), self.max_retry_wait_s)
 
     @staticmethod
     def _solve_body(images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int, collision_free_only: bool,
                     refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
-                    temperature: float | None) -> dict:
+                    temperature: float | None, deadline_ms: int | None) -> dict:
         for i, p in enumerate(poses):
             if not isinstance(p, Pose):
                 raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
         body = {"images": encode_images(images), "poses": [p.to_json() for p in poses],
                 "num_solutions": num_solutions, "collision_free_only": collision_free_only, "refine": refine,
                 "verify": verify}
-        optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature}
+        optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature,
+                    "deadline_ms": deadline_ms}
         body.update({k: v for k, v in optional.items() if v is not None})
         return body
 
@@ -60,8 +74,9 @@ class Client(_BaseClient):
     """Synchronous client. Use as a context manager or call ``close()``."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
-                 timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.BaseTransport | None = None):
-        super().__init__(base_url, api_key)
+                 timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.BaseTransport | None = None,
+                 retries: int = 2):
+        super().__init__(base_url, api_key, retries)
         self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
@@ -74,18 +89,26 @@ class Client(_BaseClient):
         self._http.close()
 
     def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
-        try:
-            return self._check(self._http.request(method, path, **kwargs))
-        except httpx.TransportError as exc:
-            raise ViikError(0, f"transport error: {exc}") from exc
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(method, path, **kwargs)
+            except httpx.TransportError as exc:
+                raise ViikError(0, f"transport error: {exc}") from exc
+            wait = self._retry_after(response, attempt)
+            if wait is None:
+                return self._check(response)
+            time.sleep(wait)
+            attempt += 1
 
     def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
               collision_free_only: bool = False, refine: bool = False, verify: bool = False,
               scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
-              temperature: float | None = None) -> SolveResult:
-        """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig."""
+              temperature: float | None = None, deadline_ms: int | None = None) -> SolveResult:
+        """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
+        request (503) is retried after its Retry-After, ``retries`` times."""
         body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
-                                seed, temperature)
+                                seed, temperature, deadline_ms)
         return self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve", json=body))
 
     def model(self) -> ModelCard:
@@ -109,8 +132,9 @@ class AsyncClient(_BaseClient):
     """Asynchronous client with the same methods as :class:`Client`."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
-                 timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.AsyncBaseTransport | None = None):
-        super().__init__(base_url, api_key)
+                 timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.AsyncBaseTransport | None = None,
+                 retries: int = 2):
+        super().__init__(base_url, api_key, retries)
         self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     async def __aenter__(self) -> AsyncClient:
@@ -123,18 +147,25 @@ class AsyncClient(_BaseClient):
         await self._http.aclose()
 
     async def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
-        try:
-            return self._check(await self._http.request(method, path, **kwargs))
-        except httpx.TransportError as exc:
-            raise ViikError(0, f"transport error: {exc}") from exc
+        attempt = 0
+        while True:
+            try:
+                response = await self._http.request(method, path, **kwargs)
+            except httpx.TransportError as exc:
+                raise ViikError(0, f"transport error: {exc}") from exc
+            wait = self._retry_after(response, attempt)
+            if wait is None:
+                return self._check(response)
+            await asyncio.sleep(wait)
+            attempt += 1
 
     async def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
                     collision_free_only: bool = False, refine: bool = False, verify: bool = False,
                     scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
-                    temperature: float | None = None) -> SolveResult:
+                    temperature: float | None = None, deadline_ms: int | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
         body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
-                                seed, temperature)
+                                seed, temperature, deadline_ms)
         return self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve", json=body))
 
     async def model(self) -> ModelCard:

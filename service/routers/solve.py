@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import threading
 import time
 
 import numpy as np
@@ -65,20 +67,40 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input), eng
                 metrics=Depends(get_metrics)) -> Response:
     started = request.state.started
     options = inputs.options
-    t0 = time.perf_counter()
-    code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
-    t_encode = time.perf_counter() - t0
-    (metrics.cache_hits if hit else metrics.cache_misses).inc()
-    solutions, timings = await run_in_threadpool(
-        engine.solve, code, inputs.targets, options.num_solutions, options.refine, options.verify, inputs.scene,
-        options.seed, options.collision_free_only, options.temperature)
+    async with request.app.state.gate.admit():
+        cancel = threading.Event()
+        watcher = asyncio.create_task(_watch_disconnect(request, cancel))
+        try:
+            t0 = time.perf_counter()
+            code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
+            t_encode = time.perf_counter() - t0
+            (metrics.cache_hits if hit else metrics.cache_misses).inc()
+            solutions, timings = await run_in_threadpool(
+                engine.solve, code, inputs.targets, options.num_solutions, options.refine, options.verify,
+                inputs.scene, options.seed, options.collision_free_only, options.temperature, inputs.deadline, cancel)
+        finally:
+            watcher.cancel()
     results = [_result(s, options) for s in solutions]
     metrics.solutions.inc(sum(len(s.configurations) for s in solutions))
     timing = {"decode": inputs.decode_s * 1000, "encode": t_encode * 1000, **timings}
     timing["total"] = (time.perf_counter() - started) * 1000
     timing = {k: round(v, 3) for k, v in timing.items()}
     request.state.timings = timing
-    # Checked against the declared schema (extra fields forbidden), then encoded by pydantic.
-    body = SolveResponse.model_validate({"model": engine.model_id, "results": results, "timings_ms": timing,
-                                         "image_cache_hit": hit})
-    return Response(body.model_dump_json(exclude_unset=True), media_type="application/json")
+    # Checked against the declared schema (extra fields forbidden), then encoded by pydantic,
+    # off the event loop (a 64-pose response is megabytes).
+    payload = {"model": engine.model_id, "results": results, "timings_ms": timing, "image_cache_hit": hit}
+    encoded = await run_in_threadpool(_encode, payload)
+    return Response(encoded, media_type="application/json")
+
+
+def _encode(payload: dict) -> bytes:
+    return SolveResponse.model_validate(payload).model_dump_json(exclude_unset=True).encode()
+
+
+async def _watch_disconnect(request: Request, cancel: threading.Event) -> None:
+    """Set ``cancel`` when the client goes away: the engine stops at its next batch boundary."""
+    while not cancel.is_set():
+        if await request.is_disconnected():
+            cancel.set()
+            return
+        await asyncio.sleep(0.1)

@@ -307,7 +307,8 @@ class Engine:
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
-              temperature: float | None = None) -> tuple[list[PoseSolution], dict]:
+              temperature: float | None = None, deadline: float | None = None,
+              cancel: threading.Event | None = None) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / score / verify) n solutions for each target transform.
 
         All targets of a call are sampled, refined and scored together. Each returned
@@ -323,6 +324,10 @@ class Engine:
         candidates are taken in the order of their predicted score and checked exactly in
         chunks only until the shortfall is met: the learned prior decides what is checked
         first, the exact checks what is kept.
+
+        ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
+        gone) stop the search at the next batch boundary (a round, a chunk of checks): what
+        was found is returned, and the targets left short get ``status = "deadline"``.
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
@@ -334,9 +339,17 @@ class Engine:
         kept: list[list[PoseSolution]] = [[] for _ in targets]
         have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
         stop = [collision_free_only and r is False for r in reach]
+
+        def expired() -> bool:
+            return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
+
+        stopped_early = False
         for _ in range(self.max_rounds if collision_free_only else 1):
             todo = [i for i in range(len(targets)) if not stop[i] and have[i] < n]
             if not todo:
+                break
+            if expired():
+                stopped_early = True
                 break
             sizes = []
             for i in todo:
@@ -396,6 +409,9 @@ class Engine:
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
                     free_found, checked = [], 0
                     while len(free_found) < shortfall and checked < len(order):
+                        if checked and expired():
+                            stopped_early = True
+                            break
                         # Best predicted first: most of the first chunk is free, so ask for little more
                         # than the shortfall; later chunks grow with what the first ones showed.
                         need = shortfall - len(free_found)
@@ -428,8 +444,10 @@ class Engine:
             if reach[i] is False or (reach[i] is None and refine and result.found == 0 and
                                      not (result.position_error_m <= SOLUTION_POSITION_TOLERANCE_M).any()):
                 result.status = "unreachable"
+            elif result.found >= n:
+                result.status = "ok"
             else:
-                result.status = "ok" if result.found >= n else "partial"
+                result.status = "deadline" if stopped_early and not stop[i] else "partial"
             if code.grid is not None:
                 result.target_env_score = self.target_score(code, T)
             if not (refine or verify):

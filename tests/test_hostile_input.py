@@ -1,0 +1,193 @@
+"""Bad, hostile or huge input gets a 4xx in the documented shape, never a 5xx or a wrong 200;
+every request's work is bounded (budget, deadline, client gone, load shedding)."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import io
+import json
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+from viik_client import Client, ViikError
+
+from tests.test_service import POSE, body, call
+from viik.geometry import pose_matrix
+from viik.scenes import MAX_MESH_FACES, Scene
+from viik.service.deps import Gate
+from viik.service.errors import ServiceError
+from viik.service.settings import Settings, SettingsError, load_settings, unknown_variables
+
+
+def _png(pixels: np.ndarray, mode: str | None = None, exif_orientation: int | None = None) -> str:
+    img = Image.fromarray(pixels) if mode is None else Image.fromarray(pixels).convert(mode)
+    buf = io.BytesIO()
+    kwargs = {}
+    if exif_orientation is not None:
+        exif = Image.Exif()
+        exif[0x0112] = exif_orientation
+        kwargs["exif"] = exif
+        img.save(buf, format="JPEG", **kwargs)
+    else:
+        img.save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _assert_error(r: httpx.Response, status: int, field: str | None = None, error: str | None = None) -> dict:
+    assert r.status_code == status, r.text
+    data = r.json()
+    assert set(data) == {"error", "detail"} and isinstance(data["detail"], list)
+    if error is not None:
+        assert data["error"] == error
+    if field is not None:
+        assert any(d["field"].startswith(field) for d in data["detail"]), data
+    return data
+
+
+@pytest.mark.parametrize(("over", "field"), [({"refine": "yes"}, "refine"), ({"num_solutions": "1000"}, "num_solutions"),
+                                             ({"verify": 1}, "verify"), ({"seed": 1.5}, "seed")])
+def test_no_type_coercion(engine, images, over, field):
+    _assert_error(call(engine, "POST", "/v1/solve", json=body(images, **over)), 422, field)
+
+
+def test_duplicate_keys_and_parts_are_rejected(engine, images):
+    raw = json.dumps(body(images))[:-1] + ', "num_solutions": 5}'
+    _assert_error(call(engine, "POST", "/v1/solve", content=raw, headers={"content-type": "application/json"}),
+                  422, "num_solutions")
+    files = [(name, (f"{name}.png", base64.b64decode(data), "image/png")) for name, data in images.items()]
+    files.append(("front", ("again.png", base64.b64decode(images["front"]), "image/png")))
+    r = call(engine, "POST", "/v1/solve", files=files, data={"request": json.dumps({"poses": [POSE]})})
+    _assert_error(r, 422, "front")
+
+
+def test_huge_finite_numbers(engine, images):
+    big = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1e200, "y": 1e200, "z": 0.0}}
+    r = call(engine, "POST", "/v1/solve", json=body(images, poses=[big], refine=True, verify=True))
+    assert r.status_code == 200
+    far = {"position": [1e308, 0.0, 0.0], "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
+    _assert_error(call(engine, "POST", "/v1/solve", json=body(images, poses=[far])), 422, "poses.0.position")
+    edge = {"position": [999.0, 0.0, 0.0], "orientation": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
+    r = call(engine, "POST", "/v1/solve", json=body(images, poses=[edge], refine=True, verify=True))
+    res = r.json()["results"][0]
+    assert r.status_code == 200 and res["status"] == "unreachable" and np.isfinite(res["position_error_m"]).all()
+
+
+@pytest.mark.parametrize(("obstacle", "field"), [
+    ({"type": "box", "size": [1e100, 1.0, 1.0]}, "scene.obstacles.0.box.size"),
+    ({"type": "sphere", "radius": 0.1, "position": [1e9, 0.0, 0.0]}, "scene.obstacles.0.sphere.position"),
+    ({"type": "mesh", "vertices": [[0, 0, 0], [2, 0, 0], [0, 2, 0]], "faces": [[0, 1, 2]], "scale": 99.0},
+     "scene.obstacles.0.mesh"),
+])
+def test_scene_limits(engine, images, obstacle, field):
+    scene = {"name": "bad", "obstacles": [obstacle]}
+    _assert_error(call(engine, "POST", "/v1/solve", json=body(images, scene=scene, verify=True)), 422, field)
+
+
+def test_mesh_face_limit():
+    faces = [[0, 1, 2]] * (MAX_MESH_FACES + 1)
+    with pytest.raises(ValueError, match="at most"):
+        Scene.model_validate({"obstacles": [{"type": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]],
+                                             "faces": faces}]})
+
+
+def test_images_are_decoded_exactly_or_rejected(engine, images):
+    grey16 = np.full((128, 128), 40000, np.uint16)
+    buf = io.BytesIO()
+    Image.fromarray(grey16).save(buf, format="PNG")
+    sixteen = base64.b64encode(buf.getvalue()).decode()
+    _assert_error(call(engine, "POST", "/v1/solve", json=body({**images, "front": sixteen})), 422, "images.front")
+    rotated = _png(np.zeros((128, 128, 3), np.uint8), exif_orientation=6)
+    _assert_error(call(engine, "POST", "/v1/solve", json=body({**images, "left": rotated})), 422, "images.left")
+    palette = _png(np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8), mode="P")
+    assert call(engine, "POST", "/v1/solve", json=body({**images, "top": palette})).status_code == 200
+
+
+def test_base64_text_in_multipart_never_hits_the_json_cache(engine, images):
+    assert call(engine, "POST", "/v1/solve", json=body(images)).status_code == 200       # cached as JSON images
+    # the same base64 text, now as the bytes of multipart file parts: not a PNG, so a 422, cache or not
+    files = [(name, (f"{name}.png", text.encode(), "image/png")) for name, text in images.items()]
+    r = call(engine, "POST", "/v1/solve", files=files, data={"request": json.dumps({"poses": [POSE], "num_solutions": 5})})
+    _assert_error(r, 422, "images.", "invalid_image")
+
+
+def test_unknown_routes_and_methods_have_the_error_shape(engine):
+    _assert_error(call(engine, "GET", "/nope"), 404, "path", "not_found")
+    _assert_error(call(engine, "GET", "/v1/solve"), 405, "method", "method_not_allowed")
+    r = call(engine, "POST", "/solve/", json={})
+    _assert_error(r, 404, "path")      # no redirect to the slash-less route
+
+
+def test_host_is_checked(engine):
+    r = call(engine, "GET", "/v1/healthz", headers={"host": "evil.example"})
+    _assert_error(r, 400, "Host", "bad_host")
+    assert call(engine, "GET", "/v1/healthz", settings={"allowed_hosts": "*"},
+                headers={"host": "evil.example"}).status_code == 200
+
+
+def test_budget_and_deadline_limits(engine, images):
+    poses = [POSE] * 30
+    data = _assert_error(call(engine, "POST", "/v1/solve", json=body(images, poses=poses, num_solutions=1000)),
+                         422, "num_solutions", "over_budget")
+    assert "30 poses x 1000" in data["detail"][0]["message"]
+    _assert_error(call(engine, "POST", "/v1/solve", json=body(images, deadline_ms=10**9)), 422, "deadline_ms")
+
+
+def test_deadline_and_cancel_stop_at_a_batch_boundary(engine, images):
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=500, collision_free_only=True, refine=True,
+                                                     verify=True, scene_id="env-3", deadline_ms=1))
+    assert r.status_code == 200 and r.json()["results"][0]["status"] == "deadline"
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    T = pose_matrix(POSE["position"], (0.0, 1.0, 0.0, 0.0))
+    gone = threading.Event()
+    gone.set()
+    t0 = time.perf_counter()
+    [res], _ = engine.solve(code, [T], 5000, True, True, None, 0, collision_free_only=True, cancel=gone)
+    assert res.status == "deadline" and len(res.configurations) == 0 and time.perf_counter() - t0 < 1.0
+
+
+def test_gate_sheds_with_retry_after():
+    async def go():
+        gate = Gate(in_flight=1, queue=0)
+        async with gate.admit():
+            with pytest.raises(ServiceError) as info:
+                async with gate.admit():
+                    pass
+        async with gate.admit():    # free again
+            pass
+        return info.value
+
+    err = asyncio.run(go())
+    assert err.status == 503 and err.headers["Retry-After"] == "1"
+
+
+def test_sdk_retries_a_shed_request_after_retry_after():
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(time.monotonic())
+        if len(calls) < 3:
+            return httpx.Response(503, json={"error": "overloaded", "detail": []}, headers={"Retry-After": "0"})
+        return httpx.Response(200, json={"model_id": "m", "rig": {"views": []}, "robot": {}})
+
+    with Client("http://viik.invalid", transport=httpx.MockTransport(handler)) as client:
+        assert client.model().model_id == "m" and len(calls) == 3
+    calls.clear()
+    with Client("http://viik.invalid", transport=httpx.MockTransport(handler), retries=1) as client, \
+            pytest.raises(ViikError) as info:
+        client.model()
+    assert info.value.status == 503 and len(calls) == 2
+
+
+def test_settings_fail_in_one_line_and_misspellings_are_reported(monkeypatch):
+    with pytest.raises(SettingsError, match=r"^VIIK_API_KEY: .*empty"):
+        load_settings(api_key="  ")
+    monkeypatch.setenv("VIIK_THREADS", "many")
+    with pytest.raises(SettingsError, match=r"^VIIK_THREADS: "):
+        load_settings()
+    assert unknown_variables({"VIIK_MAX_ROUND": "3", "VIIK_MAX_ROUNDS": "3"}) == ["VIIK_MAX_ROUND"]
+    assert Settings(threads=1).host_allowed("[::1]:8000") and not Settings(threads=1).host_allowed("example.com")
