@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 from pathlib import Path
 
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start", type=float, nargs=7, default=READY)
     parser.add_argument("--goals", type=int, default=200)
     parser.add_argument("--seconds", type=float, default=5.0)
-    parser.add_argument("--api-key", default=None)
+    parser.add_argument("--api-key", default=os.environ.get("VIIK_API_KEY"), help="default: $VIIK_API_KEY")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     result = plan(args.url, args.scene, args.target, args.start, args.goals, args.seconds, args.api_key)
