@@ -18,6 +18,7 @@ from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
 
 from viik.inference import Engine
 from viik.scenes import Scene, load_scene
@@ -133,9 +134,22 @@ def _budget(options: SolveOptions, settings: Settings) -> None:
             "(VIIK_MAX_DEADLINE_MS)"))])
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+async def _read_body(request: Request, limit: int, timeout_s: float) -> bytes:
+    """The whole body, at most ``limit`` bytes, each chunk within ``timeout_s`` (a client that
+    stops sending, or announces more than it sends, gets a 408 instead of holding a worker)."""
     chunks, size = [], 0
-    async for chunk in request.stream():
+    stream = request.stream()
+    while True:
+        try:
+            chunk = await asyncio.wait_for(stream.__anext__(), timeout_s)
+        except StopAsyncIteration:
+            break
+        except TimeoutError:
+            raise ServiceError(408, "body_timeout", [("body", f"no data for {timeout_s:g} s; send the whole body "
+                                                              "(VIIK_BODY_TIMEOUT_S)")]) from None
+        except ClientDisconnect:
+            raise ServiceError(400, "client_disconnected", [("body", "the client left before sending the body")]) \
+                from None
         size += len(chunk)
         if size > limit:
             raise ServiceError(413, "body_too_large", [("body", f"over the limit of {limit} bytes")])
@@ -166,7 +180,7 @@ async def solve_input(request: Request, engine: Engine = Depends(get_engine),
     content_type = request.headers.get("content-type", "")
     limit = settings.max_body_bytes
     if content_type.startswith("multipart/form-data"):
-        await _read_body(request, limit)  # enforce the size limit on chunked uploads too
+        await _read_body(request, limit, settings.body_timeout_s)  # the size limit on chunked uploads too
         try:
             form = await request.form(max_files=64, max_fields=64, max_part_size=limit)
         except Exception as exc:
@@ -195,7 +209,7 @@ async def solve_input(request: Request, engine: Engine = Depends(get_engine),
         if content_type and not content_type.startswith("application/json"):
             raise ServiceError(415, "unsupported_media_type",
                                [("Content-Type", f"{content_type!r}; send application/json or multipart/form-data")])
-        body = await _read_body(request, limit)
+        body = await _read_body(request, limit, settings.body_timeout_s)
         # Parsing and validating a large body takes milliseconds: off the event loop.
         options = await run_in_threadpool(_parse_json_request, body)
         _budget(options, settings)

@@ -47,6 +47,10 @@ class Settings(BaseSettings):
     max_deadline_ms: int = Field(60_000, ge=1, description="the longest deadline a request may ask for")
     max_in_flight: int = Field(2, ge=1, le=256, description="solve requests computed at once")
     max_queue: int = Field(8, ge=0, le=10_000, description="solve requests waiting; beyond, 503 with Retry-After")
+    body_timeout_s: float = Field(10.0, gt=0, le=600, description="longest wait for the next chunk of a request body")
+    keep_alive_s: float = Field(5.0, gt=0, le=600, description="idle keep-alive connections are closed after this")
+    max_connections: int = Field(256, ge=4, le=100_000, description="open connections; beyond, uvicorn answers 503")
+    shutdown_timeout_s: float = Field(10.0, gt=0, le=600, description="on SIGTERM, in-flight requests get this long")
     allowed_hosts: str = Field("localhost,127.0.0.1,::1",
                                description="comma-separated Host header values accepted ('*': any)")
 

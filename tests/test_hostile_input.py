@@ -191,3 +191,63 @@ def test_settings_fail_in_one_line_and_misspellings_are_reported(monkeypatch):
         load_settings()
     assert unknown_variables({"VIIK_MAX_ROUND": "3", "VIIK_MAX_ROUNDS": "3"}) == ["VIIK_MAX_ROUND"]
     assert Settings(threads=1).host_allowed("[::1]:8000") and not Settings(threads=1).host_allowed("example.com")
+
+
+def test_a_stalled_body_times_out_with_408(tiny_model_dir, engine):
+    """A client that announces more than it sends (or stops sending) gets 408, not a held worker."""
+    from viik.service import create_app
+
+    app = create_app(Settings(model_dir=tiny_model_dir, threads=1, log_requests=False, body_timeout_s=0.3,
+                              allowed_hosts="testserver"), engine=engine)
+    sent = []
+
+    async def go():
+        first = True
+
+        async def receive():
+            nonlocal first
+            if first:
+                first = False
+                return {"type": "http.request", "body": b'{"poses": [', "more_body": True}
+            await asyncio.sleep(3600)      # never sends the rest
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+                 "scheme": "http", "path": "/v1/solve", "raw_path": b"/v1/solve", "query_string": b"",
+                 "root_path": "", "headers": [(b"host", b"testserver"), (b"content-type", b"application/json"),
+                                              (b"content-length", b"100000")],
+                 "client": ("127.0.0.1", 1), "server": ("testserver", 80)}
+        await asyncio.wait_for(app(scope, receive, send), 5)
+
+    t0 = time.perf_counter()
+    asyncio.run(go())
+    start = next(m for m in sent if m["type"] == "http.response.start")
+    payload = json.loads(b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body"))
+    assert start["status"] == 408 and payload["error"] == "body_timeout" and time.perf_counter() - t0 < 3
+
+
+def test_checker_cache_is_bounded_by_weight(monkeypatch):
+    from viik.inference import verify
+
+    monkeypatch.setattr(verify, "CHECKER_CACHE_WEIGHT", 25_000)
+    mesh = {"type": "mesh", "vertices": [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], "faces": [[0, 1, 2]] * 5_000}
+    scenes = [Scene.model_validate({"name": f"s{i}", "obstacles": [dict(mesh, position=[0.5 + i * 0.01, 0, 0])]})
+              for i in range(12)]
+    for scene in scenes:
+        verify.checker_for(scene)
+    assert sum(w for _, w in verify._cache.values()) <= 25_000
+    assert len(verify._cache) <= 5 and verify.checker_for(scenes[-1]) is verify.checker_for(scenes[-1])
+
+
+def test_serve_with_a_bad_setting_exits_with_one_line():
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "VIIK_THREADS": "many", "VIIK_THREDS": "2"}
+    r = subprocess.run([sys.executable, "-m", "viik.cli", "serve", "--port", "1"], env=env, capture_output=True,
+                       text=True, timeout=60)
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert r.returncode != 0 and lines == [lines[-1]] and lines[-1].startswith("error: VIIK_THREADS: ")

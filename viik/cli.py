@@ -234,7 +234,10 @@ def cmd_serve(args) -> int:
         load_model_card(settings.model_dir).robot_description(settings.model_dir)
     except ModelCardError as exc:
         raise SystemExit(f"error: {exc}") from None
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning", access_log=False)
+    # Bounded connections, idle keep-alive, header size and a drain on SIGTERM (README, Settings).
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning", access_log=False,
+                limit_concurrency=settings.max_connections, timeout_keep_alive=max(1, round(settings.keep_alive_s)),
+                timeout_graceful_shutdown=max(1, round(settings.shutdown_timeout_s)), h11_max_incomplete_event_size=64 * 1024)
     return 0
 
 

@@ -41,15 +41,19 @@ def _worker_init() -> None:
 
 
 def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker:
+    from viik.inference.verify import CHECKER_CACHE_WEIGHT, _weight
+
     entry = (robot_name, key)
-    checker = _checkers.get(entry)
-    if checker is None:
+    hit = _checkers.get(entry)
+    if hit is None:
         scene = Scene.model_validate_json(scene_json) if scene_json else None
-        checker = _checkers[entry] = CollisionChecker(scene, robot=robot_by_name(robot_name))
-        while len(_checkers) > _WORKER_CHECKERS:
+        hit = _checkers[entry] = (CollisionChecker(scene, robot=robot_by_name(robot_name)), _weight(scene))
+        # Bounded by weight (obstacles + mesh faces) as the serving process's cache is.
+        while len(_checkers) > 1 and (len(_checkers) > _WORKER_CHECKERS or
+                                      sum(w for _, w in _checkers.values()) > CHECKER_CACHE_WEIGHT):
             _checkers.popitem(last=False)
     _checkers.move_to_end(entry)
-    return checker
+    return hit[0]
 
 
 def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):

@@ -1,14 +1,15 @@
 """Exact verification of configurations: FK pose error and FCL self/env collision.
 
 FCL collision objects are stateful (``setTransform``), so a checker serves one thread at a
-time: each scene's checker carries its own lock (:func:`checker_lock`), and requests for
-different scenes never wait on each other.
+time: each scene's checker carries its own lock (:func:`checker_lock`), requests for
+different scenes never wait on each other, and large batches go to the check pool's worker
+processes (:mod:`viik.inference.check_pool`), each with its own checkers.
 """
 
 from __future__ import annotations
 
-import functools
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,12 +17,17 @@ import numpy as np
 from viik.collision import CollisionChecker
 from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot
-from viik.scenes import Scene, scene_hash
+from viik.scenes import Mesh, Scene, scene_hash
 
 __all__ = ["Verification", "verify_configurations", "checker_for", "checker_lock"]
 
-_locks: dict[int, threading.Lock] = {}
-_locks_guard = threading.Lock()
+#: Checkers are cached by scene hash, bounded by weight (obstacles plus mesh faces, what their
+#: FCL models hold), not by count: 20 distinct 6 MB meshes must not pin gigabytes.
+CHECKER_CACHE_WEIGHT = 1_000_000
+CHECKER_CACHE_ENTRIES = 32
+
+_cache: OrderedDict[tuple[str, int], tuple[CollisionChecker, int]] = OrderedDict()
+_cache_guard = threading.Lock()
 
 
 @dataclass
@@ -32,26 +38,39 @@ class Verification:
     env_collision: np.ndarray | None
 
 
-_ROBOTS: dict[int, Robot] = {}
-
-
-@functools.lru_cache(maxsize=16)
-def _checker(key: str, scene_json: str | None, robot_key: int) -> CollisionChecker:
-    return CollisionChecker(Scene.model_validate_json(scene_json) if scene_json else None, robot=_ROBOTS[robot_key])
+def _weight(scene: Scene | None) -> int:
+    if scene is None:
+        return 1
+    return len(scene.obstacles) + sum(len(o.triangles()[1]) for o in scene.obstacles if isinstance(o, Mesh))
 
 
 def checker_for(scene: Scene | None, robot: Robot = PANDA) -> CollisionChecker:
     """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds)."""
-    _ROBOTS[id(robot)] = robot
-    if scene is None:
-        return _checker("none", None, id(robot))
-    return _checker(scene_hash(scene), scene.model_dump_json(), id(robot))
+    key = (scene_hash(scene) if scene is not None else "none", id(robot))
+    with _cache_guard:
+        hit = _cache.get(key)
+        if hit is not None:
+            _cache.move_to_end(key)
+            return hit[0]
+    checker = CollisionChecker(scene, robot=robot)
+    checker.lock = threading.Lock()
+    weight = _weight(scene)
+    with _cache_guard:
+        if key in _cache:
+            return _cache[key][0]
+        _cache[key] = (checker, weight)
+        while len(_cache) > 1 and (len(_cache) > CHECKER_CACHE_ENTRIES or
+                                   sum(w for _, w in _cache.values()) > CHECKER_CACHE_WEIGHT):
+            _cache.popitem(last=False)
+    return checker
 
 
 def checker_lock(checker: CollisionChecker) -> threading.Lock:
     """The lock that serialises the use of one checker's FCL objects."""
-    with _locks_guard:
-        return _locks.setdefault(id(checker), threading.Lock())
+    lock = getattr(checker, "lock", None)
+    if lock is None:
+        lock = checker.lock = threading.Lock()
+    return lock
 
 
 def verify_configurations(q: np.ndarray, target: np.ndarray, scene: Scene | None,
