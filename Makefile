@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train condition calibrate wheel
+	field-data field-train condition calibrate wheel load
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -41,6 +41,10 @@ bench: install
 	$(BIN)/python -m bench.collision --json docs/bench/collision.json
 	$(BIN)/python -m bench.service --json docs/bench/service.json
 	$(BIN)/python -m bench.map_mode --json docs/benchmarks.json --figure docs/map-mode.png
+
+# Load on loopback: 1, 4, 16, 64 clients and an open-loop overload at twice capacity (about 1 minute).
+load: install
+	$(BIN)/python -m bench.load --json docs/bench/load.json
 
 data: install
 	$(BIN)/viik data generate --out data/default --configs 120000 --images 16 --shard-size 60000

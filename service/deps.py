@@ -52,12 +52,20 @@ class Gate:
         self.in_flight, self.queue = in_flight, queue
         self.waiting = 0
 
-    @contextlib.asynccontextmanager
-    async def admit(self):
-        if self._semaphore.locked() and self.waiting >= self.queue:
+    def full(self) -> bool:
+        return self._semaphore.locked() and self.waiting >= self.queue
+
+    def shed_if_full(self) -> None:
+        """503 now if a request arriving now would be shed (checked before its body is read, so
+        shedding costs no parsing)."""
+        if self.full():
             raise ServiceError(503, "overloaded", [("", f"{self.in_flight} requests in flight and {self.waiting} "
                                                         "queued; retry after the Retry-After seconds")],
                                {"Retry-After": "1"})
+
+    @contextlib.asynccontextmanager
+    async def admit(self):
+        self.shed_if_full()
         self.waiting += 1
         try:
             await self._semaphore.acquire()
@@ -177,6 +185,7 @@ async def _decode(engine: Engine, decoder, payload) -> tuple[object, str, float]
 async def solve_input(request: Request, engine: Engine = Depends(get_engine),
                       settings: Settings = Depends(get_settings)) -> SolveInput:
     """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view)."""
+    request.app.state.gate.shed_if_full()
     content_type = request.headers.get("content-type", "")
     limit = settings.max_body_bytes
     if content_type.startswith("multipart/form-data"):

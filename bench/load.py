@@ -1,0 +1,177 @@
+"""Load on loopback: closed-loop clients at 1, 4, 16 and 64, then an open-loop overload.
+
+Each client sends ``POST /v1/solve`` (one pose, ``--solutions`` raw solutions, cached
+images) back to back; a prober asks ``/v1/healthz`` every 50 ms throughout. Reported per
+level: requests answered 2xx, shed (503), other statuses (any 5xx but 503 is a failure),
+latency p50/p99 of the answered ones, and the probe's p99. The open-loop phase sends at
+twice the measured capacity for ``--overload-s`` seconds regardless of answers. Everything
+is bounded in time and stops by itself.
+
+Run: ``python -m bench.load`` (``make load``); ``--short`` is the mode the tests run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from viik.server_process import ServerProcess
+
+POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
+
+
+def _images(rig_names: list[str], size: int) -> dict[str, str]:
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    out = {}
+    for name in rig_names:
+        buf = io.BytesIO()
+        Image.fromarray(rng.integers(0, 255, (size, size, 3), dtype=np.uint8)).save(buf, format="PNG")
+        out[name] = base64.b64encode(buf.getvalue()).decode()
+    return out
+
+
+async def _probe(client, stop: asyncio.Event, out: list[float]) -> None:
+    while not stop.is_set():
+        t0 = time.perf_counter()
+        try:
+            r = await client.get("/v1/healthz", timeout=5)
+            if r.status_code == 200:
+                out.append(time.perf_counter() - t0)
+        except Exception:
+            out.append(float("inf"))
+        await asyncio.sleep(0.05)
+
+
+async def _closed_loop(client, payload: bytes, clients: int, seconds: float) -> dict:
+    statuses: dict[int, int] = {}
+    latencies: list[float] = []
+    deadline = time.monotonic() + seconds
+
+    async def worker():
+        while time.monotonic() < deadline:
+            t0 = time.perf_counter()
+            try:
+                r = await client.post("/v1/solve", content=payload, headers={"content-type": "application/json"},
+                                      timeout=60)
+                status = r.status_code
+            except Exception:
+                status = 0
+            statuses[status] = statuses.get(status, 0) + 1
+            if status == 200:
+                latencies.append(time.perf_counter() - t0)
+            elif status == 503:
+                await asyncio.sleep(0.05)
+
+    await asyncio.gather(*(worker() for _ in range(clients)))
+    return _row(statuses, latencies, seconds)
+
+
+async def _open_loop(client, payload: bytes, rate: float, seconds: float) -> dict:
+    statuses: dict[int, int] = {}
+    latencies: list[float] = []
+
+    async def one():
+        t0 = time.perf_counter()
+        try:
+            r = await client.post("/v1/solve", content=payload, headers={"content-type": "application/json"},
+                                  timeout=60)
+            status = r.status_code
+        except Exception:
+            status = 0
+        statuses[status] = statuses.get(status, 0) + 1
+        if status == 200:
+            latencies.append(time.perf_counter() - t0)
+
+    tasks, start = [], time.monotonic()
+    k = 0
+    while time.monotonic() - start < seconds:
+        tasks.append(asyncio.create_task(one()))
+        k += 1
+        await asyncio.sleep(max(0.0, start + k / rate - time.monotonic()))
+    await asyncio.gather(*tasks)
+    return _row(statuses, latencies, seconds)
+
+
+def _row(statuses: dict[int, int], latencies: list[float], seconds: float) -> dict:
+    ok = statuses.get(200, 0)
+    lat = np.array(latencies) * 1000 if latencies else np.array([np.nan])
+    return {"answered": ok, "shed_503": statuses.get(503, 0),
+            "other": {str(k): v for k, v in statuses.items() if k not in (200, 503)},
+            "throughput_rps": ok / seconds, "p50_ms": float(np.percentile(lat, 50)),
+            "p99_ms": float(np.percentile(lat, 99))}
+
+
+async def _run(url: str, payload: bytes, levels: list[int], seconds: float, overload_s: float) -> dict:
+    import httpx
+
+    limits = httpx.Limits(max_connections=200, max_keepalive_connections=200)
+    async with httpx.AsyncClient(base_url=url, limits=limits) as client:
+        r = await client.post("/v1/solve", content=payload, headers={"content-type": "application/json"})
+        r.raise_for_status()            # warm: the image code is cached from here on
+        report = {"levels": {}}
+        for clients in levels:
+            stop, probes = asyncio.Event(), []
+            prober = asyncio.create_task(_probe(client, stop, probes))
+            row = await _closed_loop(client, payload, clients, seconds)
+            stop.set()
+            await prober
+            row["healthz_p99_ms"] = float(np.percentile(np.array(probes) * 1000, 99)) if probes else None
+            report["levels"][str(clients)] = row
+            print(f"{clients:3d} clients: {row}", flush=True)
+        capacity = max(r["throughput_rps"] for r in report["levels"].values())
+        stop, probes = asyncio.Event(), []
+        prober = asyncio.create_task(_probe(client, stop, probes))
+        row = await _open_loop(client, payload, 2 * max(capacity, 1.0), overload_s)
+        stop.set()
+        await prober
+        row["rate_rps"] = 2 * max(capacity, 1.0)
+        row["healthz_p99_ms"] = float(np.percentile(np.array(probes) * 1000, 99)) if probes else None
+        report["overload"] = row
+        print(f"open loop at {row['rate_rps']:.1f} requests/s: {row}", flush=True)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default=None)
+    parser.add_argument("--solutions", type=int, default=100)
+    parser.add_argument("--seconds", type=float, default=10.0, help="per closed-loop level")
+    parser.add_argument("--overload-s", type=float, default=10.0)
+    parser.add_argument("--short", action="store_true", help="1 and 8 clients, 2 s each (the test's mode)")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    levels = [1, 8] if args.short else [1, 4, 16, 64]
+    seconds = 2.0 if args.short else args.seconds
+    overload_s = 2.0 if args.short else args.overload_s
+    env = {"VIIK_THREADS": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
+    with ServerProcess(args.model, env=env) as server:
+        import urllib.request
+
+        with urllib.request.urlopen(f"{server.url}/v1/model", timeout=10) as r:
+            card = json.load(r)
+        names = [v["name"] for v in card["rig"]["views"]]
+        payload = json.dumps({"images": _images(names, card["rig"]["width"]), "poses": [POSE],
+                              "num_solutions": args.solutions, "seed": 0}).encode()
+        report = asyncio.run(_run(server.url, payload, levels, seconds, overload_s))
+    report["settings"] = {"solutions": args.solutions, "seconds": seconds, "overload_s": overload_s,
+                          "threads": 2, "max_in_flight": 2, "max_queue": 8}
+    failures = sum(sum(int(v) for k, v in row["other"].items()) for row in
+                   list(report["levels"].values()) + [report["overload"]])
+    report["failures"] = failures
+    print(f"5xx other than 503, or no answer: {failures}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
+    return 0 if failures == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
