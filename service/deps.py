@@ -27,7 +27,8 @@ from viik.service.images import ImageError, cache_key, decode_base64_views, deco
 from viik.service.schemas import SolveOptions, SolveRequest
 from viik.service.settings import Settings
 
-__all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer", "Gate"]
+__all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer", "Gate",
+           "gate_ticket"]
 
 #: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
@@ -42,39 +43,58 @@ def get_metrics(request: Request):
 
 
 class Gate:
-    """At most ``in_flight`` solves computing and ``queue`` waiting; beyond, 503 at once.
+    """Admission control for solve requests.
 
-    Shedding early keeps every admitted request within its deadline and the health probes
-    answered; the client retries after ``Retry-After``."""
+    At most ``in_flight + queue`` solve requests are inside the service at once, counted from
+    before their body is read; one more is shed at once with 503 and ``Retry-After`` (so a
+    shed request costs no parsing). Of the admitted, ``in_flight`` compute at a time and at
+    most two parse at a time: CPU work in threads holds the GIL, and fewer of them keep the
+    event loop, and with it the health probes, responsive."""
 
     def __init__(self, in_flight: int, queue: int) -> None:
-        self._semaphore = asyncio.Semaphore(in_flight)
         self.in_flight, self.queue = in_flight, queue
-        self.waiting = 0
+        self.inside = 0
+        self._compute: asyncio.Semaphore | None = None
+        self._parse: asyncio.Semaphore | None = None
 
-    def full(self) -> bool:
-        return self._semaphore.locked() and self.waiting >= self.queue
+    def enter(self) -> None:
+        if self.inside >= self.in_flight + self.queue:
+            raise ServiceError(503, "overloaded", [("", f"{self.inside} solve requests in the service (at most "
+                                                        f"{self.in_flight} computing, {self.queue} waiting); retry "
+                                                        "after the Retry-After seconds")], {"Retry-After": "1"})
+        self.inside += 1
 
-    def shed_if_full(self) -> None:
-        """503 now if a request arriving now would be shed (checked before its body is read, so
-        shedding costs no parsing)."""
-        if self.full():
-            raise ServiceError(503, "overloaded", [("", f"{self.in_flight} requests in flight and {self.waiting} "
-                                                        "queued; retry after the Retry-After seconds")],
-                               {"Retry-After": "1"})
+    def leave(self) -> None:
+        self.inside -= 1
+
+    def _semaphores(self) -> tuple[asyncio.Semaphore, asyncio.Semaphore]:
+        # Created lazily, inside the running event loop.
+        if self._compute is None:
+            self._compute, self._parse = asyncio.Semaphore(self.in_flight), asyncio.Semaphore(2)
+        return self._compute, self._parse
 
     @contextlib.asynccontextmanager
     async def admit(self):
-        self.shed_if_full()
-        self.waiting += 1
-        try:
-            await self._semaphore.acquire()
-        finally:
-            self.waiting -= 1
-        try:
+        """Wait for a compute slot."""
+        compute, _ = self._semaphores()
+        async with compute:
             yield
-        finally:
-            self._semaphore.release()
+
+    @contextlib.asynccontextmanager
+    async def parsing(self):
+        _, parse = self._semaphores()
+        async with parse:
+            yield
+
+
+async def gate_ticket(request: Request):
+    """Admits a solve request before its body is read (503 when full), releases it when done."""
+    gate = request.app.state.gate
+    gate.enter()
+    try:
+        yield gate
+    finally:
+        gate.leave()
 
 
 def get_engine(request: Request) -> Engine:
@@ -183,50 +203,57 @@ async def _decode(engine: Engine, decoder, payload) -> tuple[object, str, float]
 
 
 async def solve_input(request: Request, engine: Engine = Depends(get_engine),
-                      settings: Settings = Depends(get_settings)) -> SolveInput:
+                      settings: Settings = Depends(get_settings), gate: Gate = Depends(gate_ticket)) -> SolveInput:
     """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view)."""
-    request.app.state.gate.shed_if_full()
     content_type = request.headers.get("content-type", "")
     limit = settings.max_body_bytes
     if content_type.startswith("multipart/form-data"):
         await _read_body(request, limit, settings.body_timeout_s)  # the size limit on chunked uploads too
-        try:
-            form = await request.form(max_files=64, max_fields=64, max_part_size=limit)
-        except Exception as exc:
-            raise ServiceError(400, "bad_multipart", [("body", f"unreadable multipart body: {exc}")]) from None
-        if "request" not in form:
-            raise ServiceError(422, "invalid_request", [("request", "missing the 'request' part (JSON options)")])
-        names = [name for name, _ in form.multi_items()]
-        repeated = sorted({n for n in names if names.count(n) > 1})
-        if repeated:
-            raise ServiceError(422, "invalid_request", [(n, "part appears more than once") for n in repeated])
-        raw_options = form["request"]
-        text = raw_options if isinstance(raw_options, str) else (await raw_options.read()).decode("utf-8", "replace")
-        _check_duplicates(text, ("request",))
-        try:
-            options = SolveOptions.model_validate_json(text)
-        except ValidationError as exc:
-            raise ServiceError(422, "invalid_request", validation_detail(exc, ("request",))) from None
-        _budget(options, settings)
-        files = {}
-        for name, value in form.multi_items():
-            if name == "request":
-                continue
-            files[name] = value.encode() if isinstance(value, str) else await value.read()
-        images, key, seconds = await _decode(engine, decode_views, files)
+        async with gate.parsing():
+            options, images, key, seconds = await _parse_multipart(request, engine, settings)
     else:
         if content_type and not content_type.startswith("application/json"):
             raise ServiceError(415, "unsupported_media_type",
                                [("Content-Type", f"{content_type!r}; send application/json or multipart/form-data")])
         body = await _read_body(request, limit, settings.body_timeout_s)
-        # Parsing and validating a large body takes milliseconds: off the event loop.
-        options = await run_in_threadpool(_parse_json_request, body)
-        _budget(options, settings)
-        images, key, seconds = await _decode(engine, decode_base64_views, options.images)
+        async with gate.parsing():
+            # Parsing and validating a large body takes milliseconds: off the event loop.
+            options = await run_in_threadpool(_parse_json_request, body)
+            _budget(options, settings)
+            images, key, seconds = await _decode(engine, decode_base64_views, options.images)
     scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
     return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses],
                       request.state.started_monotonic + deadline_ms / 1000)
+
+
+async def _parse_multipart(request: Request, engine: Engine, settings: Settings):
+    limit = settings.max_body_bytes
+    try:
+        form = await request.form(max_files=64, max_fields=64, max_part_size=limit)
+    except Exception as exc:
+        raise ServiceError(400, "bad_multipart", [("body", f"unreadable multipart body: {exc}")]) from None
+    if "request" not in form:
+        raise ServiceError(422, "invalid_request", [("request", "missing the 'request' part (JSON options)")])
+    names = [name for name, _ in form.multi_items()]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ServiceError(422, "invalid_request", [(n, "part appears more than once") for n in repeated])
+    raw_options = form["request"]
+    text = raw_options if isinstance(raw_options, str) else (await raw_options.read()).decode("utf-8", "replace")
+    _check_duplicates(text, ("request",))
+    try:
+        options = SolveOptions.model_validate_json(text)
+    except ValidationError as exc:
+        raise ServiceError(422, "invalid_request", validation_detail(exc, ("request",))) from None
+    _budget(options, settings)
+    files = {}
+    for name, value in form.multi_items():
+        if name == "request":
+            continue
+        files[name] = value.encode() if isinstance(value, str) else await value.read()
+    images, key, seconds = await _decode(engine, decode_views, files)
+    return options, images, key, seconds
 
 
 def _parse_json_request(body: bytes) -> SolveRequest:

@@ -151,18 +151,28 @@ def test_deadline_and_cancel_stop_at_a_batch_boundary(engine, images):
 
 
 def test_gate_sheds_with_retry_after():
-    async def go():
-        gate = Gate(in_flight=1, queue=0)
-        async with gate.admit():
-            with pytest.raises(ServiceError) as info:
-                async with gate.admit():
-                    pass
-        async with gate.admit():    # free again
-            pass
-        return info.value
+    gate = Gate(in_flight=1, queue=1)
+    gate.enter()
+    gate.enter()
+    with pytest.raises(ServiceError) as info:
+        gate.enter()                 # a third request, before its body is read
+    gate.leave()
+    gate.enter()                     # room again
+    assert info.value.status == 503 and info.value.headers["Retry-After"] == "1"
 
-    err = asyncio.run(go())
-    assert err.status == 503 and err.headers["Retry-After"] == "1"
+    async def compute_is_serialised():
+        order = []
+
+        async def job(name):
+            async with gate.admit():
+                order.append(f"{name}+")
+                await asyncio.sleep(0.01)
+                order.append(f"{name}-")
+
+        await asyncio.gather(job("a"), job("b"))
+        return order
+
+    assert asyncio.run(compute_is_serialised()) == ["a+", "a-", "b+", "b-"]
 
 
 def test_sdk_retries_a_shed_request_after_retry_after():
