@@ -1,11 +1,12 @@
 """Load on loopback: closed-loop clients at 1, 4, 16 and 64, then an open-loop overload.
 
 Each client sends ``POST /v1/solve`` (one pose, ``--solutions`` raw solutions, cached
-images) back to back; a prober asks ``/v1/healthz`` every 50 ms throughout. Reported per
+images) back to back, waiting the Retry-After of a shed request as the SDK does; a prober
+asks ``/v1/healthz`` every 50 ms throughout. Reported per
 level: requests answered 2xx, shed (503), other statuses (any 5xx but 503 is a failure),
 latency p50/p99 of the answered ones, and the probe's p99. The open-loop phase sends at
 twice the measured capacity for ``--overload-s`` seconds regardless of answers. Everything
-is bounded in time and stops by itself.
+is bounded in time and stops by itself. The probe runs in its own process.
 
 Run: ``python -m bench.load`` (``make load``); ``--short`` is the mode the tests run.
 """
@@ -39,16 +40,38 @@ def _images(rig_names: list[str], size: int) -> dict[str, str]:
     return out
 
 
-async def _probe(client, stop: asyncio.Event, out: list[float]) -> None:
-    while not stop.is_set():
-        t0 = time.perf_counter()
-        try:
-            r = await client.get("/v1/healthz", timeout=5)
-            if r.status_code == 200:
-                out.append(time.perf_counter() - t0)
-        except Exception:
-            out.append(float("inf"))
-        await asyncio.sleep(0.05)
+_PROBE = """
+import json, sys, time, urllib.request
+url, seconds, out = sys.argv[1], float(sys.argv[2]), []
+end = time.monotonic() + seconds
+while time.monotonic() < end:
+    t0 = time.perf_counter()
+    try:
+        with urllib.request.urlopen(url + "/v1/healthz", timeout=5) as r:
+            r.read()
+        out.append(time.perf_counter() - t0)
+    except Exception:
+        out.append(float("inf"))
+    time.sleep(0.05)
+print(json.dumps(out))
+"""
+
+
+class _Prober:
+    """``/v1/healthz`` every 50 ms from a separate process, so the load generator's own event
+    loop does not delay the probe it measures."""
+
+    def __init__(self, url: str, seconds: float) -> None:
+        import subprocess
+        import sys
+
+        self._proc = subprocess.Popen([sys.executable, "-c", _PROBE, url, str(seconds)], stdout=subprocess.PIPE,
+                                      text=True)
+
+    def p99_ms(self) -> float | None:
+        out, _ = self._proc.communicate(timeout=120)
+        values = json.loads(out or "[]")
+        return float(np.percentile(np.array(values) * 1000, 99)) if values else None
 
 
 async def _closed_loop(client, payload: bytes, clients: int, seconds: float) -> dict:
@@ -59,17 +82,19 @@ async def _closed_loop(client, payload: bytes, clients: int, seconds: float) -> 
     async def worker():
         while time.monotonic() < deadline:
             t0 = time.perf_counter()
+            retry_after = 0.0
             try:
                 r = await client.post("/v1/solve", content=payload, headers={"content-type": "application/json"},
                                       timeout=60)
                 status = r.status_code
-            except Exception:
-                status = 0
+                retry_after = float(r.headers.get("retry-after", "0") or 0)
+            except Exception as exc:   # no answer: recorded by the exception's name
+                status = type(exc).__name__
             statuses[status] = statuses.get(status, 0) + 1
             if status == 200:
                 latencies.append(time.perf_counter() - t0)
             elif status == 503:
-                await asyncio.sleep(0.05)
+                await asyncio.sleep(retry_after)   # as the SDK does
 
     await asyncio.gather(*(worker() for _ in range(clients)))
     return _row(statuses, latencies, seconds)
@@ -85,8 +110,8 @@ async def _open_loop(client, payload: bytes, rate: float, seconds: float) -> dic
             r = await client.post("/v1/solve", content=payload, headers={"content-type": "application/json"},
                                   timeout=60)
             status = r.status_code
-        except Exception:
-            status = 0
+        except Exception as exc:
+            status = type(exc).__name__
         statuses[status] = statuses.get(status, 0) + 1
         if status == 200:
             latencies.append(time.perf_counter() - t0)
@@ -101,7 +126,7 @@ async def _open_loop(client, payload: bytes, rate: float, seconds: float) -> dic
     return _row(statuses, latencies, seconds)
 
 
-def _row(statuses: dict[int, int], latencies: list[float], seconds: float) -> dict:
+def _row(statuses: dict, latencies: list[float], seconds: float) -> dict:
     ok = statuses.get(200, 0)
     lat = np.array(latencies) * 1000 if latencies else np.array([np.nan])
     return {"answered": ok, "shed_503": statuses.get(503, 0),
@@ -119,22 +144,16 @@ async def _run(url: str, payload: bytes, levels: list[int], seconds: float, over
         r.raise_for_status()            # warm: the image code is cached from here on
         report = {"levels": {}}
         for clients in levels:
-            stop, probes = asyncio.Event(), []
-            prober = asyncio.create_task(_probe(client, stop, probes))
+            prober = _Prober(url, seconds)
             row = await _closed_loop(client, payload, clients, seconds)
-            stop.set()
-            await prober
-            row["healthz_p99_ms"] = float(np.percentile(np.array(probes) * 1000, 99)) if probes else None
+            row["healthz_p99_ms"] = prober.p99_ms()
             report["levels"][str(clients)] = row
             print(f"{clients:3d} clients: {row}", flush=True)
         capacity = max(r["throughput_rps"] for r in report["levels"].values())
-        stop, probes = asyncio.Event(), []
-        prober = asyncio.create_task(_probe(client, stop, probes))
+        prober = _Prober(url, overload_s)
         row = await _open_loop(client, payload, 2 * max(capacity, 1.0), overload_s)
-        stop.set()
-        await prober
         row["rate_rps"] = 2 * max(capacity, 1.0)
-        row["healthz_p99_ms"] = float(np.percentile(np.array(probes) * 1000, 99)) if probes else None
+        row["healthz_p99_ms"] = prober.p99_ms()
         report["overload"] = row
         print(f"open loop at {row['rate_rps']:.1f} requests/s: {row}", flush=True)
     return report
