@@ -39,7 +39,7 @@ def test_arbitrary_bytes_are_an_image_error(data):
 def test_real_images_decode_exactly_or_are_rejected(mode, fmt, size, seed):
     rgb = np.random.default_rng(seed).integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
     img = Image.fromarray(rgb).convert(mode) if mode not in ("I;16", "I", "F") else \
-        Image.fromarray((rgb[..., 0].astype(np.uint16) * 257)).convert(mode)
+        Image.fromarray(rgb[..., 0].astype(np.uint16) * 257).convert(mode)
     buf = io.BytesIO()
     try:
         img.save(buf, format=fmt)
