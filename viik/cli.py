@@ -216,6 +216,19 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _port_free_or_exit(host: str, port: int) -> None:
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise SystemExit(f"error: cannot listen on {host}:{port}: {exc.strerror or exc} "
+                             "(another server there? choose --port)") from None
+
+
 def cmd_serve(args) -> int:
     import uvicorn
 
@@ -230,6 +243,7 @@ def cmd_serve(args) -> int:
         raise SystemExit(f"error: {exc}") from None
     for name in unknown_variables():
         print(f"warning: {name} names no setting and is ignored (misspelt?)", file=sys.stderr)
+    _port_free_or_exit(args.host, args.port)   # before the model loads, not after
     try:
         load_model_card(settings.model_dir).robot_description(settings.model_dir)
     except ModelCardError as exc:
