@@ -63,6 +63,21 @@ def link_mesh(link: str, robot: Robot = PANDA) -> trimesh.Trimesh:
     return robot.link_mesh(link)
 
 
+_LINK_GEOMETRIES: dict[int, tuple[Robot, list]] = {}
+
+
+def _link_geometries(robot: Robot) -> list:
+    """One FCL BVH per link of ``robot``, built on first use and shared by every checker."""
+    entry = _LINK_GEOMETRIES.get(id(robot))
+    if entry is None or entry[0] is not robot:
+        geoms = []
+        for name in robot.link_names:
+            mesh = robot.link_mesh(name)
+            geoms.append(_bvh(mesh.vertices, mesh.faces))
+        entry = _LINK_GEOMETRIES[id(robot)] = (robot, geoms)
+    return entry[1]
+
+
 def _bvh(vertices: np.ndarray, faces: np.ndarray) -> fcl.BVHModel:
     model = fcl.BVHModel()
     model.beginModel(len(vertices), len(faces))
@@ -114,10 +129,9 @@ class CollisionChecker:
         self.robot = robot
         pairs = self_pairs if self_pairs is not None else robot.self_collision_pairs
         self.self_pairs = np.array(pairs, dtype=int).reshape(-1, 2)
-        self._link_objects = []
-        for name in robot.link_names:
-            mesh = robot.link_mesh(name)
-            self._link_objects.append(fcl.CollisionObject(_bvh(mesh.vertices, mesh.faces), fcl.Transform()))
+        # The link BVHs are built once per robot and shared; each checker only owns the
+        # (stateful) collision objects placing them.
+        self._link_objects = [fcl.CollisionObject(geom, fcl.Transform()) for geom in _link_geometries(robot)]
         # Broad phase: the fitted sphere model, inflated to cover the gaps between the
         # surface samples it was fitted to (mm); a pair whose spheres are all apart cannot touch.
         self.spheres = robot.sphere_model()
