@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train condition calibrate wheel load
+	field-data field-train condition calibrate wheel load soak
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -45,6 +45,10 @@ bench: install
 # Load on loopback: 1, 4, 16, 64 clients and an open-loop overload at twice capacity (about 1 minute).
 load: install
 	$(BIN)/python -m bench.load --json docs/bench/load.json
+
+# Five minutes of distinct images, scenes and paths: the server's memory must stay flat.
+soak: install
+	$(BIN)/python -m bench.soak --minutes 5 --json docs/bench/soak.json
 
 data: install
 	$(BIN)/viik data generate --out data/default --configs 120000 --images 16 --shard-size 60000
