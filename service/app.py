@@ -22,6 +22,7 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import Headers, MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from viik import __version__
@@ -51,10 +52,69 @@ class _Metrics:
         self.solutions = Counter("viik_solutions_total", "Configurations returned", registry=self.registry)
 
 
-def _route_label(request: Request) -> str:
-    # The matched route's template, never the raw path: one series per route, not per URL.
-    route = request.scope.get("route")
-    return getattr(route, "path", None) or "unmatched"
+class RequestContext:
+    """Pure ASGI middleware: request id, Host and Content-Length checks, metrics, access log.
+
+    Pure ASGI rather than ``@app.middleware("http")``: that wrapper hides the client's
+    disconnect from the routes, which must see it to stop abandoned work."""
+
+    def __init__(self, app, settings: Settings, metrics: _Metrics) -> None:
+        self.app, self.settings, self.metrics = app, settings, metrics
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = Headers(scope=scope)
+        request_id = headers.get("x-request-id") or uuid.uuid4().hex
+        if len(request_id) > 128 or not request_id.isprintable():
+            request_id = uuid.uuid4().hex
+        state = scope.setdefault("state", {})
+        started = time.perf_counter()
+        state.update(request_id=request_id, timings=None, started=started, started_monotonic=time.monotonic())
+        status = {"code": 500, "sent": False}
+
+        async def send_with_id(message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"], status["sent"] = message["status"], True
+                MutableHeaders(scope=message)["X-Request-ID"] = request_id
+            await send(message)
+
+        try:
+            rejection = self._reject(headers)
+            if rejection is not None:
+                await rejection(scope, receive, send_with_id)
+            else:
+                await self.app(scope, receive, send_with_id)
+        except Exception:  # last resort: a bug, not bad input
+            logging.getLogger("viik").exception("unhandled error")
+            if not status["sent"]:
+                await error_response(500, "internal_error", [("", f"unexpected error; request id {request_id}")])(
+                    scope, receive, send_with_id)
+        finally:
+            elapsed = time.perf_counter() - started
+            route = getattr(scope.get("route"), "path", None) or "unmatched"
+            self.metrics.requests.labels(route, str(status["code"])).inc()
+            self.metrics.latency.labels(route).observe(elapsed)
+            if self.settings.log_requests:
+                access_log.info(json.dumps({"request_id": request_id, "method": scope["method"],
+                                            "path": scope["path"][:200], "status": status["code"],
+                                            "ms": round(elapsed * 1000, 2), "timings_ms": state.get("timings")}))
+
+    def _reject(self, headers: Headers):
+        settings = self.settings
+        host = headers.get("host", "")
+        if not settings.host_allowed(host):
+            return error_response(400, "bad_host", [("Host", f"{host[:100]!r} is not an allowed host "
+                                                              "(VIIK_ALLOWED_HOSTS)")])
+        length = headers.get("content-length")
+        if length is not None:
+            if not length.isdigit():
+                return error_response(400, "bad_request", [("Content-Length", "not a number")])
+            if int(length) > settings.max_body_bytes:
+                return error_response(413, "body_too_large", [("body", f"{length} bytes is over the limit of "
+                                                                       f"{settings.max_body_bytes} bytes")])
+        return None
 
 
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
@@ -96,45 +156,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         access_log.setLevel(logging.INFO)
         access_log.propagate = False
 
-    @app.middleware("http")
-    async def request_context(request: Request, call_next):
-        request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
-        if len(request_id) > 128 or not request_id.isprintable():
-            request_id = uuid.uuid4().hex
-        request.state.request_id = request_id
-        request.state.timings = None
-        request.state.started = started = time.perf_counter()
-        request.state.started_monotonic = time.monotonic()
-        response = await _guarded(request, call_next)
-        elapsed = time.perf_counter() - started
-        response.headers["X-Request-ID"] = request_id
-        route = _route_label(request)
-        metrics.requests.labels(route, str(response.status_code)).inc()
-        metrics.latency.labels(route).observe(elapsed)
-        if settings.log_requests:
-            access_log.info(json.dumps({"request_id": request_id, "method": request.method,
-                                        "path": request.url.path[:200], "status": response.status_code,
-                                        "ms": round(elapsed * 1000, 2), "timings_ms": request.state.timings}))
-        return response
-
-    async def _guarded(request: Request, call_next):
-        host = request.headers.get("host", "")
-        if not settings.host_allowed(host):
-            return error_response(400, "bad_host", [("Host", f"{host[:100]!r} is not an allowed host "
-                                                              "(VIIK_ALLOWED_HOSTS)")])
-        length = request.headers.get("content-length")
-        if length is not None:
-            if not length.isdigit():
-                return error_response(400, "bad_request", [("Content-Length", "not a number")])
-            if int(length) > settings.max_body_bytes:
-                return error_response(413, "body_too_large", [("body", f"{length} bytes is over the limit of "
-                                                                       f"{settings.max_body_bytes} bytes")])
-        try:
-            return await call_next(request)
-        except Exception:  # last resort: a bug, not bad input
-            logging.getLogger("viik").exception("unhandled error")
-            return error_response(500, "internal_error",
-                                  [("", f"unexpected error; request id {request.state.request_id}")])
+    app.add_middleware(RequestContext, settings=settings, metrics=metrics)
 
     @app.exception_handler(ServiceError)
     async def on_service_error(request: Request, exc: ServiceError):

@@ -11,6 +11,7 @@ import threading
 import time
 
 import httpx
+import pytest
 
 from viik.server_process import ServerProcess
 
@@ -57,3 +58,26 @@ def test_sigterm_mid_request_drains_and_exits(tiny_model_dir, images):
     assert response.status_code == 200 and response.json()["results"][0]["status"] in ("ok", "deadline", "partial")
     # uvicorn re-raises the signal after its graceful shutdown, so the status says SIGTERM
     assert srv.proc.returncode in (0, -signal.SIGTERM) and exited_after < 15
+
+
+def test_a_client_that_leaves_frees_the_service(tiny_model_dir, images):
+    """With one request computing at a time, a long request whose client hangs up must not make
+    the next request wait for it: the engine stops at its next batch boundary."""
+    env = {"VIIK_MODEL_DIR": str(tiny_model_dir), "VIIK_THREADS": "1", "VIIK_API_KEY": None,
+           "VIIK_LOG_REQUESTS": "false", "VIIK_MAX_IN_FLIGHT": "1", "VIIK_MAX_REQUEST_SOLUTIONS": "80000"}
+    with ServerProcess(env=env) as srv:
+        # About 8 s of work uncancelled (8 poses x 10 000 verified-free goals in env-5).
+        long_body = {"images": images, "poses": [POSE] * 8, "num_solutions": 10000, "collision_free_only": True,
+                     "refine": True, "verify": True, "scene_id": "env-5", "deadline_ms": 30000}
+        t0 = time.perf_counter()
+        with pytest.raises(httpx.TimeoutException):
+            httpx.post(f"{srv.url}/v1/solve", json=long_body, timeout=1.0)     # the client leaves after 1 s
+        r = httpx.post(f"{srv.url}/v1/solve", json={"images": images, "poses": [POSE], "num_solutions": 10},
+                       timeout=30)
+        waited = time.perf_counter() - t0
+        metrics = httpx.get(f"{srv.url}/metrics").text
+    solutions = float(next(line.split()[-1] for line in metrics.splitlines()
+                           if line.startswith("viik_solutions_total")))
+    assert r.status_code == 200 and waited < 5, waited
+    # the abandoned request stopped early: far fewer than its 80 000 solutions were produced
+    assert solutions < 80000 * 0.5 + 10 + 16, solutions

@@ -362,14 +362,6 @@ class Engine:
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
             refine_rows = np.array([refine and reach[i] is not False for i in todo])[owner]
-            pending = {}
-            if not collision_free_only:
-                # Every row is checked: start the exact checks as soon as the rows are final, so the
-                # workers check while this process scores.
-                def start(q, pending=pending):
-                    pending["checks"] = self.checks.submit(q, scene, exact_env, self.robot)
-            else:
-                start = None
             explore_rows = None
             if collision_free_only and refine and exact_env and self.robot.closed_form() is not None:
                 # A defensive mixture: a share of the candidates keeps the flow's branch but takes a
@@ -377,11 +369,33 @@ class Engine:
                 # still reached; the share grows when the flow's own candidates are rarely free.
                 share = np.array([0.25 if not drawn[i] or accepted[i] >= 0.5 * drawn[i] else 0.6 for i in todo])
                 explore_rows = rng.random(len(owner)) < share[owner]
-            part = self._cheap_stage(code, T_rows, refine_rows, rng, temperature, timings, on_final=start,
-                                     explore_rows=explore_rows)
-            if pending:
+            # The round in chunks of ROW_CHUNK rows, the deadline checked between them: no batch
+            # is larger than one chunk. Without collision_free_only every row is checked, so the
+            # exact checks of a chunk start as soon as its rows are final and run in the workers
+            # while this process scores.
+            parts, pendings = [], []
+            for c0 in range(0, len(owner), ROW_CHUNK):
+                if c0 and expired():
+                    stopped_early = True
+                    break
+                rows_c = slice(c0, c0 + ROW_CHUNK)
+                pending: dict = {}
+
+                def start(q, pending=pending):
+                    pending["checks"] = self.checks.submit(q, scene, exact_env, self.robot)
+
+                parts.append(self._cheap_stage(
+                    code, T_rows[rows_c], refine_rows[rows_c], rng, temperature, timings,
+                    on_final=None if collision_free_only else start,
+                    explore_rows=None if explore_rows is None else explore_rows[rows_c]))
+                pendings.append(pending)
+            part = parts[0] if len(parts) == 1 else _concat(parts)
+            owner = owner[:len(part.configurations)]
+            if not collision_free_only:
                 t0 = time.perf_counter()
-                all_self, all_env = pending["checks"].result()
+                checked = [p["checks"].result() for p in pendings]
+                all_self = np.concatenate([c[0] for c in checked])
+                all_env = np.concatenate([c[1] for c in checked]) if exact_env else None
                 timings["verify" if exact_env else "score"] += time.perf_counter() - t0
             for j, i in enumerate(todo):
                 rows = np.flatnonzero(owner == j)
