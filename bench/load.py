@@ -156,6 +156,21 @@ async def _run(url: str, payload: bytes, levels: list[int], seconds: float, over
         row["healthz_p99_ms"] = prober.p99_ms()
         report["overload"] = row
         print(f"open loop at {row['rate_rps']:.1f} requests/s: {row}", flush=True)
+        # How far past its deadline a long request runs (2 poses x 10 000 verified-free goals).
+        long = json.loads(payload)
+        long.update(poses=long["poses"] * 2, num_solutions=10000, collision_free_only=True, refine=True, verify=True,
+                    scene_id="env-5")
+        report["deadline_overrun_ms"] = {}
+        for deadline_ms in (100, 300, 1000):
+            long["deadline_ms"] = deadline_ms
+            t0 = time.perf_counter()
+            r = await client.post("/v1/solve", json=long, timeout=120)
+            elapsed = 1000 * (time.perf_counter() - t0)
+            statuses = [res["status"] for res in r.json()["results"]] if r.status_code == 200 else [r.status_code]
+            report["deadline_overrun_ms"][str(deadline_ms)] = {"elapsed_ms": round(elapsed, 1),
+                                                               "overrun_ms": round(elapsed - deadline_ms, 1),
+                                                               "statuses": statuses}
+        print(f"deadline overrun: {report['deadline_overrun_ms']}", flush=True)
     return report
 
 

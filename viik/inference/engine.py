@@ -430,7 +430,8 @@ class Engine:
                         # than the shortfall; later chunks grow with what the first ones showed.
                         need = shortfall - len(free_found)
                         rate = len(free_found) / checked if checked else 0.95
-                        chunk = order[checked:checked + max(64, int(1.05 * need / max(rate, 0.05)))]
+                        size = min(ROW_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))   # a bounded batch
+                        chunk = order[checked:checked + size]
                         checked += len(chunk)
                         s_hit, e_hit = self._exact(sub.configurations[chunk], scene, exact_env, timings)
                         free = ~s_hit if e_hit is None else ~s_hit & ~e_hit
@@ -442,7 +443,7 @@ class Engine:
                     sub.self_collision = np.zeros(len(take), bool)
                     sub.env_collision = np.zeros(len(take), bool) if exact_env else None
                     on_target = on_target[take]
-                    if on_target_needed and not any_on_target:
+                    if on_target_needed and len(rows) and not any_on_target:
                         stop[i] = True   # refinement reached the target nowhere: more rounds cannot help
                 drawn[i] += len(rows)
                 sub.valid = on_target & ~sub.self_collision
@@ -470,8 +471,9 @@ class Engine:
         return out, {k: v * 1000 for k, v in timings.items()}
 
 
-#: Rows per batched ONNX run and FK chunk: bounds memory for requests of many poses x solutions.
-ROW_CHUNK = 8192
+#: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
+#: solutions, and how far past its deadline a request can run (about 0.1 s of work per batch).
+ROW_CHUNK = 2048
 
 _FIELDS = ("configurations", "self_score", "env_score", "flow_env_score", "env_probability", "position_error_m",
            "angular_error_rad", "self_collision", "env_collision", "arm_env_score", "valid")
