@@ -133,6 +133,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         if not app.state.engine.ready:
             await run_in_threadpool(app.state.engine.warm_up)
         yield
+        # Shutdown (after the drain): stop the check workers while this process can still wait.
+        await run_in_threadpool(app.state.engine.checks.close)
 
     app = FastAPI(title="viik", version=__version__, lifespan=lifespan, redirect_slashes=False,
                   description="Vision inverse kinematics for the Franka Panda: many diverse IK solutions with "

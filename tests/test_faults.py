@@ -81,3 +81,40 @@ def test_a_client_that_leaves_frees_the_service(tiny_model_dir, images):
     assert r.status_code == 200 and waited < 5, waited
     # the abandoned request stopped early: far fewer than its 80 000 solutions were produced
     assert solutions < 80000 * 0.5 + 10 + 16, solutions
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in os.listdir("/proc"):
+        if stat.isdigit():
+            try:
+                fields = open(f"/proc/{stat}/stat").read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(stat))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_check_workers_never_outlive_the_server(tiny_model_dir):
+    env = {"VIIK_MODEL_DIR": str(tiny_model_dir), "VIIK_THREADS": "1", "VIIK_API_KEY": None,
+           "VIIK_LOG_REQUESTS": "false", "VIIK_CHECK_PROCESSES": "2"}
+    for how in (signal.SIGTERM, signal.SIGKILL):
+        srv = ServerProcess(env=env).start()
+        workers = _children(srv.proc.pid)
+        assert len(workers) >= 2, workers            # the check pool was started by the warm-up
+        os.kill(srv.proc.pid, how)
+        srv.proc.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        srv.stop()
+        assert not any(_alive(w) for w in workers), (how, [w for w in workers if _alive(w)])

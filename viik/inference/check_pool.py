@@ -18,6 +18,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import threading
+import time
 from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
 
@@ -38,6 +39,17 @@ _checkers: OrderedDict = OrderedDict()
 
 def _worker_init() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # A worker must not outlive its parent: a server killed by a signal runs no atexit hooks,
+    # so each worker watches its parent and exits when it is gone (reparented).
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="viik-parent-watch", daemon=True).start()
 
 
 def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker:
