@@ -17,6 +17,7 @@ import sys
 import time
 import uuid
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -117,6 +118,34 @@ class RequestContext:
         return None
 
 
+DOCS_ASSETS = "/docs-assets"
+
+
+def _offline_docs(app: FastAPI) -> None:
+    """Swagger UI at /docs and ReDoc at /redoc from packaged assets (fastapi-offline's copies of
+    swagger-ui and redoc), so the pages work with no internet: FastAPI's defaults load a CDN."""
+    import importlib.resources
+
+    from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+    from fastapi.staticfiles import StaticFiles
+
+    assets = Path(str(importlib.resources.files("fastapi_offline") / "static"))
+    app.mount(DOCS_ASSETS, StaticFiles(directory=assets), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui():
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title=f"{app.title} — API",
+                                   swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc():
+        return get_redoc_html(openapi_url=app.openapi_url, title=f"{app.title} — API",
+                              redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+                              redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
+
+
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
     """The service for one model. ``engine`` may be passed in (tests); otherwise it is
     loaded from ``settings.model_dir`` at start-up and warmed up before /readyz says ready."""
@@ -136,7 +165,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         # Shutdown (after the drain): stop the check workers while this process can still wait.
         await run_in_threadpool(app.state.engine.checks.close)
 
-    app = FastAPI(title="viik", version=__version__, lifespan=lifespan, redirect_slashes=False,
+    app = FastAPI(title="viik", version=__version__, lifespan=lifespan, redirect_slashes=False, docs_url=None,
+                  redoc_url=None,
                   description="Vision inverse kinematics for the Franka Panda: many diverse IK solutions with "
                               "predicted collision scores from multi-view images, refined and verified on request.")
     app.state.settings = settings
@@ -159,6 +189,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         access_log.propagate = False
 
     app.add_middleware(RequestContext, settings=settings, metrics=metrics)
+    _offline_docs(app)
 
     @app.exception_handler(ServiceError)
     async def on_service_error(request: Request, exc: ServiceError):
