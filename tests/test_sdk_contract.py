@@ -83,3 +83,30 @@ def test_sdk_is_typed_and_versioned():
 
     assert (REPO / "client" / "viik_client" / "py.typed").exists()
     assert __version__ == viik_client.__version__ and __version__.count(".") == 2
+
+
+def test_pose_conveniences():
+    import numpy as np
+
+    from viik.geometry import pose_matrix
+
+    ros = Pose.from_xyzw((0.4, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0))      # x, y, z, w: 180 deg about x
+    assert ros.orientation == (0.0, 1.0, 0.0, 0.0)
+    T = pose_matrix([0.3, -0.2, 0.5], [0.2, 0.5, -0.1, 0.8])
+    p = Pose.from_matrix(T)
+    np.testing.assert_allclose(pose_matrix(p.position, p.orientation), T, atol=1e-12)
+    flipped = pose_matrix([0, 0, 0], [0.0, 0.0, 0.0, 1.0])                 # 180 deg about z
+    np.testing.assert_allclose(pose_matrix(*(lambda q: (q.position, q.orientation))(Pose.from_matrix(flipped))),
+                               flipped, atol=1e-12)
+
+
+def test_collision_free_needs_a_scene_and_checks_both_tolerances():
+    base = {"configurations": [[0.0] * 7, [0.1] * 7, [0.2] * 7], "self_collision_score": [0, 0, 0],
+            "env_collision_score": [-1, -1, -1], "self_collision": [False, False, False],
+            "position_error_m": [1e-4, 1e-4, 2e-3], "angular_error_rad": [1e-4, 0.02, 1e-4],
+            "valid": [True, False, False], "status": "partial", "requested": 3, "found": 1}
+    res = PoseResult.model_validate({**base, "env_collision": [False, False, False]})
+    assert res.collision_free() == [[0.0] * 7]                              # 2nd: 1.1 deg off; 3rd: 2 mm off
+    assert res.as_array().shape == (3, 7) and res.valid_configurations() == [[0.0] * 7]
+    with pytest.raises(ValueError, match="needs a scene"):
+        PoseResult.model_validate({**base, "env_collision": None}).collision_free()

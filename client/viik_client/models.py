@@ -43,6 +43,29 @@ class Pose:
         w, x, y, z = self.orientation
         return {"position": list(self.position), "orientation": {"w": w, "x": x, "y": y, "z": z}}
 
+    @classmethod
+    def from_xyzw(cls, position, quaternion_xyzw) -> Pose:
+        """From a ROS-style quaternion (x, y, z, w), e.g. ``geometry_msgs/Pose.orientation``."""
+        x, y, z, w = quaternion_xyzw
+        return cls(tuple(position), (w, x, y, z))
+
+    @classmethod
+    def from_matrix(cls, matrix) -> Pose:
+        """From a 4x4 homogeneous transform (nested lists or a numpy array)."""
+        m = [[float(v) for v in row] for row in matrix]
+        trace = m[0][0] + m[1][1] + m[2][2]
+        # Shepperd: the largest of the four squared components, for accuracy near 180 degrees
+        cand = [1 + trace, 1 + m[0][0] - m[1][1] - m[2][2], 1 - m[0][0] + m[1][1] - m[2][2],
+                1 - m[0][0] - m[1][1] + m[2][2]]
+        k = max(range(4), key=cand.__getitem__)
+        s = 2 * math.sqrt(max(cand[k], 1e-12))
+        d21, d02, d10 = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]
+        s01, s02, s12 = m[0][1] + m[1][0], m[0][2] + m[2][0], m[1][2] + m[2][1]
+        q = [(s / 4, d21 / s, d02 / s, d10 / s), (d21 / s, s / 4, s01 / s, s02 / s),
+             (d02 / s, s01 / s, s / 4, s12 / s), (d10 / s, s02 / s, s12 / s, s / 4)][k]
+        sign = -1.0 if q[0] < 0 else 1.0
+        return cls((m[0][3], m[1][3], m[2][3]), tuple(sign * v for v in q))
+
 
 class PoseResult(BaseModel):
     model_config = ConfigDict(extra="allow")
@@ -72,13 +95,27 @@ class PoseResult(BaseModel):
         exact_self = self.self_collision or [s >= 0 for s in self.self_collision_score]
         return [q for q, s, e in zip(self.configurations, exact_self, self.env_collision_score) if not s and e < 0]
 
-    def collision_free(self, max_position_error_m: float = 1e-3) -> list[list[float]]:
-        """Verified collision-free configurations within the position tolerance (needs verify)."""
-        if self.self_collision is None or self.position_error_m is None:
+    def collision_free(self, max_position_error_m: float = 1e-3,
+                       max_angular_error_rad: float = math.radians(0.5)) -> list[list[float]]:
+        """Verified collision-free configurations within both tolerances (needs verify and a scene).
+
+        Without a scene nothing was checked against the environment, so nothing is *verified*
+        free: that is an error here (``valid_configurations()`` gives the self-free, on-target
+        ones, and ``predicted_free()`` adds the prediction from the images)."""
+        if self.self_collision is None or self.position_error_m is None or self.angular_error_rad is None:
             raise ValueError("collision_free() needs a response made with verify=true")
-        env = self.env_collision or [False] * len(self.configurations)
-        return [q for q, s, c, p in zip(self.configurations, self.self_collision, env, self.position_error_m)
-                if not s and not c and p <= max_position_error_m]
+        if self.env_collision is None:
+            raise ValueError("collision_free() needs a scene (scene or scene_id): without one the environment was "
+                             "not checked; use valid_configurations() or predicted_free()")
+        return [q for q, s, c, p, a in zip(self.configurations, self.self_collision, self.env_collision,
+                                           self.position_error_m, self.angular_error_rad)
+                if not s and not c and p <= max_position_error_m and a <= max_angular_error_rad]
+
+    def as_array(self):
+        """The configurations as an (n, dof) numpy array (numpy is needed only here)."""
+        import numpy as np
+
+        return np.asarray(self.configurations, dtype=float).reshape(len(self.configurations), -1)
 
 
 class Timings(BaseModel):
