@@ -158,7 +158,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         if app.state.engine is None:
             app.state.engine = await run_in_threadpool(
                 Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
-                settings.check_processes)
+                settings.check_processes, settings.cache_bytes)
         if not app.state.engine.ready:
             await run_in_threadpool(app.state.engine.warm_up)
         yield

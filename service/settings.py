@@ -35,7 +35,8 @@ class Settings(BaseSettings):
 
     model_dir: Path = Field(DEFAULT_MODEL_DIR, description="directory with model.json and the ONNX files")
     threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads")
-    cache_size: int = Field(64, ge=0, le=100_000, description="image-feature cache entries (LRU)")
+    cache_size: int = Field(64, ge=0, le=100_000, description="image-code cache entries (LRU)")
+    cache_bytes: int = Field(256 * 1024 * 1024, ge=0, description="image-code cache: most bytes it may hold")
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
     api_key: str | None = Field(None, description="when set, requests need 'Authorization: Bearer <key>'")
     max_rounds: int = Field(8, ge=1, le=64, description="sampling rounds for collision_free_only")

@@ -55,12 +55,29 @@ SOLUTION_POSITION_TOLERANCE_M = 1e-3
 SOLUTION_ANGULAR_TOLERANCE_RAD = float(np.radians(0.5))
 
 
-class FeatureCache:
-    """A bounded, thread-safe LRU of image features keyed by sha256 of the image bytes."""
+def _nbytes(value) -> int:
+    if isinstance(value, np.ndarray):
+        return value.nbytes
+    return sum(a.nbytes for a in (getattr(value, "feature", None), getattr(value, "grid", None)) if a is not None)
 
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self._items: OrderedDict[str, np.ndarray] = OrderedDict()
+
+class FeatureCache:
+    """A thread-safe LRU of image codes keyed by sha256 of the image bytes, bounded both by
+    entries (``size``) and by the bytes of the arrays it holds (``max_bytes``).
+
+    Example:
+        >>> cache = FeatureCache(size=8, max_bytes=1000)
+        >>> for k in "abc":
+        ...     cache.put(k, np.zeros(100, np.float32))        # 400 bytes each
+        >>> len(cache), cache.get("a") is None, cache.nbytes
+        (2, True, 800)
+    """
+
+    def __init__(self, size: int, max_bytes: int = 256 * 1024 * 1024) -> None:
+        self.size, self.max_bytes = size, max_bytes
+        self._items: OrderedDict[str, object] = OrderedDict()
+        self._bytes: dict[str, int] = {}
+        self.nbytes = 0
         self._lock = threading.Lock()
 
     def get(self, key: str) -> np.ndarray | None:
@@ -70,14 +87,19 @@ class FeatureCache:
                 self._items.move_to_end(key)
             return value
 
-    def put(self, key: str, value: np.ndarray) -> None:
-        if self.size == 0:
+    def put(self, key: str, value) -> None:
+        size = _nbytes(value)
+        if self.size == 0 or size > self.max_bytes:
             return
         with self._lock:
-            self._items[key] = value
+            if key in self._items:
+                self.nbytes -= self._bytes[key]
+            self._items[key], self._bytes[key] = value, size
+            self.nbytes += size
             self._items.move_to_end(key)
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
+            while len(self._items) > self.size or self.nbytes > self.max_bytes:
+                old, _ = self._items.popitem(last=False)
+                self.nbytes -= self._bytes.pop(old)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -115,7 +137,7 @@ class Engine:
     """A loaded model: ``encode`` images once, ``solve`` poses many times."""
 
     def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8,
-                 check_processes: int = 1) -> None:
+                 check_processes: int = 1, cache_bytes: int = 256 * 1024 * 1024) -> None:
         self.model_dir = Path(model_dir)
         self.card = load_model_card(self.model_dir)
         self.model_id = self.card.model_id
@@ -144,7 +166,7 @@ class Engine:
                                              providers=["CPUExecutionProvider"])
         self._sampler = ort.InferenceSession(str(self.model_dir / files["sampler"].path), options,
                                              providers=["CPUExecutionProvider"])
-        self.cache = FeatureCache(cache_size)
+        self.cache = FeatureCache(cache_size, cache_bytes)
         self._n_links = len(self.robot.link_names)
         # Exact checks of large batches run in worker processes (FCL holds the GIL).
         self.checks = shared_pool(check_processes)
