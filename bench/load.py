@@ -28,10 +28,11 @@ from viik.server_process import ServerProcess
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
 
 
-def _images(rig_names: list[str], size: int) -> dict[str, str]:
+def random_views(rig_names: list[str], size: int, rng: np.random.Generator | None = None) -> dict[str, str]:
+    """A random image set as base64 PNGs per view (a new cache entry for every call with a shared rng)."""
     from PIL import Image
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(0) if rng is None else rng
     out = {}
     for name in rig_names:
         buf = io.BytesIO()
@@ -193,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         with urllib.request.urlopen(f"{server.url}/v1/model", timeout=10) as r:
             card = json.load(r)
         names = [v["name"] for v in card["rig"]["views"]]
-        payload = json.dumps({"images": _images(names, card["rig"]["width"]), "poses": [POSE],
+        payload = json.dumps({"images": random_views(names, card["rig"]["width"]), "poses": [POSE],
                               "num_solutions": args.solutions, "seed": 0}).encode()
         report = asyncio.run(_run(server.url, payload, levels, seconds, overload_s))
     report["settings"] = {"solutions": args.solutions, "seconds": seconds, "overload_s": overload_s,

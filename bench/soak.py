@@ -14,17 +14,14 @@ Run: ``python -m bench.soak [--minutes 5] [--json docs/bench/soak.json]``.
 from __future__ import annotations
 
 import argparse
-import base64
-import io
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.load import POSE, random_views
 from viik.server_process import ServerProcess
-
-POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
 
 
 def _rss_mb(pid: int) -> float:
@@ -32,17 +29,6 @@ def _rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def _images(names: list[str], size: int, rng: np.random.Generator) -> dict[str, str]:
-    from PIL import Image
-
-    out = {}
-    for name in names:
-        buf = io.BytesIO()
-        Image.fromarray(rng.integers(0, 255, (size, size, 3), dtype=np.uint8)).save(buf, format="PNG")
-        out[name] = base64.b64encode(buf.getvalue()).decode()
-    return out
 
 
 def _scene(rng: np.random.Generator) -> dict:
@@ -66,12 +52,12 @@ def main(argv: list[str] | None = None) -> int:
             httpx.Client(base_url=server.url, timeout=60, headers={"Authorization": "Bearer soak-key"}) as http:
         card = http.get("/v1/model").json()
         names, size = [v["name"] for v in card["rig"]["views"]], card["rig"]["width"]
-        fixed = _images(names, size, rng)
+        fixed = random_views(names, size, rng)
         start = last_sample = time.monotonic()
         samples.append((0.0, _rss_mb(server.proc.pid)))
         while time.monotonic() - start < 60 * args.minutes:
             calls = [
-                ("POST", "/v1/solve", {"images": _images(names, size, rng), "poses": [POSE], "num_solutions": 50}),
+                ("POST", "/v1/solve", {"images": random_views(names, size, rng), "poses": [POSE], "num_solutions": 50}),
                 ("POST", "/v1/solve", {"images": fixed, "poses": [POSE], "num_solutions": 50, "refine": True,
                                        "verify": True, "scene": _scene(rng)}),
                 ("GET", f"/v1/no-such-{int(rng.integers(1 << 40))}", None),

@@ -212,20 +212,8 @@ class Engine:
     def sample(self, code: ImageCode | np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,
                temperature: float | None = None):
         """n flow samples for one target transform (4, 4): (q (n, dof), flow self score, flow env score)."""
-        h = code.feature if isinstance(code, ImageCode) else code
-        pose = pose7(T).astype(np.float32)
-        scale = self.temperature if temperature is None else temperature
-        z = rng.standard_normal((n, self.card.flow_dim), dtype=np.float32) * np.float32(scale)
-        eps = rng.standard_normal((n, self.latent_dim), dtype=np.float32)
-        q, s_self, s_env = self._sampler.run(None, {"image_feature": h.astype(np.float32),
-                                                    "pose": np.broadcast_to(pose, (n, 7)).copy(), "z": z, "eps": eps})
-        # A flow can map tail noise outside the joint box: mirror it back inside (clipping
-        # would collapse all such samples onto the limit, one solution), and read a
-        # non-finite score as "colliding".
-        q = reflect_into(np.nan_to_num(q.astype(np.float64)), self.robot.lower, self.robot.upper)
-        s_self = np.nan_to_num(s_self.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
-        s_env = np.nan_to_num(s_env.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
-        return q, s_self, s_env
+        code = code if isinstance(code, ImageCode) else ImageCode(np.asarray(code))
+        return self._sample_rows(code, np.broadcast_to(np.asarray(T, float), (n, 4, 4)), rng, temperature)
 
     def link_frames(self, q: np.ndarray) -> np.ndarray:
         """(N, L + 1, 4, 4): the robot's links, then the TCP."""
@@ -269,6 +257,9 @@ class Engine:
             eps = rng.standard_normal((len(rows), self.latent_dim), dtype=np.float32)
             out.append(self._sampler.run(None, {"image_feature": h, "pose": rows, "z": z, "eps": eps}))
         q, s_self, s_env = (np.concatenate([o[k] for o in out]) for k in range(3))
+        # A flow can map tail noise outside the joint box: mirror it back inside (clipping
+        # would collapse all such samples onto the limit, one solution), and read a
+        # non-finite score as "colliding".
         q = reflect_into(np.nan_to_num(q.astype(np.float64)), self.robot.lower, self.robot.upper)
         s_self = np.nan_to_num(s_self.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
         s_env = np.nan_to_num(s_env.astype(np.float64), nan=1.0, posinf=1.0, neginf=-1.0)
