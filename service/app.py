@@ -11,8 +11,11 @@ are 500 with the request id.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
+import os
+import signal
 import sys
 import time
 import uuid
@@ -25,6 +28,7 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.middleware.gzip import GZipMiddleware
 
 from viik import __version__
 from viik.inference import Engine
@@ -146,6 +150,26 @@ def _offline_docs(app: FastAPI) -> None:
                               redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
 
 
+async def _load_engine(app: FastAPI, settings: Settings) -> None:
+    """Load (unless given) and warm up the engine; a failure is logged, kept for /readyz and
+    stops the server (``viik serve`` then exits with status 1)."""
+    try:
+        engine = app.state.engine
+        if engine is None:
+            engine = await run_in_threadpool(
+                Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
+                settings.check_processes, settings.cache_bytes)
+        if not engine.ready:
+            await run_in_threadpool(engine.warm_up)
+        app.state.engine = engine
+        logging.getLogger("viik").info("model %s ready", engine.model_id)
+    except Exception as exc:  # any failure to load is fatal, with its reason
+        app.state.load_error = f"{type(exc).__name__}: {exc}"
+        logging.getLogger("viik").error("error: the model did not load: %s", app.state.load_error)
+        stop = getattr(app.state, "stop_server", None)   # set by `viik serve`; else as a SIGTERM would
+        stop() if stop is not None else os.kill(os.getpid(), signal.SIGTERM)
+
+
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
     """The service for one model. ``engine`` may be passed in (tests); otherwise it is
     loaded from ``settings.model_dir`` at start-up and warmed up before /readyz says ready."""
@@ -155,15 +179,15 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     async def lifespan(app: FastAPI):
         for name in unknown_variables():
             logging.getLogger("viik").warning("%s names no setting and is ignored (misspelt?)", name)
-        if app.state.engine is None:
-            app.state.engine = await run_in_threadpool(
-                Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
-                settings.check_processes, settings.cache_bytes)
-        if not app.state.engine.ready:
-            await run_in_threadpool(app.state.engine.warm_up)
+        # The model loads in the background: the port is open at once and /readyz answers 503
+        # until the engine is loaded and warmed up (orchestrators see "starting", not "down").
+        loading = asyncio.create_task(_load_engine(app, settings))
         yield
+        if not loading.done():
+            loading.cancel()
         # Shutdown (after the drain): stop the check workers while this process can still wait.
-        await run_in_threadpool(app.state.engine.checks.close)
+        if app.state.engine is not None:
+            await run_in_threadpool(app.state.engine.checks.close)
 
     app = FastAPI(title="viik", version=__version__, lifespan=lifespan, redirect_slashes=False, docs_url=None,
                   redoc_url=None,
@@ -171,6 +195,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                               "predicted collision scores from multi-view images, refined and verified on request.")
     app.state.settings = settings
     app.state.engine = engine
+    app.state.load_error = None
     app.state.metrics = metrics = _Metrics()
     app.state.gate = Gate(settings.max_in_flight, settings.max_queue)
 
@@ -188,6 +213,9 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         access_log.setLevel(logging.INFO)
         access_log.propagate = False
 
+    if settings.gzip_min_bytes:
+        # Level 1: a 1000-solution body (140 KB) shrinks to 60 KB in about 1 ms; level 9 takes 20 ms.
+        app.add_middleware(GZipMiddleware, minimum_size=settings.gzip_min_bytes, compresslevel=1)
     app.add_middleware(RequestContext, settings=settings, metrics=metrics)
     _offline_docs(app)
 

@@ -128,6 +128,7 @@ class SolveInput:
     scene: Scene | None
     targets: list[np.ndarray]
     deadline: float = 0.0
+    seed_configuration: np.ndarray | None = None
 
 
 def _reject_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
@@ -224,7 +225,24 @@ async def solve_input(request: Request, engine: Engine = Depends(get_engine),
     scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
     return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses],
-                      request.state.started_monotonic + deadline_ms / 1000)
+                      request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine))
+
+
+def _seed_configuration(options: SolveOptions, engine: Engine) -> np.ndarray | None:
+    """The seed as an array of the robot's dof; 422 naming the field when it does not fit the robot."""
+    if options.seed_configuration is None:
+        return None
+    q = np.asarray(options.seed_configuration, float)
+    robot = engine.robot
+    if q.shape != (robot.dof,):
+        raise ServiceError(422, "invalid_request", [("seed_configuration", (
+            f"has {len(q)} joint values; the {robot.name} has {robot.dof} joints"))])
+    outside = np.flatnonzero((q < robot.lower - 1e-6) | (q > robot.upper + 1e-6))
+    if len(outside):
+        j = int(outside[0])
+        raise ServiceError(422, "invalid_request", [(f"seed_configuration.{j}", (
+            f"{q[j]:.4f} rad is outside joint {j + 1}'s limits [{robot.lower[j]:.4f}, {robot.upper[j]:.4f}]"))])
+    return q
 
 
 async def _parse_multipart(request: Request, engine: Engine, settings: Settings):

@@ -39,6 +39,12 @@ class SolveOptions(BaseModel):
                                                 "the server's (VIIK_DEFAULT_DEADLINE_MS, VIIK_MAX_DEADLINE_MS)")
     temperature: float | None = Field(None, gt=0, le=2, allow_inf_nan=False,
                                       description="scale of the flow's base noise; default from the model card")
+    seed_configuration: list[Finite] | None = Field(
+        None, description="the robot's current joint state (radians, one per joint): each result is ordered valid "
+                          "first, then by joint-space distance to it (nearest first), and carries distance_to_seed")
+    joint_limit_margin: float = Field(0.0, ge=0, le=0.5, allow_inf_nan=False,
+                                      description="radians: a configuration is valid only when every joint is at "
+                                                  "least this far inside its limits")
 
     @model_validator(mode="after")
     def _one_scene(self) -> SolveOptions:
@@ -92,6 +98,8 @@ class PoseResult(BaseModel):
                     "deadline (or the client leaving) stopped the search first")
     requested: int
     found: int = Field(description="how many returned configurations are valid")
+    distance_to_seed: list[float] | None = Field(
+        None, description="with seed_configuration: ||q - seed||_2 of each configuration, radians")
 
 
 class Timings(BaseModel):

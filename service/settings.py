@@ -52,6 +52,8 @@ class Settings(BaseSettings):
     keep_alive_s: float = Field(5.0, gt=0, le=600, description="idle keep-alive connections are closed after this")
     max_connections: int = Field(256, ge=4, le=100_000, description="open connections; beyond, uvicorn answers 503")
     shutdown_timeout_s: float = Field(10.0, gt=0, le=600, description="on SIGTERM, in-flight requests get this long")
+    gzip_min_bytes: int = Field(4096, ge=0, description="responses at least this large are gzipped for clients "
+                                                        "that accept it (0: never)")
     allowed_hosts: str = Field("localhost,127.0.0.1,::1",
                                description="comma-separated Host header values accepted ('*': any)")
 

@@ -43,3 +43,79 @@ def test_bad_arguments_name_the_value(argv, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit, match=message):
         main(argv)
+
+
+def test_scenes_list_reads_the_stored_rates_and_they_are_current(capsys):
+    from viik.cli import _scene_rates, stored_scene_rates
+
+    stored = stored_scene_rates()
+    assert main(["scenes", "list", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == stored["scenes"]
+    # The stored numbers are what a measurement gives now (two scenes, the stored sample count).
+    fresh = _scene_rates(["env-1", "env-5"], stored["samples"], stored["seed"])
+    assert fresh == [r for r in stored["scenes"] if r["scene"] in ("env-1", "env-5")]
+
+
+def test_every_option_has_help_and_serve_names_the_environment(capsys):
+    import argparse
+
+    from viik.cli import _every_parser, build_parser
+
+    for parser in _every_parser(build_parser()):
+        for action in parser._actions:
+            if action.option_strings and not isinstance(action, (argparse._HelpAction, argparse._VersionAction)):
+                assert action.help, f"{parser.prog} {action.option_strings[0]} has no help text"
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    text = capsys.readouterr().out
+    assert "VIIK_THREADS" in text and "VIIK_API_KEY" in text and "(default: 8000)" in text
+
+
+def test_version(capsys):
+    from viik import __version__
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0 and capsys.readouterr().out.strip() == f"viik {__version__}"
+
+
+def test_render_default_is_a_free_state_even_where_the_ready_pose_collides(tmp_path, capsys):
+    from viik.free_state import is_free
+    from viik.robot import PANDA
+    from viik.scenes import load_scene
+
+    scene = load_scene("env-5")
+    assert not is_free(scene, PANDA.ready)[0], "env-5's obstacles reach the ready pose (why this exists)"
+    assert main(["scenes", "render", "env-5", "--out", str(tmp_path)]) == 0
+    q = np.asarray(json.loads((tmp_path / "views.json").read_text())["robot_configuration"])
+    assert is_free(scene, q)[0] and np.linalg.norm(q - PANDA.ready) < 0.5
+    assert "nearest free state" in capsys.readouterr().err
+
+
+def test_solve_against_a_running_server_prints_the_table(tiny_model_dir, rendered_views, tmp_path):
+    import subprocess
+    import sys
+
+    from viik.server_process import ServerProcess
+
+    with ServerProcess(tiny_model_dir, env={"VIIK_CHECK_PROCESSES": "1", "VIIK_LOG_REQUESTS": "false"}) as server:
+        out = tmp_path / "r.json"
+        run = subprocess.run([sys.executable, "-m", "viik.cli", "solve", "--url", server.url, "--images",
+                              str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0",
+                              "--pose", "3", "0", "0.5", "1", "0", "0", "0", "-n", "20", "--verify",
+                              "--scene", "env-3", "--seed", "1", "--out", str(out)],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode in (0, 2), run.stderr
+        lines = run.stdout.splitlines()
+        assert lines[0].split()[:2] == ["pose", "status"]
+        assert lines[2].split()[1] == "unreachable", run.stdout   # 3 m away
+        response = json.loads(out.read_text())
+        assert len(response["results"]) == 2 and len(response["results"][0]["configurations"]) == 20
+        bad = subprocess.run([sys.executable, "-m", "viik.cli", "solve", "--url", server.url, "--images",
+                              str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0", "-n", "0"],
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 1 and "num_solutions" in bad.stderr and "Traceback" not in bad.stderr
+    gone = subprocess.run([sys.executable, "-m", "viik.cli", "solve", "--url", server.url, "--images",
+                           str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0"],
+                          capture_output=True, text=True, timeout=60)
+    assert gone.returncode == 1 and "cannot reach" in gone.stderr

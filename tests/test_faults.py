@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -9,6 +10,8 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 
 import httpx
 import pytest
@@ -118,3 +121,48 @@ def test_check_workers_never_outlive_the_server(tiny_model_dir):
             time.sleep(0.2)
         srv.stop()
         assert not any(_alive(w) for w in workers), (how, [w for w in workers if _alive(w)])
+
+
+def test_the_port_opens_before_the_model_loads_and_readyz_says_so():
+    # The shipped model: loading and warming it up takes about a second and a half here.
+    port = ServerProcess().port
+    proc = subprocess.Popen([sys.executable, "-m", "viik.cli", "serve", "--port", str(port)], stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stderr.readline()
+        assert f"listening on http://127.0.0.1:{port}" in line and "loading" in line, line
+        codes, deadline = [], time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/v1/readyz", timeout=5) as r:
+                    codes.append(r.status)
+                    break
+            except urllib.error.HTTPError as exc:
+                codes.append(exc.code)
+                assert json.loads(exc.read())["error"] == "not_ready"
+            time.sleep(0.02)
+        assert codes[0] == 503 and codes[-1] == 200, codes
+        head = urllib.request.Request(f"http://127.0.0.1:{port}/v1/healthz", method="HEAD")
+        with urllib.request.urlopen(head, timeout=5) as r:
+            assert r.status == 200 and r.read() == b""
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_a_model_that_fails_to_load_stops_the_server_with_its_reason(tiny_model_dir, tmp_path):
+    import shutil
+
+    from viik.inference.model_card import load_model_card, sha256_file
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_model_dir, broken)
+    card = json.loads((broken / "model.json").read_text())
+    sampler = broken / card["files"]["sampler"]["path"]
+    sampler.write_bytes(b"not an onnx graph")
+    card["files"]["sampler"]["sha256"] = sha256_file(sampler)   # a consistent card, a file onnxruntime refuses
+    (broken / "model.json").write_text(json.dumps(card))
+    load_model_card(broken)
+    r = subprocess.run([sys.executable, "-m", "viik.cli", "serve", "--port", str(ServerProcess().port), "--model",
+                        str(broken)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "the model did not load" in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -355,3 +355,76 @@ def test_poses_are_batched_and_answered_in_order(engine):
     for T, res in zip(targets, results):
         pos, _ = pose_errors(PANDA.tcp_transform(res.configurations), np.broadcast_to(T, (30, 4, 4)))
         assert (pos <= 1e-3).all() and len(res.configurations) == 30
+
+
+def test_seed_configuration_orders_valid_first_then_nearest(engine, images):
+    seed = [0.3, -0.5, 0.2, -2.0, 0.1, 1.8, 0.5]
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=120, refine=True,
+                                                    seed_configuration=seed, seed=3)).json()
+    res = r["results"][0]
+    q = np.asarray(res["configurations"])
+    d = np.asarray(res["distance_to_seed"])
+    np.testing.assert_allclose(d, np.linalg.norm(q - np.asarray(seed), axis=1), atol=1e-5)
+    valid = np.asarray(res["valid"])
+    assert valid.any()
+    n_valid = int(valid.sum())
+    assert valid[:n_valid].all() and not valid[n_valid:].any(), "valid configurations come first"
+    assert (np.diff(d[:n_valid]) >= -1e-7).all() and (np.diff(d[n_valid:]) >= -1e-7).all()
+    # Without a seed the same request is not in that order (the field is then absent).
+    plain = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=120, refine=True, seed=3)).json()
+    assert "distance_to_seed" not in plain["results"][0]
+    assert sorted(map(tuple, np.round(plain["results"][0]["configurations"], 6))) == \
+        sorted(map(tuple, np.round(q, 6))), "ordering changes the order only"
+
+
+def test_seed_configuration_must_fit_the_robot(engine, images):
+    r = call(engine, "POST", "/v1/solve", json=body(images, seed_configuration=[0.0] * 6))
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "seed_configuration"
+    r = call(engine, "POST", "/v1/solve", json=body(images, seed_configuration=[0, 0, 0, -1.5, 0, 1.5, 9.0]))
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "seed_configuration.6"
+    r = call(engine, "POST", "/v1/solve", json=body(images, seed_configuration=[0, 0, 0, "x", 0, 0, 0]))
+    assert r.status_code == 422
+
+
+def test_joint_limit_margin_keeps_valid_solutions_inside_the_margin(engine, images):
+    from viik.robot import PANDA
+
+    margin = 0.3
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, refine=True, seed=5,
+                                                    joint_limit_margin=margin)).json()["results"][0]
+    q, valid = np.asarray(r["configurations"]), np.asarray(r["valid"])
+    inside = ((q >= PANDA.lower + margin) & (q <= PANDA.upper - margin)).all(1)
+    assert valid.any() and not (valid & ~inside).any()
+    loose = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, refine=True, seed=5)).json()
+    assert sum(loose["results"][0]["valid"]) > r["found"], "the margin excludes some solutions the limits allow"
+    kept = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=50, refine=True, seed=5,
+                                                       collision_free_only=True, joint_limit_margin=margin,
+                                                       verify=True, scene_id="env-8")).json()
+    q = np.asarray(kept["results"][0]["configurations"])
+    assert len(q) and ((q >= PANDA.lower + margin) & (q <= PANDA.upper - margin)).all()
+    assert call(engine, "POST", "/v1/solve", json=body(images, joint_limit_margin=-0.1)).status_code == 422
+
+
+def test_large_responses_are_gzipped_for_clients_that_accept_it(engine, images):
+    import gzip
+
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, refine=True),
+             headers={"Accept-Encoding": "gzip"})
+    assert r.status_code == 200 and r.headers["content-encoding"] == "gzip"
+    assert int(r.headers["content-length"]) < 0.7 * len(r.content), "httpx decoded it; the wire form is smaller"
+    plain = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, refine=True),
+                 headers={"Accept-Encoding": "identity"})
+    assert "content-encoding" not in plain.headers
+    assert plain.json()["results"] == r.json()["results"], "the same body either way"
+    assert len(gzip.compress(plain.content, 1)) < 0.7 * len(plain.content)
+    small = call(engine, "GET", "/v1/healthz", headers={"Accept-Encoding": "gzip"})
+    assert "content-encoding" not in small.headers, "small bodies are not worth compressing"
+    off = call(engine, "POST", "/v1/solve", settings={"gzip_min_bytes": 0}, json=body(images, num_solutions=300),
+               headers={"Accept-Encoding": "gzip"})
+    assert "content-encoding" not in off.headers
+
+
+def test_head_on_the_health_routes(engine):
+    for path in ("/v1/healthz", "/v1/readyz", "/healthz", "/readyz"):
+        r = call(engine, "HEAD", path)
+        assert r.status_code == 200 and r.content == b"", path

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -30,10 +31,29 @@ def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:
     return rows
 
 
+RATES_FILE = Path(__file__).parent / "scenes_data" / "rates.json"
+
+
+def stored_scene_rates() -> dict:
+    """The built-in scenes' collision rates as ``viik scenes list --measure --write`` stored them."""
+    return json.loads(RATES_FILE.read_text())
+
+
 def cmd_scenes_list(args) -> int:
     from viik.scenes import builtin_scene_ids
 
-    rows = _scene_rates(builtin_scene_ids(), args.samples, args.seed)
+    stored = stored_scene_rates() if RATES_FILE.exists() else None
+    if args.measure or stored is None or (stored["samples"], stored["seed"]) != (args.samples, args.seed):
+        # Measured now: FK and FCL of every sample in every scene (about 9 s for 5000).
+        rates = {"samples": args.samples, "seed": args.seed,
+                 "scenes": _scene_rates(builtin_scene_ids(), args.samples, args.seed)}
+        if args.write:
+            from viik.files import atomic_write_text
+
+            atomic_write_text(RATES_FILE, json.dumps(rates, indent=1) + "\n")
+    else:
+        rates = stored
+    rows = rates["scenes"]
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
@@ -42,15 +62,28 @@ def cmd_scenes_list(args) -> int:
         print(f"{r['scene']:8} {r['family']:10} {r['clutter']:8} {r['obstacles']:>9} {100 * r['env_collision_rate']:>13.1f}%")
     mean = np.mean([r["env_collision_rate"] for r in rows])
     print(f"mean env-collision {100 * mean:.1f}%, self-collision {100 * rows[0]['self_collision_rate']:.1f}% "
-          f"({args.samples} uniform configurations, seed {args.seed})")
+          f"({rates['samples']} uniform configurations, seed {rates['seed']}"
+          f"{'' if rates is not stored else '; stored, --measure measures again'})")
     return 0
 
 
-def _parse_config(text: str | None) -> np.ndarray:
+def _parse_config(text: str | None, scene=None) -> np.ndarray:
+    """``--config`` as 7 angles; without it the ready pose, or the nearest free state where the
+    ready pose collides with the scene (a camera never sees the robot inside an obstacle)."""
     from viik.robot import JOINT_LOWER, JOINT_UPPER
 
     if text is None:
-        return np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
+        from viik.free_state import free_configuration
+        from viik.robot import PANDA
+
+        q = free_configuration(scene)
+        if q is None:
+            raise SystemExit("error: the ready pose collides with this scene and no free state was found near it; "
+                             "give --config")
+        if not np.array_equal(q, PANDA.ready):
+            print(f"the ready pose collides with this scene; using the nearest free state {np.round(q, 4).tolist()}",
+                  file=sys.stderr)
+        return q
     try:
         q = np.array([float(v) for v in text.replace(",", " ").split()])
     except ValueError:
@@ -77,7 +110,8 @@ def cmd_scenes_show(args) -> int:
 
     from viik.render import contact_sheet, render_views
 
-    views = render_views(_scene_arg(args.scene), _parse_config(args.config), seed=args.seed)
+    scene = _scene_arg(args.scene)
+    views = render_views(scene, _parse_config(args.config, scene), seed=args.seed)
     sheet = contact_sheet(views)
     if args.scale != 1:
         sheet = np.asarray(Image.fromarray(sheet).resize((sheet.shape[1] * args.scale, sheet.shape[0] * args.scale),
@@ -94,8 +128,9 @@ def cmd_scenes_render(args) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    q = _parse_config(args.config)
-    views = render_views(_scene_arg(args.scene), q, seed=args.seed)
+    scene = _scene_arg(args.scene)
+    q = _parse_config(args.config, scene)
+    views = render_views(scene, q, seed=args.seed)
     files = {}
     for name, image in views.items():
         Image.fromarray(image).save(out / f"{name}.png")
@@ -216,64 +251,216 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
-def _port_free_or_exit(host: str, port: int) -> None:
+def _read_views(folder: Path) -> dict[str, bytes]:
+    """View name -> image bytes: the ``views.json`` map of a ``viik scenes render`` folder, else
+    every PNG/JPEG in the folder named by its stem (front.png -> front)."""
+    if not folder.is_dir():
+        raise SystemExit(f"error: --images {folder}: not a folder")
+    meta = folder / "views.json"
+    if meta.exists():
+        files = {name: folder / f for name, f in json.loads(meta.read_text())["views"].items()}
+    else:
+        files = {f.stem: f for f in sorted(folder.iterdir()) if f.suffix.lower() in (".png", ".jpg", ".jpeg")}
+    if not files:
+        raise SystemExit(f"error: --images {folder}: no PNG or JPEG views (or views.json) in it")
+    missing = [str(f) for f in files.values() if not f.exists()]
+    if missing:
+        raise SystemExit(f"error: --images {folder}: missing {', '.join(missing)}")
+    return {name: f.read_bytes() for name, f in files.items()}
+
+
+def _solve_body(args) -> dict:
+    import base64
+
+    poses = []
+    for values in args.pose:
+        x, y, z, a, b, c, d = values
+        w, qx, qy, qz = (d, a, b, c) if args.xyzw else (a, b, c, d)
+        poses.append({"position": [x, y, z], "orientation": {"w": w, "x": qx, "y": qy, "z": qz}})
+    body = {"images": {k: base64.b64encode(v).decode() for k, v in _read_views(Path(args.images)).items()},
+            "poses": poses, "num_solutions": args.num_solutions, "refine": args.refine, "verify": args.verify,
+            "collision_free_only": args.collision_free_only}
+    if args.scene:
+        scene_file = Path(args.scene)
+        if scene_file.suffix == ".json" and scene_file.exists():
+            body["scene"] = json.loads(scene_file.read_text())
+        else:
+            body["scene_id"] = args.scene
+    optional = {"seed": args.seed, "seed_configuration": args.seed_configuration,
+                "joint_limit_margin": args.joint_limit_margin}
+    body.update({k: v for k, v in optional.items() if v is not None})
+    return body
+
+
+def _post_json(url: str, body: dict, api_key: str | None, timeout: float) -> dict:
+    """POST JSON with the standard library (the CLI needs no HTTP client); errors as one line."""
+    import urllib.error
+    import urllib.request
+
+    headers = {"Content-Type": "application/json"}
+    if api_key:
+        headers["Authorization"] = f"Bearer {api_key}"
+    request = urllib.request.Request(url, data=json.dumps(body).encode(), headers=headers, method="POST")
+    try:
+        with urllib.request.urlopen(request, timeout=timeout) as response:
+            return json.loads(response.read())
+    except urllib.error.HTTPError as exc:
+        text = exc.read().decode("utf-8", "replace")
+        try:
+            err = json.loads(text)
+            detail = "; ".join(f"{d.get('field')}: {d.get('message')}" for d in err.get("detail", []))
+            message = f"{err.get('error')}: {detail}"
+        except (ValueError, AttributeError):
+            message = text[:300]
+        raise SystemExit(f"error: {url} answered {exc.code}: {message}") from None
+    except (urllib.error.URLError, OSError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise SystemExit(f"error: cannot reach {url}: {reason} (is `viik serve` running?)") from None
+
+
+def solve_summary(response: dict) -> str:
+    """The summary table ``viik solve`` prints: one row per pose.
+
+    Example:
+        >>> r = {"model": "m", "timings_ms": {"total": 41.5}, "results": [{"status": "ok", "requested": 2,
+        ...      "found": 2, "configurations": [[0] * 7] * 2, "position_error_m": [1e-5, 2e-5],
+        ...      "angular_error_rad": [0.0, 1e-4], "self_collision": [False, False]}]}
+        >>> print(solve_summary(r))  # doctest: +NORMALIZE_WHITESPACE
+        pose  status       valid/requested  returned  self-free  env-free (FCL)  median pos err  median ang err
+        0     ok                     2/2           2          2               -        0.015 mm        0.003 deg
+        model m, server total 41.5 ms
+    """
+    head = (f"{'pose':5} {'status':12} {'valid/requested':>16} {'returned':>9} {'self-free':>10} {'env-free (FCL)':>15} "
+            f"{'median pos err':>15} {'median ang err':>15}")
+    rows = [head]
+    for i, r in enumerate(response["results"]):
+        n = len(r["configurations"])
+        self_free = sum(not v for v in r.get("self_collision") or [])
+        env = r.get("env_collision")
+        env_free = "-" if env is None else str(sum(not s and not e for s, e in zip(r["self_collision"], env)))
+        pos, ang = r.get("position_error_m"), r.get("angular_error_rad")
+        pos_text = "-" if not pos else f"{1000 * float(np.median(pos)):.3f} mm"
+        ang_text = "-" if not ang else f"{np.degrees(float(np.median(ang))):.3f} deg"
+        rows.append(f"{i:<5} {r['status']:12} {str(r['found']) + '/' + str(r['requested']):>16} {n:>9} "
+                    f"{self_free:>10} {env_free:>15} {pos_text:>15} {ang_text:>15}")
+    rows.append(f"model {response['model']}, server total {response['timings_ms']['total']:.1f} ms")
+    return "\n".join(rows)
+
+
+def cmd_solve(args) -> int:
+    if args.scene and not Path(args.scene).exists():
+        from viik.scenes import BUILTIN_SCENES
+
+        if args.scene not in BUILTIN_SCENES:
+            raise SystemExit(f"error: --scene {args.scene!r}: neither a scene .json file nor a built-in id "
+                             f"({', '.join(BUILTIN_SCENES)})")
+    api_key = args.api_key or os.environ.get("VIIK_API_KEY")
+    response = _post_json(args.url.rstrip("/") + "/v1/solve", _solve_body(args), api_key, args.timeout)
+    print(solve_summary(response))
+    if args.out:
+        from viik.files import atomic_write_text
+
+        atomic_write_text(Path(args.out), json.dumps(response))
+        print(f"wrote {args.out}")
+    return 0 if all(r["status"] == "ok" for r in response["results"]) else 2
+
+
+def _listen_or_exit(host: str, port: int):
+    """A listening socket on host:port, bound before anything slow happens, or one error line."""
     import socket
 
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError as exc:
-            raise SystemExit(f"error: cannot listen on {host}:{port}: {exc.strerror or exc} "
-                             "(another server there? choose --port)") from None
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise SystemExit(f"error: cannot listen on {host}:{port}: {exc.strerror or exc} "
+                         "(another server there? choose --port)") from None
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
 
 
 def cmd_serve(args) -> int:
+    import logging
+
     import uvicorn
 
     from viik.inference import ModelCardError, load_model_card
     from viik.service import create_app
     from viik.service.settings import SettingsError, load_settings, unknown_variables
 
-    overrides = {"model_dir": Path(args.model)} if args.model else {}
+    flags = {"model_dir": Path(args.model) if args.model else None, "threads": args.threads,
+             "check_processes": args.check_processes, "api_key": args.api_key, "allowed_hosts": args.allowed_hosts,
+             "max_in_flight": args.max_in_flight}
     try:
-        settings = load_settings(**overrides)
+        settings = load_settings(**{k: v for k, v in flags.items() if v is not None})
     except SettingsError as exc:
         raise SystemExit(f"error: {exc}") from None
     for name in unknown_variables():
         print(f"warning: {name} names no setting and is ignored (misspelt?)", file=sys.stderr)
-    _port_free_or_exit(args.host, args.port)   # before the model loads, not after
-    try:
-        load_model_card(settings.model_dir).robot_description(settings.model_dir)
+    try:   # the card and the robot in a moment, so a wrong --model fails here, not in the background
+        card = load_model_card(settings.model_dir)
+        card.robot_description(settings.model_dir)
     except ModelCardError as exc:
         raise SystemExit(f"error: {exc}") from None
+    level = getattr(logging, args.log_level.upper())
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("viik").setLevel(level)
+    # The port is bound before the model loads: /v1/readyz answers 503 until it is ready.
+    sock = _listen_or_exit(args.host, args.port)
+    shown = f"[{args.host}]" if ":" in args.host else args.host
+    print(f"viik {__version__()}: listening on http://{shown}:{args.port} (model {card.model_id} loading; "
+          f"ready when GET /v1/readyz is 200){'; bearer key required' if settings.api_key else ''}",
+          file=sys.stderr, flush=True)
+    app = create_app(settings)
     # Bounded connections, idle keep-alive, header size and a drain on SIGTERM (README, Settings).
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning", access_log=False,
-                limit_concurrency=settings.max_connections, timeout_keep_alive=max(1, round(settings.keep_alive_s)),
-                timeout_graceful_shutdown=max(1, round(settings.shutdown_timeout_s)), h11_max_incomplete_event_size=64 * 1024)
+    config = uvicorn.Config(app, log_level=args.log_level if args.log_level != "info" else "warning", access_log=False,
+                            limit_concurrency=settings.max_connections,
+                            timeout_keep_alive=max(1, round(settings.keep_alive_s)),
+                            timeout_graceful_shutdown=max(1, round(settings.shutdown_timeout_s)),
+                            h11_max_incomplete_event_size=64 * 1024)
+    server = uvicorn.Server(config)
+    app.state.stop_server = lambda: setattr(server, "should_exit", True)
+    server.run(sockets=[sock])
+    if app.state.load_error:
+        print(f"error: the model did not load: {app.state.load_error}", file=sys.stderr)
+        return 1
     return 0
 
 
+def __version__() -> str:
+    from viik import __version__ as version
+
+    return version
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="viik", description=__doc__)
+    parser = argparse.ArgumentParser(prog="viik", description=__doc__, formatter_class=_Help)
+    parser.add_argument("--version", action="version", version=f"viik {__version__()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     scenes = sub.add_parser("scenes", help="built-in scenes").add_subparsers(dest="action", required=True)
     p = scenes.add_parser("list", help="the built-in scenes with their measured collision rates")
-    p.add_argument("--samples", type=int, default=5000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--samples", type=int, default=5000, help="uniform configurations per scene")
+    p.add_argument("--seed", type=int, default=0, help="seed of those configurations")
+    p.add_argument("--measure", action="store_true",
+                   help="measure the rates now instead of reading the stored ones (other --samples/--seed do too)")
+    p.add_argument("--write", action="store_true", help="with a measurement: store it as the rates to show")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.set_defaults(func=cmd_scenes_list)
     for name, func, help_text in (("show", cmd_scenes_show, "one PNG with all views"),
                                   ("render", cmd_scenes_render, "one PNG per view + views.json")):
         p = scenes.add_parser(name, help=help_text)
         p.add_argument("scene", help="built-in id (env-1 .. env-10) or a scene .json file")
-        p.add_argument("--out", required=True)
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--config", help="robot configuration: 7 joint angles in radians")
+        p.add_argument("--out", required=True, help="the PNG to write" if name == "show" else "folder for the views")
+        p.add_argument("--seed", type=int, default=0, help="seed of the lighting and colour jitter")
+        p.add_argument("--config", help="robot configuration: 7 joint angles in radians (default: the ready pose, "
+                                        "or the nearest collision-free state where it collides)")
         if name == "show":
-            p.add_argument("--scale", type=int, default=1)
+            p.add_argument("--scale", type=int, default=1, help="enlarge the sheet this many times")
         p.set_defaults(func=func)
 
     data = sub.add_parser("data", help="training data").add_subparsers(dest="action", required=True)
@@ -376,12 +563,98 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-card", action="store_true", help="store the chosen margin in the model's model.json")
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("serve", help="serve a model over HTTP (POST /solve)")
-    p.add_argument("--model", default=None, help="model directory (default: VIIK_MODEL_DIR or the shipped model)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p = sub.add_parser("serve", help="serve a model over HTTP (POST /v1/solve)", formatter_class=_Help,
+                       description="Serve a model over HTTP. Every setting is also a VIIK_* environment variable "
+                                   "(README, 'Settings'): VIIK_MODEL_DIR, VIIK_THREADS, VIIK_CHECK_PROCESSES, "
+                                   "VIIK_API_KEY, VIIK_ALLOWED_HOSTS, VIIK_MAX_IN_FLIGHT, VIIK_MAX_QUEUE, "
+                                   "VIIK_CACHE_SIZE, VIIK_MAX_BODY_BYTES, VIIK_DEFAULT_DEADLINE_MS, ...; a flag "
+                                   "given here overrides its variable. The port is bound at once; GET /v1/readyz "
+                                   "answers 503 until the model is loaded and warmed up.")
+    p.add_argument("--model", default=None, help="model directory (model.json + ONNX) [VIIK_MODEL_DIR; default: the "
+                                                 "shipped model]")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads [VIIK_THREADS, default 2]")
+    p.add_argument("--check-processes", type=int, default=None,
+                   help="worker processes for the exact FCL checks [VIIK_CHECK_PROCESSES, default 2]")
+    p.add_argument("--api-key", default=None,
+                   help="require 'Authorization: Bearer KEY' [VIIK_API_KEY, default: none]; the variable keeps the "
+                        "key out of the process list")
+    p.add_argument("--allowed-hosts", default=None,
+                   help="accepted Host headers, comma-separated [VIIK_ALLOWED_HOSTS, default localhost,127.0.0.1,::1]")
+    p.add_argument("--max-in-flight", type=int, default=None,
+                   help="solve requests computed at once [VIIK_MAX_IN_FLIGHT, default 2]")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
+                   help="log level of the service (the access log is VIIK_LOG_REQUESTS)")
     p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("solve", help="ask a running service for IK solutions and print a summary table",
+                       formatter_class=_Help,
+                       description="POST /v1/solve with the views in --images (a `viik scenes render` folder, or "
+                                   "one PNG/JPEG per view named by the view) for each --pose; prints one summary "
+                                   "row per pose and, with --out, writes the full response as JSON.")
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    p.add_argument("--images", required=True, help="folder with one image per view (front.png, left.png, ...)")
+    p.add_argument("--pose", type=float, nargs=7, action="append", required=True,
+                   metavar=("X", "Y", "Z", "QW", "QX", "QY", "QZ"),
+                   help="target TCP pose in the robot base frame: metres and a (w, x, y, z) quaternion; repeat "
+                        "for several poses")
+    p.add_argument("--xyzw", action="store_true", help="read each --pose quaternion as (x, y, z, w), ROS order")
+    p.add_argument("-n", "--n", type=int, default=1000, dest="num_solutions", help="solutions per pose")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="project onto the exact pose (closed form, LM fallback)")
+    p.add_argument("--verify", action="store_true", help="FK errors and, with --scene, exact FCL environment checks")
+    p.add_argument("--scene", default=None, help="built-in scene id (env-1 .. env-10) or a scene .json file")
+    p.add_argument("--collision-free-only", action="store_true", help="return only collision-free solutions")
+    p.add_argument("--seed-configuration", type=float, nargs=7, default=None, metavar="Q",
+                   help="the robot's current joint state: results ordered valid first, then nearest to it")
+    p.add_argument("--joint-limit-margin", type=float, default=None, help="radians kept from every joint limit")
+    p.add_argument("--seed", type=int, default=None, help="makes the sampling reproducible")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the response")
+    p.add_argument("--api-key", default=None, help="bearer key [default: $VIIK_API_KEY]")
+    p.add_argument("--out", default=None, help="write the whole response here as JSON")
+    p.set_defaults(func=cmd_solve)
+    for p in _every_parser(parser):
+        p.formatter_class = _Help
+        for action in p._actions:
+            if action.option_strings and not action.help:
+                action.help = _COMMON_HELP.get(action.dest)
     return parser
+
+
+#: Help of the options many commands share.
+_COMMON_HELP = {
+    "out": "output directory (created; a rerun resumes or overwrites what it wrote)",
+    "data": "dataset directory",
+    "seed": "random seed (the whole run is reproducible from it)",
+    "processes": "worker processes",
+    "threads": "torch / onnxruntime threads",
+    "device": "where to train",
+    "batch": "samples per optimiser step",
+    "lr": "peak learning rate (AdamW, warm-up then cosine)",
+    "validate_every": "steps between validations (and the log lines)",
+    "minutes": "wall-clock budget of this run (a checkpoint is kept; rerun to resume)",
+    "total_steps": "length of the cosine schedule",
+    "shard_size": "configurations per data shard",
+    "checkpoint": "the checkpoint to export",
+}
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that shows every option's default (where it has one: None and False say nothing)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default in (None, False) or action.default is argparse.SUPPRESS:
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+def _every_parser(parser: argparse.ArgumentParser):
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _every_parser(sub)
 
 
 def main(argv: list[str] | None = None) -> int:

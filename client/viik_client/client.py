@@ -42,7 +42,8 @@ class _BaseClient:
     @staticmethod
     def _solve_body(images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int, collision_free_only: bool,
                     refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
-                    temperature: float | None, deadline_ms: int | None) -> dict:
+                    temperature: float | None, deadline_ms: int | None,
+                    seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None) -> dict:
         for i, p in enumerate(poses):
             if not isinstance(p, Pose):
                 raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
@@ -50,7 +51,8 @@ class _BaseClient:
                 "num_solutions": num_solutions, "collision_free_only": collision_free_only, "refine": refine,
                 "verify": verify}
         optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature,
-                    "deadline_ms": deadline_ms}
+                    "deadline_ms": deadline_ms, "joint_limit_margin": joint_limit_margin,
+                    "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration]}
         body.update({k: v for k, v in optional.items() if v is not None})
         return body
 
@@ -104,11 +106,17 @@ class Client(_BaseClient):
     def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
               collision_free_only: bool = False, refine: bool = False, verify: bool = False,
               scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
-              temperature: float | None = None, deadline_ms: int | None = None) -> SolveResult:
+              temperature: float | None = None, deadline_ms: int | None = None,
+              seed_configuration: Sequence[float] | None = None,
+              joint_limit_margin: float | None = None) -> SolveResult:
         """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
-        request (503) is retried after its Retry-After, ``retries`` times."""
+        request (503) is retried after its Retry-After, ``retries`` times.
+
+        ``seed_configuration``: the robot's current joint state; each result comes back valid
+        first, then nearest to it (``distance_to_seed``). ``joint_limit_margin`` (radians):
+        only configurations at least that far inside every joint limit are valid."""
         body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
-                                seed, temperature, deadline_ms)
+                                seed, temperature, deadline_ms, seed_configuration, joint_limit_margin)
         return self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve", json=body))
 
     def model(self) -> ModelCard:
@@ -162,10 +170,12 @@ class AsyncClient(_BaseClient):
     async def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
                     collision_free_only: bool = False, refine: bool = False, verify: bool = False,
                     scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
-                    temperature: float | None = None, deadline_ms: int | None = None) -> SolveResult:
+                    temperature: float | None = None, deadline_ms: int | None = None,
+                    seed_configuration: Sequence[float] | None = None,
+                    joint_limit_margin: float | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
         body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
-                                seed, temperature, deadline_ms)
+                                seed, temperature, deadline_ms, seed_configuration, joint_limit_margin)
         return self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve", json=body))
 
     async def model(self) -> ModelCard:

@@ -83,6 +83,7 @@ class PoseResult(BaseModel):
     status: str = "ok"
     requested: int
     found: int
+    distance_to_seed: list[float] | None = None
 
     def valid_configurations(self) -> list[list[float]]:
         """The configurations the service marked valid (on target, self-free, env-free where checked)."""
@@ -97,7 +98,9 @@ class PoseResult(BaseModel):
 
     def collision_free(self, max_position_error_m: float = 1e-3,
                        max_angular_error_rad: float = math.radians(0.5)) -> list[list[float]]:
-        """Verified collision-free configurations within both tolerances (needs verify and a scene).
+        """The service's verified-free goals: configurations marked ``valid`` in a response made
+        with verify and a scene (on target, exactly free of self- and environment collision,
+        inside any ``joint_limit_margin``), optionally held to tighter tolerances.
 
         Without a scene nothing was checked against the environment, so nothing is *verified*
         free: that is an error here (``valid_configurations()`` gives the self-free, on-target
@@ -107,9 +110,10 @@ class PoseResult(BaseModel):
         if self.env_collision is None:
             raise ValueError("collision_free() needs a scene (scene or scene_id): without one the environment was "
                              "not checked; use valid_configurations() or predicted_free()")
-        return [q for q, s, c, p, a in zip(self.configurations, self.self_collision, self.env_collision,
-                                           self.position_error_m, self.angular_error_rad)
-                if not s and not c and p <= max_position_error_m and a <= max_angular_error_rad]
+        valid = self.valid or [False] * len(self.configurations)
+        return [q for q, v, s, c, p, a in zip(self.configurations, valid, self.self_collision, self.env_collision,
+                                              self.position_error_m, self.angular_error_rad)
+                if v and not s and not c and p <= max_position_error_m and a <= max_angular_error_rad]
 
     def as_array(self):
         """The configurations as an (n, dof) numpy array (numpy is needed only here)."""

@@ -21,5 +21,13 @@ async def healthz() -> Health:
 async def readyz(request: Request):
     engine = request.app.state.engine
     if engine is None or not engine.ready:
+        error = request.app.state.load_error
+        if error:
+            return error_response(503, "model_failed", [("model", f"the model did not load: {error}")])
         return error_response(503, "not_ready", [("model", "model is loading")], {"Retry-After": "1"})
     return Readiness(status="ready", model=engine.model_id)
+
+
+# HEAD answers as GET does, without a body (load balancers probe with it); not a second operation in the schema.
+router.add_api_route("/healthz", healthz, methods=["HEAD"], include_in_schema=False)
+router.add_api_route("/readyz", readyz, methods=["HEAD"], include_in_schema=False)

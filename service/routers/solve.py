@@ -56,6 +56,8 @@ def _result(s, options) -> dict:
     if s.position_error_m is not None:
         item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
         item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
+    if s.distance_to_seed is not None:
+        item["distance_to_seed"] = np.round(s.distance_to_seed, 7).tolist()
     if options.verify:
         item["env_collision"] = None if s.env_collision is None else s.env_collision.tolist()
     return item
@@ -77,7 +79,8 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input), eng
             (metrics.cache_hits if hit else metrics.cache_misses).inc()
             solutions, timings = await run_in_threadpool(
                 engine.solve, code, inputs.targets, options.num_solutions, options.refine, options.verify,
-                inputs.scene, options.seed, options.collision_free_only, options.temperature, inputs.deadline, cancel)
+                inputs.scene, options.seed, options.collision_free_only, options.temperature, inputs.deadline, cancel,
+                options.joint_limit_margin, inputs.seed_configuration)
         finally:
             watcher.cancel()
     results = [_result(s, options) for s in solutions]

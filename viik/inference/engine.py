@@ -126,6 +126,7 @@ class PoseSolution:
     env_collision: np.ndarray | None = None    # (n,) exact (FCL), with a scene and verify
     arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-6 alone
     valid: np.ndarray | None = None            # (n,) on target, self-free and, where checked, env-free
+    distance_to_seed: np.ndarray | None = None  # (n,) ||q - seed||_2 when a seed configuration was given
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
     drawn: int = 0                             # samples drawn over all rounds
@@ -321,7 +322,8 @@ class Engine:
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
               temperature: float | None = None, deadline: float | None = None,
-              cancel: threading.Event | None = None) -> tuple[list[PoseSolution], dict]:
+              cancel: threading.Event | None = None, joint_limit_margin: float = 0.0,
+              seed_configuration: np.ndarray | None = None) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / score / verify) n solutions for each target transform.
 
         All targets of a call are sampled, refined and scored together. Each returned
@@ -341,6 +343,12 @@ class Engine:
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks): what
         was found is returned, and the targets left short get ``status = "deadline"``.
+
+        ``joint_limit_margin`` (radians) makes a configuration valid only when every joint is
+        at least that far inside its limits (with ``collision_free_only`` the others are never
+        kept). ``seed_configuration`` (the robot's current state, as MoveIt and cuRobo take it)
+        orders each result: valid configurations first, each group by joint-space distance
+        ``||q - seed||_2`` to it, nearest first; ``distance_to_seed`` holds that distance.
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
@@ -348,6 +356,13 @@ class Engine:
         timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
         exact_env = verify and scene is not None
         on_target_needed = refine or verify
+        margin = float(joint_limit_margin)
+        inner_lower, inner_upper = self.robot.lower + margin, self.robot.upper - margin
+
+        def inside_margin(q: np.ndarray) -> np.ndarray:
+            if margin <= 0:
+                return np.ones(len(q), bool)
+            return ((q >= inner_lower) & (q <= inner_upper)).all(axis=1)
         reach = [self.reachable(T) for T in targets]
         kept: list[list[PoseSolution]] = [[] for _ in targets]
         have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
@@ -433,6 +448,7 @@ class Engine:
                         possible, score = sub.env_score < 0, sub.env_score
                     if on_target_needed:
                         possible &= on_target
+                    possible &= inside_margin(sub.configurations)
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
                     free_found, checked = [], 0
                     while len(free_found) < shortfall and checked < len(order):
@@ -459,7 +475,7 @@ class Engine:
                     if on_target_needed and len(rows) and not any_on_target:
                         stop[i] = True   # refinement reached the target nowhere: more rounds cannot help
                 drawn[i] += len(rows)
-                sub.valid = on_target & ~sub.self_collision
+                sub.valid = on_target & ~sub.self_collision & inside_margin(sub.configurations)
                 if sub.env_collision is not None:
                     sub.valid &= ~sub.env_collision
                 kept[i].append(sub)
@@ -480,6 +496,8 @@ class Engine:
                 result.target_env_score = self.target_score(code, T)
             if not (refine or verify):
                 result.position_error_m = result.angular_error_rad = None   # raw mode reports no errors
+            if seed_configuration is not None:
+                result = _order_by_seed(result, np.asarray(seed_configuration, float))
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
 
@@ -490,6 +508,17 @@ ROW_CHUNK = 2048
 
 _FIELDS = ("configurations", "self_score", "env_score", "flow_env_score", "env_probability", "position_error_m",
            "angular_error_rad", "self_collision", "env_collision", "arm_env_score", "valid")
+
+
+def _order_by_seed(p: PoseSolution, seed: np.ndarray) -> PoseSolution:
+    """``p`` reordered: valid first, then by ``||q - seed||_2`` (nearest first); distances kept."""
+    distance = np.linalg.norm(p.configurations - seed, axis=1)
+    order = np.lexsort((distance, ~p.valid))
+    out = _select(p, order)
+    for name in ("requested", "target_env_score", "drawn", "found", "status"):
+        setattr(out, name, getattr(p, name))
+    out.distance_to_seed = distance[order]
+    return out
 
 
 def _select(p: PoseSolution, idx: np.ndarray) -> PoseSolution:
