@@ -8,7 +8,15 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train condition calibrate wheel load soak
+	field-data field-train condition calibrate wheel load soak demo promote
+
+# The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
+# only by `make promote`. NEW_MODEL is where `make export` puts the new one.
+SHIPPED  := models/viik-panda-default
+NEW_MODEL ?= runs/model
+# The flow `make condition` starts from: the shipped base flow, or after `make train`, yours:
+#   make condition BASE_FLOW=runs/default/checkpoint.pt
+BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -53,8 +61,10 @@ soak: install
 data: install
 	$(BIN)/viik data generate --out data/default --configs 120000 --images 16 --shard-size 60000
 
+# The shipped base flow's recipe (its checkpoint's train_config): batch 512, lr 5e-4, 45 000 steps, 120 min.
 train: install
-	$(BIN)/viik train --data data/default --out runs/default --minutes 100
+	$(BIN)/viik train --data data/default --out runs/default --minutes 120 --total-steps 45000 --batch 512 \
+	  --lr 5e-4 --validate-every 1500
 
 # The shipped model's recipe (README, "The default model"): scene-field data, the field,
 # the flow conditioned on it (warm start from the first flow), export, margin, evaluation.
@@ -66,26 +76,44 @@ field-train: install
 
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
-	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
+	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
 	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
 	  --minutes 15 --total-steps 5000 --lr 1e-4
-	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
+	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
 	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
 	  --minutes 19 --total-steps 33000 --lr 1e-4 --free-weight 4
 	# the 19-minute budget ended that schedule early (the shipped run: step 23 139); anneal 4500 more steps
 	step=$$($(BIN)/python -c "import torch; print(torch.load('runs/conditioned/checkpoint.pt', weights_only=False)['step'])"); \
-	$(BIN)/viik field condition --flow-checkpoint models/viik-panda-default/base-flow-checkpoint.pt \
+	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
 	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
 	  --minutes 6 --total-steps $$((step + 4500)) --lr 1e-4 --free-weight 4
 
+# A new model folder (NEW_MODEL), never the shipped one; then calibrate and evaluate it there.
 export: install
-	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --out models/viik-panda-default --model-id viik-panda-default --temperature 0.6
+	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --out $(NEW_MODEL) --model-id viik-panda-default --temperature 0.6
 
 calibrate: install
-	$(BIN)/viik calibrate --model models/viik-panda-default --write-card
+	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card
 
+# Evaluates NEW_MODEL into NEW_MODEL/evaluation; the README's tables: make evaluate MODEL=$(SHIPPED) EVAL_OUT=docs/evaluation
+MODEL ?= $(NEW_MODEL)
+EVAL_OUT ?= $(MODEL)/evaluation
 evaluate: install
-	$(BIN)/viik evaluate --model models/viik-panda-default --out docs/evaluation --write-card
+	$(BIN)/viik evaluate --model $(MODEL) --out $(EVAL_OUT) --write-card
+
+# The explicit step that replaces the shipped model: NEW_MODEL's card and ONNX files, and the
+# checkpoints it came from (for resuming), into models/viik-panda-default.
+promote:
+	@test -f $(NEW_MODEL)/model.json || { echo "no model in $(NEW_MODEL): run make export (and calibrate, evaluate) first"; exit 1; }
+	cp $(NEW_MODEL)/model.json $(NEW_MODEL)/encoder.onnx $(NEW_MODEL)/sampler.onnx $(SHIPPED)/
+	cp runs/conditioned/checkpoint.pt $(SHIPPED)/train-checkpoint.pt
+	cp runs/field/field-checkpoint.pt $(SHIPPED)/field-checkpoint.pt
+	[ "$(BASE_FLOW)" = "$(SHIPPED)/base-flow-checkpoint.pt" ] || cp $(BASE_FLOW) $(SHIPPED)/base-flow-checkpoint.pt
+	@echo "models/viik-panda-default replaced; run make test and commit it"
+
+# The service and the planner end to end: plans in env-5, writes scratch/demo/path-env-5.{json,png}.
+demo: install
+	$(BIN)/python -m examples.planner.demo --scene env-5 --out scratch/demo
 
 docs: install
 	$(BIN)/python -m bench.scene_pictures

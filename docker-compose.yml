@@ -1,27 +1,41 @@
-# The service and a planner that takes its goal states from it.
-#   VIIK_API_KEY=$(openssl rand -hex 16) docker compose up --build
-# The service is published on 127.0.0.1 only; set VIIK_BIND=0.0.0.0 (and a key) to expose it.
+# The service and a planner that takes its goal states from it (examples/planner).
+#
+#   export VIIK_API_KEY=$(openssl rand -hex 16)    # the key both containers use; keep it to call the service
+#   docker compose up --build                      # the planner plans in env-5 and exits
+#   docker compose cp planner:/out/. scratch/compose/   # path.json and path.png
+#
+# The service is published on 127.0.0.1 only; set VIIK_BIND=0.0.0.0 to expose it (the key is
+# required either way). Call it from the host with: curl -H "Authorization: Bearer $VIIK_API_KEY" ...
 services:
   viik:
-    build: .
+    build:
+      context: .
+      target: runtime
     image: viik
     ports: ["${VIIK_BIND:-127.0.0.1}:8000:8000"]
     environment:
       VIIK_THREADS: "2"
       # requests from the host (localhost) and from the planner container (viik)
       VIIK_ALLOWED_HOSTS: "localhost,127.0.0.1,viik"
-      VIIK_API_KEY: "${VIIK_API_KEY:?set VIIK_API_KEY, e.g. VIIK_API_KEY=$(openssl rand -hex 16)}"
+      VIIK_API_KEY: "${VIIK_API_KEY:?set VIIK_API_KEY, e.g. export VIIK_API_KEY=$(openssl rand -hex 16)}"
+    # healthy = GET /v1/readyz is 200 (the image's HEALTHCHECK): the model is loaded and warmed up
   planner:
-    image: viik
+    build:
+      context: .
+      target: planner
+    image: viik-planner
     depends_on:
       viik:
         condition: service_healthy
     environment:
-      VIIK_API_KEY: "${VIIK_API_KEY}"
-    # ompl is the planner's own dependency, not the service's.
-    command: >
-      sh -c "pip install --user ompl==2.0.1 &&
-             python -m examples.planner.plan --url http://viik:8000 --scene env-3
-             --target 0.45 0.1 0.35 0 1 0 0"
+      VIIK_API_KEY: "${VIIK_API_KEY:?set VIIK_API_KEY}"
+    # A batch job, not a server: nothing to probe.
+    healthcheck:
+      disable: true
+    restart: "no"
+    # After the image's ENTRYPOINT (python -m examples.planner.plan):
+    command: ["--url", "http://viik:8000", "--scene", "env-5", "--out", "/out/path.json", "--picture", "/out/path.png"]
     volumes:
-      - ./examples:/app/examples:ro
+      - planner-out:/out
+volumes:
+  planner-out: {}

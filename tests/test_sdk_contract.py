@@ -92,6 +92,7 @@ def test_pose_conveniences():
 
     ros = Pose.from_xyzw((0.4, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0))      # x, y, z, w: 180 deg about x
     assert ros.orientation == (0.0, 1.0, 0.0, 0.0)
+    assert Pose.from_wxyz((0.4, 0.0, 0.4), (0.0, 1.0, 0.0, 0.0)) == ros
     T = pose_matrix([0.3, -0.2, 0.5], [0.2, 0.5, -0.1, 0.8])
     p = Pose.from_matrix(T)
     np.testing.assert_allclose(pose_matrix(p.position, p.orientation), T, atol=1e-12)
@@ -108,5 +109,10 @@ def test_collision_free_needs_a_scene_and_checks_both_tolerances():
     res = PoseResult.model_validate({**base, "env_collision": [False, False, False]})
     assert res.collision_free() == [[0.0] * 7]                              # 2nd: 1.1 deg off; 3rd: 2 mm off
     assert res.as_array().shape == (3, 7) and res.valid_configurations() == [[0.0] * 7]
+    # The service's verdict counts: a configuration it marked invalid (say, inside a joint-limit
+    # margin) is not returned even when its errors and collision flags look fine.
+    within = PoseResult.model_validate({**base, "env_collision": [False] * 3, "valid": [False, False, False],
+                                        "found": 0})
+    assert within.collision_free() == []
     with pytest.raises(ValueError, match="needs a scene"):
         PoseResult.model_validate({**base, "env_collision": None}).collision_free()

@@ -44,6 +44,12 @@ class Pose:
         return {"position": list(self.position), "orientation": {"w": w, "x": x, "y": y, "z": z}}
 
     @classmethod
+    def from_wxyz(cls, position, quaternion_wxyz) -> Pose:
+        """From a scalar-first quaternion (w, x, y, z): Eigen's, MuJoCo's and the wire's order."""
+        w, x, y, z = quaternion_wxyz
+        return cls(tuple(position), (w, x, y, z))
+
+    @classmethod
     def from_xyzw(cls, position, quaternion_xyzw) -> Pose:
         """From a ROS-style quaternion (x, y, z, w), e.g. ``geometry_msgs/Pose.orientation``."""
         x, y, z, w = quaternion_xyzw

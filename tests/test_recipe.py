@@ -1,0 +1,47 @@
+"""`make train` and `make export` reproduce the shipped model's recipe into runs/ and a new
+model folder; only `make promote` touches the shipped model."""
+
+import re
+import subprocess
+
+import pytest
+import torch
+
+from tests.conftest import REPO
+
+SHIPPED = "models/viik-panda-default"
+
+
+def _dry_run(*targets: str) -> str:
+    # -n prints the recipes without running them; the install stamp is taken as made.
+    r = subprocess.run(["make", "-n", "-o", "install", *targets], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.replace("\\\n", " ")
+
+
+def _flags(command: str) -> dict[str, str]:
+    return {name.replace("-", "_"): value for name, value in re.findall(r"--([a-z][a-z-]*)\s+([^\s-][^\s]*)", command)}
+
+
+def test_make_train_is_the_shipped_base_flows_recipe():
+    config = torch.load(REPO / SHIPPED / "base-flow-checkpoint.pt", map_location="cpu", weights_only=False)["train_config"]
+    line = next(x for x in _dry_run("train").splitlines() if " train " in x)
+    flags = _flags(line)
+    for name in ("data", "out", "batch", "total_steps", "validate_every"):
+        assert flags[name] == str(config[name]), (name, flags[name], config[name])
+    assert float(flags["minutes"]) == config["minutes"] and float(flags["lr"]) == config["lr"]
+
+
+@pytest.mark.parametrize("target", ["train", "condition", "export", "calibrate", "evaluate"])
+def test_the_recipe_never_writes_the_shipped_model(target):
+    for line in _dry_run(target).splitlines():
+        flags = _flags(line)
+        for name in ("out", "model"):
+            assert not flags.get(name, "").startswith(SHIPPED), f"make {target}: {line}"
+        if "--write-card" in line:
+            assert not flags["model"].startswith(SHIPPED), f"make {target} would rewrite the shipped card"
+
+
+def test_promote_is_the_step_that_replaces_it():
+    text = _dry_run("promote")
+    assert f"runs/model/model.json runs/model/encoder.onnx runs/model/sampler.onnx {SHIPPED}/" in text
