@@ -118,6 +118,7 @@ demo: install
 docs: install
 	$(BIN)/python -m bench.scene_pictures
 	$(BIN)/python -m bench.figures
+	$(BIN)/python -m examples.planner.demo --scene env-5 --out scratch/demo && cp scratch/demo/path-env-5.png docs/planner-env-5.png
 
 openapi: install
 	$(BIN)/python -m viik.service.openapi

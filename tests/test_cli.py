@@ -105,7 +105,7 @@ def test_solve_against_a_running_server_prints_the_table(tiny_model_dir, rendere
                               "--pose", "3", "0", "0.5", "1", "0", "0", "0", "-n", "20", "--verify",
                               "--scene", "env-3", "--seed", "1", "--out", str(out)],
                              capture_output=True, text=True, timeout=120)
-        assert run.returncode in (0, 2), run.stderr
+        assert run.returncode == 0, run.stderr
         lines = run.stdout.splitlines()
         assert lines[0].split()[:2] == ["pose", "status"]
         assert lines[2].split()[1] == "unreachable", run.stdout   # 3 m away
