@@ -67,3 +67,39 @@ def test_installed_wheel_serves_the_shipped_model(wheel, tmp_path):
         with urllib.request.urlopen(f"{srv.url}/v1/model", timeout=10) as r:
             card = json.load(r)
     assert card["model_id"] == "viik-panda-default" and card["robot"]["name"] == "franka_panda"
+
+
+def test_sdk_wheel_in_a_bare_virtualenv_talks_to_the_service(tmp_path, tiny_model_dir):
+    out = tmp_path / "wheel"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out),
+                    str(REPO / "client")], check=True, capture_output=True)
+    sdk_wheel = next(out.glob("viik_client-*.whl"))
+    names = zipfile.ZipFile(sdk_wheel).namelist()
+    assert "viik_client/py.typed" in names and not any(n.startswith("viik/") for n in names)
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps", str(sdk_wheel)],
+                   check=True, capture_output=True)
+    target = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                 check=True, capture_output=True, text=True).stdout.strip())
+    # httpx and pydantic borrowed from here (no download); viik_client only from its wheel.
+    import httpx
+    import pydantic
+
+    deps = sorted({str(Path(m.__file__).parent.parent) for m in (httpx, pydantic)})
+    (target / "borrowed-deps.pth").write_text("\n".join(deps) + "\n")
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    with ServerProcess(tiny_model_dir, env={"VIIK_LOG_REQUESTS": "false", "VIIK_CHECK_PROCESSES": "1"}) as srv:
+        script = ("import json, viik_client as v\n"
+                  "from viik_client import Client, Pose\n"
+                  f"with Client({srv.url!r}) as c:\n"
+                  "    card = c.model()\n"
+                  "print(json.dumps([v.__file__, v.__version__, card.model_id, Pose.from_xyzw((0.4, 0, 0.4), (1, 0, 0, 0))"
+                  ".orientation]))\n")
+        probe = subprocess.run([str(python), "-c", script], cwd=outside, capture_output=True, text=True, timeout=60)
+    assert probe.returncode == 0, probe.stderr
+    where, version, model_id, orientation = json.loads(probe.stdout)
+    assert where.startswith(str(target)) and model_id == "tiny-test-model" and orientation == [0.0, 1.0, 0.0, 0.0]
+    assert version == sdk_wheel.name.split("-")[1]

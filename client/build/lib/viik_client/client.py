@@ -1,0 +1,194 @@
+"""``Client`` (sync) and ``AsyncClient`` over httpx, sharing one base (httpx's own pattern).
+
+The base builds requests and reads responses; the twins only send them, so the two can
+never disagree on a field, a path or an error.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Sequence
+
+import httpx
+
+from viik_client.errors import ViikError
+from viik_client.models import ModelCard, Pose, SolveResult, encode_images
+
+__all__ = ["Client", "AsyncClient", "DEFAULT_TIMEOUT", "API_PREFIX"]
+
+DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
+API_PREFIX = "/v1"
+
+
+class _BaseClient:
+    """What the sync and async clients share: base URL, auth header, request bodies, parsing."""
+
+    def __init__(self, base_url: str, api_key: str | None, retries: int = 2, max_retry_wait_s: float = 5.0) -> None:
+        self.base_url = base_url
+        self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.retries, self.max_retry_wait_s = retries, max_retry_wait_s
+
+    def _retry_after(self, response: httpx.Response, attempt: int) -> float | None:
+        """Seconds to wait before retrying a shed request (503 + Retry-After), or None to give up."""
+        if response.status_code != 503 or attempt >= self.retries:
+            return None
+        try:
+            wait = float(response.headers.get("retry-after", "1"))
+        except ValueError:
+            wait = 1.0
+        return min(max(wait, 0.0), self.max_retry_wait_s)
+
+    @staticmethod
+    def _solve_body(images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int, collision_free_only: bool,
+                    refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
+                    temperature: float | None, deadline_ms: int | None,
+                    seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None) -> dict:
+        for i, p in enumerate(poses):
+            if not isinstance(p, Pose):
+                raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
+        body = {"images": encode_images(images), "poses": [p.to_json() for p in poses],
+                "num_solutions": num_solutions, "collision_free_only": collision_free_only, "refine": refine,
+                "verify": verify}
+        optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature,
+                    "deadline_ms": deadline_ms, "joint_limit_margin": joint_limit_margin,
+                    "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration]}
+        body.update({k: v for k, v in optional.items() if v is not None})
+        return body
+
+    @staticmethod
+    def _check(response: httpx.Response) -> httpx.Response:
+        if response.status_code >= 400:
+            raise ViikError.from_response(response)
+        return response
+
+    @staticmethod
+    def _parse(model, response: httpx.Response):
+        try:
+            return model.model_validate_json(response.content)
+        except ValueError as exc:   # not JSON, or not this model: a wrong URL or an incompatible server
+            raise ViikError(response.status_code, "unexpected_response",
+                            [{"field": "", "message": f"not a viik {model.__name__}: {str(exc)[:200]}"}],
+                            response.headers.get("x-request-id")) from None
+
+
+class Client(_BaseClient):
+    """Synchronous client. Use as a context manager or call ``close()``."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
+                 timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.BaseTransport | None = None,
+                 retries: int = 2):
+        super().__init__(base_url, api_key, retries)
+        self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(method, path, **kwargs)
+            except httpx.TransportError as exc:
+                raise ViikError(0, f"transport error: {exc}") from exc
+            wait = self._retry_after(response, attempt)
+            if wait is None:
+                return self._check(response)
+            time.sleep(wait)
+            attempt += 1
+
+    def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
+              collision_free_only: bool = False, refine: bool = False, verify: bool = False,
+              scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
+              temperature: float | None = None, deadline_ms: int | None = None,
+              seed_configuration: Sequence[float] | None = None,
+              joint_limit_margin: float | None = None) -> SolveResult:
+        """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
+        request (503) is retried after its Retry-After, ``retries`` times.
+
+        ``seed_configuration``: the robot's current joint state; each result comes back valid
+        first, then nearest to it (``distance_to_seed``). ``joint_limit_margin`` (radians):
+        only configurations at least that far inside every joint limit are valid."""
+        body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
+                                seed, temperature, deadline_ms, seed_configuration, joint_limit_margin)
+        return self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve", json=body))
+
+    def model(self) -> ModelCard:
+        """GET /v1/model: the served model's card."""
+        return self._parse(ModelCard, self._request("GET", f"{API_PREFIX}/model"))
+
+    def healthy(self) -> bool:
+        try:
+            return self._http.get(f"{API_PREFIX}/healthz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def ready(self) -> bool:
+        try:
+            return self._http.get(f"{API_PREFIX}/readyz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+
+class AsyncClient(_BaseClient):
+    """Asynchronous client with the same methods as :class:`Client`."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
+                 timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.AsyncBaseTransport | None = None,
+                 retries: int = 2):
+        super().__init__(base_url, api_key, retries)
+        self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
+        attempt = 0
+        while True:
+            try:
+                response = await self._http.request(method, path, **kwargs)
+            except httpx.TransportError as exc:
+                raise ViikError(0, f"transport error: {exc}") from exc
+            wait = self._retry_after(response, attempt)
+            if wait is None:
+                return self._check(response)
+            await asyncio.sleep(wait)
+            attempt += 1
+
+    async def solve(self, images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int = 1000,
+                    collision_free_only: bool = False, refine: bool = False, verify: bool = False,
+                    scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
+                    temperature: float | None = None, deadline_ms: int | None = None,
+                    seed_configuration: Sequence[float] | None = None,
+                    joint_limit_margin: float | None = None) -> SolveResult:
+        """POST /v1/solve (see :meth:`Client.solve`)."""
+        body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
+                                seed, temperature, deadline_ms, seed_configuration, joint_limit_margin)
+        return self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve", json=body))
+
+    async def model(self) -> ModelCard:
+        return self._parse(ModelCard, await self._request("GET", f"{API_PREFIX}/model"))
+
+    async def healthy(self) -> bool:
+        try:
+            return (await self._http.get(f"{API_PREFIX}/healthz")).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    async def ready(self) -> bool:
+        try:
+            return (await self._http.get(f"{API_PREFIX}/readyz")).status_code == 200
+        except httpx.TransportError:
+            return False
