@@ -28,10 +28,11 @@ POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 
 def _views(scene: str) -> dict[str, str]:
     from viik.cli import main
 
-    out = Path(tempfile.mkdtemp())
-    main(["scenes", "render", scene, "--out", str(out), "--seed", "7"])
-    meta = json.loads((out / "views.json").read_text())
-    return {name: base64.b64encode((out / f).read_bytes()).decode() for name, f in meta["views"].items()}
+    with tempfile.TemporaryDirectory(prefix="viik-bench-views-") as tmp:
+        out = Path(tmp)
+        main(["scenes", "render", scene, "--out", str(out), "--seed", "7"])
+        meta = json.loads((out / "views.json").read_text())
+        return {name: base64.b64encode((out / f).read_bytes()).decode() for name, f in meta["views"].items()}
 
 
 def _time(client: httpx.Client, body: bytes, n: int) -> tuple[np.ndarray, list[dict]]:

@@ -166,3 +166,19 @@ def test_a_model_that_fails_to_load_stops_the_server_with_its_reason(tiny_model_
     r = subprocess.run([sys.executable, "-m", "viik.cli", "serve", "--port", str(ServerProcess().port), "--model",
                         str(broken)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "the model did not load" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_served_connections_have_nagle_off():
+    # With Nagle on, a response whose headers and body go out as two writes waited ~40 ms for
+    # the client's delayed ACK (measured: gzipped 1000-solution bodies, 87 ms instead of 42).
+    from viik.cli import _listen_or_exit
+
+    listener = _listen_or_exit("127.0.0.1", 0)
+    try:
+        client = socket.create_connection(listener.getsockname(), timeout=5)
+        conn, _ = listener.accept()
+        assert conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+        conn.close()
+        client.close()
+    finally:
+        listener.close()

@@ -378,6 +378,9 @@ def _listen_or_exit(host: str, port: int):
         sock.close()
         raise SystemExit(f"error: cannot listen on {host}:{port}: {exc.strerror or exc} "
                          "(another server there? choose --port)") from None
+    # Accepted connections inherit it (Linux): a response's headers and body go out at once
+    # instead of the body waiting ~40 ms on Nagle and the client's delayed ACK.
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.listen(2048)
     sock.set_inheritable(True)
     return sock
