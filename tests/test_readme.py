@@ -69,4 +69,5 @@ def test_readme_commands_run_as_written():
     assert json.loads((scratch / "multipart.json").read_text())["results"][0]["found"] > 0
     assert "goals; the nearest is" in run.stdout and "valid:" in run.stdout
     assert (scratch / "demo" / "path-env-5.png").exists()
+    assert json.loads((scratch / "path-env-2.json").read_text())["solved"]
     assert _untracked_outside_scratch() == before, "the README's commands wrote outside scratch/"

@@ -12,7 +12,7 @@ from viik_client.client import AsyncClient, Client
 from viik_client.errors import ViikError
 from viik_client.models import ModelCard, Pose, PoseResult, SolveResult, Timings, load_views
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = ["Client", "AsyncClient", "ViikError", "Pose", "PoseResult", "SolveResult", "Timings", "ModelCard",
            "load_views", "__version__"]
