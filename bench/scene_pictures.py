@@ -13,13 +13,15 @@ OUT = Path(__file__).resolve().parent.parent / "docs" / "scenes"
 
 
 def main() -> int:
+    from viik.free_state import free_configuration
     from viik.render import contact_sheet, render_views
-    from viik.robot import PANDA
     from viik.scenes import builtin_scene_ids, load_scene
 
     OUT.mkdir(parents=True, exist_ok=True)
     for sid in builtin_scene_ids():
-        sheet = contact_sheet(render_views(load_scene(sid), PANDA.ready))
+        scene = load_scene(sid)
+        # the ready pose, or the nearest free state where it collides (env-5), as `viik scenes show` draws it
+        sheet = contact_sheet(render_views(scene, free_configuration(scene)))
         Image.fromarray(sheet).save(OUT / f"{sid}.png", optimize=True)
         print(f"wrote {OUT / sid}.png")
     return 0
