@@ -54,6 +54,8 @@ class Settings(BaseSettings):
     shutdown_timeout_s: float = Field(10.0, gt=0, le=600, description="on SIGTERM, in-flight requests get this long")
     gzip_min_bytes: int = Field(4096, ge=0, description="responses at least this large are gzipped for clients "
                                                         "that accept it (0: never)")
+    gzip_loopback: bool = Field(False, description="gzip for clients on loopback too (by default only for remote "
+                                                   "ones: on loopback it only adds latency)")
     allowed_hosts: str = Field("localhost,127.0.0.1,::1",
                                description="comma-separated Host header values accepted ('*': any)")
 

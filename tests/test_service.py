@@ -23,15 +23,15 @@ from viik.service import Settings, create_app
 POSE = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1.0, "y": 0.0, "z": 0.0}}
 
 
-def _client(engine, **settings):
+def _client(engine, client_address=("127.0.0.1", 123), **settings):
     settings = {"allowed_hosts": "testserver", **settings}
     app = create_app(Settings(model_dir=engine.model_dir, threads=1, log_requests=False, **settings), engine=engine)
-    return httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://testserver")
+    return httpx.AsyncClient(transport=httpx.ASGITransport(app=app, client=client_address), base_url="http://testserver")
 
 
-def call(engine, method, path, settings=None, **kwargs) -> httpx.Response:
+def call(engine, method, path, settings=None, client_address=("127.0.0.1", 123), **kwargs) -> httpx.Response:
     async def go():
-        async with _client(engine, **(settings or {})) as client:
+        async with _client(engine, client_address, **(settings or {})) as client:
             return await client.request(method, path, **kwargs)
 
     return asyncio.run(go())
@@ -405,23 +405,32 @@ def test_joint_limit_margin_keeps_valid_solutions_inside_the_margin(engine, imag
     assert call(engine, "POST", "/v1/solve", json=body(images, joint_limit_margin=-0.1)).status_code == 422
 
 
-def test_large_responses_are_gzipped_for_clients_that_accept_it(engine, images):
+def test_large_responses_are_gzipped_for_remote_clients_that_accept_it(engine, images):
     import gzip
 
-    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, refine=True),
-             headers={"Accept-Encoding": "gzip"})
+    remote = ("192.0.2.7", 40000)
+    request = body(images, num_solutions=300, refine=True)
+    r = call(engine, "POST", "/v1/solve", json=request, headers={"Accept-Encoding": "gzip"}, client_address=remote)
     assert r.status_code == 200 and r.headers["content-encoding"] == "gzip"
     assert int(r.headers["content-length"]) < 0.7 * len(r.content), "httpx decoded it; the wire form is smaller"
-    plain = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, refine=True),
-                 headers={"Accept-Encoding": "identity"})
+    plain = call(engine, "POST", "/v1/solve", json=request, headers={"Accept-Encoding": "identity"},
+                 client_address=remote)
     assert "content-encoding" not in plain.headers
     assert plain.json()["results"] == r.json()["results"], "the same body either way"
     assert len(gzip.compress(plain.content, 1)) < 0.7 * len(plain.content)
-    small = call(engine, "GET", "/v1/healthz", headers={"Accept-Encoding": "gzip"})
+    small = call(engine, "GET", "/v1/healthz", headers={"Accept-Encoding": "gzip"}, client_address=remote)
     assert "content-encoding" not in small.headers, "small bodies are not worth compressing"
-    off = call(engine, "POST", "/v1/solve", settings={"gzip_min_bytes": 0}, json=body(images, num_solutions=300),
-               headers={"Accept-Encoding": "gzip"})
+    off = call(engine, "POST", "/v1/solve", settings={"gzip_min_bytes": 0}, json=request,
+               headers={"Accept-Encoding": "gzip"}, client_address=remote)
     assert "content-encoding" not in off.headers
+    # On loopback compressing only adds latency: identity, unless asked for.
+    for address in (("127.0.0.1", 5), ("::1", 5)):
+        local = call(engine, "POST", "/v1/solve", json=request, headers={"Accept-Encoding": "gzip"},
+                     client_address=address)
+        assert "content-encoding" not in local.headers, address
+    forced = call(engine, "POST", "/v1/solve", settings={"gzip_loopback": True}, json=request,
+                  headers={"Accept-Encoding": "gzip"})
+    assert forced.headers["content-encoding"] == "gzip"
 
 
 def test_head_on_the_health_routes(engine):
