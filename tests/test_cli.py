@@ -119,3 +119,17 @@ def test_solve_against_a_running_server_prints_the_table(tiny_model_dir, rendere
                            str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0"],
                           capture_output=True, text=True, timeout=60)
     assert gone.returncode == 1 and "cannot reach" in gone.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["serve", "--port", "99999"], "outside 0-65535"),
+    (["serve", "--port", "http"], "not a port number"),
+    (["serve", "--threads", "0"], "VIIK_THREADS"),
+    (["serve", "--model", "/nonexistent"], "model.json"),
+    (["solve", "--images", "/nonexistent", "--pose", "0.4", "0", "0.4", "0", "1", "0", "0"], "not a folder"),
+])
+def test_serve_and_solve_refuse_bad_arguments_in_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    text = str(info.value.code) + capsys.readouterr().err
+    assert info.value.code != 0 and message in text, text

@@ -365,6 +365,17 @@ def cmd_solve(args) -> int:
     return 0   # the service answered; per-pose status (partial, unreachable) is in the table
 
 
+def _port(text: str) -> int:
+    """An argparse type: a TCP port number, 0-65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is outside 0-65535")
+    return port
+
+
 def _listen_or_exit(host: str, port: int):
     """A listening socket on host:port, bound before anything slow happens, or one error line."""
     import socket
@@ -415,7 +426,7 @@ def cmd_serve(args) -> int:
     # The port is bound before the model loads: /v1/readyz answers 503 until it is ready.
     sock = _listen_or_exit(args.host, args.port)
     shown = f"[{args.host}]" if ":" in args.host else args.host
-    print(f"viik {__version__()}: listening on http://{shown}:{args.port} (model {card.model_id} loading; "
+    print(f"viik {__version__()}: listening on http://{shown}:{sock.getsockname()[1]} (model {card.model_id} loading; "
           f"ready when GET /v1/readyz is 200){'; bearer key required' if settings.api_key else ''}",
           file=sys.stderr, flush=True)
     app = create_app(settings)
@@ -576,7 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="model directory (model.json + ONNX) [VIIK_MODEL_DIR; default: the "
                                                  "shipped model]")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
-    p.add_argument("--port", type=int, default=8000, help="TCP port")
+    p.add_argument("--port", type=_port, default=8000, help="TCP port (0: any free one)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads [VIIK_THREADS, default 2]")
     p.add_argument("--check-processes", type=int, default=None,
                    help="worker processes for the exact FCL checks [VIIK_CHECK_PROCESSES, default 2]")
