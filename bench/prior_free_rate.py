@@ -1,0 +1,56 @@
+"""How much the learned prior lifts the free rate of map-mode candidates over uniform q7.
+
+For each hard target of ``bench.map_mode --hard`` (solution sets 2-50 % free; env-1, env-5
+and the unseen workcell, 5 targets each): the free rate (FCL, self + environment) of 2000
+flow samples projected by the closed form, of their best-scored half (by the predicted
+environment score from the images), and of 2000 closed-form solutions at uniform q7.
+In-process, shipped model. docs/benchmarks.md, "Why the prior does not pay yet".
+
+Run: ``python -m bench.prior_free_rate``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bench.map_mode import _targets
+from viik.analytic_ik import analytic_ik
+from viik.collision import CollisionChecker
+from viik.inference import Engine
+from viik.refine import refine_samples
+from viik.render import render_views
+from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
+from viik.shipped_models import DEFAULT_MODEL_DIR
+
+
+def _free(checker: CollisionChecker, q: np.ndarray) -> np.ndarray:
+    labels = checker.check(q)
+    return ~labels.self_collision & ~labels.env_collision
+
+
+def main() -> int:
+    engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=1)
+    scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
+              ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))
+    print(f"{'scene':16} {'target':>6} {'uniform q7':>11} {'flow':>6} {'flow, best half':>16}")
+    for label, scene in scenes:
+        robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
+        views = render_views(scene, robot_q)
+        code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
+        checker = CollisionChecker(scene)
+        for j, T in enumerate(targets):
+            rows = np.broadcast_to(T, (2000, 4, 4))
+            q, _, _ = engine._sample_rows(code, rows, np.random.default_rng(1), None)
+            flow = refine_samples(q, rows).q
+            flow_free = _free(checker, flow)
+            best = np.argsort(engine.env_scores(code, flow))[:1000]
+            q7 = np.random.default_rng(2).uniform(engine.robot.lower[6], engine.robot.upper[6], 4000)
+            solutions, valid = analytic_ik(np.broadcast_to(T, (4000, 4, 4)), q7)
+            uniform_free = _free(checker, solutions[valid][:2000])
+            print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {flow_free.mean():>6.2f} "
+                  f"{flow_free[best].mean():>16.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
