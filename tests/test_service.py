@@ -126,8 +126,15 @@ def test_collision_free_only_returns_only_free_solutions(engine, images):
                                                   verify=True, scene_id="env-3")).json()["results"][0]
     assert r["requested"] == 30 and 0 < r["found"] <= 30
     assert not any(r["self_collision"]) and not any(r["env_collision"])
-    # with a scene the exact checks decide: the scores only order the candidates
-    assert r["env_collision_score"] == sorted(r["env_collision_score"])
+    # with a scene the exact checks decide: the scores only order the flow's candidates
+    proposal = r["proposal"]
+    assert len(proposal) == len(r["configurations"]) and set(proposal) <= {"flow", "uniform_q7"}
+    flow = [e for e, p in zip(r["env_collision_score"], proposal) if p == "flow"]
+    assert flow == sorted(flow)
+    for i, p in enumerate(proposal):   # no raw flow sample: the exact (free) label in the flag fields
+        if p == "uniform_q7":
+            assert r["self_collision_score"][i] == -1 and r["flow_env_collision_score"][i] == -1
+    assert all(r["valid"]) and max(r["position_error_m"]) <= 1e-3
 
 
 def test_collision_free_only_without_scene_uses_scores_and_exact_self(engine, images):
@@ -437,3 +444,19 @@ def test_head_on_the_health_routes(engine):
     for path in ("/v1/healthz", "/v1/readyz", "/healthz", "/readyz"):
         r = call(engine, "HEAD", path)
         assert r.status_code == 200 and r.content == b"", path
+
+
+def test_map_mode_mixes_flow_and_uniform_q7_candidates_all_verified(engine, images):
+    from viik.collision import CollisionChecker
+
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
+                                                    verify=True, scene_id="env-8", seed=4)).json()["results"][0]
+    assert r["status"] == "ok" and r["found"] == 200
+    # The first round asks the flow for half the need: the closed form at uniform q7 fills the rest.
+    assert {"flow", "uniform_q7"} == set(r["proposal"])
+    q = np.asarray(r["configurations"])
+    labels = CollisionChecker(load_scene("env-8")).check(q)
+    assert not labels.self_collision.any() and not labels.env_collision.any()
+    assert max(r["position_error_m"]) <= 1e-3 and max(r["angular_error_rad"]) <= np.radians(0.5)
+    plain = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=20, refine=True)).json()["results"][0]
+    assert "proposal" not in plain, "only map mode has two kinds of candidates"

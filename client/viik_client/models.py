@@ -90,6 +90,7 @@ class PoseResult(BaseModel):
     requested: int
     found: int
     distance_to_seed: list[float] | None = None
+    proposal: list[str] | None = None
 
     def valid_configurations(self) -> list[list[float]]:
         """The configurations the service marked valid (on target, self-free, env-free where checked)."""

@@ -56,6 +56,8 @@ def _result(s, options) -> dict:
     if s.position_error_m is not None:
         item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
         item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
+    if s.proposal is not None:
+        item["proposal"] = ["uniform_q7" if u else "flow" for u in s.proposal.tolist()]
     if s.distance_to_seed is not None:
         item["distance_to_seed"] = np.round(s.distance_to_seed, 7).tolist()
     if options.verify:

@@ -127,6 +127,7 @@ class PoseSolution:
     arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-6 alone
     valid: np.ndarray | None = None            # (n,) on target, self-free and, where checked, env-free
     distance_to_seed: np.ndarray | None = None  # (n,) ||q - seed||_2 when a seed configuration was given
+    proposal: np.ndarray | None = None         # (n,) map mode: True where drawn at uniform q7, not by the flow
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
     drawn: int = 0                             # samples drawn over all rounds
@@ -267,20 +268,16 @@ class Engine:
         return q, s_self, s_env
 
     def _cheap_stage(self, code: ImageCode, T_rows: np.ndarray, refine_rows: np.ndarray, rng, temperature,
-                     timings: dict, on_final=None, explore_rows: np.ndarray | None = None) -> PoseSolution:
+                     timings: dict, on_final=None) -> PoseSolution:
         """Everything but the exact collision checks, for all rows of all targets at once:
         sampling, refinement (of ``refine_rows``), pose errors and predicted scores.
 
         ``on_final(configurations)`` is called once the configurations are final, before the
         scores: the exact checks can start there and run in the workers meanwhile.
-        ``explore_rows`` get a uniformly drawn redundant joint (the last one) before refinement:
-        the flow still picks the branch, the closed form makes it exact at that q7.
         """
         t0 = time.perf_counter()
         q, s_self, s_env = self._sample_rows(code, T_rows, rng, temperature)
         timings["sample"] += time.perf_counter() - t0
-        if explore_rows is not None and explore_rows.any():
-            q[explore_rows, -1] = rng.uniform(self.robot.lower[-1], self.robot.upper[-1], int(explore_rows.sum()))
         part = PoseSolution(q, s_self, s_env, flow_env_score=s_env)
         if refine_rows.any():
             t0 = time.perf_counter()
@@ -291,13 +288,21 @@ class Engine:
             timings["refine"] += time.perf_counter() - t0
         if on_final is not None:
             on_final(part.configurations)
+        self._score(code, part, T_rows, s_env, timings)
+        return part
+
+    def _score(self, code: ImageCode, part: PoseSolution, T_rows: np.ndarray, fallback_env: np.ndarray,
+               timings: dict) -> None:
+        """Pose errors and predicted environment scores (whole robot and arm) of ``part``'s
+        configurations against their targets; ``fallback_env`` where the model has no grid."""
         t0 = time.perf_counter()
+        q = part.configurations
         n_links = self._n_links
         pos, ang = np.empty(len(q)), np.empty(len(q))
-        env, arm_env = np.array(s_env), np.array(s_env)
+        env, arm_env = np.array(fallback_env, float), np.array(fallback_env, float)
         arm = None
         for i in range(0, len(q), ROW_CHUNK):
-            frames = self.link_frames(part.configurations[i:i + ROW_CHUNK])
+            frames = self.link_frames(q[i:i + ROW_CHUNK])
             pos[i:i + ROW_CHUNK], ang[i:i + ROW_CHUNK] = pose_errors(frames[:, n_links], T_rows[i:i + ROW_CHUNK])
             if code.grid is not None:
                 pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :n_links], self.env_margin,
@@ -309,7 +314,24 @@ class Engine:
         part.position_error_m, part.angular_error_rad = pos, ang
         part.env_probability = 1 / (1 + np.exp(-np.clip(env / self.env_probability_scale, -50, 50)))
         timings["score"] += time.perf_counter() - t0
+
+    def _uniform_solution(self, code: ImageCode, q: np.ndarray, T: np.ndarray, timings: dict) -> PoseSolution:
+        """Kept uniform-q7 candidates as a result part: scored now, and -1 (free, exactly: they
+        were checked) in the flow-flag fields, since they have no raw flow sample."""
+        free = -np.ones(len(q))
+        part = PoseSolution(q, free.copy(), free.copy(), flow_env_score=free.copy())
+        self._score(code, part, np.broadcast_to(T, (len(q), 4, 4)), free, timings)
+        part.proposal = np.ones(len(q), bool)
         return part
+
+    def _uniform_candidates(self, T: np.ndarray, m: int, rng) -> np.ndarray:
+        """(m', dof) exact solutions of T from uniformly drawn seeds projected by the closed form:
+        uniform in the redundant joint, a random branch (the no-learning proposal of map mode)."""
+        if m <= 0:
+            return np.zeros((0, self.robot.dof))
+        seeds = rng.uniform(self.robot.lower, self.robot.upper, (m, self.robot.dof))
+        q, found = self.robot.closed_form()(T, seeds)
+        return q[found]
 
     def _exact(self, q: np.ndarray, scene: Scene | None, env: bool, timings: dict) -> tuple[np.ndarray, np.ndarray | None]:
         """Exact self-collision (always) and, when ``env``, FCL environment collision of (m, dof)
@@ -367,6 +389,11 @@ class Engine:
         kept: list[list[PoseSolution]] = [[] for _ in targets]
         have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
         stop = [collision_free_only and r is False for r in reach]
+        # Map mode: candidates from the flow (best predicted first) and from the closed form at
+        # uniform q7 (cheap: no sampling, refinement or scores until kept); the exact checks
+        # take each next chunk from the kind whose checked candidates were more often free.
+        map_mode = collision_free_only and refine and exact_env and self.robot.closed_form() is not None
+        arm_checked, arm_free = np.zeros((len(targets), 2)), np.zeros((len(targets), 2))
 
         def expired() -> bool:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
@@ -379,24 +406,26 @@ class Engine:
             if expired():
                 stopped_early = True
                 break
-            sizes = []
+            sizes, uniform_sizes = [], []
             for i in todo:
                 shortfall = n - have[i]
                 rate = accepted[i] / drawn[i] if drawn[i] else 1.0
                 # Exact checks are lazy (only as many as the shortfall needs), so a surplus of
                 # candidates costs only the cheap stages: a quarter more than the expected need.
-                sizes.append(shortfall if not collision_free_only else
-                             int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02)))))
+                size = shortfall if not collision_free_only else \
+                    int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02))))
+                if map_mode:
+                    # The flow's share follows the free rates seen so far (Laplace-smoothed), between
+                    # a tenth and three quarters; uniform candidates are drawn for the whole need,
+                    # since they cost almost nothing until checked.
+                    rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
+                    flow_share = 0.5 if not arm_checked[i].all() else float(np.clip(rates[0] / rates.sum(), 0.1, 0.75))
+                    uniform_sizes.append(size)
+                    size = int(round(size * flow_share))
+                sizes.append(size)
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
             refine_rows = np.array([refine and reach[i] is not False for i in todo])[owner]
-            explore_rows = None
-            if collision_free_only and refine and exact_env and self.robot.closed_form() is not None:
-                # A defensive mixture: a share of the candidates keeps the flow's branch but takes a
-                # uniform q7, so the free part of the self-motion manifold the flow under-samples is
-                # still reached; the share grows when the flow's own candidates are rarely free.
-                share = np.array([0.25 if not drawn[i] or accepted[i] >= 0.5 * drawn[i] else 0.6 for i in todo])
-                explore_rows = rng.random(len(owner)) < share[owner]
             # The round in chunks of ROW_CHUNK rows, the deadline checked between them: no batch
             # is larger than one chunk. Without collision_free_only every row is checked, so the
             # exact checks of a chunk start as soon as its rows are final and run in the workers
@@ -414,8 +443,7 @@ class Engine:
 
                 parts.append(self._cheap_stage(
                     code, T_rows[rows_c], refine_rows[rows_c], rng, temperature, timings,
-                    on_final=None if collision_free_only else start,
-                    explore_rows=None if explore_rows is None else explore_rows[rows_c]))
+                    on_final=None if collision_free_only else start))
                 pendings.append(pending)
             part = parts[0] if len(parts) == 1 else _concat(parts)
             owner = owner[:len(part.configurations)]
@@ -450,28 +478,53 @@ class Engine:
                         possible &= on_target
                     possible &= inside_margin(sub.configurations)
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
-                    free_found, checked = [], 0
-                    while len(free_found) < shortfall and checked < len(order):
+                    pools = [(sub.configurations, order)]
+                    if map_mode:
+                        uniform_q = self._uniform_candidates(targets[i], uniform_sizes[j], rng)
+                        uniform_q = uniform_q[inside_margin(uniform_q)]
+                        pools.append((uniform_q, rng.permutation(len(uniform_q))))
+                    free_found = [[] for _ in pools]
+                    used, checked = [0] * len(pools), 0
+                    while sum(map(len, free_found)) < shortfall and any(u < len(o) for u, (_, o) in zip(used, pools)):
                         if checked and expired():
                             stopped_early = True
                             break
+                        # The next chunk's pool: each once, then the one more often free so far.
+                        left = [k for k, (_, o) in enumerate(pools) if used[k] < len(o)]
+                        rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
+                        unseen = [k for k in left if arm_checked[i][k] == 0]
+                        k = unseen[0] if unseen else max(left, key=lambda a: rates[a])
+                        candidates, pool_order = pools[k]
                         # Best predicted first: most of the first chunk is free, so ask for little more
                         # than the shortfall; later chunks grow with what the first ones showed.
-                        need = shortfall - len(free_found)
-                        rate = len(free_found) / checked if checked else 0.95
+                        need = shortfall - sum(map(len, free_found))
+                        rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
                         size = min(ROW_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))   # a bounded batch
-                        chunk = order[checked:checked + size]
+                        chunk = pool_order[used[k]:used[k] + size]
+                        used[k] += len(chunk)
                         checked += len(chunk)
-                        s_hit, e_hit = self._exact(sub.configurations[chunk], scene, exact_env, timings)
+                        s_hit, e_hit = self._exact(candidates[chunk], scene, exact_env, timings)
                         free = ~s_hit if e_hit is None else ~s_hit & ~e_hit
-                        free_found += list(chunk[free])
+                        free_found[k] += list(chunk[free])
+                        arm_checked[i][k] += len(chunk)
+                        arm_free[i][k] += int(free.sum())
                     # The round's keepable count, estimated from the share of the checked that were free.
-                    accepted[i] += int(round(len(order) * len(free_found) / checked)) if checked else 0
-                    take = np.array(free_found[:shortfall], int)
-                    sub = _select(sub, take)
+                    total = sum(len(o) for _, o in pools)
+                    found_now = sum(map(len, free_found))
+                    accepted[i] += int(round(total * found_now / checked)) if checked else 0
+                    take_flow = np.array(free_found[0][:shortfall], int)
+                    sub = _select(sub, take_flow)
+                    on_target = on_target[take_flow]
+                    if map_mode:
+                        sub.proposal = np.zeros(len(take_flow), bool)
+                        extra = np.array(free_found[1][:shortfall - len(take_flow)], int)
+                        if len(extra):
+                            sub = _concat([sub, self._uniform_solution(code, pools[1][0][extra], targets[i], timings)])
+                            on_target = np.concatenate([on_target, np.ones(len(extra), bool)])
+                        drawn[i] += len(pools[1][0])
+                    take = np.arange(len(sub.configurations))
                     sub.self_collision = np.zeros(len(take), bool)
                     sub.env_collision = np.zeros(len(take), bool) if exact_env else None
-                    on_target = on_target[take]
                     if on_target_needed and len(rows) and not any_on_target:
                         stop[i] = True   # refinement reached the target nowhere: more rounds cannot help
                 drawn[i] += len(rows)
@@ -507,7 +560,7 @@ class Engine:
 ROW_CHUNK = 2048
 
 _FIELDS = ("configurations", "self_score", "env_score", "flow_env_score", "env_probability", "position_error_m",
-           "angular_error_rad", "self_collision", "env_collision", "arm_env_score", "valid")
+           "angular_error_rad", "self_collision", "env_collision", "arm_env_score", "valid", "proposal")
 
 
 def _order_by_seed(p: PoseSolution, seed: np.ndarray) -> PoseSolution:
