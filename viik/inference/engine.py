@@ -362,6 +362,17 @@ class Engine:
         chunks only until the shortfall is met: the learned prior decides what is checked
         first, the exact checks what is kept.
 
+        Map mode (``collision_free_only`` with ``refine``, ``verify``, a scene and a closed
+        form): a second pool of candidates comes from the closed form at uniformly drawn seeds
+        (uniform q7, a random branch), which cost about 1 us each against about 45 us for a
+        flow candidate (sampling, refinement, scores). The first round asks the flow for half
+        the need; later rounds give it the share of the two pools' smoothed free rates
+        ``(free + 1) / (checked + 2)`` (10-75 %). Each chunk of exact checks is taken from the
+        pool more often free so far (each pool once first), so where the flow knows the
+        workcell its candidates are checked, and where it does not the uniform ones are. A kept
+        uniform candidate is scored then; having no raw flow sample, its flow-flag fields hold
+        -1, its exact label, and ``proposal`` says which pool it came from.
+
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks): what
         was found is returned, and the targets left short get ``status = "deadline"``.
