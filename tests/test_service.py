@@ -446,13 +446,15 @@ def test_head_on_the_health_routes(engine):
         assert r.status_code == 200 and r.content == b"", path
 
 
-def test_map_mode_mixes_flow_and_uniform_q7_candidates_all_verified(engine, images):
+def test_map_mode_mixes_flow_and_uniform_q7_candidates_all_verified(engine, images, monkeypatch):
+    import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker
 
+    # Never skip the flow (the probe's threshold above any rate): both pools are used.
+    monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
                                                     verify=True, scene_id="env-8", seed=4)).json()["results"][0]
     assert r["status"] == "ok" and r["found"] == 200
-    # The first round asks the flow for half the need: the closed form at uniform q7 fills the rest.
     assert {"flow", "uniform_q7"} == set(r["proposal"])
     q = np.asarray(r["configurations"])
     labels = CollisionChecker(load_scene("env-8")).check(q)
@@ -460,3 +462,14 @@ def test_map_mode_mixes_flow_and_uniform_q7_candidates_all_verified(engine, imag
     assert max(r["position_error_m"]) <= 1e-3 and max(r["angular_error_rad"]) <= np.radians(0.5)
     plain = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=20, refine=True)).json()["results"][0]
     assert "proposal" not in plain, "only map mode has two kinds of candidates"
+
+
+def test_map_mode_runs_no_flow_where_the_probe_finds_the_set_all_free(engine, images):
+    empty = {"name": "empty", "obstacles": []}
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, collision_free_only=True, refine=True,
+                                                    verify=True, scene=empty, seed=2)).json()
+    res = r["results"][0]
+    assert res["status"] == "ok" and set(res["proposal"]) == {"uniform_q7"}
+    assert r["timings_ms"]["sample"] == 0, "the flow was not run"
+    assert all(s == -1 for s in res["self_collision_score"])    # no raw flow sample: the exact label
+    assert len(set(map(tuple, np.round(res["configurations"], 6)))) == 300, "distinct solutions"

@@ -26,7 +26,8 @@ import numpy as np
 
 from viik.robot import JOINT_LOWER, JOINT_UPPER
 
-__all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reachable", "reflect_into", "Q7_SWEEP_STEP"]
+__all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reachable", "uniform_solutions", "reflect_into",
+           "Q7_SWEEP_STEP"]
 
 D1, D3, D5, A3, A6, D_FLANGE, TCP_OFFSET = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107, 0.1034
 # Step 3 constants: u = S - O4, v = O6 - O4 in frame 3.
@@ -157,6 +158,38 @@ def _sweep(T_bytes: bytes, step: float) -> tuple[np.ndarray, np.ndarray, np.ndar
     for a in (q7, solutions, valid):
         a.setflags(write=False)   # shared through the cache
     return q7, solutions, valid
+
+
+def uniform_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
+    """(m, 7) exact solutions of one TCP target (4, 4), uniform over its feasible (q7, branch) set.
+
+    A valid cell of the dense sweep (:func:`feasible_q7`, cached) is drawn uniformly, its q7
+    jittered uniformly within the grid step and solved in closed form on that branch; where
+    the jittered q7 leaves the branch's feasible band, the grid point's own solution is kept.
+    No valid cell (an unreachable pose): an empty array. This is the no-learning proposal of
+    map mode, about 3 ms per 1000 after the sweep.
+
+    Example:
+        >>> from viik.robot import PANDA
+        >>> T = PANDA.tcp_transform(PANDA.ready[None])[0]
+        >>> q = uniform_solutions(T, 50, np.random.default_rng(0))
+        >>> q.shape, bool(np.abs(PANDA.tcp_transform(q) - T).max() < 1e-6)
+        ((50, 7), True)
+    """
+    q7, solutions, valid = feasible_q7(T_tcp)
+    k_idx, b_idx = np.nonzero(valid)
+    if m <= 0 or not len(k_idx):
+        return np.zeros((0, 7))
+    pick = rng.integers(len(k_idx), size=m)
+    k, b = k_idx[pick], b_idx[pick]
+    step = q7[1] - q7[0]
+    jittered = np.clip(q7[k] + rng.uniform(-step / 2, step / 2, m), JOINT_LOWER[6], JOINT_UPPER[6])
+    exact, ok = analytic_ik(np.broadcast_to(np.asarray(T_tcp, float), (m, 4, 4)), jittered)
+    rows = np.arange(m)
+    out = solutions[k, b].copy()
+    good = ok[rows, b]
+    out[good] = exact[rows, b][good]
+    return out
 
 
 def reachable(T_tcp: np.ndarray) -> bool:

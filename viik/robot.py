@@ -145,7 +145,9 @@ class Robot:
     ``link_names``. ``closed_form_ik`` names ``module:function`` with the signature of
     :func:`viik.analytic_ik.nearest_analytic_solution`; without one, refinement is
     Levenberg-Marquardt alone. ``reachability_test`` names a test ``f(T) -> bool`` that
-    proves a pose unreachable (:func:`viik.analytic_ik.reachable`).
+    proves a pose unreachable (:func:`viik.analytic_ik.reachable`); ``closed_form_sampler``
+    one that draws exact solutions uniformly over a pose's solution set
+    (:func:`viik.analytic_ik.uniform_solutions`).
     """
 
     name: str
@@ -161,6 +163,7 @@ class Robot:
     ready: np.ndarray
     closed_form_ik: str | None = None
     reachability_test: str | None = None
+    closed_form_sampler: str | None = None
     sphere_model_path: Path | None = None
     scoring_sphere_model_path: Path | None = None
     wrist_table_path: Path | None = None
@@ -291,6 +294,11 @@ class Robot:
         """The closed-form IK function, or None."""
         return _resolve(self.closed_form_ik)
 
+    def uniform_solutions(self) -> Callable | None:
+        """The closed form's uniform sampler ``f(T, m, rng) -> (m', dof)`` over a pose's
+        solution set (:func:`viik.analytic_ik.uniform_solutions`), or None."""
+        return _resolve(self.closed_form_sampler)
+
     def reachability(self) -> Callable | None:
         """The closed form's reachability test ``f(T (4, 4)) -> bool``, or None."""
         return _resolve(self.reachability_test)
@@ -412,6 +420,7 @@ PANDA = Robot.from_urdf(
     ready=(0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
     closed_form_ik="viik.analytic_ik:nearest_analytic_solution",
     reachability_test="viik.analytic_ik:reachable",
+    closed_form_sampler="viik.analytic_ik:uniform_solutions",
     sphere_model_path=ASSETS / "panda_spheres.json", scoring_sphere_model_path=ASSETS / "panda_spheres_scoring.json",
     wrist_table_path=ASSETS / "wrist_clearance.npz",
     description=f"panda_hand + 0.1034 m along its z axis; fingers fixed at {FINGER_OPENING_M} m each",

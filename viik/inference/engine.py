@@ -324,11 +324,46 @@ class Engine:
         part.proposal = np.ones(len(q), bool)
         return part
 
+    def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
+               timings: dict, inside_margin, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
+               drawn: list, accepted: list) -> None:
+        """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
+        exactly (one batch for all targets); their free rate says whether the flow is worth
+        running, and the free ones are kept."""
+        if not probe:
+            return
+        pools = []
+        for i in probe:
+            q = self._uniform_candidates(targets[i], PROBE_SIZE, rng)
+            pools.append(q[inside_margin(q)])
+        sizes = [len(q) for q in pools]
+        if not sum(sizes):
+            return
+        s_hit, e_hit = self._exact(np.concatenate(pools), scene, True, timings)
+        free_all = ~s_hit & ~e_hit
+        for i, q, free in zip(probe, pools, np.split(free_all, np.cumsum(sizes)[:-1])):
+            arm_checked[i][1] += len(q)
+            arm_free[i][1] += int(free.sum())
+            drawn[i] += len(q)
+            accepted[i] += int(free.sum())
+            keep = q[free][:n - have[i]]
+            if len(keep):
+                part = self._uniform_solution(code, keep, targets[i], timings)
+                part.self_collision = np.zeros(len(keep), bool)
+                part.env_collision = np.zeros(len(keep), bool)
+                part.valid = np.ones(len(keep), bool)
+                kept[i].append(part)
+                have[i] += len(keep)
+
     def _uniform_candidates(self, T: np.ndarray, m: int, rng) -> np.ndarray:
-        """(m', dof) exact solutions of T from uniformly drawn seeds projected by the closed form:
-        uniform in the redundant joint, a random branch (the no-learning proposal of map mode)."""
+        """(m', dof) exact solutions of T with no learning (map mode's second pool): the robot's
+        uniform sampler over the solution set where it has one, else uniformly drawn seeds
+        projected by its closed form."""
         if m <= 0:
             return np.zeros((0, self.robot.dof))
+        sampler = self.robot.uniform_solutions()
+        if sampler is not None:
+            return sampler(T, m, rng)
         seeds = rng.uniform(self.robot.lower, self.robot.upper, (m, self.robot.dof))
         q, found = self.robot.closed_form()(T, seeds)
         return q[found]
@@ -410,13 +445,19 @@ class Engine:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
 
         stopped_early = False
-        for _ in range(self.max_rounds if collision_free_only else 1):
+        for round_index in range(self.max_rounds if collision_free_only else 1):
             todo = [i for i in range(len(targets)) if not stop[i] and have[i] < n]
             if not todo:
                 break
             if expired():
                 stopped_early = True
                 break
+            if map_mode:
+                self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng, timings,
+                            inside_margin, arm_checked, arm_free, kept, have, drawn, accepted)
+                todo = [i for i in todo if have[i] < n]
+                if not todo:
+                    break
             sizes, uniform_sizes = [], []
             for i in todo:
                 shortfall = n - have[i]
@@ -426,13 +467,20 @@ class Engine:
                 size = shortfall if not collision_free_only else \
                     int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02))))
                 if map_mode:
-                    # The flow's share follows the free rates seen so far (Laplace-smoothed), between
-                    # a tenth and three quarters; uniform candidates are drawn for the whole need,
-                    # since they cost almost nothing until checked.
+                    # Flow candidates cost ~45 us each, uniform ones ~1 us: the flow gets most of the
+                    # need while its checked candidates are the more often free (Laplace-smoothed
+                    # rates), only a tenth to explore once they are not, and none where the probe
+                    # found the solution set (nearly) all free, where a prior has nothing to save.
+                    # Uniform candidates are made lazily, so their budget is the whole need.
                     rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
-                    flow_share = 0.5 if not arm_checked[i].all() else float(np.clip(rates[0] / rates.sum(), 0.1, 0.75))
-                    uniform_sizes.append(size)
-                    size = int(round(size * flow_share))
+                    seen = np.where(arm_checked[i] > 0, arm_free[i] / np.maximum(arm_checked[i], 1), 1.0)
+                    if arm_checked[i][0] == 0:
+                        size = 0 if seen[1] >= PROBE_ALL_FREE else int(0.5 * 1.25 * shortfall)
+                    elif rates[0] >= rates[1]:
+                        size = int(min(10000, 1.25 * shortfall * 0.9 / max(seen[0], 0.05)))
+                    else:
+                        size = max(32, int(0.1 * shortfall))
+                    uniform_sizes.append(int(min(10000, 64 + 1.25 * shortfall / max(seen[1], 0.02))))
                 sizes.append(size)
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
@@ -456,7 +504,10 @@ class Engine:
                     code, T_rows[rows_c], refine_rows[rows_c], rng, temperature, timings,
                     on_final=None if collision_free_only else start))
                 pendings.append(pending)
-            part = parts[0] if len(parts) == 1 else _concat(parts)
+            if not parts:
+                part = _empty(self.robot.dof)   # map mode, every target's flow share 0 this round
+            else:
+                part = parts[0] if len(parts) == 1 else _concat(parts)
             owner = owner[:len(part.configurations)]
             if not collision_free_only:
                 t0 = time.perf_counter()
@@ -489,22 +540,41 @@ class Engine:
                         possible &= on_target
                     possible &= inside_margin(sub.configurations)
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
-                    pools = [(sub.configurations, order)]
+                    pools = [[sub.configurations, order]]
+                    budget = 0
                     if map_mode:
-                        uniform_q = self._uniform_candidates(targets[i], uniform_sizes[j], rng)
-                        uniform_q = uniform_q[inside_margin(uniform_q)]
-                        pools.append((uniform_q, rng.permutation(len(uniform_q))))
+                        # Uniform candidates are made as the checks ask for them, a chunk at a time.
+                        pools.append([np.zeros((0, self.robot.dof)), np.zeros(0, int)])
+                        budget = uniform_sizes[j]
                     free_found = [[] for _ in pools]
                     used, checked = [0] * len(pools), 0
-                    while sum(map(len, free_found)) < shortfall and any(u < len(o) for u, (_, o) in zip(used, pools)):
+
+                    while sum(map(len, free_found)) < shortfall:
+                        left = [k for k in range(len(pools)) if used[k] < len(pools[k][1]) or (k == 1 and budget > 0)]
+                        if not left:
+                            break
                         if checked and expired():
                             stopped_early = True
                             break
                         # The next chunk's pool: each once, then the one more often free so far.
-                        left = [k for k, (_, o) in enumerate(pools) if used[k] < len(o)]
                         rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
                         unseen = [k for k in left if arm_checked[i][k] == 0]
                         k = unseen[0] if unseen else max(left, key=lambda a: rates[a])
+                        if map_mode and not unseen and rates[k] < 0.5 * rates.max() and \
+                                round_index < self.max_rounds - 1:
+                            # The better pool is used up: end the round, the next one draws more of it.
+                            break
+                        # Best predicted first: most of the first chunk is free, so ask for little more
+                        # than the shortfall; later chunks grow with what the first ones showed.
+                        need = shortfall - sum(map(len, free_found))
+                        rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
+                        size = min(ROW_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))   # a bounded batch
+                        if k == 1 and used[1] + size > len(pools[1][1]) and budget > 0:
+                            more = self._uniform_candidates(targets[i], min(budget, max(size, 256)), rng)
+                            budget -= min(budget, max(size, 256))
+                            more = more[inside_margin(more)]
+                            pools[1][0] = np.concatenate([pools[1][0], more])
+                            pools[1][1] = np.arange(len(pools[1][0]))
                         candidates, pool_order = pools[k]
                         # Best predicted first: most of the first chunk is free, so ask for little more
                         # than the shortfall; later chunks grow with what the first ones showed.
@@ -565,6 +635,11 @@ class Engine:
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
 
+
+#: Map mode's probe: uniform candidates checked first for each target, and the free rate among
+#: them at which the flow is not run (the solution set is nearly all free: nothing to save).
+PROBE_SIZE = 64
+PROBE_ALL_FREE = 0.9
 
 #: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
 #: solutions, and how far past its deadline a request can run (about 0.1 s of work per batch).
