@@ -398,15 +398,19 @@ class Engine:
         first, the exact checks what is kept.
 
         Map mode (``collision_free_only`` with ``refine``, ``verify``, a scene and a closed
-        form): a second pool of candidates comes from the closed form at uniformly drawn seeds
-        (uniform q7, a random branch), which cost about 1 us each against about 45 us for a
-        flow candidate (sampling, refinement, scores). The first round asks the flow for half
-        the need; later rounds give it the share of the two pools' smoothed free rates
-        ``(free + 1) / (checked + 2)`` (10-75 %). Each chunk of exact checks is taken from the
-        pool more often free so far (each pool once first), so where the flow knows the
-        workcell its candidates are checked, and where it does not the uniform ones are. A kept
-        uniform candidate is scored then; having no raw flow sample, its flow-flag fields hold
-        -1, its exact label, and ``proposal`` says which pool it came from.
+        form): a second pool of candidates comes from the closed form alone, drawn uniformly
+        over the target's feasible (q7, branch) set (the robot's ``uniform_solutions``, else
+        uniform seeds projected), at about 3 us each against about 45 us for a flow candidate
+        (sampling, refinement, scores); they are made lazily, as the checks ask for them.
+        A probe of PROBE_SIZE uniform candidates is checked first: at PROBE_ALL_FREE or more
+        free, the flow is not run for that target (a prior has nothing to save). Otherwise
+        the first round asks the flow for half the need, and later rounds for 90 % while its
+        checked candidates are the more often free (Laplace-smoothed ``(free + 1) /
+        (checked + 2)``), a tenth when they are not. Each chunk of exact checks is taken from
+        the pool more often free so far (each pool once first), and a round ends when the
+        better pool is used up, so the next draws more of it. A kept uniform candidate is
+        scored then; having no raw flow sample, its flow-flag fields hold -1, its exact label,
+        and ``proposal`` says which pool it came from.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks): what
@@ -467,7 +471,7 @@ class Engine:
                 size = shortfall if not collision_free_only else \
                     int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02))))
                 if map_mode:
-                    # Flow candidates cost ~45 us each, uniform ones ~1 us: the flow gets most of the
+                    # Flow candidates cost ~45 us each, uniform ones ~3 us: the flow gets most of the
                     # need while its checked candidates are the more often free (Laplace-smoothed
                     # rates), only a tenth to explore once they are not, and none where the probe
                     # found the solution set (nearly) all free, where a prior has nothing to save.
