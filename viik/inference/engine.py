@@ -552,6 +552,7 @@ class Engine:
                         budget = uniform_sizes[j]
                     free_found = [[] for _ in pools]
                     used, checked = [0] * len(pools), 0
+                    uniform_scored: list[PoseSolution] = []
 
                     while sum(map(len, free_found)) < shortfall:
                         left = [k for k in range(len(pools)) if used[k] < len(pools[k][1]) or (k == 1 and budget > 0)]
@@ -588,9 +589,25 @@ class Engine:
                         chunk = pool_order[used[k]:used[k] + size]
                         used[k] += len(chunk)
                         checked += len(chunk)
-                        s_hit, e_hit = self._exact(candidates[chunk], scene, exact_env, timings)
+                        speculate = k == 1 and rates[1] >= 0.8
+                        if speculate:
+                            # Uniform candidates that are mostly free are scored while the workers
+                            # check them (this process would only wait); others once kept, since
+                            # scoring the colliding ones would take CPU from the checks.
+                            pending = self.checks.submit(candidates[chunk], scene, exact_env, self.robot)
+                            scored = self._uniform_solution(code, candidates[chunk], targets[i], timings)
+                            t0 = time.perf_counter()
+                            s_hit, e_hit = pending.result()
+                            timings["verify"] += time.perf_counter() - t0
+                        else:
+                            s_hit, e_hit = self._exact(candidates[chunk], scene, exact_env, timings)
                         free = ~s_hit if e_hit is None else ~s_hit & ~e_hit
                         free_found[k] += list(chunk[free])
+                        if speculate:
+                            uniform_scored.append(_select(scored, np.flatnonzero(free)))
+                        elif k == 1 and free.any():
+                            uniform_scored.append(self._uniform_solution(code, candidates[chunk[free]], targets[i],
+                                                                         timings))
                         arm_checked[i][k] += len(chunk)
                         arm_free[i][k] += int(free.sum())
                     # The round's keepable count, estimated from the share of the checked that were free.
@@ -602,10 +619,12 @@ class Engine:
                     on_target = on_target[take_flow]
                     if map_mode:
                         sub.proposal = np.zeros(len(take_flow), bool)
-                        extra = np.array(free_found[1][:shortfall - len(take_flow)], int)
-                        if len(extra):
-                            sub = _concat([sub, self._uniform_solution(code, pools[1][0][extra], targets[i], timings)])
-                            on_target = np.concatenate([on_target, np.ones(len(extra), bool)])
+                        extra = min(len(free_found[1]), shortfall - len(take_flow))
+                        if extra > 0:
+                            kept_uniform = _select(_concat(uniform_scored), np.arange(extra))
+                            kept_uniform.proposal = np.ones(extra, bool)
+                            sub = _concat([sub, kept_uniform])
+                            on_target = np.concatenate([on_target, np.ones(extra, bool)])
                         drawn[i] += len(pools[1][0])
                     take = np.arange(len(sub.configurations))
                     sub.self_collision = np.zeros(len(take), bool)
