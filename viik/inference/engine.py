@@ -581,26 +581,19 @@ class Engine:
                             pools[1][0] = np.concatenate([pools[1][0], more])
                             pools[1][1] = np.arange(len(pools[1][0]))
                         candidates, pool_order = pools[k]
-                        # Best predicted first: most of the first chunk is free, so ask for little more
-                        # than the shortfall; later chunks grow with what the first ones showed.
-                        need = shortfall - sum(map(len, free_found))
-                        rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
-                        size = min(ROW_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))   # a bounded batch
                         chunk = pool_order[used[k]:used[k] + size]
                         used[k] += len(chunk)
                         checked += len(chunk)
+                        pending = self.checks.submit(candidates[chunk], scene, exact_env, self.robot)
+                        # Uniform candidates that are mostly free are scored while the workers check
+                        # them (this process would only wait); others once kept, since scoring the
+                        # colliding ones would take CPU from the checks.
                         speculate = k == 1 and rates[1] >= 0.8
                         if speculate:
-                            # Uniform candidates that are mostly free are scored while the workers
-                            # check them (this process would only wait); others once kept, since
-                            # scoring the colliding ones would take CPU from the checks.
-                            pending = self.checks.submit(candidates[chunk], scene, exact_env, self.robot)
                             scored = self._uniform_solution(code, candidates[chunk], targets[i], timings)
-                            t0 = time.perf_counter()
-                            s_hit, e_hit = pending.result()
-                            timings["verify"] += time.perf_counter() - t0
-                        else:
-                            s_hit, e_hit = self._exact(candidates[chunk], scene, exact_env, timings)
+                        t0 = time.perf_counter()
+                        s_hit, e_hit = pending.result()
+                        timings["verify" if exact_env else "score"] += time.perf_counter() - t0
                         free = ~s_hit if e_hit is None else ~s_hit & ~e_hit
                         free_found[k] += list(chunk[free])
                         if speculate:
