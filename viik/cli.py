@@ -426,7 +426,7 @@ def cmd_serve(args) -> int:
     # The port is bound before the model loads: /v1/readyz answers 503 until it is ready.
     sock = _listen_or_exit(args.host, args.port)
     shown = f"[{args.host}]" if ":" in args.host else args.host
-    print(f"viik {__version__()}: listening on http://{shown}:{sock.getsockname()[1]} (model {card.model_id} loading; "
+    print(f"viik {_version()}: listening on http://{shown}:{sock.getsockname()[1]} (model {card.model_id} loading; "
           f"ready when GET /v1/readyz is 200){'; bearer key required' if settings.api_key else ''}",
           file=sys.stderr, flush=True)
     app = create_app(settings)
@@ -445,7 +445,7 @@ def cmd_serve(args) -> int:
     return 0
 
 
-def __version__() -> str:
+def _version() -> str:
     from viik import __version__ as version
 
     return version
@@ -453,7 +453,7 @@ def __version__() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="viik", description=__doc__, formatter_class=_Help)
-    parser.add_argument("--version", action="version", version=f"viik {__version__()}")
+    parser.add_argument("--version", action="version", version=f"viik {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     scenes = sub.add_parser("scenes", help="built-in scenes").add_subparsers(dest="action", required=True)
