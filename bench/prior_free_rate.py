@@ -15,17 +15,12 @@ import numpy as np
 
 from bench.map_mode import _targets
 from viik.analytic_ik import analytic_ik
-from viik.collision import CollisionChecker
+from viik.free_state import is_free
 from viik.inference import Engine
 from viik.refine import refine_samples
 from viik.render import render_views
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
-
-
-def _free(checker: CollisionChecker, q: np.ndarray) -> np.ndarray:
-    labels = checker.check(q)
-    return ~labels.self_collision & ~labels.env_collision
 
 
 def main() -> int:
@@ -37,16 +32,15 @@ def main() -> int:
         robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
         views = render_views(scene, robot_q)
         code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
-        checker = CollisionChecker(scene)
         for j, T in enumerate(targets):
             rows = np.broadcast_to(T, (2000, 4, 4))
             q, _, _ = engine._sample_rows(code, rows, np.random.default_rng(1), None)
             flow = refine_samples(q, rows).q
-            flow_free = _free(checker, flow)
+            flow_free = is_free(scene, flow)
             best = np.argsort(engine.env_scores(code, flow))[:1000]
             q7 = np.random.default_rng(2).uniform(engine.robot.lower[6], engine.robot.upper[6], 4000)
             solutions, valid = analytic_ik(np.broadcast_to(T, (4000, 4, 4)), q7)
-            uniform_free = _free(checker, solutions[valid][:2000])
+            uniform_free = is_free(scene, solutions[valid][:2000])
             print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {flow_free.mean():>6.2f} "
                   f"{flow_free[best].mean():>16.2f}")
     return 0

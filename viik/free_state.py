@@ -31,9 +31,13 @@ SPREADS = (0.05, 0.1, 0.2, 0.4, 0.8)
 
 def is_free(scene: Scene | None, q: np.ndarray, robot: Robot = PANDA) -> np.ndarray:
     """(n,) True where a configuration is inside the limits and free of self- and environment collision (FCL)."""
+    return _free(CollisionChecker(scene, robot=robot), q, robot)
+
+
+def _free(checker: CollisionChecker, q: np.ndarray, robot: Robot) -> np.ndarray:
     q = np.atleast_2d(np.asarray(q, float))
     inside = ((q >= robot.lower) & (q <= robot.upper)).all(1)
-    labels = CollisionChecker(scene, robot=robot).check(q)
+    labels = checker.check(q)
     free = inside & ~labels.self_collision
     if labels.env_collision is not None:
         free &= ~labels.env_collision
@@ -48,8 +52,9 @@ def free_configuration(scene: Scene | None, preferred: np.ndarray | None = None,
     to the limits, then ``samples`` uniform ones; the first ring with a free sample gives the
     one nearest to ``preferred``. None when no sample is free.
     """
+    checker = CollisionChecker(scene, robot=robot)   # one checker for every ring
     q0 = robot.ready if preferred is None else np.asarray(preferred, float)
-    if is_free(scene, q0, robot)[0]:
+    if _free(checker, q0, robot)[0]:
         return q0.copy()
     rng = np.random.default_rng(seed)
     for spread in SPREADS + (None,):
@@ -57,7 +62,7 @@ def free_configuration(scene: Scene | None, preferred: np.ndarray | None = None,
             q = rng.uniform(robot.lower, robot.upper, (samples, robot.dof))
         else:
             q = np.clip(q0 + rng.normal(0, spread, (samples, robot.dof)), robot.lower, robot.upper)
-        free = is_free(scene, q, robot)
+        free = _free(checker, q, robot)
         if free.any():
             candidates = q[free]
             return candidates[np.argmin(np.linalg.norm(candidates - q0, axis=1))]
