@@ -28,6 +28,20 @@ def wheel(tmp_path_factory) -> Path:
     return next(out.glob("viik-*.whl"))
 
 
+def _bare_venv(tmp_path: Path, wheel: Path, borrowed: list[str]) -> tuple[Path, Path, Path]:
+    """(venv, its python, its site-packages): a virtualenv without pip holding only ``wheel``,
+    its dependencies borrowed from the ``borrowed`` folders through a path file (no download)."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps", str(wheel)],
+                   check=True, capture_output=True)
+    target = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                 check=True, capture_output=True, text=True).stdout.strip())
+    (target / "borrowed-deps.pth").write_text("\n".join(dict.fromkeys(borrowed)) + "\n")
+    return venv, python, target
+
+
 def test_wheel_has_one_import_root_and_the_model(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     roots = {n.split("/")[0] for n in names}
@@ -45,15 +59,8 @@ def test_wheel_has_one_import_root_and_the_model(wheel):
 
 
 def test_installed_wheel_serves_the_shipped_model(wheel, tmp_path):
-    venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    python = venv / "bin" / "python"
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps", str(wheel)],
-                   check=True, capture_output=True)
-    target = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                                 check=True, capture_output=True, text=True).stdout.strip())
     ours = [p for p in site.getsitepackages() + [sysconfig.get_paths()["purelib"]] if Path(p).is_dir()]
-    (target / "borrowed-deps.pth").write_text("\n".join(dict.fromkeys(ours)) + "\n")
+    venv, python, target = _bare_venv(tmp_path, wheel, ours)
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     probe = subprocess.run([str(python), "-c", "import viik.service, viik.inference, json, importlib.util as u; "
@@ -76,19 +83,12 @@ def test_sdk_wheel_in_a_bare_virtualenv_talks_to_the_service(tmp_path, tiny_mode
     sdk_wheel = next(out.glob("viik_client-*.whl"))
     names = zipfile.ZipFile(sdk_wheel).namelist()
     assert "viik_client/py.typed" in names and not any(n.startswith("viik/") for n in names)
-    venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    python = venv / "bin" / "python"
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps", str(sdk_wheel)],
-                   check=True, capture_output=True)
-    target = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                                 check=True, capture_output=True, text=True).stdout.strip())
     # httpx and pydantic borrowed from here (no download); viik_client only from its wheel.
     import httpx
     import pydantic
 
     deps = sorted({str(Path(m.__file__).parent.parent) for m in (httpx, pydantic)})
-    (target / "borrowed-deps.pth").write_text("\n".join(deps) + "\n")
+    _, python, target = _bare_venv(tmp_path, sdk_wheel, deps)
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     with ServerProcess(tiny_model_dir, env={"VIIK_LOG_REQUESTS": "false", "VIIK_CHECK_PROCESSES": "1"}) as srv:
