@@ -1,6 +1,7 @@
 """Map mode, side by side: time to K verified-free exact goals for one target pose and a scene.
 
-Three routes, on the same targets and the same FCL collision checker:
+Three routes, on the same targets and the same FCL collision checker (its free-mask path,
+:meth:`viik.collision.CollisionChecker.free`, for every route):
 
 (a) viik over HTTP: ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``
     and the scene (image code cached: the workcell's images were sent once before);
@@ -77,9 +78,8 @@ def _closed_form_route(T: np.ndarray, k: int, check, rng: np.random.Generator) -
             need = k - sum(len(f) for f in free)
             chunk = candidates[i:i + max(64, int(1.25 * need))]
             i += len(chunk)
-            self_hit, env_hit = check(chunk)
             checked += len(chunk)
-            free.append(chunk[~self_hit & ~env_hit])
+            free.append(chunk[check(chunk)])
     return np.concatenate(free)[:k], checked
 
 
@@ -98,9 +98,8 @@ def _trac_ik_route(T: np.ndarray, k: int, check, solver, rng: np.random.Generato
                 batch.append(np.asarray(r[1:], float))
         if batch:
             q = np.array(batch)
-            self_hit, env_hit = check(q)
             checked += len(q)
-            free += list(q[~self_hit & ~env_hit])
+            free += list(q[check(q)])
     return np.array(free[:k]).reshape(-1, 7), calls, checked
 
 
@@ -177,11 +176,10 @@ def main(argv: list[str] | None = None) -> int:
             checker = CollisionChecker(scene)
 
             def check_one(q, checker=checker):
-                labels = checker.check(q)
-                return labels.self_collision, labels.env_collision
+                return checker.free(q)
 
             def check_pool(q, scene=scene):
-                return pool.check(q, scene, env=True)
+                return pool.submit_free(q, scene, env=True).result()
 
             scene_json = scene.model_dump(mode="json")
             check_pool(PANDA.sample_configurations(600, 0))          # warm: the workers build this scene's checker

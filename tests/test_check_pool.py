@@ -22,3 +22,38 @@ def test_pool_verdicts_equal_inline_ones():
     np.testing.assert_array_equal(env_hit, reference.env_collision)
     np.testing.assert_array_equal(again_self, reference.self_collision)
     assert none is None and 0 < env_hit.sum() < len(q) and self_hit.any()
+
+
+def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
+    """The free-mask task and map mode's uniform task (drawn, checked and scored in the
+    workers) against this process: every returned solution is exact, free by the full checks,
+    scored as the field scorer scores it here, and the free share is neither 0 nor 1."""
+    from viik.env_score import FieldScorer
+    from viik.field_data import FIELD_BOX
+    from viik.scene_field import GridSpec, grid_points
+    from viik.sdf import scene_distance
+
+    scene = load_scene("env-5")
+    checker = CollisionChecker(scene)
+    spec = GridSpec.over_box(*FIELD_BOX, 0.05)
+    grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape).astype(np.float32)
+    scorer = FieldScorer(grid, spec, 0.02, PANDA.sphere_model(scoring=True), 0.15, PANDA.env_links, PANDA.arm_links)
+    q = PANDA.sample_configurations(2 * MIN_POOL_BATCH + 7, 12)
+    labels = checker.check(q)
+    from viik.collision import free_configurations
+
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
+    pool = CheckPool(processes=2)
+    try:
+        free = pool.submit_free(q, scene, env=True).result()
+        batch = pool.submit_uniform(T, 600, scene, PANDA, seed=3, scorer=scorer).result()
+    finally:
+        pool.close()
+    np.testing.assert_array_equal(free, ~labels.self_collision & ~labels.env_collision)
+    assert batch.checked == 600 and 0 < len(batch.q) < 600
+    again = checker.check(batch.q)
+    assert not again.self_collision.any() and not again.env_collision.any()
+    assert np.abs(PANDA.tcp_transform(batch.q) - T).max() < 1e-6 and batch.position_error_m.max() < 1e-6
+    env, arm = scorer.scores(PANDA.frames(batch.q)[:, :len(PANDA.link_names)])
+    np.testing.assert_allclose(batch.env_score, env)
+    np.testing.assert_allclose(batch.arm_env_score, arm)

@@ -171,3 +171,25 @@ def test_wrist_table_never_hides_a_collision():
     for k in np.flatnonzero(clear)[:400]:
         for a, b in WRIST_PAIRS:
             assert not checker._collide(checker._place(a, T[k, a]), checker._place(b, T[k, b]))
+
+
+@pytest.mark.parametrize("scene_name", ["rotated", "env-1", "env-5"])
+def test_free_mask_and_witnesses_give_the_verdicts_of_all_pairs(scene_name):
+    """CollisionChecker.free (witness vertices, then self, then the narrow phase) equals FCL on
+    every pair, in the built-in scenes and with rotated primitives of every kind; the witnesses
+    decide a good share of the colliding configurations by themselves."""
+    from viik.collision import ENV_LINKS, SELF_COLLISION_PAIRS
+
+    scene = Scene(obstacles=_shapes()) if scene_name == "rotated" else load_scene(scene_name)
+    checker = CollisionChecker(scene)
+    q = sample_configurations(500, 21)
+    T = checker.link_transforms(q)
+    brute_env = np.array([any(checker._collide(checker._place(li, T[k, li]), o) for li in ENV_LINKS
+                              for o in checker._obstacles) for k in range(len(q))])
+    brute_self = np.array([any(checker._collide(checker._place(a, T[k, a]), checker._place(b, T[k, b]))
+                               for a, b in SELF_COLLISION_PAIRS) for k in range(len(q))])
+    np.testing.assert_array_equal(checker.free(q), ~brute_env & ~brute_self)
+    np.testing.assert_array_equal(checker.free(q, env=False), ~brute_self)
+    witnessed = checker._witness_hits(T, checker._env_candidates(T))
+    assert not (witnessed & ~brute_env).any()
+    assert witnessed.sum() > 0.3 * brute_env.sum() > 0

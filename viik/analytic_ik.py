@@ -163,11 +163,14 @@ def _sweep(T_bytes: bytes, step: float) -> tuple[np.ndarray, np.ndarray, np.ndar
 def uniform_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
     """(m, 7) exact solutions of one TCP target (4, 4), uniform over its feasible (q7, branch) set.
 
-    A valid cell of the dense sweep (:func:`feasible_q7`, cached) is drawn uniformly, its q7
-    jittered uniformly within the grid step and solved in closed form on that branch; where
-    the jittered q7 leaves the branch's feasible band, the grid point's own solution is kept.
-    No valid cell (an unreachable pose): an empty array. This is the no-learning proposal of
-    map mode, about 3 ms per 1000 after the sweep.
+    First as route (b) of the map-mode benchmark does it: q7 drawn uniformly over joint 7's
+    range, every branch that reaches the target kept, in random order; about 3 us per
+    solution and no sweep. Where those draws rarely land (a narrow feasible q7 band), the
+    rest comes from the dense sweep (:func:`feasible_q7`, cached): a valid cell drawn
+    uniformly, its q7 jittered uniformly within the grid step and solved in closed form on
+    that branch (the grid point's own solution where the jittered q7 leaves the band). Both
+    are uniform over the same set, so their union is too. No valid cell (an unreachable
+    pose): fewer than m, possibly none.
 
     Example:
         >>> from viik.robot import PANDA
@@ -176,6 +179,28 @@ def uniform_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np
         >>> q.shape, bool(np.abs(PANDA.tcp_transform(q) - T).max() < 1e-6)
         ((50, 7), True)
     """
+    if m <= 0:
+        return np.zeros((0, 7))
+    T = np.asarray(T_tcp, float)
+    found, drawn = [], 0
+    draws = max(16, m // 2)     # a reachable pose has about two to four branches at a q7
+    while drawn < 2 * m:
+        solutions, valid = analytic_ik(np.broadcast_to(T, (draws, 4, 4)), rng.uniform(JOINT_LOWER[6], JOINT_UPPER[6],
+                                                                                        draws))
+        found.append(solutions[valid])
+        drawn += draws
+        have = sum(map(len, found))
+        if have >= m or have < drawn / 4:
+            break   # enough, or so few per draw (a narrow band, or none) that the sweep is cheaper
+        draws = int(min(2 * m - drawn, max(16, 1.2 * (m - have) * drawn / have)))
+    direct = np.concatenate(found)
+    rng.shuffle(direct)
+    if len(direct) >= m:
+        return direct[:m]
+    return np.concatenate([direct, _uniform_from_sweep(T, m - len(direct), rng)])
+
+
+def _uniform_from_sweep(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
     q7, solutions, valid = feasible_q7(T_tcp)
     k_idx, b_idx = np.nonzero(valid)
     if m <= 0 or not len(k_idx):

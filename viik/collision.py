@@ -7,9 +7,19 @@ FCL BVH model. A configuration is checked in two stages:
 1. a vectorised broad phase over all N configurations at once: bounding spheres of the
    links (fixed in the link frame) against each other and against the obstacles' world
    axis-aligned boxes;
-2. an exact FCL narrow phase only for the pairs that survive, link objects placed with
+2. for link-primitive pairs that survive, witness points: a few dozen of the link mesh's own
+   vertices (farthest-point sampled) tested against the obstacle's exact signed distance
+   (:mod:`viik.sdf`). A vertex inside the obstacle is a point of a triangle inside it, so FCL's
+   narrow phase would report that contact: the pair is decided without calling it. Most
+   colliding configurations are decided here (about 90 % of colliding pairs on the benchmark's
+   hard targets);
+3. an exact FCL narrow phase only for the pairs still open, link objects placed with
    ``setTransform`` and pairs checked one by one (python-fcl's broad-phase managers call
    back into Python per pair and are slower).
+
+:meth:`CollisionChecker.free` answers only "free or not" (what map mode and the baselines
+need): environment witnesses first, then self-collision, then the environment narrow phase,
+each only for the configurations not yet decided.
 
 Self-collision checks only the robot's ``self_collision_pairs``: every link pair except the
 allowed-collision list, which, as MoveIt's setup assistant does for an SRDF, excludes
@@ -40,6 +50,7 @@ __all__ = [
     "label_configurations",
     "LabelPool",
     "compute_allowed_collisions",
+    "farthest_points",
     "free_configurations",
     "mesh_path",
 ]
@@ -47,6 +58,12 @@ __all__ = [
 #: The Panda's self-collision pairs (link index pairs into its link_names); see viik.robot.
 SELF_COLLISION_PAIRS: tuple[tuple[int, int], ...] = PANDA.self_collision_pairs
 ENV_LINKS = PANDA.env_links
+
+#: Witness points per link (mesh vertices, farthest-point sampled), and how deep inside an
+#: obstacle one must lie to count (metres): far above FCL's numerical tolerance, so a witness
+#: never reports a contact FCL would not.
+WITNESS_POINTS = int(os.environ.get('WP', 48))
+WITNESS_DEPTH_M = 1e-5
 
 #: Added to every sphere radius in the broad phase: the spheres cover the surface samples
 #: they were fitted to, and this covers the surface between samples with room to spare.
@@ -75,6 +92,39 @@ def _link_geometries(robot: Robot) -> list:
             mesh = robot.link_mesh(name)
             geoms.append(_bvh(mesh.vertices, mesh.faces))
         entry = _LINK_GEOMETRIES[id(robot)] = (robot, geoms)
+    return entry[1]
+
+
+_LINK_WITNESSES: dict[int, tuple[Robot, np.ndarray]] = {}
+
+
+def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
+    """(min(k, n), 3) of the (n, 3) ``points`` by farthest-point sampling (Gonzalez, 1985),
+    starting from the point farthest from their mean: spread over the whole set.
+
+    Example:
+        >>> farthest_points(np.array([[0.0, 0, 0], [0.1, 0, 0], [1, 0, 0], [0.5, 0, 0]]), 2).tolist()
+        [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    """
+    points = np.asarray(points, float)
+    chosen = [int(np.linalg.norm(points - points.mean(0), axis=1).argmax())]
+    d = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for _ in range(min(k, len(points)) - 1):
+        chosen.append(int(d.argmax()))
+        d = np.minimum(d, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return points[chosen]
+
+
+def _link_witnesses(robot: Robot) -> np.ndarray:
+    """(L, WITNESS_POINTS, 3) witness vertices per link in the link frame (a link with fewer
+    vertices repeats its first), built on first use and shared by every checker."""
+    entry = _LINK_WITNESSES.get(id(robot))
+    if entry is None or entry[0] is not robot:
+        out = np.zeros((len(robot.link_names), WITNESS_POINTS, 3))
+        for li, name in enumerate(robot.link_names):
+            w = farthest_points(np.unique(np.asarray(robot.link_mesh(name).vertices, float), axis=0), WITNESS_POINTS)
+            out[li] = np.concatenate([w, np.repeat(w[:1], WITNESS_POINTS - len(w), 0)])
+        entry = _LINK_WITNESSES[id(robot)] = (robot, out)
     return entry[1]
 
 
@@ -158,6 +208,7 @@ class CollisionChecker:
         self._wrist_columns = np.array([p for p, pair in enumerate(map(tuple, self.self_pairs)) if pair in WRIST_PAIRS]
                                        if self._wrist_table is not None else [], dtype=int)
         self._request = fcl.CollisionRequest()
+        self._witnesses = _link_witnesses(robot)
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
         for obstacle in scene.obstacles if scene is not None else []:
@@ -291,18 +342,48 @@ class CollisionChecker:
         out[k[p_idx], li[p_idx], o[p_idx]] = True
         return out
 
+    def _witness_hits(self, transforms: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """(N,) configurations proved in contact by a witness vertex inside a primitive obstacle,
+        among the (N, L', O) candidate pairs ``near``; the proved rows of ``near`` are cleared."""
+        out = np.zeros(len(transforms), bool)
+        from viik.sdf import obstacle_distance
+
+        k, li, o = np.nonzero(near)
+        obstacles = self.scene.obstacles
+        links = np.asarray(self.env_links)[li]
+        for oi in np.unique(o):
+            if isinstance(obstacles[oi], Mesh):
+                continue   # a triangle soup has no inside
+            sel = np.flatnonzero((o == oi) & ~out[k])
+            if not len(sel):
+                continue
+            T = transforms[k[sel], links[sel]]                                          # (P, 4, 4)
+            points = self._witnesses[links[sel]] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
+            inside = obstacle_distance(obstacles[oi], points.reshape(-1, 3)).reshape(len(sel), -1) < -WITNESS_DEPTH_M
+            out[k[sel[inside.any(1)]]] = True
+        near[out] = False
+        return out
+
+    def _env_narrow(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """(len(rows),) FCL verdicts of the candidate pairs ``near`` (N, L', O) of configurations ``rows``."""
+        out = np.zeros(len(rows), dtype=bool)
+        for j, k in enumerate(rows):
+            for li, o in zip(*np.nonzero(near[k])):
+                link = self.env_links[li]
+                if self._collide(self._place(link, transforms[k, link]), self._obstacles[o]):
+                    out[j] = True
+                    break
+        return out
+
     def env_collision_from_transforms(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N,) environment-collision flags from (N, L, 4, 4) link transforms."""
         out = np.zeros(len(transforms), dtype=bool)
         if not self._obstacles:
             return out
         near = self._env_candidates(transforms, centres)
-        for k in np.flatnonzero(near.any((1, 2))):
-            for li, o in zip(*np.nonzero(near[k])):
-                link = self.env_links[li]
-                if self._collide(self._place(link, transforms[k, link]), self._obstacles[o]):
-                    out[k] = True
-                    break
+        out |= self._witness_hits(transforms, near)
+        rows = np.flatnonzero(near.any((1, 2)))
+        out[rows] = self._env_narrow(transforms, near, rows)
         return out
 
     def env_distance_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
@@ -329,6 +410,33 @@ class CollisionChecker:
         centres = self.sphere_centres(transforms)
         env_flags = self.env_collision_from_transforms(transforms, centres) if env and self.scene is not None else None
         return CollisionLabels(self.self_collision_from_transforms(transforms, q, centres), env_flags)
+
+
+    def free(self, q: np.ndarray, env: bool = True) -> np.ndarray:
+        """(N,) True where a configuration is free of self- and (with a scene, unless ``env`` is
+        False) environment collision: the same verdict as :meth:`check`, cheaper.
+
+        Each stage runs only on the configurations not yet decided: the environment's broad
+        phase and witness points (most colliding ones end there), then self-collision, then
+        the environment's FCL narrow phase.
+
+        Example:
+            >>> from viik.robot import PANDA
+            >>> CollisionChecker(None).free(PANDA.ready[None]).tolist()
+            [True]
+        """
+        q = np.asarray(q, float)
+        transforms = self.link_transforms(q)
+        centres = self.sphere_centres(transforms)
+        with_env = env and self.scene is not None and bool(self._obstacles)
+        near = self._env_candidates(transforms, centres) if with_env else None
+        out = ~self._witness_hits(transforms, near) if with_env else np.ones(len(q), bool)
+        rows = np.flatnonzero(out)
+        out[rows] = ~self.self_collision_from_transforms(transforms[rows], q[rows], centres[rows])
+        if with_env:
+            rows = np.flatnonzero(out & near.any((1, 2)))
+            out[rows] = ~self._env_narrow(transforms, near, rows)
+        return out
 
 
 # ---------------------------------------------------------------------------------------

@@ -23,14 +23,16 @@ Example:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from viik.grid import GridSpec
 from viik.robot import PANDA, Robot
 from viik.spheres import SphereModel
 
-__all__ = ["interpolate_grid", "environment_scores", "sphere_penetrations", "ENV_SPHERE_LINKS", "ARM_LINKS",
-           "HAND_LINKS"]
+__all__ = ["interpolate_grid", "environment_scores", "sphere_penetrations", "FieldScorer", "ENV_SPHERE_LINKS",
+           "ARM_LINKS", "HAND_LINKS"]
 
 #: The Panda's links scored against the environment: all but panda_link0, bolted to the table
 #: (a robot's ``env_links``).
@@ -87,3 +89,38 @@ def environment_scores(grid: np.ndarray, spec: GridSpec, q: np.ndarray, margin: 
         centres = spheres.world_centres_from_transforms(transforms)[:, idx]
     d = interpolate_grid(grid, spec, centres, outside)
     return (spheres.radii[idx] + margin - d).max(-1)
+
+
+@dataclass(frozen=True)
+class FieldScorer:
+    """The score above for one workcell's grid, whole robot and arm alone: everything needed
+    to score configurations, small enough (a 43 x 43 x 31 float32 grid, about 230 KB) to hand
+    to the check workers, so that map mode scores the configurations it keeps where it checked
+    them.
+
+    Example:
+        >>> from viik.grid import GridSpec
+        >>> from viik.spheres import load_sphere_model
+        >>> spec = GridSpec((-1.0, -1.0, -0.1), 0.05, (43, 43, 31))
+        >>> scorer = FieldScorer(np.full(spec.shape, 0.15, np.float32), spec, 0.0, load_sphere_model(), 0.15,
+        ...                      PANDA.env_links, PANDA.arm_links)
+        >>> env, arm = scorer.scores(PANDA.frames(np.zeros((2, 7)))[:, :len(PANDA.link_names)])
+        >>> bool((env < 0).all() and (arm <= env).all())
+        True
+    """
+
+    grid: np.ndarray
+    spec: GridSpec
+    margin: float
+    spheres: SphereModel
+    truncation: float
+    env_links: tuple[int, ...]
+    arm_links: tuple[int, ...]
+
+    def scores(self, transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(whole-robot score (N,), arm score (N,)) from (N, L, 4, 4) link transforms: the max of
+        :func:`sphere_penetrations` over all scored spheres, and over the arm's (-inf without any)."""
+        pen, link = sphere_penetrations(self.grid, self.spec, transforms, self.margin, self.spheres, self.truncation,
+                                        links=self.env_links)
+        arm = np.isin(link, self.arm_links)
+        return pen.max(1), (pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf))

@@ -6,6 +6,13 @@ hash, builds a scene's BVHs once, and checks the configurations it is sent (it d
 itself: configurations are far smaller to send than link frames). Small batches are checked
 in the caller's process: below :data:`MIN_POOL_BATCH` the hand-off costs more than it saves.
 
+Three kinds of task: labels (self- and environment-collision flags, :meth:`CheckPool.submit`),
+a free mask (:meth:`CheckPool.submit_free`, :meth:`CollisionChecker.free`'s short cuts), and
+map mode's no-learning pool (:meth:`CheckPool.submit_uniform`): closed-form solutions at
+uniform q7 drawn, checked and, the free ones, scored by the image field
+(:class:`viik.env_score.FieldScorer`) and FK-checked for their pose error, all in the
+worker, so that only what is kept comes back and the serving process is free meanwhile.
+
 Example:
     >>> pool = CheckPool(processes=1)          # one process: checks run inline
     >>> self_hit, env_hit = pool.check(np.stack([PANDA.ready, PANDA.ready]), None, env=False)
@@ -21,17 +28,23 @@ import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 
 from viik.collision import CollisionChecker
+from viik.env_score import FieldScorer
+from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene, scene_hash
 
-__all__ = ["CheckPool", "shared_pool", "MIN_POOL_BATCH"]
+__all__ = ["CheckPool", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH", "MIN_POOL_UNIFORM"]
 
 #: Batches smaller than this are checked inline.
 MIN_POOL_BATCH = 256
+#: Uniform draws (map mode) from this many on go to the workers: drawing and scoring there too
+#: makes each task worth more than its hand-off.
+MIN_POOL_UNIFORM = 64
 _WORKER_CHECKERS = 8
 
 _checkers: OrderedDict = OrderedDict()
@@ -73,6 +86,65 @@ def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarr
     return labels.self_collision, labels.env_collision
 
 
+def _worker_free(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool) -> np.ndarray:
+    return _worker_checker(robot_name, key, scene_json).free(q, env=env)
+
+
+@dataclass
+class UniformBatch:
+    """Map mode's no-learning candidates for one target, after the exact checks: the free ones
+    (``q`` (k, dof)), their predicted scores (whole robot, arm; None without a field), pose
+    errors, and how many were checked."""
+
+    q: np.ndarray
+    env_score: np.ndarray | None
+    arm_env_score: np.ndarray | None
+    position_error_m: np.ndarray
+    angular_error_rad: np.ndarray
+    checked: int
+
+    @staticmethod
+    def concat(parts: list[UniformBatch]) -> UniformBatch:
+        def cat(name):
+            values = [getattr(p, name) for p in parts]
+            return None if values[0] is None else np.concatenate(values)
+        return UniformBatch(cat("q"), cat("env_score"), cat("arm_env_score"), cat("position_error_m"),
+                            cat("angular_error_rad"), sum(p.checked for p in parts))
+
+
+def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
+                  scorer: FieldScorer | None) -> UniformBatch:
+    """m exact solutions of T drawn uniformly over its solution set (the robot's
+    ``uniform_solutions``, else uniform seeds projected by its closed form), those inside
+    the joint-limit ``margin`` checked by :meth:`CollisionChecker.free`, and the free ones
+    FK-checked and scored: one task of map mode's uniform pool (no learning until scored)."""
+    rng = np.random.default_rng(seed)
+    sampler = robot.uniform_solutions()
+    if sampler is not None:
+        q = sampler(T, m, rng)
+    else:
+        seeds = rng.uniform(robot.lower, robot.upper, (m, robot.dof))
+        q, found = robot.closed_form()(T, seeds)
+        q = q[found]
+    if margin > 0:
+        q = q[((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)]
+    checked = len(q)
+    q = q[checker.free(q)] if checked else q
+    frames = robot.frames(q)
+    n_links = len(robot.link_names)
+    pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
+    env = arm = None
+    if scorer is not None:
+        env, arm = scorer.scores(frames[:, :n_links]) if len(q) else (np.zeros(0), np.zeros(0))
+    return UniformBatch(q, env, arm, pos, ang, checked)
+
+
+def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
+                    margin: float, scorer: FieldScorer | None) -> UniformBatch:
+    robot = robot_by_name(robot_name)
+    return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer)
+
+
 class CheckPool:
     """Self- and environment-collision checks of configuration batches over ``processes`` workers."""
 
@@ -105,11 +177,47 @@ class CheckPool:
         q = np.asarray(q, float)
         if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
             return _Pending(done=self._check_inline(q, scene, env, robot, None))
-        key = scene_hash(scene) if scene is not None else "none"
-        scene_json = scene.model_dump_json() if scene is not None else None
+        key, scene_json = self._scene_args(scene)
         parts = np.array_split(q, self.processes)
         futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
         return _Pending(futures=futures, env=env)
+
+    def submit_free(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA) -> _Pending:
+        """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
+        configuration's checks stop at its first contact)."""
+        q = np.asarray(q, float)
+        if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
+            from viik.inference.verify import checker_for, checker_lock
+
+            checker = checker_for(scene if env else None, robot)
+            with checker_lock(checker):
+                return _Pending(done=checker.free(q, env=env))
+        key, scene_json = self._scene_args(scene)
+        futures = [self._pool().submit(_worker_free, robot.name, key, scene_json, part, env)
+                   for part in np.array_split(q, self.processes)]
+        return _Pending(futures=futures, combine=np.concatenate)
+
+    def submit_uniform(self, T: np.ndarray, m: int, scene: Scene, robot: Robot, seed: int, margin: float = 0.0,
+                       scorer: FieldScorer | None = None) -> _Pending:
+        """Start :func:`uniform_batch` for m draws (split over the workers from
+        :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``); ``.result()`` is the
+        :class:`UniformBatch` of them all."""
+        T = np.asarray(T, float)
+        if self.processes <= 1 or m < MIN_POOL_UNIFORM or not _known(robot):
+            from viik.inference.verify import checker_for, checker_lock
+
+            checker = checker_for(scene, robot)
+            with checker_lock(checker):
+                return _Pending(done=uniform_batch(checker, robot, T, m, seed, margin, scorer))
+        key, scene_json = self._scene_args(scene)
+        sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
+        futures = [self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, size, seed + p, margin, scorer)
+                   for p, size in enumerate(sizes)]
+        return _Pending(futures=futures, combine=UniformBatch.concat)
+
+    @staticmethod
+    def _scene_args(scene: Scene | None) -> tuple[str, str | None]:
+        return (scene_hash(scene), scene.model_dump_json()) if scene is not None else ("none", None)
 
     def _check_inline(self, q, scene, env, robot, lock):
         from viik.inference.verify import checker_for, checker_lock
@@ -127,16 +235,20 @@ class CheckPool:
 
 
 class _Pending:
-    """Checks under way in the workers (or already done inline)."""
+    """Checks under way in the workers (or already done inline): ``combine`` joins the parts'
+    results; by default they are (self flags, env flags or None) pairs."""
 
-    def __init__(self, done=None, futures=None, env: bool = False) -> None:
-        self._done, self._futures, self._env = done, futures, env
+    def __init__(self, done=None, futures=None, env: bool = False, combine=None) -> None:
+        self._done, self._futures, self._env, self._combine = done, futures, env, combine
 
-    def result(self) -> tuple[np.ndarray, np.ndarray | None]:
+    def result(self):
         if self._done is None:
             results = [f.result() for f in self._futures]
-            self._done = (np.concatenate([r[0] for r in results]),
-                          np.concatenate([r[1] for r in results]) if self._env else None)
+            if self._combine is not None:
+                self._done = self._combine(results)
+            else:
+                self._done = (np.concatenate([r[0] for r in results]),
+                              np.concatenate([r[1] for r in results]) if self._env else None)
         return self._done
 
 

@@ -39,9 +39,9 @@ import numpy as np
 import onnxruntime as ort
 
 from viik.analytic_ik import reflect_into
-from viik.env_score import environment_scores, sphere_penetrations
+from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
-from viik.inference.check_pool import shared_pool
+from viik.inference.check_pool import UniformBatch, shared_pool
 from viik.inference.model_card import load_model_card
 from viik.refine import refine_samples
 from viik.scenes import Scene
@@ -291,6 +291,13 @@ class Engine:
         self._score(code, part, T_rows, s_env, timings)
         return part
 
+    def scorer(self, code: ImageCode) -> FieldScorer | None:
+        """The image set's field scorer (None for a model without a scene field)."""
+        if code.grid is None:
+            return None
+        return FieldScorer(code.grid, self.field_spec, self.env_margin, self.spheres, self.field_truncation,
+                           self.robot.env_links, self.robot.arm_links)
+
     def _score(self, code: ImageCode, part: PoseSolution, T_rows: np.ndarray, fallback_env: np.ndarray,
                timings: dict) -> None:
         """Pose errors and predicted environment scores (whole robot and arm) of ``part``'s
@@ -300,81 +307,66 @@ class Engine:
         n_links = self._n_links
         pos, ang = np.empty(len(q)), np.empty(len(q))
         env, arm_env = np.array(fallback_env, float), np.array(fallback_env, float)
-        arm = None
+        scorer = self.scorer(code)
         for i in range(0, len(q), ROW_CHUNK):
             frames = self.link_frames(q[i:i + ROW_CHUNK])
             pos[i:i + ROW_CHUNK], ang[i:i + ROW_CHUNK] = pose_errors(frames[:, n_links], T_rows[i:i + ROW_CHUNK])
-            if code.grid is not None:
-                pen, link = sphere_penetrations(code.grid, self.field_spec, frames[:, :n_links], self.env_margin,
-                                                self.spheres, self.field_truncation, links=self.robot.env_links)
-                arm = np.isin(link, self.robot.arm_links) if arm is None else arm
-                env[i:i + ROW_CHUNK] = pen.max(1)
-                arm_env[i:i + ROW_CHUNK] = pen[:, arm].max(1) if arm.any() else -np.inf
+            if scorer is not None:
+                env[i:i + ROW_CHUNK], arm_env[i:i + ROW_CHUNK] = scorer.scores(frames[:, :n_links])
         part.env_score, part.arm_env_score = env, arm_env
         part.position_error_m, part.angular_error_rad = pos, ang
-        part.env_probability = 1 / (1 + np.exp(-np.clip(env / self.env_probability_scale, -50, 50)))
+        part.env_probability = self._probability(env)
         timings["score"] += time.perf_counter() - t0
 
-    def _uniform_solution(self, code: ImageCode, q: np.ndarray, T: np.ndarray, timings: dict) -> PoseSolution:
-        """Kept uniform-q7 candidates as a result part: scored now, and -1 (free, exactly: they
-        were checked) in the flow-flag fields, since they have no raw flow sample."""
-        free = -np.ones(len(q))
-        part = PoseSolution(q, free.copy(), free.copy(), flow_env_score=free.copy())
-        self._score(code, part, np.broadcast_to(T, (len(q), 4, 4)), free, timings)
-        part.proposal = np.ones(len(q), bool)
+    def _probability(self, env: np.ndarray) -> np.ndarray:
+        return 1 / (1 + np.exp(-np.clip(env / self.env_probability_scale, -50, 50)))
+
+    def _uniform_part(self, batch: UniformBatch) -> PoseSolution:
+        """Kept uniform candidates (checked free and scored in the workers) as a result part.
+        They have no raw flow sample: their flow-flag fields hold -1, their exact label."""
+        n = len(batch.q)
+        free = -np.ones(n)
+        env = batch.env_score if batch.env_score is not None else free.copy()
+        arm = batch.arm_env_score if batch.arm_env_score is not None else free.copy()
+        part = PoseSolution(batch.q, free.copy(), env, flow_env_score=free.copy(), env_probability=self._probability(env),
+                            position_error_m=batch.position_error_m, angular_error_rad=batch.angular_error_rad,
+                            self_collision=np.zeros(n, bool), env_collision=np.zeros(n, bool), arm_env_score=arm)
+        part.proposal = np.ones(n, bool)
+        part.valid = (batch.position_error_m <= SOLUTION_POSITION_TOLERANCE_M) & \
+            (batch.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
         return part
 
+    def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene, rng, margin: float, timings: dict):
+        """Start one uniform-pool task (drawn, checked and scored in the workers)."""
+        seed = int(rng.integers(2**62))
+        t0 = time.perf_counter()
+        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code))
+        timings["verify"] += time.perf_counter() - t0
+        return pending
+
+    def _wait(self, pending, timings: dict):
+        t0 = time.perf_counter()
+        out = pending.result()
+        timings["verify"] += time.perf_counter() - t0
+        return out
+
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
-               timings: dict, inside_margin, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
+               timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
                drawn: list, accepted: list) -> None:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
-        exactly (one batch for all targets); their free rate says whether the flow is worth
-        running, and the free ones are kept."""
-        if not probe:
-            return
-        pools = []
-        for i in probe:
-            q = self._uniform_candidates(targets[i], PROBE_SIZE, rng)
-            pools.append(q[inside_margin(q)])
-        sizes = [len(q) for q in pools]
-        if not sum(sizes):
-            return
-        s_hit, e_hit = self._exact(np.concatenate(pools), scene, True, timings)
-        free_all = ~s_hit & ~e_hit
-        for i, q, free in zip(probe, pools, np.split(free_all, np.cumsum(sizes)[:-1])):
-            arm_checked[i][1] += len(q)
-            arm_free[i][1] += int(free.sum())
-            drawn[i] += len(q)
-            accepted[i] += int(free.sum())
-            keep = q[free][:n - have[i]]
-            if len(keep):
-                part = self._uniform_solution(code, keep, targets[i], timings)
-                part.self_collision = np.zeros(len(keep), bool)
-                part.env_collision = np.zeros(len(keep), bool)
-                part.valid = np.ones(len(keep), bool)
-                kept[i].append(part)
-                have[i] += len(keep)
-
-    def _uniform_candidates(self, T: np.ndarray, m: int, rng) -> np.ndarray:
-        """(m', dof) exact solutions of T with no learning (map mode's second pool): the robot's
-        uniform sampler over the solution set where it has one, else uniformly drawn seeds
-        projected by its closed form."""
-        if m <= 0:
-            return np.zeros((0, self.robot.dof))
-        sampler = self.robot.uniform_solutions()
-        if sampler is not None:
-            return sampler(T, m, rng)
-        seeds = rng.uniform(self.robot.lower, self.robot.upper, (m, self.robot.dof))
-        q, found = self.robot.closed_form()(T, seeds)
-        return q[found]
-
-    def _exact(self, q: np.ndarray, scene: Scene | None, env: bool, timings: dict) -> tuple[np.ndarray, np.ndarray | None]:
-        """Exact self-collision (always) and, when ``env``, FCL environment collision of (m, dof)
-        configurations, over the check pool's processes for large batches."""
-        t0 = time.perf_counter()
-        out = self.checks.check(q, scene, env, self.robot)
-        timings["verify" if env else "score"] += time.perf_counter() - t0
-        return out
+        exactly (and the free ones scored) in the workers, all targets' at once; their free
+        rate says whether the flow is worth running, and the free ones are kept."""
+        pendings = [self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings) for i in probe]
+        for i, pending in zip(probe, pendings):
+            batch = self._wait(pending, timings)
+            arm_checked[i][1] += batch.checked
+            arm_free[i][1] += len(batch.q)
+            drawn[i] += batch.checked
+            accepted[i] += len(batch.q)
+            keep = min(len(batch.q), n - have[i])
+            if keep:
+                kept[i].append(_select(self._uniform_part(batch), np.arange(keep)))
+                have[i] += keep
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
@@ -400,17 +392,19 @@ class Engine:
         Map mode (``collision_free_only`` with ``refine``, ``verify``, a scene and a closed
         form): a second pool of candidates comes from the closed form alone, drawn uniformly
         over the target's feasible (q7, branch) set (the robot's ``uniform_solutions``, else
-        uniform seeds projected), at about 3 us each against about 45 us for a flow candidate
-        (sampling, refinement, scores); they are made lazily, as the checks ask for them.
-        A probe of PROBE_SIZE uniform candidates is checked first: at PROBE_ALL_FREE or more
-        free, the flow is not run for that target (a prior has nothing to save). Otherwise
-        the first round asks the flow for half the need, and later rounds for 90 % while its
-        checked candidates are the more often free (Laplace-smoothed ``(free + 1) /
-        (checked + 2)``), a tenth when they are not. Each chunk of exact checks is taken from
-        the pool more often free so far (each pool once first), and a round ends when the
-        better pool is used up, so the next draws more of it. A kept uniform candidate is
-        scored then; having no raw flow sample, its flow-flag fields hold -1, its exact label,
-        and ``proposal`` says which pool it came from.
+        uniform seeds projected), at about 5 us each against about 45 us for a flow candidate
+        (sampling, refinement, scores). Uniform candidates are drawn, checked and, the free
+        ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
+        time as the checks ask for them; one chunk starts before the flow samples, so the
+        workers check while this process samples. A probe of PROBE_SIZE uniform candidates
+        is checked first: at PROBE_ALL_FREE or more free, the flow is not run for that
+        target (a prior has nothing to save). Otherwise the first round asks the flow for
+        half the need, and later rounds for 90 % while its checked candidates are the more
+        often free (Laplace-smoothed ``(free + 1) / (checked + 2)``), a tenth when they are
+        not. Each chunk of exact checks is taken from the pool more often free so far (each
+        pool once first), and a round ends when the better pool is used up, so the next
+        draws more of it. A kept uniform candidate has no raw flow sample: its flow-flag
+        fields hold -1, its exact label, and ``proposal`` says which pool it came from.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks): what
@@ -458,7 +452,7 @@ class Engine:
                 break
             if map_mode:
                 self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng, timings,
-                            inside_margin, arm_checked, arm_free, kept, have, drawn, accepted)
+                            margin, arm_checked, arm_free, kept, have, drawn, accepted)
                 todo = [i for i in todo if have[i] < n]
                 if not todo:
                     break
@@ -486,6 +480,21 @@ class Engine:
                         size = max(32, int(0.1 * shortfall))
                     uniform_sizes.append(int(min(10000, 64 + 1.25 * shortfall / max(seen[1], 0.02))))
                 sizes.append(size)
+            prefetch: dict = {}
+            if map_mode:
+                # While this process samples the flow, the workers would idle: start a uniform
+                # chunk for each target the flow runs for (its free ones are kept like any other),
+                # about as long for the workers as the flow's candidates take here (~40 us each),
+                # so that it fills idle time rather than taking a core from the flow.
+                for j, i in enumerate(todo):
+                    rate_u = arm_free[i][1] / max(arm_checked[i][1], 1)
+                    m = int(min(uniform_sizes[j], ROW_CHUNK, sizes[j],
+                                0.5 * 1.05 * (n - have[i]) / max(rate_u, 0.05)))
+                    rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
+                    # Not where the flow has already shown itself the better pool: the chunk would be wasted.
+                    if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
+                        prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings), m)
+                        uniform_sizes[j] -= m
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
             refine_rows = np.array([refine and reach[i] is not False for i in todo])[owner]
@@ -544,18 +553,24 @@ class Engine:
                         possible &= on_target
                     possible &= inside_margin(sub.configurations)
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
-                    pools = [[sub.configurations, order]]
-                    budget = 0
-                    if map_mode:
-                        # Uniform candidates are made as the checks ask for them, a chunk at a time.
-                        pools.append([np.zeros((0, self.robot.dof)), np.zeros(0, int)])
-                        budget = uniform_sizes[j]
-                    free_found = [[] for _ in pools]
-                    used, checked = [0] * len(pools), 0
-                    uniform_scored: list[PoseSolution] = []
+                    # Two pools in map mode: the flow's candidates (indices into sub, best predicted
+                    # first) and uniform ones, drawn, checked and scored in the workers as asked for.
+                    budget = uniform_sizes[j] if map_mode else 0
+                    flow_free: list[int] = []
+                    uniform_kept: list[UniformBatch] = []
+                    used, checked, n_uniform, uniform_drawn = 0, 0, 0, 0
+                    if i in prefetch:
+                        pending, m = prefetch.pop(i)
+                        batch = self._wait(pending, timings)
+                        uniform_kept.append(batch)
+                        uniform_drawn += m
+                        n_uniform += len(batch.q)
+                        checked += batch.checked
+                        arm_checked[i][1] += batch.checked
+                        arm_free[i][1] += len(batch.q)
 
-                    while sum(map(len, free_found)) < shortfall:
-                        left = [k for k in range(len(pools)) if used[k] < len(pools[k][1]) or (k == 1 and budget > 0)]
+                    while len(flow_free) + n_uniform < shortfall:
+                        left = ([0] if used < len(order) else []) + ([1] if budget > 0 else [])
                         if not left:
                             break
                         if checked and expired():
@@ -571,57 +586,46 @@ class Engine:
                             break
                         # Best predicted first: most of the first chunk is free, so ask for little more
                         # than the shortfall; later chunks grow with what the first ones showed.
-                        need = shortfall - sum(map(len, free_found))
+                        need = shortfall - len(flow_free) - n_uniform
                         rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
                         size = min(ROW_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))   # a bounded batch
-                        if k == 1 and used[1] + size > len(pools[1][1]) and budget > 0:
-                            more = self._uniform_candidates(targets[i], min(budget, max(size, 256)), rng)
-                            budget -= min(budget, max(size, 256))
-                            more = more[inside_margin(more)]
-                            pools[1][0] = np.concatenate([pools[1][0], more])
-                            pools[1][1] = np.arange(len(pools[1][0]))
-                        candidates, pool_order = pools[k]
-                        chunk = pool_order[used[k]:used[k] + size]
-                        used[k] += len(chunk)
-                        checked += len(chunk)
-                        pending = self.checks.submit(candidates[chunk], scene, exact_env, self.robot)
-                        # Uniform candidates that are mostly free are scored while the workers check
-                        # them (this process would only wait); others once kept, since scoring the
-                        # colliding ones would take CPU from the checks.
-                        speculate = k == 1 and rates[1] >= 0.8
-                        if speculate:
-                            scored = self._uniform_solution(code, candidates[chunk], targets[i], timings)
-                        t0 = time.perf_counter()
-                        s_hit, e_hit = pending.result()
-                        timings["verify" if exact_env else "score"] += time.perf_counter() - t0
-                        free = ~s_hit if e_hit is None else ~s_hit & ~e_hit
-                        free_found[k] += list(chunk[free])
-                        if speculate:
-                            uniform_scored.append(_select(scored, np.flatnonzero(free)))
-                        elif k == 1 and free.any():
-                            uniform_scored.append(self._uniform_solution(code, candidates[chunk[free]], targets[i],
-                                                                         timings))
-                        arm_checked[i][k] += len(chunk)
-                        arm_free[i][k] += int(free.sum())
+                        if k == 0:
+                            chunk = order[used:used + size]
+                            used += len(chunk)
+                            pending = self.checks.submit_free(sub.configurations[chunk], scene, exact_env, self.robot)
+                            free = self._wait(pending, timings)
+                            flow_free += list(chunk[free])
+                            n_checked, n_free = len(chunk), int(free.sum())
+                        else:
+                            m = min(budget, size)
+                            budget -= m
+                            batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings), timings)
+                            uniform_kept.append(batch)
+                            uniform_drawn += m
+                            n_checked, n_free = batch.checked, len(batch.q)
+                            n_uniform += n_free
+                        checked += n_checked
+                        arm_checked[i][k] += n_checked
+                        arm_free[i][k] += n_free
                     # The round's keepable count, estimated from the share of the checked that were free.
-                    total = sum(len(o) for _, o in pools)
-                    found_now = sum(map(len, free_found))
+                    total = len(order) + uniform_drawn
+                    found_now = len(flow_free) + n_uniform
                     accepted[i] += int(round(total * found_now / checked)) if checked else 0
-                    take_flow = np.array(free_found[0][:shortfall], int)
+                    take_flow = np.array(flow_free[:shortfall], int)
                     sub = _select(sub, take_flow)
                     on_target = on_target[take_flow]
+                    sub.self_collision = np.zeros(len(take_flow), bool)
+                    sub.env_collision = np.zeros(len(take_flow), bool) if exact_env else None
                     if map_mode:
                         sub.proposal = np.zeros(len(take_flow), bool)
-                        extra = min(len(free_found[1]), shortfall - len(take_flow))
+                        extra = min(n_uniform, shortfall - len(take_flow))
                         if extra > 0:
-                            kept_uniform = _select(_concat(uniform_scored), np.arange(extra))
-                            kept_uniform.proposal = np.ones(extra, bool)
+                            kept_uniform = _select(self._uniform_part(UniformBatch.concat(uniform_kept)),
+                                                   np.arange(extra))
                             sub = _concat([sub, kept_uniform])
-                            on_target = np.concatenate([on_target, np.ones(extra, bool)])
-                        drawn[i] += len(pools[1][0])
+                            on_target = np.concatenate([on_target, kept_uniform.valid])
+                        drawn[i] += uniform_drawn
                     take = np.arange(len(sub.configurations))
-                    sub.self_collision = np.zeros(len(take), bool)
-                    sub.env_collision = np.zeros(len(take), bool) if exact_env else None
                     if on_target_needed and len(rows) and not any_on_target:
                         stop[i] = True   # refinement reached the target nowhere: more rounds cannot help
                 drawn[i] += len(rows)
@@ -656,6 +660,8 @@ class Engine:
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
+#: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
+MIN_PREFETCH = 64
 
 #: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
 #: solutions, and how far past its deadline a request can run (about 0.1 s of work per batch).
