@@ -7,12 +7,12 @@ FCL BVH model. A configuration is checked in two stages:
 1. a vectorised broad phase over all N configurations at once: bounding spheres of the
    links (fixed in the link frame) against each other and against the obstacles' world
    axis-aligned boxes;
-2. for link-primitive pairs that survive, witness points: a few dozen of the link mesh's own
+2. for link-primitive pairs that survive, witness points: 24 of the link mesh's own
    vertices (farthest-point sampled) tested against the obstacle's exact signed distance
    (:mod:`viik.sdf`). A vertex inside the obstacle is a point of a triangle inside it, so FCL's
    narrow phase would report that contact: the pair is decided without calling it. Most
-   colliding configurations are decided here (about 90 % of colliding pairs on the benchmark's
-   hard targets);
+   deeply colliding configurations are decided here (a test checks that the witnesses decide
+   a good share and never claim a contact FCL does not see);
 3. an exact FCL narrow phase only for the pairs still open, link objects placed with
    ``setTransform`` and pairs checked one by one (python-fcl's broad-phase managers call
    back into Python per pair and are slower).
@@ -62,7 +62,7 @@ ENV_LINKS = PANDA.env_links
 #: Witness points per link (mesh vertices, farthest-point sampled), and how deep inside an
 #: obstacle one must lie to count (metres): far above FCL's numerical tolerance, so a witness
 #: never reports a contact FCL would not.
-WITNESS_POINTS = int(os.environ.get('WP', 48))
+WITNESS_POINTS = 24
 WITNESS_DEPTH_M = 1e-5
 
 #: Added to every sphere radius in the broad phase: the spheres cover the surface samples
