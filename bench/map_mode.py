@@ -10,6 +10,10 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
     exact checks in random order until K are free (checked in chunks, as viik does), in
     one process; (b2) the same with the checks over the same two worker processes viik
     uses, to separate what the prior buys from what the parallel checks buy.
+(b3) the strongest no-learning route here: (b2) with viik's exact self-collision screen, i.e.
+    closed-form solutions drawn from the sweep's cells (at most 0.05 rad of q7 on one branch)
+    weighted by whether the cell's centre configuration self-collides (exact, FCL; it needs no
+    map), checked on two processes: what viik's guided pool does without the image field.
 (c) TRAC-IK (pytracik: Speed, 5 ms, eps 1e-3, one random seed per solution) + the same
     exact checks, one thread, until K are free.
 
@@ -32,11 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.analytic_ik import analytic_ik, feasible_q7
+from viik import analytic_ik as closed_form
+from viik.analytic_ik import analytic_ik, cell_solutions, feasible_q7, sweep_cells
 from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
 from viik.geometry import matrix_to_quaternion
 from viik.inference.check_pool import CheckPool
+from viik.inference.engine import GUIDE_SELF_FLOOR
 from viik.robot import PANDA, URDF_PATH
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell, load_scene
 from viik.server_process import ServerProcess
@@ -80,6 +86,25 @@ def _closed_form_route(T: np.ndarray, k: int, check, rng: np.random.Generator) -
             i += len(chunk)
             checked += len(chunk)
             free.append(chunk[check(chunk)])
+    return np.concatenate(free)[:k], checked
+
+
+def _screened_route(T: np.ndarray, k: int, check, self_checker: CollisionChecker,
+                    rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """(k free goals, candidates checked): route (b3), the sweep's cells weighted by exact
+    self-collision at their centres (no map, no learning), drawn and checked in chunks."""
+    first, last, branch = sweep_cells(T)
+    _, solutions, _ = feasible_q7(T)
+    centre = solutions[(first + last) // 2, branch]
+    weight = (last - first + 1) * np.where(self_checker.free(centre, env=False), 1.0, GUIDE_SELF_FLOOR)
+    free, checked, rate = [], 0, 0.95
+    while sum(len(f) for f in free) < k and checked < 100 * k:
+        need = k - sum(len(f) for f in free)
+        chunk = cell_solutions(T, max(64, int(1.05 * need / max(rate, 0.05))), rng, first, last, branch, weight)
+        mask = check(chunk)
+        checked += len(chunk)
+        free.append(chunk[mask])
+        rate = sum(len(f) for f in free) / checked
     return np.concatenate(free)[:k], checked
 
 
@@ -174,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.hard:
                 label = f"{label}, hard"
             checker = CollisionChecker(scene)
+            self_checker = CollisionChecker(None)
 
             def check_one(q, checker=checker):
                 return checker.free(q)
@@ -212,22 +238,28 @@ def main(argv: list[str] | None = None) -> int:
                     t0 = time.perf_counter()
                     q_b2, _ = _closed_form_route(T, k, check_pool, np.random.default_rng(t))
                     t_b2 = time.perf_counter() - t0
+                    closed_form._sweep.cache_clear()           # (b3) pays for its own sweep, as viik does
+                    t0 = time.perf_counter()
+                    q_b3, checked_b3 = _screened_route(T, k, check_pool, self_checker, np.random.default_rng(t))
+                    t_b3 = time.perf_counter() - t0
                     t0 = time.perf_counter()
                     q_c, calls_c, checked_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t))
                     t_c = time.perf_counter() - t0
                     row = {"scene": label, "target": t, "k": k, "free_share": _free_share(T, checker),
                            "viik_s": t_viik, "viik_found": res["found"],
                            "viik_status": res["status"], "closed_form_s": t_b, "closed_form_checked": checked_b,
-                           "closed_form_pool_s": t_b2, "trac_ik_s": t_c, "trac_ik_found": len(q_c),
+                           "closed_form_pool_s": t_b2, "screened_pool_s": t_b3, "screened_checked": checked_b3,
+                           "trac_ik_s": t_c, "trac_ik_found": len(q_c),
                            "trac_ik_calls": calls_c, "reference_cells": len(reference),
                            "viik_server_ms": res["timings_ms"]}
                     if k == max(KS) and reference:
                         q_a = np.asarray(res["configurations"])
-                        for name, q in (("viik", q_a), ("closed_form", q_b), ("trac_ik", q_c)):
+                        for name, q in (("viik", q_a), ("closed_form", q_b), ("screened", q_b3), ("trac_ik", q_c)):
                             row[f"{name}_coverage"] = len(_cells(T, q) & reference) / len(reference)
                     rows.append(row)
                     print(f"{label:28} target {t} K={k:5d}: viik {1000 * t_viik:7.1f} ms ({res['found']} {res['status']})"
                           f"  closed form {1000 * t_b:7.1f} ms ({checked_b} checked), with pool {1000 * t_b2:7.1f} ms"
+                          f"  screened {1000 * t_b3:7.1f} ms ({checked_b3})"
                           f"  TRAC-IK {1000 * t_c:8.1f} ms ({len(q_c)})", flush=True)
                     if k == max(KS):
                         print("    viik server ms:", {key: round(v, 1) for key, v in res["timings_ms"].items()})
@@ -246,10 +278,10 @@ def _summary(rows: list[dict]) -> dict:
         for k in KS:
             sel = [r for r in rows if r["scene"] == scene and r["k"] == k]
             entry = {name: float(np.median([r[f"{name}_s"] for r in sel])) * 1000
-                     for name in ("viik", "closed_form", "closed_form_pool", "trac_ik")}
+                     for name in ("viik", "closed_form", "closed_form_pool", "screened_pool", "trac_ik")}
             entry = {f"{name}_ms": v for name, v in entry.items()}
             entry["all_found"] = all(r["viik_found"] == k for r in sel)
-            for name in ("viik", "closed_form", "trac_ik"):
+            for name in ("viik", "closed_form", "screened", "trac_ik"):
                 cov = [r[f"{name}_coverage"] for r in sel if f"{name}_coverage" in r]
                 if cov:
                     entry[f"{name}_coverage_pct"] = 100 * float(np.mean(cov))
@@ -267,6 +299,7 @@ def _figure(summary: dict, path: Path) -> None:
     for ax, (scene, entry) in zip(np.atleast_1d(axes), summary.items()):
         for name, style, label in (("viik", "o-", "(a) viik, HTTP"), ("closed_form", "s--", "(b) closed form + FCL"),
                                    ("closed_form_pool", "s:", "(b2) closed form + FCL, 2 processes"),
+                                   ("screened_pool", "d:", "(b3) (b2) + self-collision screen"),
                                    ("trac_ik", "^-.", "(c) TRAC-IK + FCL")):
             ax.plot(KS, [entry[str(k)][f"{name}_ms"] for k in KS], style, label=label)
         ax.set_xscale("log")

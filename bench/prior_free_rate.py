@@ -2,9 +2,16 @@
 
 For each hard target of ``bench.map_mode --hard`` (solution sets 2-50 % free; env-1, env-5
 and the unseen workcell, 5 targets each): the free rate (FCL, self + environment) of 2000
-flow samples projected by the closed form, of their best-scored half (by the predicted
-environment score from the images), and of 2000 closed-form solutions at uniform q7.
-In-process, shipped model. docs/benchmarks.md, "Why the prior does not pay yet".
+each of
+- closed-form solutions at uniform q7 (route (b), no learning);
+- closed-form solutions from the sweep's cells weighted by exact self-collision at their
+  centres alone (no map, no learning: route (b3));
+- map mode's guided pool: the same cells weighted by the image field's predicted arm score
+  as well (:meth:`viik.inference.Engine._guided_cells`);
+- the guided pool's weights with the field alone (no self-collision screen);
+- flow samples projected by the closed form, and their best-scored half (by the predicted
+  environment score from the images).
+In-process, shipped model. docs/benchmarks.md, "Where the prior helps".
 
 Run: ``python -m bench.prior_free_rate``.
 """
@@ -14,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from bench.map_mode import _targets
-from viik.analytic_ik import analytic_ik
+from viik.analytic_ik import analytic_ik, cell_solutions
 from viik.free_state import is_free
 from viik.inference import Engine
 from viik.refine import refine_samples
@@ -27,7 +34,8 @@ def main() -> int:
     engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=1)
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))
-    print(f"{'scene':16} {'target':>6} {'uniform q7':>11} {'flow':>6} {'flow, best half':>16}")
+    print(f"{'scene':16} {'target':>6} {'uniform q7':>11} {'self-screened':>14} {'guided':>7} {'field only':>11} "
+          f"{'flow':>6} {'flow, best half':>16}")
     for label, scene in scenes:
         robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
         views = render_views(scene, robot_q)
@@ -41,8 +49,12 @@ def main() -> int:
             q7 = np.random.default_rng(2).uniform(engine.robot.lower[6], engine.robot.upper[6], 4000)
             solutions, valid = analytic_ik(np.broadcast_to(T, (4000, 4, 4)), q7)
             uniform_free = is_free(scene, solutions[valid][:2000])
-            print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {flow_free.mean():>6.2f} "
-                  f"{flow_free[best].mean():>16.2f}")
+            variants = [engine._guided_cells(code, T, {"score": 0.0}, field=f, self_screen=sc)
+                        for f, sc in ((False, True), (True, True), (True, False))]
+            rates = [is_free(scene, cell_solutions(T, 2000, np.random.default_rng(3), *cells)).mean()
+                     for cells in variants]
+            print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {rates[0]:>14.2f} {rates[1]:>7.2f} {rates[2]:>11.2f} "
+                  f"{flow_free.mean():>6.2f} {flow_free[best].mean():>16.2f}")
     return 0
 
 

@@ -100,10 +100,12 @@ class PoseResult(BaseModel):
     found: int = Field(description="how many returned configurations are valid")
     distance_to_seed: list[float] | None = Field(
         None, description="with seed_configuration: ||q - seed||_2 of each configuration, radians")
-    proposal: list[Literal["flow", "uniform_q7"]] | None = Field(
+    proposal: list[Literal["flow", "uniform_q7", "guided_q7"]] | None = Field(
         None, description="map mode (collision_free_only, refine, verify and a scene): where each configuration came "
-                          "from, the flow or the closed form at a uniformly drawn q7. A uniform_q7 one has no raw flow "
-                          "sample: its self_collision_score and flow_env_collision_score are -1, its exact (free) label")
+                          "from: the flow; the closed form at a uniformly drawn q7; or the closed form at a q7 drawn "
+                          "from cells of the solution set weighted by the image field's predicted arm score and exact "
+                          "self-collision (guided_q7). A uniform_q7 or guided_q7 one has no raw flow sample: its "
+                          "self_collision_score and flow_env_collision_score are -1, its exact (free) label")
 
 
 class Timings(BaseModel):

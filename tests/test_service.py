@@ -128,11 +128,11 @@ def test_collision_free_only_returns_only_free_solutions(engine, images):
     assert not any(r["self_collision"]) and not any(r["env_collision"])
     # with a scene the exact checks decide: the scores only order the flow's candidates
     proposal = r["proposal"]
-    assert len(proposal) == len(r["configurations"]) and set(proposal) <= {"flow", "uniform_q7"}
+    assert len(proposal) == len(r["configurations"]) and set(proposal) <= {"flow", "uniform_q7", "guided_q7"}
     flow = [e for e, p in zip(r["env_collision_score"], proposal) if p == "flow"]
     assert flow == sorted(flow)
     for i, p in enumerate(proposal):   # no raw flow sample: the exact (free) label in the flag fields
-        if p == "uniform_q7":
+        if p != "flow":
             assert r["self_collision_score"][i] == -1 and r["flow_env_collision_score"][i] == -1
     assert all(r["valid"]) and max(r["position_error_m"]) <= 1e-3
 
@@ -446,16 +446,17 @@ def test_head_on_the_health_routes(engine):
         assert r.status_code == 200 and r.content == b"", path
 
 
-def test_map_mode_mixes_flow_and_uniform_q7_candidates_all_verified(engine, images, monkeypatch):
+def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, images, monkeypatch):
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker
 
-    # Never skip the flow (the probe's threshold above any rate): both pools are used.
+    # Never skip the flow (the probe's threshold above any rate): the probe's uniform candidates,
+    # then the flow's and the guided pool's.
     monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
                                                     verify=True, scene_id="env-8", seed=4)).json()["results"][0]
     assert r["status"] == "ok" and r["found"] == 200
-    assert {"flow", "uniform_q7"} == set(r["proposal"])
+    assert {"flow", "uniform_q7", "guided_q7"} == set(r["proposal"])
     q = np.asarray(r["configurations"])
     labels = CollisionChecker(load_scene("env-8")).check(q)
     assert not labels.self_collision.any() and not labels.env_collision.any()

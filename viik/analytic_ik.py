@@ -27,6 +27,7 @@ import numpy as np
 from viik.robot import JOINT_LOWER, JOINT_UPPER
 
 __all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reachable", "uniform_solutions", "reflect_into",
+           "sweep_grid", "sweep_cells", "cell_solutions",
            "Q7_SWEEP_STEP"]
 
 D1, D3, D5, A3, A6, D_FLANGE, TCP_OFFSET = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107, 0.1034
@@ -149,11 +150,16 @@ def feasible_q7(T_tcp: np.ndarray, step: float = Q7_SWEEP_STEP) -> tuple[np.ndar
     return _sweep(T.tobytes(), float(step))
 
 
+def sweep_grid(step: float = Q7_SWEEP_STEP) -> np.ndarray:
+    """The q7 values of the dense sweep (:func:`feasible_q7`): joint 7's range, ``step`` apart."""
+    lo, hi = JOINT_LOWER[6], JOINT_UPPER[6]
+    return np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
+
+
 @functools.lru_cache(maxsize=32)
 def _sweep(T_bytes: bytes, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     T_tcp = np.frombuffer(T_bytes, dtype=float).reshape(4, 4)
-    lo, hi = JOINT_LOWER[6], JOINT_UPPER[6]
-    q7 = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
+    q7 = sweep_grid(step)
     solutions, valid = analytic_ik(np.broadcast_to(np.asarray(T_tcp, float), (len(q7), 4, 4)), q7)
     for a in (q7, solutions, valid):
         a.setflags(write=False)   # shared through the cache
@@ -214,6 +220,64 @@ def _uniform_from_sweep(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> 
     out = solutions[k, b].copy()
     good = ok[rows, b]
     out[good] = exact[rows, b][good]
+    return out
+
+
+def sweep_cells(T_tcp: np.ndarray, width: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cells tiling one target's feasible (q7, branch) set: each branch's runs of feasible
+    points of the dense sweep (:func:`feasible_q7`) cut into pieces at most ``width`` rad wide.
+    Returns (first sweep index, last sweep index, branch), one entry per cell; a narrow band
+    is one cell of its own, so every feasible band has at least one.
+
+    Example:
+        >>> from viik.robot import PANDA
+        >>> lo, hi, branch = sweep_cells(PANDA.tcp_transform(PANDA.ready[None])[0])
+        >>> bool(len(lo) > 0 and (hi >= lo).all() and ((hi - lo) * Q7_SWEEP_STEP <= 0.05).all())
+        True
+    """
+    _, _, valid = feasible_q7(T_tcp)
+    per_cell = max(1, int(width / Q7_SWEEP_STEP))
+    first, last, branches = [], [], []
+    for b in range(valid.shape[1]):
+        ks = np.flatnonzero(valid[:, b])
+        if not len(ks):
+            continue
+        run_start = np.maximum.accumulate(np.where(np.diff(ks, prepend=ks[0] - 2) > 1, ks, 0))
+        cell = np.concatenate([[True], (np.diff(ks) > 1) | (np.diff((ks - run_start) // per_cell) != 0)])
+        starts = np.flatnonzero(cell)
+        ends = np.append(starts[1:], len(ks)) - 1
+        first.append(ks[starts])
+        last.append(ks[ends])
+        branches.append(np.full(len(starts), b))
+    if not first:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0, int)
+    return np.concatenate(first), np.concatenate(last), np.concatenate(branches)
+
+
+def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: np.ndarray, last: np.ndarray,
+                   branch: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(m, 7) exact solutions of one TCP target (4, 4) drawn from :func:`sweep_cells` cells with
+    probabilities ``p``: a sweep point drawn uniformly in the cell, its q7 jittered within the
+    grid step and solved on the cell's branch (the grid point's own solution where the jitter
+    leaves the band). With ``p`` proportional to the cells' widths this is
+    :func:`uniform_solutions`' distribution; map mode weights it by predictions.
+    """
+    if m <= 0 or not len(p):
+        return np.zeros((0, 7))
+    T = np.asarray(T_tcp, float)
+    q7 = sweep_grid()
+    step = q7[1] - q7[0]
+    pick = rng.choice(len(p), size=m, p=p / p.sum())
+    k = rng.integers(first[pick], last[pick] + 1)
+    b = branch[pick]
+    rows = np.arange(m)
+    jittered = np.clip(q7[k] + rng.uniform(-step / 2, step / 2, m), JOINT_LOWER[6], JOINT_UPPER[6])
+    exact, ok = analytic_ik(np.broadcast_to(T, (m, 4, 4)), jittered)
+    out = exact[rows, b]
+    bad = np.flatnonzero(~ok[rows, b])
+    if len(bad):
+        grid, _ = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)), q7[k[bad]])
+        out[bad] = grid[np.arange(len(bad)), b[bad]]
     return out
 
 

@@ -412,13 +412,14 @@ class CollisionChecker:
         return CollisionLabels(self.self_collision_from_transforms(transforms, q, centres), env_flags)
 
 
-    def free(self, q: np.ndarray, env: bool = True) -> np.ndarray:
+    def free(self, q: np.ndarray, env: bool = True, transforms: np.ndarray | None = None) -> np.ndarray:
         """(N,) True where a configuration is free of self- and (with a scene, unless ``env`` is
         False) environment collision: the same verdict as :meth:`check`, cheaper.
 
         Each stage runs only on the configurations not yet decided: the environment's broad
         phase and witness points (most colliding ones end there), then self-collision, then
-        the environment's FCL narrow phase.
+        the environment's FCL narrow phase. ``transforms`` (N, L, 4, 4), the link frames when
+        the caller has them, skips FK.
 
         Example:
             >>> from viik.robot import PANDA
@@ -426,7 +427,7 @@ class CollisionChecker:
             [True]
         """
         q = np.asarray(q, float)
-        transforms = self.link_transforms(q)
+        transforms = self.link_transforms(q) if transforms is None else transforms
         centres = self.sphere_centres(transforms)
         with_env = env and self.scene is not None and bool(self._obstacles)
         near = self._env_candidates(transforms, centres) if with_env else None

@@ -12,6 +12,7 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
+from viik.inference.engine import PROPOSALS
 from viik.service.deps import SolveInput, get_engine, get_metrics, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse
 
@@ -57,7 +58,7 @@ def _result(s, options) -> dict:
         item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
         item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
     if s.proposal is not None:
-        item["proposal"] = ["uniform_q7" if u else "flow" for u in s.proposal.tolist()]
+        item["proposal"] = [PROPOSALS[k] for k in s.proposal.tolist()]
     if s.distance_to_seed is not None:
         item["distance_to_seed"] = np.round(s.distance_to_seed, 7).tolist()
     if options.verify:

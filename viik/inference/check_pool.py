@@ -113,14 +113,20 @@ class UniformBatch:
 
 
 def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
-                  scorer: FieldScorer | None) -> UniformBatch:
+                  scorer: FieldScorer | None, cells: tuple | None = None) -> UniformBatch:
     """m exact solutions of T drawn uniformly over its solution set (the robot's
-    ``uniform_solutions``, else uniform seeds projected by its closed form), those inside
-    the joint-limit ``margin`` checked by :meth:`CollisionChecker.free`, and the free ones
-    FK-checked and scored: one task of map mode's uniform pool (no learning until scored)."""
+    ``uniform_solutions``, else uniform seeds projected by its closed form) or, with
+    ``cells`` (first, last, branch, weight; :func:`viik.analytic_ik.sweep_cells`), from those
+    cells by weight; those inside the joint-limit ``margin`` checked by
+    :meth:`CollisionChecker.free`, and the free ones FK-checked and scored: one task of map
+    mode's closed-form pool."""
     rng = np.random.default_rng(seed)
     sampler = robot.uniform_solutions()
-    if sampler is not None:
+    if cells is not None:
+        from viik.analytic_ik import cell_solutions
+
+        q = cell_solutions(T, m, rng, *cells)
+    elif sampler is not None:
         q = sampler(T, m, rng)
     else:
         seeds = rng.uniform(robot.lower, robot.upper, (m, robot.dof))
@@ -129,9 +135,11 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     if margin > 0:
         q = q[((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)]
     checked = len(q)
-    q = q[checker.free(q)] if checked else q
-    frames = robot.frames(q)
     n_links = len(robot.link_names)
+    frames = robot.frames(q)                  # once: for the checks, the pose errors and the scores
+    if checked:
+        free = checker.free(q, transforms=frames[:, :n_links])
+        q, frames = q[free], frames[free]
     pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
     env = arm = None
     if scorer is not None:
@@ -140,9 +148,9 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
 
 
 def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
-                    margin: float, scorer: FieldScorer | None) -> UniformBatch:
+                    margin: float, scorer: FieldScorer | None, cells: tuple | None) -> UniformBatch:
     robot = robot_by_name(robot_name)
-    return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer)
+    return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells)
 
 
 class CheckPool:
@@ -198,7 +206,7 @@ class CheckPool:
         return _Pending(futures=futures, combine=np.concatenate)
 
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene, robot: Robot, seed: int, margin: float = 0.0,
-                       scorer: FieldScorer | None = None) -> _Pending:
+                       scorer: FieldScorer | None = None, cells: tuple | None = None) -> _Pending:
         """Start :func:`uniform_batch` for m draws (split over the workers from
         :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``); ``.result()`` is the
         :class:`UniformBatch` of them all."""
@@ -208,11 +216,11 @@ class CheckPool:
 
             checker = checker_for(scene, robot)
             with checker_lock(checker):
-                return _Pending(done=uniform_batch(checker, robot, T, m, seed, margin, scorer))
+                return _Pending(done=uniform_batch(checker, robot, T, m, seed, margin, scorer, cells))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
-        futures = [self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, size, seed + p, margin, scorer)
-                   for p, size in enumerate(sizes)]
+        futures = [self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, size, seed + p, margin, scorer,
+                                       cells) for p, size in enumerate(sizes)]
         return _Pending(futures=futures, combine=UniformBatch.concat)
 
     @staticmethod

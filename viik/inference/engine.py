@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from viik.analytic_ik import reflect_into
+from viik.analytic_ik import feasible_q7, reflect_into, sweep_cells
 from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
 from viik.inference.check_pool import UniformBatch, shared_pool
@@ -127,7 +127,7 @@ class PoseSolution:
     arm_env_score: np.ndarray | None = None    # (n,) the env score of links 1-6 alone
     valid: np.ndarray | None = None            # (n,) on target, self-free and, where checked, env-free
     distance_to_seed: np.ndarray | None = None  # (n,) ||q - seed||_2 when a seed configuration was given
-    proposal: np.ndarray | None = None         # (n,) map mode: True where drawn at uniform q7, not by the flow
+    proposal: np.ndarray | None = None         # (n,) map mode: PROPOSALS index (flow, uniform_q7, guided_q7)
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
     drawn: int = 0                             # samples drawn over all rounds
@@ -321,7 +321,7 @@ class Engine:
     def _probability(self, env: np.ndarray) -> np.ndarray:
         return 1 / (1 + np.exp(-np.clip(env / self.env_probability_scale, -50, 50)))
 
-    def _uniform_part(self, batch: UniformBatch) -> PoseSolution:
+    def _uniform_part(self, batch: UniformBatch, kind: int = 1) -> PoseSolution:
         """Kept uniform candidates (checked free and scored in the workers) as a result part.
         They have no raw flow sample: their flow-flag fields hold -1, their exact label."""
         n = len(batch.q)
@@ -331,18 +331,64 @@ class Engine:
         part = PoseSolution(batch.q, free.copy(), env, flow_env_score=free.copy(), env_probability=self._probability(env),
                             position_error_m=batch.position_error_m, angular_error_rad=batch.angular_error_rad,
                             self_collision=np.zeros(n, bool), env_collision=np.zeros(n, bool), arm_env_score=arm)
-        part.proposal = np.ones(n, bool)
+        part.proposal = np.full(n, kind, np.int8)
         part.valid = (batch.position_error_m <= SOLUTION_POSITION_TOLERANCE_M) & \
             (batch.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
         return part
 
-    def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene, rng, margin: float, timings: dict):
-        """Start one uniform-pool task (drawn, checked and scored in the workers)."""
+    def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene, rng, margin: float, timings: dict,
+                 cells: tuple | None = None):
+        """Start one closed-form pool task (drawn, checked and scored in the workers): uniform,
+        or from :meth:`_guided_cells` when given."""
         seed = int(rng.integers(2**62))
         t0 = time.perf_counter()
-        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code))
+        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code), cells)
         timings["verify"] += time.perf_counter() - t0
         return pending
+
+    def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, field: bool = True,
+                      self_screen: bool = True) -> tuple | None:
+        """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
+        (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
+        times what is known at its centre configuration before any map is used:
+
+            w = width x (sigmoid(-arm_score / GUIDE_TEMPERATURE_M) + GUIDE_FLOOR) x (1 if self-free else GUIDE_SELF_FLOOR)
+
+        where ``arm_score`` is the image field's predicted score of links 1-6 (the hand is the
+        same in every solution) and self-freedom is exact (FCL; it needs no map). The floors
+        keep every cell drawable, so a wrong prediction costs checks, never solutions. None
+        for a robot without the Panda's closed-form sweep or an unreachable target. ``field``
+        and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave either factor out."""
+        if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
+            return None
+        t0 = time.perf_counter()
+        first, last, branch = sweep_cells(T)
+        if not len(first):
+            return None
+        _, solutions, _ = feasible_q7(T)
+        centre = solutions[(first + last) // 2, branch]
+        weight = (last - first + 1).astype(float)
+        scorer = self.scorer(code) if field else None
+        if scorer is not None:
+            _, arm = scorer.scores(self.link_frames(centre)[:, :self._n_links])
+            weight *= 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50))) + GUIDE_FLOOR
+        if self_screen:
+            from viik.inference.verify import checker_for, checker_lock
+
+            checker = checker_for(None, self.robot)
+            with checker_lock(checker):
+                self_free = checker.free(centre, env=False)
+            weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
+        timings["score"] += time.perf_counter() - t0
+        return first, last, branch, weight
+
+    def _uniform_cells(self, T: np.ndarray) -> tuple | None:
+        """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
+        uniformly over the feasible (q7, branch) set; None without the Panda's sweep."""
+        if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
+            return None
+        first, last, branch = sweep_cells(T)
+        return (first, last, branch, (last - first + 1).astype(float)) if len(first) else None
 
     def _wait(self, pending, timings: dict):
         t0 = time.perf_counter()
@@ -352,7 +398,7 @@ class Engine:
 
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list) -> None:
+               drawn: list, accepted: list, probe_rate: dict) -> None:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly (and the free ones scored) in the workers, all targets' at once; their free
         rate says whether the flow is worth running, and the free ones are kept."""
@@ -361,6 +407,7 @@ class Engine:
             batch = self._wait(pending, timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
+            probe_rate[i] = len(batch.q) / max(batch.checked, 1)
             drawn[i] += batch.checked
             accepted[i] += len(batch.q)
             keep = min(len(batch.q), n - have[i])
@@ -438,6 +485,12 @@ class Engine:
         # take each next chunk from the kind whose checked candidates were more often free.
         map_mode = collision_free_only and refine and exact_env and self.robot.closed_form() is not None
         arm_checked, arm_free = np.zeros((len(targets), 2)), np.zeros((len(targets), 2))
+        probe_rate: dict[int, float] = {}
+        guided: dict[int, tuple | None] = {}
+        plain: dict[int, tuple | None] = {}
+        # A flow candidate costs about nine times a closed-form one: the flow is the better pool
+        # only when its candidates are this many times as often free.
+        cost = np.array([FLOW_COST_RATIO, 1.0])
 
         def expired() -> bool:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
@@ -452,10 +505,23 @@ class Engine:
                 break
             if map_mode:
                 self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng, timings,
-                            margin, arm_checked, arm_free, kept, have, drawn, accepted)
+                            margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate)
                 todo = [i for i in todo if have[i] < n]
                 if not todo:
                     break
+                for i in todo:
+                    if i in guided:
+                        continue
+                    if probe_rate.get(i, 1.0) < PROBE_ALL_FREE:
+                        # Not all free: the closed-form pool is guided from now on, measured afresh.
+                        guided[i] = self._guided_cells(code, targets[i], timings)
+                        if guided[i] is not None:
+                            arm_checked[i][1] = arm_free[i][1] = 0
+                    else:
+                        guided[i] = None
+                        # Uniform draws from the sweep's cells (weight = width): one closed-form
+                        # solve per candidate instead of a q7 draw per branch set.
+                        plain[i] = self._uniform_cells(targets[i])
             sizes, uniform_sizes = [], []
             for i in todo:
                 shortfall = n - have[i]
@@ -471,10 +537,11 @@ class Engine:
                     # found the solution set (nearly) all free, where a prior has nothing to save.
                     # Uniform candidates are made lazily, so their budget is the whole need.
                     rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
-                    seen = np.where(arm_checked[i] > 0, arm_free[i] / np.maximum(arm_checked[i], 1), 1.0)
+                    seen = np.where(arm_checked[i] > 0, arm_free[i] / np.maximum(arm_checked[i], 1),
+                                    [1.0, probe_rate.get(i, 1.0)])
                     if arm_checked[i][0] == 0:
-                        size = 0 if seen[1] >= PROBE_ALL_FREE else int(0.5 * 1.25 * shortfall)
-                    elif rates[0] >= rates[1]:
+                        size = 0 if probe_rate.get(i, 1.0) >= PROBE_ALL_FREE else int(FLOW_FIRST_SHARE * 1.25 * shortfall)
+                    elif rates[0] >= cost[0] * rates[1]:
                         size = int(min(10000, 1.25 * shortfall * 0.9 / max(seen[0], 0.05)))
                     else:
                         size = max(32, int(0.1 * shortfall))
@@ -490,10 +557,11 @@ class Engine:
                     rate_u = arm_free[i][1] / max(arm_checked[i][1], 1)
                     m = int(min(uniform_sizes[j], ROW_CHUNK, sizes[j],
                                 0.5 * 1.05 * (n - have[i]) / max(rate_u, 0.05)))
-                    rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
+                    rates = (arm_free[i] + 1) / (arm_checked[i] + 2) / cost
                     # Not where the flow has already shown itself the better pool: the chunk would be wasted.
                     if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
-                        prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings), m)
+                        prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings,
+                                                    guided.get(i) or plain.get(i)), m)
                         uniform_sizes[j] -= m
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
@@ -576,8 +644,8 @@ class Engine:
                         if checked and expired():
                             stopped_early = True
                             break
-                        # The next chunk's pool: each once, then the one more often free so far.
-                        rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
+                        # The next chunk's pool: each once, then the one more often free so far (per cost).
+                        rates = (arm_free[i] + 1) / (arm_checked[i] + 2) / cost
                         unseen = [k for k in left if arm_checked[i][k] == 0]
                         k = unseen[0] if unseen else max(left, key=lambda a: rates[a])
                         if map_mode and not unseen and rates[k] < 0.5 * rates.max() and \
@@ -599,7 +667,8 @@ class Engine:
                         else:
                             m = min(budget, size)
                             budget -= m
-                            batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings), timings)
+                            batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
+                                                             guided.get(i) or plain.get(i)), timings)
                             uniform_kept.append(batch)
                             uniform_drawn += m
                             n_checked, n_free = batch.checked, len(batch.q)
@@ -617,10 +686,11 @@ class Engine:
                     sub.self_collision = np.zeros(len(take_flow), bool)
                     sub.env_collision = np.zeros(len(take_flow), bool) if exact_env else None
                     if map_mode:
-                        sub.proposal = np.zeros(len(take_flow), bool)
+                        sub.proposal = np.zeros(len(take_flow), np.int8)
                         extra = min(n_uniform, shortfall - len(take_flow))
                         if extra > 0:
-                            kept_uniform = _select(self._uniform_part(UniformBatch.concat(uniform_kept)),
+                            kind = 2 if guided.get(i) is not None else 1
+                            kept_uniform = _select(self._uniform_part(UniformBatch.concat(uniform_kept), kind),
                                                    np.arange(extra))
                             sub = _concat([sub, kept_uniform])
                             on_target = np.concatenate([on_target, kept_uniform.valid])
@@ -662,6 +732,18 @@ PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
 #: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
 MIN_PREFETCH = 64
+#: The flow's share of the first round's need where the probe found the set not all free (it
+#: is being measured against the guided pool), and its cost per candidate relative to a
+#: closed-form one's (sampling, refinement and scores against drawing; both are then checked).
+FLOW_FIRST_SHARE = 0.25
+FLOW_COST_RATIO = 1.5
+#: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
+#: (metres of predicted penetration) and the floor of a cell whose centre self-collides.
+GUIDE_TEMPERATURE_M = 0.01
+GUIDE_FLOOR = 0.02
+GUIDE_SELF_FLOOR = 0.05
+#: The per-solution ``proposal`` values, by PoseSolution.proposal index.
+PROPOSALS = ("flow", "uniform_q7", "guided_q7")
 
 #: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
 #: solutions, and how far past its deadline a request can run (about 0.1 s of work per batch).
