@@ -13,9 +13,13 @@ FCL BVH model. A configuration is checked in two stages:
    narrow phase would report that contact: the pair is decided without calling it. Most
    deeply colliding configurations are decided here (a test checks that the witnesses decide
    a good share and never claim a contact FCL does not see);
-3. an exact FCL narrow phase only for the pairs still open, link objects placed with
-   ``setTransform`` and pairs checked one by one (python-fcl's broad-phase managers call
-   back into Python per pair and are slower).
+3. for the pairs still open, each link's convex hull (an FCL ``Convex``, one GJK call, about
+   5 us against 10-60 us for the mesh near a contact): the mesh lies inside its hull, so a
+   hull clear of the obstacle (or of the other link's hull) proves the pair free. Near
+   misses, the costly part of verifying a free configuration, end here;
+4. an exact FCL narrow phase on the meshes only for the pairs whose hulls touch, link
+   objects placed with ``setTransform`` and pairs checked one by one (python-fcl's
+   broad-phase managers call back into Python per pair and are slower).
 
 :meth:`CollisionChecker.free` answers only "free or not" (what map mode and the baselines
 need): environment witnesses first, then self-collision, then the environment narrow phase,
@@ -96,6 +100,21 @@ def _link_geometries(robot: Robot) -> list:
 
 
 _LINK_WITNESSES: dict[int, tuple[Robot, np.ndarray]] = {}
+_LINK_HULLS: dict[int, tuple[Robot, list]] = {}
+
+
+def _link_hulls(robot: Robot) -> list:
+    """One FCL Convex per link: the convex hull of its mesh, built on first use and shared."""
+    entry = _LINK_HULLS.get(id(robot))
+    if entry is None or entry[0] is not robot:
+        hulls = []
+        for name in robot.link_names:
+            hull = robot.link_mesh(name).convex_hull
+            faces = np.asarray(hull.faces, np.int64)
+            hulls.append(fcl.Convex(np.asarray(hull.vertices, float), len(faces),
+                                    np.hstack([np.full((len(faces), 1), 3), faces]).ravel()))
+        entry = _LINK_HULLS[id(robot)] = (robot, hulls)
+    return entry[1]
 
 
 def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
@@ -182,6 +201,7 @@ class CollisionChecker:
         # The link BVHs are built once per robot and shared; each checker only owns the
         # (stateful) collision objects placing them.
         self._link_objects = [fcl.CollisionObject(geom, fcl.Transform()) for geom in _link_geometries(robot)]
+        self._hull_objects = [fcl.CollisionObject(geom, fcl.Transform()) for geom in _link_hulls(robot)]
         # Broad phase: the fitted sphere model, inflated to cover the gaps between the
         # surface samples it was fitted to (mm); a pair whose spheres are all apart cannot touch.
         self.spheres = robot.sphere_model()
@@ -250,6 +270,27 @@ class CollisionChecker:
         obj.setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
         return obj
 
+    def _pair_collides(self, a: int, Ta: np.ndarray, b: int | None, Tb: np.ndarray | None,
+                       obstacle: fcl.CollisionObject | None = None) -> bool:
+        """Exact verdict of link ``a`` at Ta against link ``b`` at Tb or against ``obstacle``: the
+        convex hulls first (clear hulls prove clear meshes), the meshes only where they touch."""
+        ta = fcl.Transform(Ta[:3, :3], Ta[:3, 3])
+        hull_a = self._hull_objects[a]
+        hull_a.setTransform(ta)
+        if obstacle is None:
+            tb = fcl.Transform(Tb[:3, :3], Tb[:3, 3])
+            hull_b = self._hull_objects[b]
+            hull_b.setTransform(tb)
+            if not self._collide(hull_a, hull_b):
+                return False
+            mesh_b = self._link_objects[b]
+            mesh_b.setTransform(tb)
+        elif not self._collide(hull_a, obstacle):
+            return False
+        mesh_a = self._link_objects[a]
+        mesh_a.setTransform(ta)
+        return self._collide(mesh_a, mesh_b if obstacle is None else obstacle)
+
     def _collide(self, a: fcl.CollisionObject, b: fcl.CollisionObject) -> bool:
         return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
 
@@ -293,7 +334,7 @@ class CollisionChecker:
         for k in np.flatnonzero(near.any(1)):
             for p in np.flatnonzero(near[k]):
                 a, b = self.self_pairs[p]
-                if self._collide(self._place(a, transforms[k, a]), self._place(b, transforms[k, b])):
+                if self._pair_collides(a, transforms[k, a], b, transforms[k, b]):
                     out[k] = True
                     break
         return out
@@ -370,7 +411,7 @@ class CollisionChecker:
         for j, k in enumerate(rows):
             for li, o in zip(*np.nonzero(near[k])):
                 link = self.env_links[li]
-                if self._collide(self._place(link, transforms[k, link]), self._obstacles[o]):
+                if self._pair_collides(link, transforms[k, link], None, None, self._obstacles[o]):
                     out[j] = True
                     break
         return out

@@ -398,11 +398,15 @@ class Engine:
 
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list, probe_rate: dict) -> None:
+               drawn: list, accepted: list, probe_rate: dict, plain: dict) -> None:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly (and the free ones scored) in the workers, all targets' at once; their free
         rate says whether the flow is worth running, and the free ones are kept."""
-        pendings = [self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings) for i in probe]
+        for i in probe:
+            # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
+            # that no worker repeats the sweep.
+            plain[i] = self._uniform_cells(targets[i])
+        pendings = [self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings, plain[i]) for i in probe]
         for i, pending in zip(probe, pendings):
             batch = self._wait(pending, timings)
             arm_checked[i][1] += batch.checked
@@ -505,7 +509,7 @@ class Engine:
                 break
             if map_mode:
                 self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng, timings,
-                            margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate)
+                            margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate, plain)
                 todo = [i for i in todo if have[i] < n]
                 if not todo:
                     break
@@ -519,9 +523,6 @@ class Engine:
                             arm_checked[i][1] = arm_free[i][1] = 0
                     else:
                         guided[i] = None
-                        # Uniform draws from the sweep's cells (weight = width): one closed-form
-                        # solve per candidate instead of a q7 draw per branch set.
-                        plain[i] = self._uniform_cells(targets[i])
             sizes, uniform_sizes = [], []
             for i in todo:
                 shortfall = n - have[i]
@@ -540,7 +541,11 @@ class Engine:
                     seen = np.where(arm_checked[i] > 0, arm_free[i] / np.maximum(arm_checked[i], 1),
                                     [1.0, probe_rate.get(i, 1.0)])
                     if arm_checked[i][0] == 0:
-                        size = 0 if probe_rate.get(i, 1.0) >= PROBE_ALL_FREE else int(FLOW_FIRST_SHARE * 1.25 * shortfall)
+                        # The flow is tried only once the closed-form pool (guided where the probe found
+                        # collisions) has shown itself poor: below FLOW_TRY_RATE free.
+                        poor = arm_checked[i][1] > 0 and seen[1] < FLOW_TRY_RATE
+                        size = int(FLOW_FIRST_SHARE * 1.25 * shortfall) if poor and \
+                            probe_rate.get(i, 1.0) < PROBE_ALL_FREE else 0
                     elif rates[0] >= cost[0] * rates[1]:
                         size = int(min(10000, 1.25 * shortfall * 0.9 / max(seen[0], 0.05)))
                     else:
@@ -652,6 +657,11 @@ class Engine:
                                 round_index < self.max_rounds - 1:
                             # The better pool is used up: end the round, the next one draws more of it.
                             break
+                        if map_mode and k == 1 and arm_checked[i][0] == 0 and arm_checked[i][1] >= FLOW_TRY_AFTER \
+                                and arm_free[i][1] < FLOW_TRY_RATE * arm_checked[i][1] and \
+                                round_index < self.max_rounds - 1:
+                            # The closed form's pool is poor here and the flow untried: the next round tries it.
+                            break
                         # Best predicted first: most of the first chunk is free, so ask for little more
                         # than the shortfall; later chunks grow with what the first ones showed.
                         need = shortfall - len(flow_free) - n_uniform
@@ -737,6 +747,12 @@ MIN_PREFETCH = 64
 #: closed-form one's (sampling, refinement and scores against drawing; both are then checked).
 FLOW_FIRST_SHARE = 0.25
 FLOW_COST_RATIO = 1.5
+#: The flow is first tried for a target once this many closed-form candidates were checked
+#: and fewer than FLOW_TRY_RATE of them were free: where the guided pool does well, the
+#: flow's candidates (about 45 us each, sampled in this process while the workers wait) cost
+#: more than they save.
+FLOW_TRY_AFTER = 256
+FLOW_TRY_RATE = 0.3
 #: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
 #: (metres of predicted penetration) and the floor of a cell whose centre self-collides.
 GUIDE_TEMPERATURE_M = 0.01
