@@ -450,9 +450,13 @@ def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, 
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker
 
-    # Never skip the flow (the probe's threshold above any rate): the probe's uniform candidates,
-    # then the flow's and the guided pool's.
+    # Never skip the flow (the probe's threshold and the closed-form pool's "poor" rate above any
+    # rate, one guided chunk of 64 enough to judge it): the probe's uniform candidates, then the
+    # guided pool's and the flow's.
     monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
+    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 1.01)
+    monkeypatch.setattr(engine_module, "FLOW_TRY_AFTER", 32)
+    monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
                                                     verify=True, scene_id="env-8", seed=4)).json()["results"][0]
     assert r["status"] == "ok" and r["found"] == 200

@@ -109,3 +109,34 @@ def test_shipped_flow_condition_depends_on_the_scene(shipped, codes):
     h1, h5, hb = (code[k].feature[0] for k in ("env-1", "env-5", "blank"))
     size = np.linalg.norm(h1)
     assert np.linalg.norm(h1 - h5) > 0.05 * size and np.linalg.norm(h1 - hb) > 0.05 * size
+
+
+def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
+    """Map mode's guided pool (closed-form cells weighted by the field's arm score and exact
+    self-collision) on env-1 targets whose solution sets are 10-50 % free: with env-1's images it
+    finds free goals more often than with the self-collision screen alone, and than with the
+    table-only images' field. A constant or ignored field would tie them."""
+    from viik.analytic_ik import cell_solutions, feasible_q7
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.robot import PANDA
+
+    code, scenes = codes
+    checker = CollisionChecker(scenes["env-1"])
+    targets = []
+    for T in PANDA.tcp_transform(free_configurations(scenes["env-1"], 200, 3)):
+        _, solutions, valid = feasible_q7(T)
+        if 0.1 <= checker.free(solutions[valid][::7]).mean() <= 0.5:
+            targets.append(T)
+        if len(targets) == 6:
+            break
+    assert len(targets) >= 4
+    rates = {"own": [], "self only": [], "blank images": []}
+    for T in targets:
+        for name, kwargs in (("own", {}), ("self only", {"field": False}), ("blank images", {})):
+            cells = shipped._guided_cells(code["blank" if name == "blank images" else "env-1"], T, {"score": 0.0},
+                                          **kwargs)
+            q = cell_solutions(T, 1000, np.random.default_rng(0), *cells)
+            rates[name].append(checker.free(q).mean())
+    own, self_only, blank = (float(np.mean(v)) for v in rates.values())
+    assert own > self_only + 0.1, rates
+    assert own > blank + 0.1, rates
