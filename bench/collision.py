@@ -43,12 +43,17 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         env_flags = checker.env_collision_from_transforms(transforms)
         t_env = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        free = checker.free(q)          # FK included: the free-or-not path map mode uses
+        t_free = time.perf_counter() - t0
+        assert np.array_equal(free, ~self_flags & ~env_flags)
         rows[name] = {
             "obstacles": len(scene.obstacles),
             "fk_ms_per_config": 1000 * t_fk / len(q),
             "self_ms_per_config": 1000 * t_self / len(q),
             "env_ms_per_config": 1000 * t_env / len(q),
             "self_plus_env_ms_per_config": 1000 * (t_self + t_env) / len(q),
+            "free_mask_ms_per_config": 1000 * t_free / len(q),
             "self_collision_rate": float(self_flags.mean()),
             "env_collision_rate": float(env_flags.mean()),
         }
@@ -60,12 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         t_label = time.perf_counter() - t0
     rows["labelling"] = {"configurations": args.label_n, "processes": 2, "scene": args.scene,
                          "seconds": t_label, "labels_per_second": args.label_n / t_label}
-    print(f"{'scene':14} {'obst':>4} {'FK ms':>7} {'self ms':>8} {'env ms':>8} {'self+env ms':>12}  (per configuration, 1 core)")
+    print(f"{'scene':14} {'obst':>4} {'FK ms':>7} {'self ms':>8} {'env ms':>8} {'self+env ms':>12} {'free ms':>8}"
+          "  (per configuration, 1 core)")
     for name, r in rows.items():
         if name == "labelling":
             continue
         print(f"{name:14} {r['obstacles']:>4} {r['fk_ms_per_config']:>7.4f} {r['self_ms_per_config']:>8.4f} "
-              f"{r['env_ms_per_config']:>8.4f} {r['self_plus_env_ms_per_config']:>12.4f}")
+              f"{r['env_ms_per_config']:>8.4f} {r['self_plus_env_ms_per_config']:>12.4f} {r['free_mask_ms_per_config']:>8.4f}")
     lab = rows["labelling"]
     print(f"labels (FK + self + env, {lab['scene']}): {lab['labels_per_second']:.0f} configurations/s on 2 processes "
           f"({lab['configurations']} in {lab['seconds']:.1f} s)")

@@ -13,10 +13,14 @@ each of
   environment score from the images).
 In-process, shipped model. docs/benchmarks.md, "Where the prior helps".
 
-Run: ``python -m bench.prior_free_rate``.
+Run: ``python -m bench.prior_free_rate [--json docs/bench/prior_free_rate.json]`` (``make bench``).
 """
 
 from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
 
 import numpy as np
 
@@ -29,8 +33,14 @@ from viik.render import render_views
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 
+COLUMNS = ("uniform_q7", "self_screened", "guided", "field_only", "flow", "flow_best_half")
 
-def main() -> int:
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", default=None, help="also write the rates to this file")
+    args = parser.parse_args(argv)
+    rows = []
     engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=1)
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))
@@ -54,7 +64,11 @@ def main() -> int:
             rates = [is_free(scene, cell_solutions(T, 2000, np.random.default_rng(3), *cells)).mean()
                      for cells in variants]
             print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {rates[0]:>14.2f} {rates[1]:>7.2f} {rates[2]:>11.2f} "
-                  f"{flow_free.mean():>6.2f} {flow_free[best].mean():>16.2f}")
+                  f"{flow_free.mean():>6.2f} {flow_free[best].mean():>16.2f}", flush=True)
+            values = (uniform_free.mean(), *rates, flow_free.mean(), flow_free[best].mean())
+            rows.append({"scene": label, "target": j, **{c: round(float(v), 4) for c, v in zip(COLUMNS, values)}})
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows}, indent=1) + "\n")
     return 0
 
 

@@ -173,14 +173,30 @@ def test_wrist_table_never_hides_a_collision():
             assert not checker._collide(checker._place(a, T[k, a]), checker._place(b, T[k, b]))
 
 
-@pytest.mark.parametrize("scene_name", ["rotated", "env-1", "env-5"])
-def test_free_mask_and_witnesses_give_the_verdicts_of_all_pairs(scene_name):
-    """CollisionChecker.free (witness vertices, then self, then the narrow phase) equals FCL on
-    every pair, in the built-in scenes and with rotated primitives of every kind; the witnesses
-    decide a good share of the colliding configurations by themselves."""
+def _with_mesh() -> Scene:
+    import trimesh
+
+    box = trimesh.creation.box((0.3, 0.25, 0.4))
+    return Scene(obstacles=[
+        {"type": "mesh", "vertices": box.vertices.tolist(), "faces": box.faces.tolist(), "position": [0.45, 0.1, 0.35],
+         "orientation": ROTATED},
+        _shapes()[3],
+    ])
+
+
+@pytest.mark.parametrize("scene_name", ["rotated", "mesh", "env-1", "env-5"])
+@pytest.mark.parametrize("distance_bound", [False, True])
+def test_free_mask_and_witnesses_give_the_verdicts_of_all_pairs(scene_name, distance_bound, monkeypatch):
+    """CollisionChecker.free (the scene's distance bound, witness vertices, then self, then the
+    hulls and the narrow phase) equals FCL on every pair, in the built-in scenes and with rotated
+    primitives of every kind; the witnesses decide a good share of the colliding configurations
+    by themselves, and the distance bound, once built, clears most links of most configurations."""
+    import viik.collision as collision
     from viik.collision import ENV_LINKS, SELF_COLLISION_PAIRS
 
-    scene = Scene(obstacles=_shapes()) if scene_name == "rotated" else load_scene(scene_name)
+    monkeypatch.setattr(collision, "DISTANCE_BOUND_AFTER", 0 if distance_bound else 10**9)
+    scene = {"rotated": lambda: Scene(obstacles=_shapes()), "mesh": _with_mesh}.get(scene_name,
+                                                                                   lambda: load_scene(scene_name))()
     checker = CollisionChecker(scene)
     q = sample_configurations(500, 21)
     T = checker.link_transforms(q)
@@ -188,8 +204,14 @@ def test_free_mask_and_witnesses_give_the_verdicts_of_all_pairs(scene_name):
                               for o in checker._obstacles) for k in range(len(q))])
     brute_self = np.array([any(checker._collide(checker._place(a, T[k, a]), checker._place(b, T[k, b]))
                                for a, b in SELF_COLLISION_PAIRS) for k in range(len(q))])
+    assert 0 < brute_env.sum() < len(q)
     np.testing.assert_array_equal(checker.free(q), ~brute_env & ~brute_self)
     np.testing.assert_array_equal(checker.free(q, env=False), ~brute_self)
     witnessed = checker._witness_hits(T, checker._env_candidates(T))
     assert not (witnessed & ~brute_env).any()
-    assert witnessed.sum() > 0.3 * brute_env.sum() > 0
+    if scene_name != "mesh":   # a triangle soup has no inside: no witness there
+        assert witnessed.sum() > 0.3 * brute_env.sum() > 0
+    clear = checker._clear_spheres(checker.sphere_centres(T))
+    assert (clear is not None) == (distance_bound and scene_name != "mesh")   # no cheap exact mesh distance
+    if clear is not None:
+        assert 0.3 < clear.mean() < 1.0

@@ -69,6 +69,15 @@ ENV_LINKS = PANDA.env_links
 WITNESS_POINTS = 24
 WITNESS_DEPTH_M = 1e-5
 
+#: The scene's distance bound (:meth:`CollisionChecker._distance_bound`): a grid of exact
+#: distances to the nearest primitive obstacle, clipped at DISTANCE_BOUND_CLIP_M, over the
+#: robot's reach at DISTANCE_BOUND_STEP_M; built once a checker has checked this many
+#: configurations (a scene seen once does not pay for it).
+DISTANCE_BOUND_AFTER = 1000
+DISTANCE_BOUND_STEP_M = 0.05
+DISTANCE_BOUND_CLIP_M = 0.2
+DISTANCE_BOUND_BOX = (np.array([-1.2, -1.2, -0.4]), np.array([1.2, 1.2, 1.5]))
+
 #: Added to every sphere radius in the broad phase: the spheres cover the surface samples
 #: they were fitted to, and this covers the surface between samples with room to spare.
 BROAD_PHASE_INFLATION_M = 0.01
@@ -239,6 +248,8 @@ class CollisionChecker:
             lo.append(world.min(0))
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+        self._bound_grid: np.ndarray | None = None
+        self._configurations_checked = 0
         self.env_links = robot.env_links
         env_spheres = np.flatnonzero(np.isin(self.spheres.link, self.env_links))
         self._env_spheres = env_spheres
@@ -339,6 +350,52 @@ class CollisionChecker:
                     break
         return out
 
+    def _distance_bound(self) -> np.ndarray | None:
+        """The scene's distance bound grid, built on first need after DISTANCE_BOUND_AFTER
+        configurations; None before, and for scenes with a mesh obstacle (no cheap exact distance).
+
+        Node (i, j, k) holds min(exact distance from its cell's centre to the nearest obstacle,
+        DISTANCE_BOUND_CLIP_M); only nodes within the clip of an obstacle's world box are
+        evaluated (:func:`viik.sdf.obstacle_distance`). Distance is 1-Lipschitz, so every point
+        of the cell is at least the node's value minus half the cell's diagonal from every
+        obstacle: a sphere whose centre's cell clears its radius by that much touches none.
+        """
+        if self._bound_grid is not None or self._configurations_checked < DISTANCE_BOUND_AFTER:
+            return self._bound_grid
+        if any(isinstance(o, Mesh) for o in self.scene.obstacles):
+            return None
+        from viik.sdf import obstacle_distance
+
+        lo, hi = DISTANCE_BOUND_BOX
+        step, clip = DISTANCE_BOUND_STEP_M, DISTANCE_BOUND_CLIP_M
+        shape = np.ceil((hi - lo) / step).astype(int)
+        grid = np.full(shape, clip, np.float32)
+        for obstacle, a_lo, a_hi in zip(self.scene.obstacles, self._aabb_lo, self._aabb_hi):
+            i0 = np.clip(np.floor((a_lo - clip - lo) / step).astype(int), 0, shape)
+            i1 = np.clip(np.ceil((a_hi + clip - lo) / step).astype(int), 0, shape)
+            if (i1 <= i0).any():
+                continue
+            axes = [lo[d] + (np.arange(i0[d], i1[d]) + 0.5) * step for d in range(3)]
+            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+            block = obstacle_distance(obstacle, nodes).reshape(i1 - i0)
+            view = grid[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]]
+            np.minimum(view, np.minimum(block, clip).astype(np.float32), out=view)
+        self._bound_grid = grid
+        return grid
+
+    def _clear_spheres(self, centres: np.ndarray) -> np.ndarray | None:
+        """(N, S) True where an inflated sphere provably touches no obstacle (the distance
+        bound), or None while there is no bound."""
+        grid = self._distance_bound()
+        if grid is None:
+            return None
+        lo, _ = DISTANCE_BOUND_BOX
+        idx = np.floor((centres - lo) / DISTANCE_BOUND_STEP_M).astype(int)
+        inside = ((idx >= 0) & (idx < grid.shape)).all(-1)
+        idx = np.where(inside[..., None], idx, 0)
+        slack = np.sqrt(3) / 2 * DISTANCE_BOUND_STEP_M
+        return inside & (grid[idx[..., 0], idx[..., 1], idx[..., 2]] - slack > self._radii)
+
     def _env_candidates(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N, L', O) mask: an inflated sphere of link env_links[l] reaches obstacle o.
 
@@ -353,12 +410,20 @@ class CollisionChecker:
         if not self._obstacles:
             return out
         c = self.sphere_centres(transforms) if centres is None else centres
-        # Level 1: the enclosing sphere of each link against each obstacle's world AABB.
-        links = np.array(self.env_links)
-        T_links = transforms[:, links]
-        R, t = T_links[:, :, :3, :3], T_links[:, :, :3, 3]
-        link_c = np.einsum("nlij,lj->nli", R, self._link_centre) + t                    # (N, L', 3)
-        k, li, o = np.nonzero(_aabb_d2(link_c, self._aabb_lo, self._aabb_hi) < (self._link_radius ** 2)[None, :, None])
+        self._configurations_checked += n
+        # Level 0: links whose every sphere the scene's distance bound clears touch nothing.
+        clear = self._clear_spheres(c)
+        if clear is None:
+            k_open, li_open = np.nonzero(np.ones((n, len(self.env_links)), bool))
+        else:
+            k_open, li_open = np.nonzero((~clear[:, self._link_spheres] & self._link_sphere_mask).any(-1))
+        # Level 1: the enclosing sphere of each open link against each obstacle's world AABB.
+        links = np.array(self.env_links)[li_open]
+        T_links = transforms[k_open, links]
+        link_c = np.einsum("pij,pj->pi", T_links[:, :3, :3], self._link_centre[li_open]) + T_links[:, :3, 3]
+        m, _, o = np.nonzero(_aabb_d2(link_c[:, None], self._aabb_lo, self._aabb_hi) <
+                             (self._link_radius[li_open] ** 2)[:, None, None])
+        k, li = k_open[m], li_open[m]
         if len(k) == 0:
             return out
         # Level 2: that link's spheres against that obstacle's AABB, then its exact distance.

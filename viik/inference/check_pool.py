@@ -42,9 +42,9 @@ __all__ = ["CheckPool", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POO
 
 #: Batches smaller than this are checked inline.
 MIN_POOL_BATCH = 256
-#: Uniform draws (map mode) from this many on go to the workers: drawing and scoring there too
-#: makes each task worth more than its hand-off.
-MIN_POOL_UNIFORM = 64
+#: Uniform draws (map mode) from this many on go to the workers; fewer (the 64-candidate probe)
+#: are drawn, checked and scored here: a worker round trip costs a few milliseconds.
+MIN_POOL_UNIFORM = 256
 _WORKER_CHECKERS = 8
 
 _checkers: OrderedDict = OrderedDict()
