@@ -55,5 +55,6 @@ def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
     assert not again.self_collision.any() and not again.env_collision.any()
     assert np.abs(PANDA.tcp_transform(batch.q) - T).max() < 1e-6 and batch.position_error_m.max() < 1e-6
     env, arm = scorer.scores(PANDA.frames(batch.q)[:, :len(PANDA.link_names)])
-    np.testing.assert_allclose(batch.env_score, env)
-    np.testing.assert_allclose(batch.arm_env_score, arm)
+    # the links rigid with the TCP are read once per batch: equal to the solutions' pose error
+    np.testing.assert_allclose(batch.env_score, env, atol=1e-6)
+    np.testing.assert_allclose(batch.arm_env_score, arm, atol=1e-6)

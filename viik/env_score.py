@@ -52,13 +52,14 @@ def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outsi
     """
     from scipy.ndimage import map_coordinates
 
-    shape = np.array(spec.shape)
     flat = (np.asarray(points, np.float32).reshape(-1, 3) - np.asarray(spec.lo, np.float32)) / np.float32(spec.step)
-    out = map_coordinates(np.asarray(grid, np.float32), flat.T, order=1, mode="nearest", prefilter=False)
+    # "constant": a point beyond the outermost nodes reads cval, one inside interpolates its own
+    # cell's nodes only; "nearest" extends the edge values.
+    mode, cval = ("nearest", 0.0) if outside is None else ("constant", float(outside))
+    out = map_coordinates(np.asarray(grid, np.float32), flat.T, order=1, mode=mode, cval=cval, prefilter=False)
     out = out.astype(np.float64)
     if outside is not None:
-        beyond = ((flat < 0) | (flat > shape - 1)).any(-1)
-        out[beyond] = outside
+        out[out == np.float32(cval)] = cval     # cval itself, not its float32 rounding
     return out.reshape(np.shape(points)[:-1])
 
 
@@ -68,7 +69,7 @@ def sphere_penetrations(grid: np.ndarray, spec: GridSpec, transforms: np.ndarray
     """(N, S') predicted penetrations r_s + margin - D(c_s) of the spheres on ``links``, and their
     link indices (S',): one grid lookup per sphere, from which any subset's score is a max."""
     idx = spheres.subset(links)
-    centres = spheres.world_centres_from_transforms(transforms)[:, idx]
+    centres = spheres.world_centres_from_transforms(transforms, links)[:, idx]
     return spheres.radii[idx] + margin - interpolate_grid(grid, spec, centres, outside), spheres.link[idx]
 
 
@@ -124,3 +125,21 @@ class FieldScorer:
                                         links=self.env_links)
         arm = np.isin(link, self.arm_links)
         return pen.max(1), (pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf))
+
+    def scores_at_one_pose(self, transforms: np.ndarray, rigid_links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`scores` of configurations that all put the TCP at one pose (exact solutions of
+        one target): the ``rigid_links`` (rigid with the TCP: the Panda's link 7, hand and
+        fingers) sit at the same place in every one, so their spheres are read once, from the
+        first configuration, and only the rest per configuration (equal to :meth:`scores` to
+        the solutions' pose error)."""
+        moving = tuple(link for link in self.env_links if link not in rigid_links)
+        fixed = tuple(link for link in self.env_links if link in rigid_links)
+        if not len(transforms) or not fixed or not set(self.arm_links) <= set(moving):
+            return self.scores(transforms)
+        pen, link = sphere_penetrations(self.grid, self.spec, transforms, self.margin, self.spheres, self.truncation,
+                                        links=moving)
+        hand, _ = sphere_penetrations(self.grid, self.spec, transforms[:1], self.margin, self.spheres, self.truncation,
+                                      links=fixed)
+        arm = np.isin(link, self.arm_links)
+        arm_score = pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf)
+        return np.maximum(pen.max(1), hand.max()), arm_score

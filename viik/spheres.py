@@ -63,10 +63,13 @@ class SphereModel:
     def _groups(self) -> list[tuple[int, np.ndarray]]:
         return [(int(li), np.flatnonzero(self.link == li)) for li in np.unique(self.link)]
 
-    def world_centres_from_transforms(self, transforms: np.ndarray) -> np.ndarray:
-        """(N, S, 3) sphere centres from (N, L, 4, 4) link transforms in ``links`` order."""
+    def world_centres_from_transforms(self, transforms: np.ndarray, links: tuple[int, ...] | None = None) -> np.ndarray:
+        """(N, S, 3) sphere centres from (N, L, 4, 4) link transforms in ``links`` order; with
+        ``links``, only those links' spheres are placed (the others' rows are left unset)."""
         out = np.empty((len(transforms), len(self.radii), 3))
         for li, idx in self._groups:
+            if links is not None and li not in links:
+                continue
             # one batched (N, 3, 3) @ (3, k) product per link
             out[:, idx] = (transforms[:, li, :3, :3] @ self.centre[idx].T).transpose(0, 2, 1) + \
                 transforms[:, li, None, :3, 3]

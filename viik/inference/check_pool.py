@@ -143,7 +143,9 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
     env = arm = None
     if scorer is not None:
-        env, arm = scorer.scores(frames[:, :n_links]) if len(q) else (np.zeros(0), np.zeros(0))
+        # All are solutions of T: the links rigid with the TCP are scored once.
+        env, arm = scorer.scores_at_one_pose(frames[:, :n_links], robot.tcp_rigid_links) if len(q) else \
+            (np.zeros(0), np.zeros(0))
     return UniformBatch(q, env, arm, pos, ang, checked)
 
 
