@@ -97,17 +97,29 @@ def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarr
     q6 = np.arctan2(Q[:, :, None], Pc5) - np.arctan2(S6[:, None, None, 1], S6[:, None, None, 0])
     q6 = _wrap_into(q6, JOINT_LOWER[5], JOINT_UPPER[5])
 
-    # R3_6 = Rx(pi/2) Rz(q4) Rx(-pi/2) Rz(q5) Rx(pi/2) Rz(q6);  R0_3 = R6 R3_6^T.
-    q4b = np.broadcast_to(q4[:, :, None], q5.shape)
-    R36 = _RX_POS @ _rot_z(q4b) @ _RX_NEG @ _rot_z(q5) @ _RX_POS @ _rot_z(q6)
-    M = R6[:, None, None] @ np.swapaxes(R36, -1, -2)                     # (N, 2, 2, 3, 3)
-    sb = np.hypot(M[..., 0, 2], M[..., 1, 2])
-    q2p = np.arctan2(sb, M[..., 2, 2])
-    q1p = np.arctan2(M[..., 1, 2], M[..., 0, 2])
-    q3p = np.arctan2(M[..., 2, 1], -M[..., 2, 0])
-    q1 = np.stack([q1p, np.arctan2(-M[..., 1, 2], -M[..., 0, 2])], axis=-1)   # (N, 2, 2, 2)
+    # R3_6 = Rx(pi/2) Rz(q4) Rx(-pi/2) Rz(q5) Rx(pi/2) Rz(q6);  R0_3 = M = R6 R3_6^T. Multiplied
+    # out, R3_6's rows are
+    #   [c4 c5 c6 - s4 s6, -c4 c5 s6 - s4 c6, c4 s5],  [s5 c6, -s5 s6, -c5],
+    #   [s4 c5 c6 + c4 s6, -s4 c5 s6 + c4 c6, s4 s5],
+    # and only M's third column and third row are needed: M[i, j] = sum_k R6[i, k] R3_6[j, k].
+    c4b, s4b = c4[:, :, None], s4[:, :, None]
+    c5, s5, c6, s6 = np.cos(q5), np.sin(q5), np.cos(q6), np.sin(q6)
+    rows = ((c4b * c5 * c6 - s4b * s6, -c4b * c5 * s6 - s4b * c6, c4b * s5),
+            (s5 * c6, -s5 * s6, -c5),
+            (s4b * c5 * c6 + c4b * s6, -s4b * c5 * s6 + c4b * c6, s4b * s5))
+
+    def m(i: int, j: int) -> np.ndarray:
+        r = R6[:, i, :, None, None]
+        return r[:, 0] * rows[j][0] + r[:, 1] * rows[j][1] + r[:, 2] * rows[j][2]   # (N, 2, 2)
+
+    m02, m12, m22, m20, m21 = m(0, 2), m(1, 2), m(2, 2), m(2, 0), m(2, 1)
+    sb = np.hypot(m02, m12)
+    q2p = np.arctan2(sb, m22)
+    q1p = np.arctan2(m12, m02)
+    q3p = np.arctan2(m21, -m20)
+    q1 = np.stack([q1p, np.arctan2(-m12, -m02)], axis=-1)                # (N, 2, 2, 2)
     q2 = np.stack([q2p, -q2p], axis=-1)
-    q3 = np.stack([q3p, np.arctan2(-M[..., 2, 1], M[..., 2, 0])], axis=-1)
+    q3 = np.stack([q3p, np.arctan2(-m21, m20)], axis=-1)
 
     shape = q1.shape
     full = np.stack([
