@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", default=None, help="also write the rates to this file")
     args = parser.parse_args(argv)
-    rows = []
+    table = []
     engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=1)
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))
@@ -66,9 +66,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {rates[0]:>14.2f} {rates[1]:>7.2f} {rates[2]:>11.2f} "
                   f"{flow_free.mean():>6.2f} {flow_free[best].mean():>16.2f}", flush=True)
             values = (uniform_free.mean(), *rates, flow_free.mean(), flow_free[best].mean())
-            rows.append({"scene": label, "target": j, **{c: round(float(v), 4) for c, v in zip(COLUMNS, values)}})
+            table.append({"scene": label, "target": j, **{c: round(float(v), 4) for c, v in zip(COLUMNS, values)}})
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"rows": table}, indent=1) + "\n")
     return 0
 
 

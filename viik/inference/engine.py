@@ -752,7 +752,7 @@ FLOW_COST_RATIO = 1.5
 #: flow's candidates (about 45 us each, sampled in this process while the workers wait) cost
 #: more than they save.
 FLOW_TRY_AFTER = 256
-FLOW_TRY_RATE = 0.3
+FLOW_TRY_RATE = 0.45
 #: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
 #: (metres of predicted penetration) and the floor of a cell whose centre self-collides.
 GUIDE_TEMPERATURE_M = 0.01
