@@ -749,8 +749,9 @@ FLOW_FIRST_SHARE = 0.25
 FLOW_COST_RATIO = 1.5
 #: The flow is first tried for a target once this many closed-form candidates were checked
 #: and fewer than FLOW_TRY_RATE of them were free: where the guided pool does well, the
-#: flow's candidates (about 45 us each, sampled in this process while the workers wait) cost
-#: more than they save.
+#: flow's candidates (about 45 us each, sampled in this process, against about 5 us to draw a
+#: guided one; both then cost an exact check of about 40 us) cost more than they save. At
+#: r_guided free, the flow pays only above about 2 r_guided, so above 0.45 it cannot.
 FLOW_TRY_AFTER = 256
 FLOW_TRY_RATE = 0.45
 #: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
