@@ -750,10 +750,12 @@ FLOW_COST_RATIO = 1.5
 #: The flow is first tried for a target once this many closed-form candidates were checked
 #: and fewer than FLOW_TRY_RATE of them were free: where the guided pool does well, the
 #: flow's candidates (about 45 us each, sampled in this process, against about 5 us to draw a
-#: guided one; both then cost an exact check of about 40 us) cost more than they save. At
-#: r_guided free, the flow pays only above about 2 r_guided, so above 0.45 it cannot.
+#: guided one; both then cost an exact check of about 40 us) cost more than they save: at
+#: r_guided free, the flow pays only above about 2 r_guided, and its sampling runs here while
+#: the workers wait. Measured (bench.map_mode --hard, 2026-12-14): trying it below 0.45
+#: instead of 0.3 made the two targets it added 1.6x slower (94 -> 148 ms, 74 -> 119 ms).
 FLOW_TRY_AFTER = 256
-FLOW_TRY_RATE = 0.45
+FLOW_TRY_RATE = 0.3
 #: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
 #: (metres of predicted penetration) and the floor of a cell whose centre self-collides.
 GUIDE_TEMPERATURE_M = 0.01
