@@ -2,11 +2,15 @@
 
 Each link's triangle mesh (the robot description's; for the Panda rtb-data's meshes, MIT
 licence, loaded by trimesh) is an
-FCL BVH model. A configuration is checked in two stages:
+FCL BVH model. A configuration is checked in stages, each exact (it never changes FCL's
+verdict) and each only for what the ones before left open:
 
 1. a vectorised broad phase over all N configurations at once: bounding spheres of the
-   links (fixed in the link frame) against each other and against the obstacles' world
-   axis-aligned boxes;
+   links (fixed in the link frame) against each other, and against the environment first
+   through the scene's distance bound (a grid of exact distances to the nearest primitive
+   obstacle, built once a checker has seen DISTANCE_BOUND_AFTER configurations: a sphere
+   whose cell clears its radius touches nothing), then against the obstacles' world
+   axis-aligned boxes and their exact signed distances;
 2. for link-primitive pairs that survive, witness points: 24 of the link mesh's own
    vertices (farthest-point sampled) tested against the obstacle's exact signed distance
    (:mod:`viik.sdf`). A vertex inside the obstacle is a point of a triangle inside it, so FCL's
