@@ -18,7 +18,7 @@ from viik_client import Client, ViikError
 
 from tests.test_service import POSE, body, call
 from viik.geometry import pose_matrix
-from viik.scenes import MAX_MESH_FACES, Scene
+from viik.scenes import MAX_MESH_FACES, Scene, load_scene
 from viik.service.deps import Gate
 from viik.service.errors import ServiceError
 from viik.service.settings import Settings, SettingsError, load_settings, unknown_variables
@@ -261,3 +261,43 @@ def test_serve_with_a_bad_setting_exits_with_one_line():
                        text=True, timeout=60)
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert r.returncode != 0 and lines == [lines[-1]] and lines[-1].startswith("error: VIIK_THREADS: ")
+
+
+def test_map_mode_deadline_bounds_a_request_of_many_poses(engine, images):
+    """64 poses x 2000 verified goals in env-5 would take seconds: with a 300 ms deadline the
+    answer comes within it plus one batch, every pose marked ``deadline`` or ``ok``."""
+    from viik.collision import free_configurations
+    from viik.robot import PANDA
+
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    targets = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 64, 9)))
+    t0 = time.perf_counter()
+    results, _ = engine.solve(code, targets, 2000, True, True, load_scene("env-5"), 0, collision_free_only=True,
+                              deadline=time.monotonic() + 0.3)
+    assert time.perf_counter() - t0 < 0.3 + 0.5
+    assert {r.status for r in results} <= {"deadline", "ok"} and "deadline" in {r.status for r in results}
+    assert all(r.valid.all() for r in results if len(r.configurations))
+
+
+def test_map_mode_stops_at_once_where_no_solution_is_inside_the_margin(engine, images):
+    """A target whose whole solution set lies within 0.4 rad of some joint limit: map mode with
+    that margin draws nothing for it (the sweep's cells inside the margin are empty) instead of
+    spending its rounds, and says partial."""
+    from viik.analytic_ik import feasible_q7
+    from viik.robot import PANDA
+
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    margin = 0.4
+    for q in PANDA.sample_configurations(400, 17):
+        T = PANDA.tcp_transform(q[None])[0]
+        _, solutions, valid = feasible_q7(T)
+        inside = ((solutions >= PANDA.lower + margin) & (solutions <= PANDA.upper - margin)).all(-1)
+        if valid.any() and not (valid & inside).any():
+            break
+    else:
+        pytest.fail("no target without solutions inside the margin among 400")
+    t0 = time.perf_counter()
+    [res], _ = engine.solve(code, [T], 500, True, True, load_scene("env-1"), 0, collision_free_only=True,
+                            joint_limit_margin=margin)
+    assert res.status == "partial" and res.found == 0 and res.drawn == 0
+    assert time.perf_counter() - t0 < 1.0

@@ -235,11 +235,12 @@ def _uniform_from_sweep(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> 
     return out
 
 
-def sweep_cells(T_tcp: np.ndarray, width: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cells tiling one target's feasible (q7, branch) set: each branch's runs of feasible
     points of the dense sweep (:func:`feasible_q7`) cut into pieces at most ``width`` rad wide.
     Returns (first sweep index, last sweep index, branch), one entry per cell; a narrow band
-    is one cell of its own, so every feasible band has at least one.
+    is one cell of its own, so every feasible band has at least one. With ``margin``
+    (radians), only sweep points whose every joint is that far inside its limits count.
 
     Example:
         >>> from viik.robot import PANDA
@@ -247,7 +248,9 @@ def sweep_cells(T_tcp: np.ndarray, width: float = 0.05) -> tuple[np.ndarray, np.
         >>> bool(len(lo) > 0 and (hi >= lo).all() and ((hi - lo) * Q7_SWEEP_STEP <= 0.05).all())
         True
     """
-    _, _, valid = feasible_q7(T_tcp)
+    _, solutions, valid = feasible_q7(T_tcp)
+    if margin > 0:
+        valid = valid & ((solutions >= JOINT_LOWER + margin) & (solutions <= JOINT_UPPER - margin)).all(-1)
     per_cell = max(1, int(width / Q7_SWEEP_STEP))
     first, last, branches = [], [], []
     for b in range(valid.shape[1]):

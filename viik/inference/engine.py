@@ -347,7 +347,7 @@ class Engine:
         return pending
 
     def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, field: bool = True,
-                      self_screen: bool = True) -> tuple | None:
+                      self_screen: bool = True, margin: float = 0.0) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
         (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
@@ -362,7 +362,7 @@ class Engine:
         if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
             return None
         t0 = time.perf_counter()
-        first, last, branch = sweep_cells(T)
+        first, last, branch = sweep_cells(T, margin=margin)
         if not len(first):
             return None
         _, solutions, _ = feasible_q7(T)
@@ -382,12 +382,13 @@ class Engine:
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
 
-    def _uniform_cells(self, T: np.ndarray) -> tuple | None:
+    def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
-        uniformly over the feasible (q7, branch) set; None without the Panda's sweep."""
+        uniformly over the feasible (q7, branch) set (inside the joint-limit ``margin``); None
+        without the Panda's sweep, or where no sweep point is feasible."""
         if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
             return None
-        first, last, branch = sweep_cells(T)
+        first, last, branch = sweep_cells(T, margin=margin)
         return (first, last, branch, (last - first + 1).astype(float)) if len(first) else None
 
     def _wait(self, pending, timings: dict):
@@ -398,17 +399,24 @@ class Engine:
 
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list, probe_rate: dict, plain: dict) -> None:
+               drawn: list, accepted: list, probe_rate: dict, plain: dict, expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
-        exactly (and the free ones scored) in the workers, all targets' at once; their free
-        rate says whether the flow is worth running, and the free ones are kept."""
+        exactly and the free ones scored; their free rate says whether the flow is worth
+        running, and the free ones are kept. Returns the targets whose sweep has no feasible
+        point inside the joint-limit margin: nothing can be found for them. ``expired()`` true
+        stops before the next target's probe."""
+        sweep = self.robot.closed_form_sampler == "viik.analytic_ik:uniform_solutions"
         for i in probe:
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
             # that no worker repeats the sweep.
-            plain[i] = self._uniform_cells(targets[i])
-        pendings = [self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings, plain[i]) for i in probe]
-        for i, pending in zip(probe, pendings):
-            batch = self._wait(pending, timings)
+            plain[i] = self._uniform_cells(targets[i], margin)
+        empty = [i for i in probe if sweep and plain[i] is None]
+        probe = [i for i in probe if i not in empty]
+        for i in probe:
+            if expired is not None and expired():
+                break
+            batch = self._wait(self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings, plain[i]),
+                               timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_rate[i] = len(batch.q) / max(batch.checked, 1)
@@ -418,6 +426,7 @@ class Engine:
             if keep:
                 kept[i].append(_select(self._uniform_part(batch), np.arange(keep)))
                 have[i] += keep
+        return empty
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
@@ -508,17 +517,21 @@ class Engine:
                 stopped_early = True
                 break
             if map_mode:
-                self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng, timings,
-                            margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate, plain)
-                todo = [i for i in todo if have[i] < n]
+                for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
+                                     timings, margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate,
+                                     plain, expired):
+                    stop[i] = True   # no solution inside the joint-limit margin
+                todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
                     break
                 for i in todo:
-                    if i in guided:
-                        continue
-                    if probe_rate.get(i, 1.0) < PROBE_ALL_FREE:
+                    if i in guided or i not in probe_rate:
+                        continue     # guided already, or its probe stopped by the deadline
+                    if expired():
+                        break
+                    if probe_rate[i] < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
-                        guided[i] = self._guided_cells(code, targets[i], timings)
+                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin)
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                     else:
@@ -646,7 +659,7 @@ class Engine:
                         left = ([0] if used < len(order) else []) + ([1] if budget > 0 else [])
                         if not left:
                             break
-                        if checked and expired():
+                        if expired():   # also before a target's first chunk: no target starts late
                             stopped_early = True
                             break
                         # The next chunk's pool: each once, then the one more often free so far (per cost).
