@@ -301,3 +301,37 @@ def test_map_mode_stops_at_once_where_no_solution_is_inside_the_margin(engine, i
                             joint_limit_margin=margin)
     assert res.status == "partial" and res.found == 0 and res.drawn == 0
     assert time.perf_counter() - t0 < 1.0
+
+
+def test_map_mode_leaves_misleading_guidance_for_uniform_draws(engine, images, monkeypatch):
+    """Guidance that avoids the only free cells (every weight but the floors inverted): map mode
+    sees the guided pool far less often free than the probe's uniform draws, goes back to them,
+    and still finds every goal."""
+    import viik.inference.engine as engine_module
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.robot import PANDA
+
+    scene = load_scene("env-1")
+    checker = CollisionChecker(scene)
+    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):   # a target with colliding stretches
+        _, solutions, valid = engine_module.feasible_q7(T)
+        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
+            break
+    real = engine_module.Engine._guided_cells
+
+    def misleading(self, code, T, timings, **kwargs):
+        first, last, branch, _ = real(self, code, T, timings, **kwargs)
+        _, solutions, _ = engine_module.feasible_q7(T)
+        # every sweep point of a cell checked: weight only the cells with no free point at all
+        free = np.array([checker.free(solutions[a:b + 1, k]).any() for a, b, k in zip(first, last, branch)])
+        assert free.any() and (~free).any()
+        return first, last, branch, np.where(free, 1e-9, 1.0)
+
+    monkeypatch.setattr(engine_module.Engine, "_guided_cells", misleading)
+    monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
+    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 0.0)       # no flow to fall back on
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+    assert res.status == "ok" and res.valid.all()
+    kinds = [engine_module.PROPOSALS[k] for k in res.proposal]
+    assert kinds.count("uniform_q7") > engine_module.PROBE_SIZE, "uniform draws beyond the probe's"

@@ -356,9 +356,13 @@ class Engine:
 
         where ``arm_score`` is the image field's predicted score of links 1-6 (the hand is the
         same in every solution) and self-freedom is exact (FCL; it needs no map). The floors
-        keep every cell drawable, so a wrong prediction costs checks, never solutions. None
-        for a robot without the Panda's closed-form sweep or an unreachable target. ``field``
-        and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave either factor out."""
+        keep every cell drawable, so a wrong prediction costs checks, never solutions; and
+        where the guided pool proves less than half as often free as the probe's uniform
+        draws, map mode goes back to uniform ones. (A defensive mixture, 10 % of the draws
+        uniform, was measured and not kept: 15-62 % slower on 7 of the 15 hard targets,
+        in-process.) None for a robot without the Panda's closed-form sweep or an unreachable
+        target. ``field`` and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave
+        either factor out."""
         if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
             return None
         t0 = time.perf_counter()
@@ -399,7 +403,8 @@ class Engine:
 
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list, probe_rate: dict, plain: dict, expired=None) -> list[int]:
+               drawn: list, accepted: list, probe_rate: dict, probe_counts: dict, plain: dict,
+               expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored; their free rate says whether the flow is worth
         running, and the free ones are kept. Returns the targets whose sweep has no feasible
@@ -420,6 +425,7 @@ class Engine:
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_rate[i] = len(batch.q) / max(batch.checked, 1)
+            probe_counts[i] = (len(batch.q), batch.checked)
             drawn[i] += batch.checked
             accepted[i] += len(batch.q)
             keep = min(len(batch.q), n - have[i])
@@ -499,6 +505,7 @@ class Engine:
         map_mode = collision_free_only and refine and exact_env and self.robot.closed_form() is not None
         arm_checked, arm_free = np.zeros((len(targets), 2)), np.zeros((len(targets), 2))
         probe_rate: dict[int, float] = {}
+        probe_counts: dict[int, tuple[int, int]] = {}
         guided: dict[int, tuple | None] = {}
         plain: dict[int, tuple | None] = {}
         # A flow candidate costs about nine times a closed-form one: the flow is the better pool
@@ -519,12 +526,16 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate,
-                                     plain, expired):
+                                     probe_counts, plain, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
                     break
                 for i in todo:
+                    if guided.get(i) is not None and arm_checked[i][1] >= FLOW_TRY_AFTER:
+                        free_u, checked_u = probe_counts[i]
+                        if (arm_free[i][1] + 1) / (arm_checked[i][1] + 2) < 0.5 * (free_u + 1) / (checked_u + 2):
+                            guided[i] = None   # the predictions mislead here: back to uniform draws
                     if i in guided or i not in probe_rate:
                         continue     # guided already, or its probe stopped by the deadline
                     if expired():
