@@ -97,37 +97,36 @@ def link_mesh(link: str, robot: Robot = PANDA) -> trimesh.Trimesh:
     return robot.link_mesh(link)
 
 
-_LINK_GEOMETRIES: dict[int, tuple[Robot, list]] = {}
+_PER_ROBOT: dict[tuple[str, int], tuple[Robot, object]] = {}
+
+
+def _per_robot(kind: str, robot: Robot, build):
+    """``build(robot)``, made on first use per robot and ``kind`` and shared by every checker
+    (keyed by identity: a robot object is never rebuilt under a checker's feet)."""
+    entry = _PER_ROBOT.get((kind, id(robot)))
+    if entry is None or entry[0] is not robot:
+        entry = _PER_ROBOT[(kind, id(robot))] = (robot, build(robot))
+    return entry[1]
 
 
 def _link_geometries(robot: Robot) -> list:
     """One FCL BVH per link of ``robot``, built on first use and shared by every checker."""
-    entry = _LINK_GEOMETRIES.get(id(robot))
-    if entry is None or entry[0] is not robot:
-        geoms = []
-        for name in robot.link_names:
-            mesh = robot.link_mesh(name)
-            geoms.append(_bvh(mesh.vertices, mesh.faces))
-        entry = _LINK_GEOMETRIES[id(robot)] = (robot, geoms)
-    return entry[1]
-
-
-_LINK_WITNESSES: dict[int, tuple[Robot, np.ndarray]] = {}
-_LINK_HULLS: dict[int, tuple[Robot, list]] = {}
+    def build(robot: Robot) -> list:
+        return [_bvh(mesh.vertices, mesh.faces) for mesh in map(robot.link_mesh, robot.link_names)]
+    return _per_robot("bvh", robot, build)
 
 
 def _link_hulls(robot: Robot) -> list:
     """One FCL Convex per link: the convex hull of its mesh, built on first use and shared."""
-    entry = _LINK_HULLS.get(id(robot))
-    if entry is None or entry[0] is not robot:
+    def build(robot: Robot) -> list:
         hulls = []
         for name in robot.link_names:
             hull = robot.link_mesh(name).convex_hull
             faces = np.asarray(hull.faces, np.int64)
             hulls.append(fcl.Convex(np.asarray(hull.vertices, float), len(faces),
                                     np.hstack([np.full((len(faces), 1), 3), faces]).ravel()))
-        entry = _LINK_HULLS[id(robot)] = (robot, hulls)
-    return entry[1]
+        return hulls
+    return _per_robot("hull", robot, build)
 
 
 def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
@@ -150,14 +149,13 @@ def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
 def _link_witnesses(robot: Robot) -> np.ndarray:
     """(L, WITNESS_POINTS, 3) witness vertices per link in the link frame (a link with fewer
     vertices repeats its first), built on first use and shared by every checker."""
-    entry = _LINK_WITNESSES.get(id(robot))
-    if entry is None or entry[0] is not robot:
+    def build(robot: Robot) -> np.ndarray:
         out = np.zeros((len(robot.link_names), WITNESS_POINTS, 3))
         for li, name in enumerate(robot.link_names):
             w = farthest_points(np.unique(np.asarray(robot.link_mesh(name).vertices, float), axis=0), WITNESS_POINTS)
             out[li] = np.concatenate([w, np.repeat(w[:1], WITNESS_POINTS - len(w), 0)])
-        entry = _LINK_WITNESSES[id(robot)] = (robot, out)
-    return entry[1]
+        return out
+    return _per_robot("witness", robot, build)
 
 
 def _bvh(vertices: np.ndarray, faces: np.ndarray) -> fcl.BVHModel:
@@ -520,7 +518,6 @@ class CollisionChecker:
         centres = self.sphere_centres(transforms)
         env_flags = self.env_collision_from_transforms(transforms, centres) if env and self.scene is not None else None
         return CollisionLabels(self.self_collision_from_transforms(transforms, q, centres), env_flags)
-
 
     def free(self, q: np.ndarray, env: bool = True, transforms: np.ndarray | None = None) -> np.ndarray:
         """(N,) True where a configuration is free of self- and (with a scene, unless ``env`` is
