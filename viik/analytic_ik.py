@@ -184,9 +184,10 @@ def uniform_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np
     First as route (b) of the map-mode benchmark does it: q7 drawn uniformly over joint 7's
     range, every branch that reaches the target kept, in random order; about 3 us per
     solution and no sweep. Where those draws rarely land (a narrow feasible q7 band), the
-    rest comes from the dense sweep (:func:`feasible_q7`, cached): a valid cell drawn
-    uniformly, its q7 jittered uniformly within the grid step and solved in closed form on
-    that branch (the grid point's own solution where the jittered q7 leaves the band). Both
+    rest comes from the dense sweep (:func:`feasible_q7`, cached): :func:`cell_solutions` over
+    its cells weighted by width, i.e. a feasible sweep point drawn uniformly, its q7 jittered
+    within the grid step and solved in closed form on that branch (the grid point's own
+    solution where the jittered q7 leaves the band). Both
     are uniform over the same set, so their union is too. No valid cell (an unreachable
     pose): fewer than m, possibly none.
 
@@ -215,24 +216,9 @@ def uniform_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np
     rng.shuffle(direct)
     if len(direct) >= m:
         return direct[:m]
-    return np.concatenate([direct, _uniform_from_sweep(T, m - len(direct), rng)])
-
-
-def _uniform_from_sweep(T_tcp: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
-    q7, solutions, valid = feasible_q7(T_tcp)
-    k_idx, b_idx = np.nonzero(valid)
-    if m <= 0 or not len(k_idx):
-        return np.zeros((0, 7))
-    pick = rng.integers(len(k_idx), size=m)
-    k, b = k_idx[pick], b_idx[pick]
-    step = q7[1] - q7[0]
-    jittered = np.clip(q7[k] + rng.uniform(-step / 2, step / 2, m), JOINT_LOWER[6], JOINT_UPPER[6])
-    exact, ok = analytic_ik(np.broadcast_to(np.asarray(T_tcp, float), (m, 4, 4)), jittered)
-    rows = np.arange(m)
-    out = solutions[k, b].copy()
-    good = ok[rows, b]
-    out[good] = exact[rows, b][good]
-    return out
+    first, last, branch = sweep_cells(T)
+    widths = (last - first + 1).astype(float)          # cells by width: uniform over the sweep's points
+    return np.concatenate([direct, cell_solutions(T, m - len(direct), rng, first, last, branch, widths)])
 
 
 def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
