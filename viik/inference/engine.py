@@ -175,6 +175,11 @@ class Engine:
         self.ready = False
 
     @property
+    def has_sweep(self) -> bool:
+        """Whether the robot's closed form is the Panda's, with its q7 sweep and cells."""
+        return self.robot.closed_form_sampler == "viik.analytic_ik:uniform_solutions"
+
+    @property
     def has_scene_field(self) -> bool:
         return self.field_spec is not None
 
@@ -363,15 +368,13 @@ class Engine:
         in-process.) None for a robot without the Panda's closed-form sweep or an unreachable
         target. ``field`` and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave
         either factor out."""
-        if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
-            return None
         t0 = time.perf_counter()
-        first, last, branch = sweep_cells(T, margin=margin)
-        if not len(first):
+        cells = self._uniform_cells(T, margin)
+        if cells is None:
             return None
+        first, last, branch, weight = cells
         _, solutions, _ = feasible_q7(T)
         centre = solutions[(first + last) // 2, branch]
-        weight = (last - first + 1).astype(float)
         scorer = self.scorer(code) if field else None
         if scorer is not None:
             _, arm = scorer.scores(self.link_frames(centre)[:, :self._n_links])
@@ -390,7 +393,7 @@ class Engine:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
         uniformly over the feasible (q7, branch) set (inside the joint-limit ``margin``); None
         without the Panda's sweep, or where no sweep point is feasible."""
-        if self.robot.closed_form_sampler != "viik.analytic_ik:uniform_solutions":
+        if not self.has_sweep:
             return None
         first, last, branch = sweep_cells(T, margin=margin)
         return (first, last, branch, (last - first + 1).astype(float)) if len(first) else None
@@ -403,19 +406,17 @@ class Engine:
 
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list, probe_rate: dict, probe_counts: dict, plain: dict,
-               expired=None) -> list[int]:
+               drawn: list, accepted: list, probe_counts: dict, plain: dict, expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored; their free rate says whether the flow is worth
         running, and the free ones are kept. Returns the targets whose sweep has no feasible
         point inside the joint-limit margin: nothing can be found for them. ``expired()`` true
         stops before the next target's probe."""
-        sweep = self.robot.closed_form_sampler == "viik.analytic_ik:uniform_solutions"
         for i in probe:
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
             # that no worker repeats the sweep.
             plain[i] = self._uniform_cells(targets[i], margin)
-        empty = [i for i in probe if sweep and plain[i] is None]
+        empty = [i for i in probe if self.has_sweep and plain[i] is None]
         probe = [i for i in probe if i not in empty]
         for i in probe:
             if expired is not None and expired():
@@ -424,7 +425,6 @@ class Engine:
                                timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
-            probe_rate[i] = len(batch.q) / max(batch.checked, 1)
             probe_counts[i] = (len(batch.q), batch.checked)
             drawn[i] += batch.checked
             accepted[i] += len(batch.q)
@@ -504,8 +504,11 @@ class Engine:
         # take each next chunk from the kind whose checked candidates were more often free.
         map_mode = collision_free_only and refine and exact_env and self.robot.closed_form() is not None
         arm_checked, arm_free = np.zeros((len(targets), 2)), np.zeros((len(targets), 2))
-        probe_rate: dict[int, float] = {}
-        probe_counts: dict[int, tuple[int, int]] = {}
+        probe_counts: dict[int, tuple[int, int]] = {}    # (free, checked) of each target's probe
+
+        def probe_rate(i: int) -> float:
+            free_u, checked_u = probe_counts.get(i, (1, 1))   # no probe yet: as if all free
+            return free_u / max(checked_u, 1)
         guided: dict[int, tuple | None] = {}
         plain: dict[int, tuple | None] = {}
         # A flow candidate costs about nine times a closed-form one: the flow is the better pool
@@ -525,7 +528,7 @@ class Engine:
                 break
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
-                                     timings, margin, arm_checked, arm_free, kept, have, drawn, accepted, probe_rate,
+                                     timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
                                      probe_counts, plain, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
@@ -536,11 +539,11 @@ class Engine:
                         free_u, checked_u = probe_counts[i]
                         if (arm_free[i][1] + 1) / (arm_checked[i][1] + 2) < 0.5 * (free_u + 1) / (checked_u + 2):
                             guided[i] = None   # the predictions mislead here: back to uniform draws
-                    if i in guided or i not in probe_rate:
+                    if i in guided or i not in probe_counts:
                         continue     # guided already, or its probe stopped by the deadline
                     if expired():
                         break
-                    if probe_rate[i] < PROBE_ALL_FREE:
+                    if probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
                         guided[i] = self._guided_cells(code, targets[i], timings, margin=margin)
                         if guided[i] is not None:
@@ -563,13 +566,13 @@ class Engine:
                     # Uniform candidates are made lazily, so their budget is the whole need.
                     rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
                     seen = np.where(arm_checked[i] > 0, arm_free[i] / np.maximum(arm_checked[i], 1),
-                                    [1.0, probe_rate.get(i, 1.0)])
+                                    [1.0, probe_rate(i)])
                     if arm_checked[i][0] == 0:
                         # The flow is tried only once the closed-form pool (guided where the probe found
                         # collisions) has shown itself poor: below FLOW_TRY_RATE free.
                         poor = arm_checked[i][1] > 0 and seen[1] < FLOW_TRY_RATE
                         size = int(FLOW_FIRST_SHARE * 1.25 * shortfall) if poor and \
-                            probe_rate.get(i, 1.0) < PROBE_ALL_FREE else 0
+                            probe_rate(i) < PROBE_ALL_FREE else 0
                     elif rates[0] >= cost[0] * rates[1]:
                         size = int(min(10000, 1.25 * shortfall * 0.9 / max(seen[0], 0.05)))
                     else:
