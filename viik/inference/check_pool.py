@@ -162,7 +162,6 @@ class CheckPool:
         self.processes = processes or min(2, os.cpu_count() or 1)
         self._executor = None
         self._lock = threading.Lock()
-        self._inline: dict = {}
 
     def _pool(self) -> ProcessPoolExecutor:
         with self._lock:
@@ -186,7 +185,8 @@ class CheckPool:
         the workers meanwhile, so the caller can score while they check; small ones run here, now."""
         q = np.asarray(q, float)
         if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
-            return _Pending(done=self._check_inline(q, scene, env, robot, None))
+            labels = self._here(scene if env else None, robot, lambda checker: checker.check(q, env=env))
+            return _Pending(done=(labels.self_collision, labels.env_collision))
         key, scene_json = self._scene_args(scene)
         parts = np.array_split(q, self.processes)
         futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
@@ -197,11 +197,7 @@ class CheckPool:
         configuration's checks stop at its first contact)."""
         q = np.asarray(q, float)
         if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
-            from viik.inference.verify import checker_for, checker_lock
-
-            checker = checker_for(scene if env else None, robot)
-            with checker_lock(checker):
-                return _Pending(done=checker.free(q, env=env))
+            return _Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
         futures = [self._pool().submit(_worker_free, robot.name, key, scene_json, part, env)
                    for part in np.array_split(q, self.processes)]
@@ -214,11 +210,8 @@ class CheckPool:
         :class:`UniformBatch` of them all."""
         T = np.asarray(T, float)
         if self.processes <= 1 or m < MIN_POOL_UNIFORM or not _known(robot):
-            from viik.inference.verify import checker_for, checker_lock
-
-            checker = checker_for(scene, robot)
-            with checker_lock(checker):
-                return _Pending(done=uniform_batch(checker, robot, T, m, seed, margin, scorer, cells))
+            return _Pending(done=self._here(scene, robot, lambda checker: uniform_batch(
+                checker, robot, T, m, seed, margin, scorer, cells)))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
         futures = [self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, size, seed + p, margin, scorer,
@@ -229,13 +222,15 @@ class CheckPool:
     def _scene_args(scene: Scene | None) -> tuple[str, str | None]:
         return (scene_hash(scene), scene.model_dump_json()) if scene is not None else ("none", None)
 
-    def _check_inline(self, q, scene, env, robot, lock):
+    @staticmethod
+    def _here(scene: Scene | None, robot: Robot, work):
+        """``work(checker)`` in this process, on the serving process's shared checker for the
+        scene, under its lock (a checker's FCL objects are stateful)."""
         from viik.inference.verify import checker_for, checker_lock
 
-        checker = checker_for(scene if env else None, robot)
+        checker = checker_for(scene, robot)
         with checker_lock(checker):
-            labels = checker.check(q, env=env)
-        return labels.self_collision, labels.env_collision
+            return work(checker)
 
     def close(self) -> None:
         with self._lock:
