@@ -559,11 +559,11 @@ class Engine:
                 size = shortfall if not collision_free_only else \
                     int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02))))
                 if map_mode:
-                    # Flow candidates cost ~45 us each, uniform ones ~3 us: the flow gets most of the
-                    # need while its checked candidates are the more often free (Laplace-smoothed
-                    # rates), only a tenth to explore once they are not, and none where the probe
-                    # found the solution set (nearly) all free, where a prior has nothing to save.
-                    # Uniform candidates are made lazily, so their budget is the whole need.
+                    # Flow candidates cost ~45 us each here, closed-form ones ~5 us in the workers: the
+                    # flow, once tried, gets most of the need while its checked candidates are the more
+                    # often free per cost (Laplace-smoothed rates), only a tenth to explore once they
+                    # are not, and none where the probe found the solution set (nearly) all free.
+                    # Closed-form candidates are drawn as the checks ask, so their budget is the whole need.
                     rates = (arm_free[i] + 1) / (arm_checked[i] + 2)
                     seen = np.where(arm_checked[i] > 0, arm_free[i] / np.maximum(arm_checked[i], 1),
                                     [1.0, probe_rate(i)])
