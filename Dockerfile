@@ -21,6 +21,9 @@ COPY client ./client
 # The project and its SDK from this folder; every dependency is pinned (==) in their pyproject.toml.
 # hadolint ignore=DL3013
 RUN pip install '.[serve]' ./client
+# numba compiles viik's sphere kernels once, here, into a cache the runtime user owns.
+ENV NUMBA_CACHE_DIR=/opt/numba-cache
+RUN python -c "from viik import sphere_kernels; sphere_kernels.warm_up()"
 
 FROM build AS planner-build
 # hadolint ignore=DL3013
@@ -34,8 +37,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libegl-
         libgles2 libosmesa6 && rm -rf /var/lib/apt/lists/*
 RUN useradd --create-home --uid 10001 viik && mkdir /out && chown 10001 /out
 COPY --from=planner-build /opt/venv /opt/venv
+COPY --from=planner-build --chown=10001 /opt/numba-cache /opt/numba-cache
 COPY examples /app/examples
-ENV PATH=/opt/venv/bin:$PATH MUJOCO_GL=egl
+ENV PATH=/opt/venv/bin:$PATH MUJOCO_GL=egl NUMBA_CACHE_DIR=/opt/numba-cache
 USER 10001
 WORKDIR /app
 # The path JSON and its picture.
@@ -46,7 +50,8 @@ CMD ["--help"]
 FROM ${PYTHON_IMAGE} AS runtime
 RUN useradd --create-home --uid 10001 viik
 COPY --from=build /opt/venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH VIIK_THREADS=2
+COPY --from=build --chown=10001 /opt/numba-cache /opt/numba-cache
+ENV PATH=/opt/venv/bin:$PATH VIIK_THREADS=2 NUMBA_CACHE_DIR=/opt/numba-cache
 USER 10001
 WORKDIR /app
 EXPOSE 8000

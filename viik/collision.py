@@ -49,6 +49,7 @@ import trimesh
 
 from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
+from viik.sphere_kernels import bound_clear, pairs_near, place_spheres
 from viik.wrist_table import load_wrist_table
 
 __all__ = [
@@ -217,21 +218,32 @@ class CollisionChecker:
         # surface samples it was fitted to (mm); a pair whose spheres are all apart cannot touch.
         self.spheres = robot.sphere_model()
         self._radii = self.spheres.radii + BROAD_PHASE_INFLATION_M
-        self._sphere_pairs = []
         # Per link, one sphere enclosing its inflated spheres (link frame): pairs of links whose
         # enclosing spheres are apart skip the sphere-by-sphere test.
         self._bound_centre = np.zeros((len(robot.link_names), 3))
         self._bound_radius = np.zeros(len(robot.link_names))
+        self._bound_links = np.arange(len(robot.link_names), dtype=np.int64)
         for li in range(len(robot.link_names)):
             idx = np.flatnonzero(self.spheres.link == li)
             if len(idx):
                 self._bound_centre[li] = self.spheres.centre[idx].mean(0)
                 self._bound_radius[li] = (np.linalg.norm(self.spheres.centre[idx] - self._bound_centre[li], axis=1)
                                           + self._radii[idx]).max()
+        # Per self pair (a, b): its sphere pairs, flattened for viik.sphere_kernels.pairs_near
+        # (pair p's are offsets[p]:offsets[p + 1]), each with its squared reach, and the squared
+        # reach of the two links' enclosing spheres.
+        first, second, reach, offsets = [], [], [], [0]
         for a, b in self.self_pairs:
             ia, ib = np.flatnonzero(self.spheres.link == a), np.flatnonzero(self.spheres.link == b)
-            reach = (self._radii[ia][:, None] + self._radii[ib][None]) ** 2
-            self._sphere_pairs.append((ia, ib, reach))
+            first.append(np.repeat(ia, len(ib)))
+            second.append(np.tile(ib, len(ia)))
+            reach.append(((self._radii[ia][:, None] + self._radii[ib][None]) ** 2).ravel())
+            offsets.append(offsets[-1] + len(ia) * len(ib))
+        self._pair_first = np.concatenate(first + [np.zeros(0, np.int64)]).astype(np.int64)
+        self._pair_second = np.concatenate(second + [np.zeros(0, np.int64)]).astype(np.int64)
+        self._pair_reach = np.concatenate(reach + [np.zeros(0)])
+        self._pair_offsets = np.array(offsets, np.int64)
+        self._pair_bound_reach = (self._bound_radius[self.self_pairs[:, 0]] + self._bound_radius[self.self_pairs[:, 1]]) ** 2
         from viik.wrist_table import WRIST_PAIRS
 
         # The wrist table is the Panda's (link indices of its description); other robots check FCL throughout.
@@ -314,20 +326,13 @@ class CollisionChecker:
 
     def self_pair_candidates(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N, P) mask of the self-collision pairs whose inflated spheres overlap."""
-        near = np.zeros((len(transforms), len(self.self_pairs)), bool)
-        if not self._sphere_pairs:
-            return near
+        if not len(self.self_pairs):
+            return np.zeros((len(transforms), 0), bool)
         c = self.sphere_centres(transforms) if centres is None else centres
-        bound = np.einsum("nlij,lj->nli", transforms[:, :, :3, :3], self._bound_centre) + transforms[:, :, :3, 3]
-        for p, (ia, ib, reach) in enumerate(self._sphere_pairs):
-            a, b = self.self_pairs[p]
-            gap = bound[:, a] - bound[:, b]
-            rows = np.flatnonzero((gap * gap).sum(-1) < (self._bound_radius[a] + self._bound_radius[b]) ** 2)
-            if len(rows) == 0 or len(ia) == 0 or len(ib) == 0:
-                continue
-            d = c[rows][:, ia, None, :] - c[rows][:, None, ib, :]
-            near[rows, p] = (np.einsum("nabk,nabk->nab", d, d) < reach).any((1, 2))
-        return near
+        bound = place_spheres(np.asarray(transforms, dtype=float), self._bound_links, self._bound_centre)
+        return pairs_near(np.asarray(c, dtype=float), bound, self.self_pairs.astype(np.int64),
+                          self._pair_bound_reach, self._pair_offsets, self._pair_first, self._pair_second,
+                          self._pair_reach)
 
     def self_collision_from_transforms(self, transforms: np.ndarray, q: np.ndarray | None = None,
                                        centres: np.ndarray | None = None) -> np.ndarray:
@@ -391,12 +396,9 @@ class CollisionChecker:
         grid = self._distance_bound()
         if grid is None:
             return None
-        lo, _ = DISTANCE_BOUND_BOX
-        idx = np.floor((centres - lo) / DISTANCE_BOUND_STEP_M).astype(int)
-        inside = ((idx >= 0) & (idx < grid.shape)).all(-1)
-        idx = np.where(inside[..., None], idx, 0)
         slack = np.sqrt(3) / 2 * DISTANCE_BOUND_STEP_M
-        return inside & (grid[idx[..., 0], idx[..., 1], idx[..., 2]] - slack > self._radii)
+        return bound_clear(np.asarray(centres, dtype=float), grid, DISTANCE_BOUND_BOX[0],
+                           DISTANCE_BOUND_STEP_M, slack, self._radii)
 
     def _env_candidates(self, transforms: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
         """(N, L', O) mask: an inflated sphere of link env_links[l] reaches obstacle o.

@@ -29,6 +29,7 @@ import numpy as np
 
 from viik.grid import GridSpec
 from viik.robot import PANDA, Robot
+from viik.sphere_kernels import trilinear
 from viik.spheres import SphereModel
 
 __all__ = ["interpolate_grid", "environment_scores", "sphere_penetrations", "FieldScorer", "ENV_SPHERE_LINKS",
@@ -45,22 +46,24 @@ HAND_LINKS = PANDA.tcp_rigid_links
 
 
 def interpolate_grid(grid: np.ndarray, spec: GridSpec, points: np.ndarray, outside: float | None = None) -> np.ndarray:
-    """Trilinear interpolation of grid (X, Y, Z) at points (..., 3); ``outside`` beyond the grid.
+    """Trilinear interpolation of grid (X, Y, Z) at points (..., 3); ``outside`` beyond the
+    outermost nodes, or the edge values extended where ``outside`` is None.
 
-    scipy's ``map_coordinates`` (order 1, edge values extended) in grid-index coordinates:
-    the same numbers as a gather of the eight corners, in half the time.
+    With ``outside``: :func:`viik.sphere_kernels.trilinear`, the numbers of scipy's
+    ``map_coordinates`` (order 1, mode "constant") in a quarter of the time; without:
+    ``map_coordinates`` (order 1, mode "nearest").
     """
+    if outside is not None:
+        flat = np.ascontiguousarray(np.reshape(points, (-1, 3)), dtype=float)
+        out = trilinear(np.ascontiguousarray(grid, np.float32), np.asarray(spec.lo, float), float(spec.step), flat,
+                        float(outside))
+        return out.reshape(np.shape(points)[:-1])
     from scipy.ndimage import map_coordinates
 
     flat = (np.asarray(points, np.float32).reshape(-1, 3) - np.asarray(spec.lo, np.float32)) / np.float32(spec.step)
-    # "constant": a point beyond the outermost nodes reads cval, one inside interpolates its own
-    # cell's nodes only; "nearest" extends the edge values.
-    mode, cval = ("nearest", 0.0) if outside is None else ("constant", float(outside))
-    out = map_coordinates(np.asarray(grid, np.float32), flat.T, order=1, mode=mode, cval=cval, prefilter=False)
-    out = out.astype(np.float64)
-    if outside is not None:
-        out[out == np.float32(cval)] = cval     # cval itself, not its float32 rounding
-    return out.reshape(np.shape(points)[:-1])
+    # "nearest" extends the edge values.
+    out = map_coordinates(np.asarray(grid, np.float32), flat.T, order=1, mode="nearest", prefilter=False)
+    return out.astype(np.float64).reshape(np.shape(points)[:-1])
 
 
 def sphere_penetrations(grid: np.ndarray, spec: GridSpec, transforms: np.ndarray, margin: float,

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from viik.robot import PANDA, Robot
+from viik.sphere_kernels import place_spheres
 
 __all__ = ["SphereModel", "load_sphere_model", "fit_sphere_model", "SPHERES_PER_LINK", "SPHERE_MODEL_PATH",
            "SCORING_SPHERE_MODEL_PATH", "spheres_for_link"]
@@ -66,13 +67,12 @@ class SphereModel:
     def world_centres_from_transforms(self, transforms: np.ndarray, links: tuple[int, ...] | None = None) -> np.ndarray:
         """(N, S, 3) sphere centres from (N, L, 4, 4) link transforms in ``links`` order; with
         ``links``, only those links' spheres are placed (the others' rows are left unset)."""
+        transforms = np.asarray(transforms, dtype=float)
+        if links is None:
+            return place_spheres(transforms, self.link, self.centre)
         out = np.empty((len(transforms), len(self.radii), 3))
-        for li, idx in self._groups:
-            if links is not None and li not in links:
-                continue
-            # one batched (N, 3, 3) @ (3, k) product per link
-            out[:, idx] = (transforms[:, li, :3, :3] @ self.centre[idx].T).transpose(0, 2, 1) + \
-                transforms[:, li, None, :3, 3]
+        idx = self.subset(links)
+        out[:, idx] = place_spheres(transforms, self.link[idx], self.centre[idx])
         return out
 
     def world_centres(self, q: np.ndarray, robot: Robot = PANDA) -> np.ndarray:

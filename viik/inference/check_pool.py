@@ -63,6 +63,9 @@ def _worker_init() -> None:
                 os._exit(0)
 
     threading.Thread(target=watch, name="viik-parent-watch", daemon=True).start()
+    from viik import sphere_kernels
+
+    sphere_kernels.warm_up()
 
 
 def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker:

@@ -1,0 +1,78 @@
+"""The compiled sphere kernels give the numbers of the numpy expressions they replaced."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from viik.collision import DISTANCE_BOUND_BOX, DISTANCE_BOUND_STEP_M, CollisionChecker
+from viik.robot import PANDA
+from viik.scenes import load_scene
+from viik.sphere_kernels import bound_clear, pairs_near, place_spheres, trilinear
+
+
+@pytest.fixture(scope="module")
+def frames() -> np.ndarray:
+    q = PANDA.sample_configurations(300, 4)
+    return PANDA.frames(q)[:, :len(PANDA.link_names)]       # sliced: not C-contiguous
+
+
+def test_place_spheres_is_rotation_plus_translation(frames):
+    model = PANDA.sphere_model()
+    got = place_spheres(frames, model.link, model.centre)
+    placed = frames[:, model.link]
+    R, t = placed[..., :3, :3], placed[..., :3, 3]
+    np.testing.assert_allclose(got, np.einsum("nsij,sj->nsi", R, model.centre) + t, rtol=0, atol=1e-15)
+
+
+def test_trilinear_equals_map_coordinates_inside_outside_and_on_the_edges():
+    rng = np.random.default_rng(0)
+    grid = rng.normal(size=(12, 9, 7)).astype(np.float32)
+    lo, step = np.array([-0.3, -0.2, -0.1]), 0.05
+    hi = lo + (np.array(grid.shape) - 1) * step
+    points = rng.uniform(lo - 0.1, hi + 0.1, (20000, 3))
+    points[:6] = [lo, hi, [hi[0], lo[1], lo[2]], lo - 1e-9, hi + 1e-9, (lo + hi) / 2]   # nodes and just past them
+    flat = ((points.astype(np.float32) - lo.astype(np.float32)) / np.float32(step)).T
+    want = map_coordinates(grid, flat, order=1, mode="constant", cval=0.15, prefilter=False).astype(np.float64)
+    inside = ((flat >= 0) & (flat <= (np.array(grid.shape) - 1)[:, None])).all(0)
+    got = trilinear(grid, lo, step, points, 0.15)
+    np.testing.assert_array_equal(got[inside], want[inside])
+    assert (got[~inside] == 0.15).all() and (~inside).sum() > 1000 and inside.sum() > 1000
+
+
+def test_pairs_near_equals_every_sphere_pair(frames):
+    checker = CollisionChecker(None)
+    centres = checker.sphere_centres(frames)
+    got = checker.self_pair_candidates(frames, centres)
+    radii, link = checker._radii, checker.spheres.link
+    want = np.zeros_like(got)
+    for p, (a, b) in enumerate(checker.self_pairs):
+        ia, ib = np.flatnonzero(link == a), np.flatnonzero(link == b)
+        d2 = ((centres[:, ia, None] - centres[:, None, ib]) ** 2).sum(-1)
+        want[:, p] = (d2 < (radii[ia][:, None] + radii[ib][None]) ** 2).any((1, 2))
+    np.testing.assert_array_equal(got, want)
+    assert want.any() and not want.all()
+    fake = np.zeros((2, 3, 3))
+    fake[0, 1] = [1.0, 0, 0]
+    # Enclosing spheres apart skip the sphere pairs, which would overlap.
+    out = pairs_near(fake, fake, np.array([[0, 1]]), np.array([0.5]), np.array([0, 1]), np.array([0]),
+                     np.array([1]), np.array([4.0]))
+    assert out.tolist() == [[False], [True]]
+
+
+def test_bound_clear_equals_the_grid_lookup(frames):
+    checker = CollisionChecker(load_scene("env-5"))
+    checker.free(PANDA.sample_configurations(1200, 0))                  # builds the bound
+    grid = checker._distance_bound()
+    assert grid is not None
+    centres = checker.sphere_centres(frames)
+    lo = DISTANCE_BOUND_BOX[0]
+    idx = np.floor((centres - lo) / DISTANCE_BOUND_STEP_M).astype(int)
+    inside = ((idx >= 0) & (idx < grid.shape)).all(-1)
+    idx = np.where(inside[..., None], idx, 0)
+    slack = np.sqrt(3) / 2 * DISTANCE_BOUND_STEP_M
+    want = inside & (grid[idx[..., 0], idx[..., 1], idx[..., 2]] - slack > checker._radii)
+    got = bound_clear(centres, grid, lo, DISTANCE_BOUND_STEP_M, slack, checker._radii)
+    np.testing.assert_array_equal(got, want)
+    assert want.any() and not want.all()
