@@ -185,6 +185,9 @@ class Engine:
 
     def warm_up(self) -> None:
         """One encode and one full solve, so the first request pays no lazy initialisation."""
+        from viik import sphere_kernels
+
+        sphere_kernels.warm_up()
         images = np.zeros((len(self.rig.views), 3, self.rig.height, self.rig.width), np.uint8)
         code = self.encode_images(images)
         T = self.robot.tcp_transform(self.robot.ready[None])[0]
@@ -779,10 +782,13 @@ FLOW_COST_RATIO = 1.5
 #: flow's candidates (about 45 us each, sampled in this process, against about 5 us to draw a
 #: guided one; both then cost an exact check of about 40 us) cost more than they save: at
 #: r_guided free, the flow pays only above about 2 r_guided, and its sampling runs here while
-#: the workers wait. Measured (bench.map_mode --hard, 2026-12-14): trying it below 0.45
-#: instead of 0.3 made the two targets it added 1.6x slower (94 -> 148 ms, 74 -> 119 ms).
+#: the workers wait. Measured in-process (scratch-free: ``Engine.solve`` on bench.map_mode's
+#: --hard targets, 2026-12-14): at 0.3 the flow ran on 3 of the 15 targets and made all three
+#: slower than never trying it (env-5 #1, 9 % free overall: 305 -> 274 ms; workcell-900007 #2:
+#: 119 -> 89 ms; #4: 159 -> 120 ms); at 0.45 the two targets it added were 1.6x slower. So
+#: it is kept only for a guided pool that is nearly all wasted.
 FLOW_TRY_AFTER = 256
-FLOW_TRY_RATE = 0.3
+FLOW_TRY_RATE = 0.05
 #: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
 #: (metres of predicted penetration) and the floor of a cell whose centre self-collides.
 GUIDE_TEMPERATURE_M = 0.01
