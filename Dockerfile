@@ -21,9 +21,9 @@ COPY client ./client
 # The project and its SDK from this folder; every dependency is pinned (==) in their pyproject.toml.
 # hadolint ignore=DL3013
 RUN pip install '.[serve]' ./client
-# numba compiles viik's sphere kernels once, here, into a cache the runtime user owns.
+# numba compiles viik's sphere kernels and FK once, here, into a cache the runtime user owns.
 ENV NUMBA_CACHE_DIR=/opt/numba-cache
-RUN python -c "from viik import sphere_kernels; sphere_kernels.warm_up()"
+RUN python -c "from viik import sphere_kernels; from viik.robot import PANDA; sphere_kernels.warm_up(); PANDA.frames(PANDA.ready[None])"
 
 FROM build AS planner-build
 # hadolint ignore=DL3013

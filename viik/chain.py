@@ -1,10 +1,11 @@
-"""A URDF kinematic tree evaluated in numpy: batched link frames without torch.
+"""A URDF kinematic tree evaluated without torch: batched link frames in one compiled loop.
 
 pytorch-kinematics builds the same frames through torch and costs about 50 ms per 1000
-configurations for every link of the Panda; the service scores every returned
-configuration by its link spheres, so it needs the frames of all links in a few
-milliseconds. Each joint contributes ``T_parent_child = T_origin(xyz, rpy) @ R_axis(q)``
-(revolute) or ``T_origin`` (fixed), composed root to leaf for all N configurations at once.
+configurations for every link of the Panda; the service checks and scores every candidate
+by its link frames, so it needs them in well under a millisecond per 1000. Each joint
+contributes ``T_parent_child = T_origin(xyz, rpy) @ R_axis(q)`` (revolute) or ``T_origin``
+(fixed), composed root to leaf (numba; 0.55 ms per 1000 configurations for the Panda's 12
+frames on this project's machine, 2.4 ms as batched numpy products).
 
 The geometric Jacobian of a link follows from the same frames: for each revolute joint i on
 its path with world axis a_i through p_i, column i is [a_i x (p - p_i); a_i].
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 __all__ = ["UrdfChain", "parse_origin"]
 
@@ -57,7 +59,7 @@ class _Joint:
 
 
 class UrdfChain:
-    """Link frames of a URDF tree of revolute and fixed joints, batched in numpy."""
+    """Link frames of a URDF tree of revolute and fixed joints, batched."""
 
     def __init__(self, joints: list[_Joint], actuated: list[str], root: str) -> None:
         self.root = root
@@ -65,6 +67,7 @@ class UrdfChain:
         self._by_child = {j.child: j for j in joints}
         self._index = {name: i for i, name in enumerate(actuated)}
         self._joints = {j.name: j for j in joints}
+        self._programs: dict[tuple[str, ...], tuple[np.ndarray, ...]] = {}
 
     @classmethod
     def from_file(cls, path: str | Path) -> UrdfChain:
@@ -99,28 +102,42 @@ class UrdfChain:
         return np.eye(3) + s * k + (1 - c) * (k @ k)
 
     def link_transforms(self, q: np.ndarray, links: tuple[str, ...] | list[str]) -> np.ndarray:
-        """(N, len(links), 4, 4) base-frame transforms of ``links`` for (N, dof) joint angles."""
-        q = np.asarray(q, float).reshape(-1, len(self.actuated))
-        n = len(q)
-        frames: dict[str, np.ndarray] = {self.root: np.broadcast_to(np.eye(4), (n, 4, 4))}
+        """(N, len(links), 4, 4) base-frame transforms of ``links`` for (N, dof) joint angles.
 
-        def frame(link: str) -> np.ndarray:
-            if link in frames:
-                return frames[link]
+        The joints from the root to ``links`` are laid out once per link tuple
+        (:meth:`_program`) and composed by one compiled loop, :func:`_compose`."""
+        q = np.ascontiguousarray(np.asarray(q, float).reshape(-1, len(self.actuated)))
+        return _compose(q, *self._program(tuple(links)))
+
+    def _program(self, links: tuple[str, ...]) -> tuple[np.ndarray, ...]:
+        """The joints on the paths to ``links``, parents first: per step its parent's slot (0
+        is the root), its origin (4, 4), its unit axis and actuated index (-1: fixed), and the
+        slot of each requested link."""
+        cached = self._programs.get(links)
+        if cached is not None:
+            return cached
+        slot = {self.root: 0}
+        parent, origin, axis, index = [], [], [], []
+
+        def place(link: str) -> int:
+            if link in slot:
+                return slot[link]
             joint = self._by_child.get(link)
             if joint is None:
                 raise KeyError(f"link {link!r} is not in the URDF")
-            parent = frame(joint.parent)
-            T = parent @ joint.origin
-            if joint.axis is not None:
-                local = np.zeros((n, 4, 4))
-                local[:, :3, :3] = self._axis_rotation(joint.axis, q[:, self._index[joint.name]])
-                local[:, 3, 3] = 1
-                T = T @ local
-            frames[link] = T
-            return T
+            parent_slot = place(joint.parent)
+            parent.append(parent_slot)
+            origin.append(joint.origin)
+            axis.append(joint.axis if joint.axis is not None else np.zeros(3))
+            index.append(self._index[joint.name] if joint.axis is not None else -1)
+            slot[link] = len(parent)
+            return slot[link]
 
-        return np.stack([frame(link) for link in links], axis=1)
+        outputs = np.array([place(link) for link in links], np.int64)
+        program = (np.array(parent, np.int64), np.array(origin, float).reshape(-1, 4, 4),
+                   np.array(axis, float).reshape(-1, 3), np.array(index, np.int64), outputs)
+        self._programs[links] = program
+        return program
 
     # -- structure -------------------------------------------------------------------
     def joints_to(self, link: str) -> list[str]:
@@ -185,3 +202,42 @@ class UrdfChain:
             J[:, :3, c] = np.cross(a, T[:, :3, 3] - p)
             J[:, 3:, c] = a
         return T, J
+
+
+@njit(cache=True, nogil=True)
+def _compose(q: np.ndarray, parent: np.ndarray, origin: np.ndarray, axis: np.ndarray, index: np.ndarray,
+             outputs: np.ndarray) -> np.ndarray:
+    """(N, len(outputs), 4, 4) frames: per configuration, step s's frame is its parent's frame
+    @ origin[s] @ R(axis[s], q[index[s]]) (Rodrigues, R = I + sin q K + (1 - cos q) K^2 with K
+    the axis' cross-product matrix; no rotation where index[s] is -1)."""
+    n, steps = q.shape[0], parent.shape[0]
+    out = np.empty((n, outputs.shape[0], 4, 4))
+    frames = np.zeros((steps + 1, 4, 4))
+    T = np.empty((4, 4))
+    R = np.empty((3, 3))
+    for k in range(n):
+        for r in range(4):
+            for c in range(4):
+                frames[0, r, c] = 1.0 if r == c else 0.0
+        for s in range(steps):
+            P = frames[parent[s]]
+            for r in range(4):
+                for c in range(4):
+                    T[r, c] = P[r, 0] * origin[s, 0, c] + P[r, 1] * origin[s, 1, c] + \
+                        P[r, 2] * origin[s, 2, c] + P[r, 3] * origin[s, 3, c]
+            F = frames[s + 1]
+            if index[s] < 0:
+                F[:, :] = T
+                continue
+            x, y, z = axis[s, 0], axis[s, 1], axis[s, 2]
+            sn, v = np.sin(q[k, index[s]]), 1.0 - np.cos(q[k, index[s]])
+            R[0, 0], R[0, 1], R[0, 2] = 1.0 - v * (y * y + z * z), -sn * z + v * x * y, sn * y + v * x * z
+            R[1, 0], R[1, 1], R[1, 2] = sn * z + v * x * y, 1.0 - v * (x * x + z * z), -sn * x + v * y * z
+            R[2, 0], R[2, 1], R[2, 2] = -sn * y + v * x * z, sn * x + v * y * z, 1.0 - v * (x * x + y * y)
+            for r in range(4):
+                for c in range(3):
+                    F[r, c] = T[r, 0] * R[0, c] + T[r, 1] * R[1, c] + T[r, 2] * R[2, c]
+                F[r, 3] = T[r, 3]
+        for o in range(outputs.shape[0]):
+            out[k, o] = frames[outputs[o]]
+    return out
