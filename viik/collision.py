@@ -49,7 +49,7 @@ import trimesh
 
 from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
-from viik.sphere_kernels import bound_clear, pairs_near, place_spheres
+from viik.sphere_kernels import bound_clear, box_touches, pairs_near, place_spheres
 from viik.wrist_table import load_wrist_table
 
 __all__ = [
@@ -265,6 +265,7 @@ class CollisionChecker:
         self._bound_grid: np.ndarray | None = None
         self._configurations_checked = 0
         self.env_links = robot.env_links
+        self._env_links_array = np.array(self.env_links, np.int64)
         env_spheres = np.flatnonzero(np.isin(self.spheres.link, self.env_links))
         self._env_spheres = env_spheres
         self._env_sphere_link = np.searchsorted(np.array(self.env_links), self.spheres.link[env_spheres])
@@ -415,41 +416,27 @@ class CollisionChecker:
             return out
         c = self.sphere_centres(transforms) if centres is None else centres
         self._configurations_checked += n
-        # Level 0: links whose every sphere the scene's distance bound clears touch nothing.
+        # Level 0: spheres the scene's distance bound clears touch nothing (and links whose
+        # spheres all are); level 1: each open link's enclosing sphere against each obstacle's
+        # world AABB; level 2: that link's open spheres against that AABB (one compiled loop).
         clear = self._clear_spheres(c)
         if clear is None:
-            k_open, li_open = np.nonzero(np.ones((n, len(self.env_links)), bool))
-        else:
-            k_open, li_open = np.nonzero((~clear[:, self._link_spheres] & self._link_sphere_mask).any(-1))
-        # Level 1: the enclosing sphere of each open link against each obstacle's world AABB.
-        links = np.array(self.env_links)[li_open]
-        T_links = transforms[k_open, links]
-        link_c = np.einsum("pij,pj->pi", T_links[:, :3, :3], self._link_centre[li_open]) + T_links[:, :3, 3]
-        m, _, o = np.nonzero(_aabb_d2(link_c[:, None], self._aabb_lo, self._aabb_hi) <
-                             (self._link_radius[li_open] ** 2)[:, None, None])
-        k, li = k_open[m], li_open[m]
+            clear = np.zeros(c.shape[:2], bool)
+        k, li, o, sph = box_touches(np.asarray(transforms, dtype=float), np.asarray(c, dtype=float), clear,
+                                    self._env_links_array, self._link_spheres, self._link_sphere_mask,
+                                    self._link_centre, self._link_radius, self._aabb_lo, self._aabb_hi, self._radii)
         if len(k) == 0:
             return out
-        # Level 2: that link's spheres against that obstacle's AABB, then its exact distance.
-        sph = self._link_spheres[li]                                                     # (P, W)
-        centres_p = c[k[:, None], sph]                                                  # (P, W, 3)
-        nearest = np.minimum(np.maximum(centres_p, self._aabb_lo[o][:, None]), self._aabb_hi[o][:, None])
-        gap = centres_p - nearest
+        # Level 3: the exact signed distance of primitive obstacles at those spheres' centres.
         r = self._radii[sph]
-        touch = ((gap * gap).sum(-1) < r * r) & self._link_sphere_mask[li]             # (P, W)
-        p_idx, w_idx = np.nonzero(touch)
-        if len(p_idx) == 0:
-            return out
-        reach = np.ones(len(p_idx), bool)
+        reach = np.ones(len(k), bool)
         obstacles = self.scene.obstacles
-        for oi in np.unique(o[p_idx]):
+        for oi in np.unique(o):
             if isinstance(obstacles[oi], Mesh):
                 continue
-            sel = np.flatnonzero(o[p_idx] == oi)
-            points = centres_p[p_idx[sel], w_idx[sel]]
-            reach[sel] = obstacle_distance(obstacles[oi], points) < r[p_idx[sel], w_idx[sel]]
-        p_idx = p_idx[reach]
-        out[k[p_idx], li[p_idx], o[p_idx]] = True
+            sel = np.flatnonzero(o == oi)
+            reach[sel] = obstacle_distance(obstacles[oi], c[k[sel], sph[sel]]) < r[sel]
+        out[k[reach], li[reach], o[reach]] = True
         return out
 
     def _witness_hits(self, transforms: np.ndarray, near: np.ndarray) -> np.ndarray:
@@ -458,7 +445,7 @@ class CollisionChecker:
         out = np.zeros(len(transforms), bool)
         from viik.sdf import obstacle_distance
 
-        k, li, o = np.nonzero(near)
+        k, li, o = np.unravel_index(np.flatnonzero(near), near.shape)   # far cheaper than a 3-D nonzero
         obstacles = self.scene.obstacles
         links = np.asarray(self.env_links)[li]
         for oi in np.unique(o):

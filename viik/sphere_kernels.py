@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["place_spheres", "bound_clear", "pairs_near", "trilinear", "warm_up"]
+__all__ = ["place_spheres", "bound_clear", "pairs_near", "box_touches", "trilinear", "warm_up"]
 
 
 @njit(cache=True, nogil=True)
@@ -90,6 +90,67 @@ def pairs_near(centres: np.ndarray, bound: np.ndarray, pair_links: np.ndarray, b
 
 
 @njit(cache=True, nogil=True)
+def _box_d2(x: float, y: float, z: float, lo: np.ndarray, hi: np.ndarray) -> float:
+    dx = max(lo[0] - x, 0.0, x - hi[0])
+    dy = max(lo[1] - y, 0.0, y - hi[1])
+    dz = max(lo[2] - z, 0.0, z - hi[2])
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, nogil=True)
+def _box_touch_pass(transforms, centres, clear, links, link_spheres, link_sphere_mask, link_centre, link_radius,
+                    box_lo, box_hi, radii, out_k, out_l, out_o, out_s, fill):
+    count = 0
+    n, n_links, n_boxes, width = centres.shape[0], links.shape[0], box_lo.shape[0], link_spheres.shape[1]
+    for k in range(n):
+        for li in range(n_links):
+            open_link = False
+            for w in range(width):
+                if link_sphere_mask[li, w] and not clear[k, link_spheres[li, w]]:
+                    open_link = True
+                    break
+            if not open_link:
+                continue
+            T = transforms[k, links[li]]
+            cx = T[0, 0] * link_centre[li, 0] + T[0, 1] * link_centre[li, 1] + T[0, 2] * link_centre[li, 2] + T[0, 3]
+            cy = T[1, 0] * link_centre[li, 0] + T[1, 1] * link_centre[li, 1] + T[1, 2] * link_centre[li, 2] + T[1, 3]
+            cz = T[2, 0] * link_centre[li, 0] + T[2, 1] * link_centre[li, 1] + T[2, 2] * link_centre[li, 2] + T[2, 3]
+            for o in range(n_boxes):
+                if _box_d2(cx, cy, cz, box_lo[o], box_hi[o]) >= link_radius[li] * link_radius[li]:
+                    continue
+                for w in range(width):
+                    j = link_spheres[li, w]
+                    if not link_sphere_mask[li, w] or clear[k, j]:
+                        continue
+                    if _box_d2(centres[k, j, 0], centres[k, j, 1], centres[k, j, 2], box_lo[o], box_hi[o]) < \
+                            radii[j] * radii[j]:
+                        if fill:
+                            out_k[count], out_l[count], out_o[count], out_s[count] = k, li, o, j
+                        count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def box_touches(transforms: np.ndarray, centres: np.ndarray, clear: np.ndarray, links: np.ndarray,
+                link_spheres: np.ndarray, link_sphere_mask: np.ndarray, link_centre: np.ndarray,
+                link_radius: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray,
+                radii: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(k, li, o, sphere) of every sphere of link links[li] that reaches obstacle o's world
+    box (box_lo[o], box_hi[o]) in configuration k, found in two levels: the link's
+    enclosing sphere (link-frame centre link_centre[li], radius link_radius[li]) against
+    the box, then its spheres (link_spheres[li], where link_sphere_mask[li]) against it.
+    Spheres proved ``clear`` (N, S) are skipped, and links whose spheres all are."""
+    empty = np.zeros(0, np.int64)
+    count = _box_touch_pass(transforms, centres, clear, links, link_spheres, link_sphere_mask, link_centre,
+                            link_radius, box_lo, box_hi, radii, empty, empty, empty, empty, False)
+    out_k, out_l = np.empty(count, np.int64), np.empty(count, np.int64)
+    out_o, out_s = np.empty(count, np.int64), np.empty(count, np.int64)
+    _box_touch_pass(transforms, centres, clear, links, link_spheres, link_sphere_mask, link_centre, link_radius,
+                    box_lo, box_hi, radii, out_k, out_l, out_o, out_s, True)
+    return out_k, out_l, out_o, out_s
+
+
+@njit(cache=True, nogil=True)
 def trilinear(grid: np.ndarray, lo: np.ndarray, step: float, points: np.ndarray, outside: float) -> np.ndarray:
     """(M,) trilinear interpolation of ``grid`` (X, Y, Z) (node (i, j, k) at lo + (i, j, k) step)
     at ``points`` (M, 3); ``outside`` for a point beyond the outermost nodes.
@@ -135,3 +196,6 @@ def warm_up() -> None:
     pairs_near(centres, centres, np.zeros((1, 2), np.int64), np.ones(1), np.array([0, 1]), link[:1], link[:1],
                np.ones(1))
     trilinear(grid, lo, 0.05, local, 0.1)
+    for transforms in (frames, frames[:, :2]):
+        box_touches(transforms, centres, np.zeros((2, 2), np.bool_), link, np.zeros((2, 1), np.int64),
+                    np.ones((2, 1), np.bool_), local, np.ones(2), local, local, np.ones(2))
