@@ -76,3 +76,24 @@ def test_bound_clear_equals_the_grid_lookup(frames):
     got = bound_clear(centres, grid, lo, DISTANCE_BOUND_STEP_M, slack, checker._radii)
     np.testing.assert_array_equal(got, want)
     assert want.any() and not want.all()
+
+
+def test_primitive_table_distances_equal_obstacle_distance():
+    from viik.scenes import Scene, generate_workcell
+    from viik.sdf import PrimitiveTable, obstacle_distance
+
+    rotated = {"orientation": {"w": 0.8, "x": 0.2, "y": -0.4, "z": 0.4}}
+    scene = Scene(obstacles=[{"type": "box", "size": [0.3, 0.1, 0.2], "position": [0.4, 0.1, 0.3], **rotated},
+                             {"type": "sphere", "radius": 0.12, "position": [0.2, -0.3, 0.5], **rotated},
+                             {"type": "cylinder", "radius": 0.05, "length": 0.4, "position": [-0.2, 0.3, 0.2], **rotated},
+                             {"type": "capsule", "radius": 0.07, "length": 0.3, "position": [0.0, 0.0, 0.9], **rotated}]
+                  + generate_workcell(11).obstacles)
+    table = PrimitiveTable.from_scene(scene)
+    rng = np.random.default_rng(3)
+    points = rng.uniform([-0.8, -0.8, -0.1], [0.8, 0.8, 1.2], (4000, 3))
+    for o, obstacle in enumerate(scene.obstacles):
+        want = obstacle_distance(obstacle, points)
+        got = table.distances(points, np.full(len(points), o))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        if o < 4:   # each kind's inside and outside are both sampled
+            assert (want < 0).any() and (want > 0).any()

@@ -49,6 +49,7 @@ import trimesh
 
 from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
+from viik.sdf import PrimitiveTable
 from viik.sphere_kernels import bound_clear, box_touches, pairs_near, place_spheres
 from viik.wrist_table import load_wrist_table
 
@@ -262,6 +263,7 @@ class CollisionChecker:
             lo.append(world.min(0))
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+        self._primitives = PrimitiveTable.from_scene(scene)
         self._bound_grid: np.ndarray | None = None
         self._configurations_checked = 0
         self.env_links = robot.env_links
@@ -408,7 +410,6 @@ class CollisionChecker:
         signed distance (:mod:`viik.sdf`): a sphere that covers part of a link and stays
         farther than its radius from the obstacle proves that part clear.
         """
-        from viik.sdf import obstacle_distance
 
         n = len(transforms)
         out = np.zeros((n, len(self.env_links), len(self._obstacles)), bool)
@@ -427,15 +428,11 @@ class CollisionChecker:
                                     self._link_centre, self._link_radius, self._aabb_lo, self._aabb_hi, self._radii)
         if len(k) == 0:
             return out
-        # Level 3: the exact signed distance of primitive obstacles at those spheres' centres.
-        r = self._radii[sph]
-        reach = np.ones(len(k), bool)
-        obstacles = self.scene.obstacles
-        for oi in np.unique(o):
-            if isinstance(obstacles[oi], Mesh):
-                continue
-            sel = np.flatnonzero(o == oi)
-            reach[sel] = obstacle_distance(obstacles[oi], c[k[sel], sph[sel]]) < r[sel]
+        # Level 3: the exact signed distance of primitive obstacles at those spheres' centres
+        # (a mesh obstacle has no closed form: its touches stand).
+        prim = self._primitives.primitive[o]
+        reach = ~prim
+        reach[prim] = self._primitives.distances(c[k[prim], sph[prim]], o[prim]) < self._radii[sph[prim]]
         out[k[reach], li[reach], o[reach]] = True
         return out
 
@@ -443,21 +440,16 @@ class CollisionChecker:
         """(N,) configurations proved in contact by a witness vertex inside a primitive obstacle,
         among the (N, L', O) candidate pairs ``near``; the proved rows of ``near`` are cleared."""
         out = np.zeros(len(transforms), bool)
-        from viik.sdf import obstacle_distance
-
         k, li, o = np.unravel_index(np.flatnonzero(near), near.shape)   # far cheaper than a 3-D nonzero
-        obstacles = self.scene.obstacles
-        links = np.asarray(self.env_links)[li]
-        for oi in np.unique(o):
-            if isinstance(obstacles[oi], Mesh):
-                continue   # a triangle soup has no inside
-            sel = np.flatnonzero((o == oi) & ~out[k])
-            if not len(sel):
-                continue
-            T = transforms[k[sel], links[sel]]                                          # (P, 4, 4)
-            points = self._witnesses[links[sel]] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
-            inside = obstacle_distance(obstacles[oi], points.reshape(-1, 3)).reshape(len(sel), -1) < -WITNESS_DEPTH_M
-            out[k[sel[inside.any(1)]]] = True
+        prim = self._primitives.primitive[o]        # a triangle soup has no inside
+        k, li, o = k[prim], li[prim], o[prim]
+        if len(k):
+            links = self._env_links_array[li]
+            T = transforms[k, links]                                                    # (P, 4, 4)
+            points = self._witnesses[links] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
+            width = points.shape[1]
+            d = self._primitives.distances(points.reshape(-1, 3), np.repeat(o, width)).reshape(len(k), width)
+            out[k[(d < -WITNESS_DEPTH_M).any(1)]] = True
         near[out] = False
         return out
 

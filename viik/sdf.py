@@ -20,11 +20,16 @@ Example:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+from numba import njit
 
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 
-__all__ = ["obstacle_distance", "scene_distance"]
+__all__ = ["obstacle_distance", "scene_distance", "PrimitiveTable"]
+
+_KIND = {Box: 0, Sphere: 1, Cylinder: 2, Capsule: 3}
 
 
 def _local(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
@@ -65,4 +70,83 @@ def scene_distance(scene: Scene, points: np.ndarray, chunk: int = 200_000) -> np
         part = points[start:start + chunk]
         for obstacle in scene.obstacles:
             out[start:start + chunk] = np.minimum(out[start:start + chunk], obstacle_distance(obstacle, part))
+    return out
+
+
+@dataclass(frozen=True)
+class PrimitiveTable:
+    """A scene's obstacles as arrays, for the compiled distance (:meth:`distances`): per obstacle
+    its kind (0 box, 1 sphere, 2 cylinder, 3 capsule, -1 mesh: no closed form here), its
+    pose (rotation (O, 3, 3), position (O, 3)) and its sizes (box: half extents; sphere:
+    radius; cylinder and capsule: radius, half length).
+
+    Example:
+        >>> scene = Scene(obstacles=[{"type": "sphere", "radius": 0.1, "position": [1, 0, 0]}])
+        >>> table = PrimitiveTable.from_scene(scene)
+        >>> [round(float(d), 3) for d in table.distances(np.array([[1.3, 0, 0]]), np.array([0]))]
+        [0.2]
+    """
+
+    kind: np.ndarray
+    rotation: np.ndarray
+    position: np.ndarray
+    size: np.ndarray
+
+    @classmethod
+    def from_scene(cls, scene: Scene | None) -> PrimitiveTable:
+        obstacles = scene.obstacles if scene is not None else []
+        kind = np.full(len(obstacles), -1, np.int64)
+        rotation, position = np.zeros((len(obstacles), 3, 3)), np.zeros((len(obstacles), 3))
+        size = np.zeros((len(obstacles), 3))
+        for o, obstacle in enumerate(obstacles):
+            T = obstacle.transform()
+            rotation[o], position[o] = T[:3, :3], T[:3, 3]
+            kind[o] = _KIND.get(type(obstacle), -1)
+            if isinstance(obstacle, Box):
+                size[o] = np.asarray(obstacle.size) / 2
+            elif isinstance(obstacle, Sphere):
+                size[o, 0] = obstacle.radius
+            elif isinstance(obstacle, (Cylinder, Capsule)):
+                size[o, :2] = obstacle.radius, obstacle.length / 2
+        return cls(kind, rotation, position, size)
+
+    @property
+    def primitive(self) -> np.ndarray:
+        """(O,) True for the obstacles with a closed-form distance."""
+        return self.kind >= 0
+
+    def distances(self, points: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """(M,) signed distance of points (M, 3) to obstacles ``which`` (M,), each a primitive:
+        :func:`obstacle_distance`'s formulas in one compiled loop, without its per-call cost."""
+        return _primitive_distances(np.ascontiguousarray(points, dtype=float), np.asarray(which, np.int64),
+                                    self.kind, self.rotation, self.position, self.size)
+
+
+@njit(cache=True, nogil=True)
+def _primitive_distances(points, which, kind, rotation, position, size):
+    out = np.empty(points.shape[0])
+    for t in range(points.shape[0]):
+        o = which[t]
+        R = rotation[o]
+        dx, dy, dz = points[t, 0] - position[o, 0], points[t, 1] - position[o, 1], points[t, 2] - position[o, 2]
+        # p_local = R^T (p - t), as (p - t) @ R in obstacle_distance
+        x = dx * R[0, 0] + dy * R[1, 0] + dz * R[2, 0]
+        y = dx * R[0, 1] + dy * R[1, 1] + dz * R[2, 1]
+        z = dx * R[0, 2] + dy * R[1, 2] + dz * R[2, 2]
+        k = kind[o]
+        if k == 0:
+            qx, qy, qz = abs(x) - size[o, 0], abs(y) - size[o, 1], abs(z) - size[o, 2]
+            ox, oy, oz = max(qx, 0.0), max(qy, 0.0), max(qz, 0.0)
+            out[t] = np.sqrt(ox * ox + oy * oy + oz * oz) + min(max(qx, qy, qz), 0.0)
+        elif k == 1:
+            out[t] = np.sqrt(x * x + y * y + z * z) - size[o, 0]
+        elif k == 2:
+            wa, wb = np.sqrt(x * x + y * y) - size[o, 0], abs(z) - size[o, 1]
+            oa, ob = max(wa, 0.0), max(wb, 0.0)
+            out[t] = np.sqrt(oa * oa + ob * ob) + min(max(wa, wb), 0.0)
+        elif k == 3:
+            zc = z - min(max(z, -size[o, 1]), size[o, 1])
+            out[t] = np.sqrt(x * x + y * y + zc * zc) - size[o, 0]
+        else:
+            out[t] = np.nan
     return out
