@@ -190,6 +190,20 @@ def _obstacle_geometry(obstacle) -> tuple[fcl.CollisionGeometry, np.ndarray]:
     raise TypeError(f"unsupported obstacle type {type(obstacle).__name__}")
 
 
+class _Placements(dict):
+    """One configuration's FCL link transforms, each built once on first use (building one
+    costs about 2 us, more than a GJK test of two hulls)."""
+
+    def __init__(self, transforms: np.ndarray) -> None:
+        super().__init__()
+        self._transforms = transforms
+
+    def __missing__(self, link: int) -> fcl.Transform:
+        T = self._transforms[link]
+        self[link] = placed = fcl.Transform(T[:3, :3], T[:3, 3])
+        return placed
+
+
 @dataclass
 class CollisionLabels:
     """Per-configuration collision flags: ``self_collision`` (N,), ``env_collision`` (N,)."""
@@ -298,15 +312,14 @@ class CollisionChecker:
         obj.setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
         return obj
 
-    def _pair_collides(self, a: int, Ta: np.ndarray, b: int | None, Tb: np.ndarray | None,
+    def _pair_collides(self, a: int, ta: fcl.Transform, b: int | None, tb: fcl.Transform | None,
                        obstacle: fcl.CollisionObject | None = None) -> bool:
-        """Exact verdict of link ``a`` at Ta against link ``b`` at Tb or against ``obstacle``: the
-        convex hulls first (clear hulls prove clear meshes), the meshes only where they touch."""
-        ta = fcl.Transform(Ta[:3, :3], Ta[:3, 3])
+        """Exact verdict of link ``a`` at ``ta`` against link ``b`` at ``tb`` or against
+        ``obstacle``: the convex hulls first (clear hulls prove clear meshes), the meshes only
+        where they touch."""
         hull_a = self._hull_objects[a]
         hull_a.setTransform(ta)
         if obstacle is None:
-            tb = fcl.Transform(Tb[:3, :3], Tb[:3, 3])
             hull_b = self._hull_objects[b]
             hull_b.setTransform(tb)
             if not self._collide(hull_a, hull_b):
@@ -353,9 +366,10 @@ class CollisionChecker:
             clear = self._wrist_table.clear(np.asarray(q, float))
             near[np.ix_(clear, self._wrist_columns)] = False
         for k in np.flatnonzero(near.any(1)):
+            placed = _Placements(transforms[k])
             for p in np.flatnonzero(near[k]):
                 a, b = self.self_pairs[p]
-                if self._pair_collides(a, transforms[k, a], b, transforms[k, b]):
+                if self._pair_collides(a, placed[a], b, placed[b]):
                     out[k] = True
                     break
         return out
@@ -457,9 +471,10 @@ class CollisionChecker:
         """(len(rows),) FCL verdicts of the candidate pairs ``near`` (N, L', O) of configurations ``rows``."""
         out = np.zeros(len(rows), dtype=bool)
         for j, k in enumerate(rows):
+            placed = _Placements(transforms[k])
             for li, o in zip(*np.nonzero(near[k])):
                 link = self.env_links[li]
-                if self._pair_collides(link, transforms[k, link], None, None, self._obstacles[o]):
+                if self._pair_collides(link, placed[link], None, None, self._obstacles[o]):
                     out[j] = True
                     break
         return out
