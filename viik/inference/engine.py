@@ -705,7 +705,10 @@ class Engine:
                             flow_free += list(chunk[free])
                             n_checked, n_free = len(chunk), int(free.sum())
                         else:
-                            m = min(budget, size)
+                            # Closed-form draws: not bounded by ROW_CHUNK (no flow rows), so a pool
+                            # measured poor needs fewer round trips (measured: 5 % less time summed
+                            # over the 15 hard targets than at 2048, scratch A/B in one process).
+                            m = min(budget, UNIFORM_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))
                             budget -= m
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
                                                              guided.get(i) or plain.get(i)), timings)
@@ -796,6 +799,10 @@ GUIDE_FLOOR = 0.02
 GUIDE_SELF_FLOOR = 0.05
 #: The per-solution ``proposal`` values, by PoseSolution.proposal index.
 PROPOSALS = ("flow", "uniform_q7", "guided_q7")
+
+#: The largest chunk of closed-form draws (map mode): about 0.1 s of checks for hard targets,
+#: the granularity at which a deadline is noticed.
+UNIFORM_CHUNK = 8192
 
 #: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
 #: solutions, and how far past its deadline a request can run (about 0.1 s of work per batch).
