@@ -457,6 +457,7 @@ def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, 
     monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 1.01)
     monkeypatch.setattr(engine_module, "FLOW_TRY_AFTER", 32)
     monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
+    monkeypatch.setattr(engine_module, "UNIFORM_CHUNK", 64)
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
                                                     verify=True, scene_id="env-8", seed=4)).json()["results"][0]
     assert r["status"] == "ok" and r["found"] == 200

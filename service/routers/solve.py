@@ -77,7 +77,10 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input), eng
         watcher = asyncio.create_task(_watch_disconnect(request, cancel))
         try:
             t0 = time.perf_counter()
-            code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
+            code = engine.cached_code(inputs.key)      # a cache hit needs no thread hop
+            hit = code is not None
+            if not hit:
+                code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
             t_encode = time.perf_counter() - t0
             (metrics.cache_hits if hit else metrics.cache_misses).inc()
             solutions, timings = await run_in_threadpool(
@@ -86,17 +89,22 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input), eng
                 options.joint_limit_margin, inputs.seed_configuration)
         finally:
             watcher.cancel()
-    results = [_result(s, options) for s in solutions]
     metrics.solutions.inc(sum(len(s.configurations) for s in solutions))
     timing = {"decode": inputs.decode_s * 1000, "encode": t_encode * 1000, **timings}
+    # The results are built, checked against the declared schema (extra fields forbidden) and
+    # encoded off the event loop, in one hop (a 1000-solution response is milliseconds of work,
+    # a 64-pose one megabytes).
+    encoded, timing = await run_in_threadpool(_respond, solutions, options, engine.model_id, timing, started, hit)
+    request.state.timings = timing
+    return Response(encoded, media_type="application/json")
+
+
+def _respond(solutions, options, model_id: str, timing: dict, started: float, hit: bool) -> tuple[bytes, dict]:
+    results = [_result(s, options) for s in solutions]
     timing["total"] = (time.perf_counter() - started) * 1000
     timing = {k: round(v, 3) for k, v in timing.items()}
-    request.state.timings = timing
-    # Checked against the declared schema (extra fields forbidden), then encoded by pydantic,
-    # off the event loop (a 64-pose response is megabytes).
-    payload = {"model": engine.model_id, "results": results, "timings_ms": timing, "image_cache_hit": hit}
-    encoded = await run_in_threadpool(_encode, payload)
-    return Response(encoded, media_type="application/json")
+    payload = {"model": model_id, "results": results, "timings_ms": timing, "image_cache_hit": hit}
+    return _encode(payload), timing
 
 
 def _encode(payload: dict) -> bytes:

@@ -199,6 +199,10 @@ class Engine:
     def has_feature(self, key: str) -> bool:
         return self.cache.get(key) is not None
 
+    def cached_code(self, key: str) -> ImageCode | None:
+        """The cached :class:`ImageCode` of the image set ``key``, or None."""
+        return self.cache.get(key)
+
     def encode_images(self, images: np.ndarray) -> ImageCode:
         """(V, 3, H, W) uint8 -> :class:`ImageCode` (no cache)."""
         outputs = self._encoder.run(None, {"images": images[None]})
