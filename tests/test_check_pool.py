@@ -58,3 +58,36 @@ def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
     # the links rigid with the TCP are read once per batch: equal to the solutions' pose error
     np.testing.assert_allclose(batch.env_score, env, atol=1e-6)
     np.testing.assert_allclose(batch.arm_env_score, arm, atol=1e-6)
+
+
+def test_a_scorer_crosses_to_the_workers_once_and_a_worker_without_it_gets_it_again():
+    """After its first tasks a scorer travels as its token; a worker that never kept it (here:
+    the pool restarted, its workers fresh) answers None and the part is resent in full, so
+    every batch is scored, the same as the first."""
+    from viik.env_score import FieldScorer
+    from viik.field_data import FIELD_BOX
+    from viik.scene_field import GridSpec, grid_points
+    from viik.sdf import scene_distance
+
+    scene = load_scene("env-1")
+    spec = GridSpec.over_box(*FIELD_BOX, 0.05)
+    grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape).astype(np.float32)
+    scorer = FieldScorer(grid, spec, 0.02, PANDA.sphere_model(scoring=True), 0.15, PANDA.env_links, PANDA.arm_links,
+                         token="test:1")
+    from viik.collision import free_configurations
+
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 8))[0]
+    pool = CheckPool(processes=2)
+    try:
+        first = pool.submit_uniform(T, 400, scene, PANDA, seed=5, scorer=scorer).result()
+        pool.submit_uniform(T, 400, scene, PANDA, seed=6, scorer=scorer).result()
+        assert pool._scorer_arg(scorer) == "test:1"              # sent in full twice per worker already
+        by_token = pool.submit_uniform(T, 400, scene, PANDA, seed=5, scorer=scorer).result()
+        pool.close()                                              # fresh workers: none keeps it
+        again = pool.submit_uniform(T, 400, scene, PANDA, seed=5, scorer=scorer).result()
+        np.testing.assert_array_equal(by_token.env_score, first.env_score)
+    finally:
+        pool.close()
+    np.testing.assert_array_equal(again.q, first.q)
+    np.testing.assert_array_equal(again.env_score, first.env_score)
+    assert first.env_score is not None and len(first.q) > 0

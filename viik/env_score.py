@@ -23,7 +23,7 @@ Example:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -120,6 +120,9 @@ class FieldScorer:
     truncation: float
     env_links: tuple[int, ...]
     arm_links: tuple[int, ...]
+    #: Names this scorer's grid for the check workers' caches (unique per image code in the
+    #: serving process; "" for none), so that the grid crosses to each worker once.
+    token: str = field(default="", compare=False)
 
     def scores(self, transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(whole-robot score (N,), arm score (N,)) from (N, L, 4, 4) link transforms: the max of

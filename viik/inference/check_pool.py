@@ -152,8 +152,23 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     return UniformBatch(q, env, arm, pos, ang, checked)
 
 
+_scorers: OrderedDict = OrderedDict()
+_WORKER_SCORERS = 8
+
+
 def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
-                    margin: float, scorer: FieldScorer | None, cells: tuple | None) -> UniformBatch:
+                    margin: float, scorer: FieldScorer | str | None, cells: tuple | None) -> UniformBatch | None:
+    """:func:`uniform_batch` in a worker. ``scorer`` is a FieldScorer (kept by its token) or the
+    token of one sent before; None back when this worker has not kept it (the caller resends)."""
+    if isinstance(scorer, str):
+        scorer = _scorers.get(scorer)
+        if scorer is None:
+            return None
+        _scorers.move_to_end(scorer.token)
+    elif scorer is not None and scorer.token:
+        _scorers[scorer.token] = scorer
+        while len(_scorers) > _WORKER_SCORERS:
+            _scorers.popitem(last=False)
     robot = robot_by_name(robot_name)
     return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells)
 
@@ -165,6 +180,7 @@ class CheckPool:
         self.processes = processes or min(2, os.cpu_count() or 1)
         self._executor = None
         self._lock = threading.Lock()
+        self._scorers_sent: OrderedDict = OrderedDict()     # scorer token -> tasks that carried it
 
     def _pool(self) -> ProcessPoolExecutor:
         with self._lock:
@@ -217,9 +233,25 @@ class CheckPool:
                 checker, robot, T, m, seed, margin, scorer, cells)))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
-        futures = [self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, size, seed + p, margin, scorer,
-                                       cells) for p, size in enumerate(sizes)]
-        return _Pending(futures=futures, combine=UniformBatch.concat)
+
+        def start(p: int, full: bool = False):
+            return self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, sizes[p], seed + p, margin,
+                                       scorer if full else self._scorer_arg(scorer), cells)
+        return _Pending(futures=[start(p) for p in range(len(sizes))], combine=UniformBatch.concat,
+                        retry=lambda p: start(p, full=True))
+
+    def _scorer_arg(self, scorer: FieldScorer | None) -> FieldScorer | str | None:
+        """The scorer itself for its first few tasks (each worker keeps it by its token), its
+        token after that: the grid (about 230 KB) then crosses once per worker instead of with
+        every task (about 0.6 ms a round trip of two tasks)."""
+        if scorer is None or not scorer.token:
+            return scorer
+        with self._lock:
+            sent = self._scorers_sent.pop(scorer.token, 0)
+            self._scorers_sent[scorer.token] = sent + 1
+            while len(self._scorers_sent) > 4 * _WORKER_SCORERS:
+                self._scorers_sent.popitem(last=False)
+        return scorer if sent < 2 * self.processes else scorer.token
 
     @staticmethod
     def _scene_args(scene: Scene | None) -> tuple[str, str | None]:
@@ -244,14 +276,19 @@ class CheckPool:
 
 class _Pending:
     """Checks under way in the workers (or already done inline): ``combine`` joins the parts'
-    results; by default they are (self flags, env flags or None) pairs."""
+    results; by default they are (self flags, env flags or None) pairs. ``retry(p)`` resubmits
+    part p where it came back None."""
 
-    def __init__(self, done=None, futures=None, env: bool = False, combine=None) -> None:
-        self._done, self._futures, self._env, self._combine = done, futures, env, combine
+    def __init__(self, done=None, futures=None, env: bool = False, combine=None, retry=None) -> None:
+        self._done, self._futures, self._env, self._combine, self._retry = done, futures, env, combine, retry
 
     def result(self):
         if self._done is None:
             results = [f.result() for f in self._futures]
+            # A part that came back None lacked something its worker had not kept: ``retry(p)``
+            # sends it again in full.
+            results = [r if r is not None or self._retry is None else self._retry(p).result()
+                       for p, r in enumerate(results)]
             if self._combine is not None:
                 self._done = self._combine(results)
             else:

@@ -29,10 +29,12 @@ together (in chunks of at most :data:`ROW_CHUNK` rows).
 
 from __future__ import annotations
 
+import itertools
+import os
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -107,10 +109,15 @@ class FeatureCache:
 
 @dataclass(frozen=True)
 class ImageCode:
-    """What the encoder makes of one image set: the flow's feature (1, F) and the distance grid (X, Y, Z) or None."""
+    """What the encoder makes of one image set: the flow's feature (1, F) and the distance grid
+    (X, Y, Z) or None; ``serial`` tells image codes apart (the workers cache scorers by it)."""
 
     feature: np.ndarray
     grid: np.ndarray | None = None
+    serial: int = field(default_factory=lambda: next(_CODE_SERIALS), compare=False)
+
+
+_CODE_SERIALS = itertools.count()
 
 
 @dataclass
@@ -308,7 +315,7 @@ class Engine:
         if code.grid is None:
             return None
         return FieldScorer(code.grid, self.field_spec, self.env_margin, self.spheres, self.field_truncation,
-                           self.robot.env_links, self.robot.arm_links)
+                           self.robot.env_links, self.robot.arm_links, token=f"{os.getpid()}:{code.serial}")
 
     def _score(self, code: ImageCode, part: PoseSolution, T_rows: np.ndarray, fallback_env: np.ndarray,
                timings: dict) -> None:
