@@ -67,10 +67,10 @@ def test_a_client_that_leaves_frees_the_service(tiny_model_dir, images):
     """With one request computing at a time, a long request whose client hangs up must not make
     the next request wait for it: the engine stops at its next batch boundary."""
     env = {"VIIK_MODEL_DIR": str(tiny_model_dir), "VIIK_THREADS": "1", "VIIK_API_KEY": None,
-           "VIIK_LOG_REQUESTS": "false", "VIIK_MAX_IN_FLIGHT": "1", "VIIK_MAX_REQUEST_SOLUTIONS": "160000"}
+           "VIIK_LOG_REQUESTS": "false", "VIIK_MAX_IN_FLIGHT": "1", "VIIK_MAX_REQUEST_SOLUTIONS": "640000"}
     with ServerProcess(env=env) as srv:
-        # Several seconds of work uncancelled (16 poses x 10 000 verified-free goals in env-5).
-        long_body = {"images": images, "poses": [POSE] * 16, "num_solutions": 10000, "collision_free_only": True,
+        # Several seconds of work uncancelled (64 poses x 10 000 verified-free goals in env-5).
+        long_body = {"images": images, "poses": [POSE] * 64, "num_solutions": 10000, "collision_free_only": True,
                      "refine": True, "verify": True, "scene_id": "env-5", "deadline_ms": 30000}
         t0 = time.perf_counter()
         with pytest.raises(httpx.TimeoutException):
@@ -82,8 +82,8 @@ def test_a_client_that_leaves_frees_the_service(tiny_model_dir, images):
     solutions = float(next(line.split()[-1] for line in metrics.splitlines()
                            if line.startswith("viik_solutions_total")))
     assert r.status_code == 200 and waited < 5, waited
-    # the abandoned request stopped early: far fewer than its 160 000 solutions were produced
-    assert solutions < 160000 * 0.5 + 10 + 16, solutions
+    # the abandoned request stopped early: far fewer than its 640 000 solutions were produced
+    assert solutions < 640000 * 0.5 + 10 + 16, solutions
 
 
 def _children(pid: int) -> list[int]:
