@@ -13,7 +13,8 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
 (b3) the strongest no-learning route here: (b2) with viik's exact self-collision screen, i.e.
     closed-form solutions drawn from the sweep's cells (at most 0.05 rad of q7 on one branch)
     weighted by whether the cell's centre configuration self-collides (exact, FCL; it needs no
-    map), checked on two processes: what viik's guided pool does without the image field.
+    map), the screen and the checks on two processes: what viik's guided pool does without the
+    image field.
 (c) TRAC-IK (pytracik: Speed, 5 ms, eps 1e-3, one random seed per solution) + the same
     exact checks, one thread, until K are free.
 
@@ -89,14 +90,13 @@ def _closed_form_route(T: np.ndarray, k: int, check, rng: np.random.Generator) -
     return np.concatenate(free)[:k], checked
 
 
-def _screened_route(T: np.ndarray, k: int, check, self_checker: CollisionChecker,
-                    rng: np.random.Generator) -> tuple[np.ndarray, int]:
+def _screened_route(T: np.ndarray, k: int, check, self_free, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """(k free goals, candidates checked): route (b3), the sweep's cells weighted by exact
     self-collision at their centres (no map, no learning), drawn and checked in chunks."""
     first, last, branch = sweep_cells(T)
     _, solutions, _ = feasible_q7(T)
     centre = solutions[(first + last) // 2, branch]
-    weight = (last - first + 1) * np.where(self_checker.free(centre, env=False), 1.0, GUIDE_SELF_FLOOR)
+    weight = (last - first + 1) * np.where(self_free(centre), 1.0, GUIDE_SELF_FLOOR)
     free, checked, rate = [], 0, 0.95
     while sum(len(f) for f in free) < k and checked < 100 * k:
         need = k - sum(len(f) for f in free)
@@ -199,7 +199,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.hard:
                 label = f"{label}, hard"
             checker = CollisionChecker(scene)
-            self_checker = CollisionChecker(None)
+
+            def self_free(q):
+                # The screen over the two check processes, as viik's guided pool runs it.
+                return pool.submit_free(q, None, env=False, min_batch=64).result()
 
             def check_one(q, checker=checker):
                 return checker.free(q)
@@ -240,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                     t_b2 = time.perf_counter() - t0
                     closed_form._sweep.cache_clear()           # (b3) pays for its own sweep, as viik does
                     t0 = time.perf_counter()
-                    q_b3, checked_b3 = _screened_route(T, k, check_pool, self_checker, np.random.default_rng(t))
+                    q_b3, checked_b3 = _screened_route(T, k, check_pool, self_free, np.random.default_rng(t))
                     t_b3 = time.perf_counter() - t0
                     t0 = time.perf_counter()
                     q_c, calls_c, checked_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t))

@@ -211,11 +211,13 @@ class CheckPool:
         futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
         return _Pending(futures=futures, env=env)
 
-    def submit_free(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA) -> _Pending:
+    def submit_free(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA,
+                    min_batch: int = MIN_POOL_BATCH) -> _Pending:
         """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
-        configuration's checks stop at its first contact)."""
+        configuration's checks stop at its first contact). ``min_batch``: the smallest batch
+        sent to the workers (smaller for configurations known to be costly to check)."""
         q = np.asarray(q, float)
-        if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
+        if self.processes <= 1 or len(q) < max(min_batch, 2) or not _known(robot):
             return _Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
         futures = [self._pool().submit(_worker_free, robot.name, key, scene_json, part, env)

@@ -394,11 +394,9 @@ class Engine:
             _, arm = scorer.scores(self.link_frames(centre)[:, :self._n_links])
             weight *= 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50))) + GUIDE_FLOOR
         if self_screen:
-            from viik.inference.verify import checker_for, checker_lock
-
-            checker = checker_for(None, self.robot)
-            with checker_lock(checker):
-                self_free = checker.free(centre, env=False)
+            # Over the workers from 64 centres on: the cells of a target with a guided pool are
+            # often near self-contact, where one exact check takes 50-100 us.
+            self_free = self.checks.submit_free(centre, None, env=False, robot=self.robot, min_batch=64).result()
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
