@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
@@ -39,30 +40,32 @@ _ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 413, 415, 4
 
 
 def _result(s, options) -> dict:
+    """One pose's result as the response's fields, the per-solution ones as numpy arrays
+    (encoded by orjson directly; :func:`_encode`)."""
     # 1e-7 rad / 1e-6 score resolution: far below the refinement tolerance, and the shorter
     # numbers make encoding and parsing 1000 x 7 floats markedly cheaper.
     item = {
-        "configurations": np.round(s.configurations, 7).tolist(),
-        "self_collision_score": np.round(s.self_score, 6).tolist(),
-        "env_collision_score": np.round(s.env_score, 6).tolist(),
-        "env_collision_probability": np.round(s.env_probability, 6).tolist(),
-        "flow_env_collision_score": np.round(s.flow_env_score, 6).tolist(),
-        "self_collision": s.self_collision.tolist(),
-        "target_env_score": None if s.target_env_score is None else round(s.target_env_score, 6),
-        "valid": s.valid.tolist(),
+        "configurations": np.round(s.configurations, 7),
+        "self_collision_score": np.round(s.self_score, 6),
+        "env_collision_score": np.round(s.env_score, 6),
+        "env_collision_probability": np.round(s.env_probability, 6),
+        "flow_env_collision_score": np.round(s.flow_env_score, 6),
+        "self_collision": np.asarray(s.self_collision, bool),
+        "target_env_score": None if s.target_env_score is None else round(float(s.target_env_score), 6),
+        "valid": np.asarray(s.valid, bool),
         "status": s.status,
-        "requested": s.requested,
-        "found": s.found,
+        "requested": int(s.requested),
+        "found": int(s.found),
     }
     if s.position_error_m is not None:
-        item["position_error_m"] = np.round(s.position_error_m, 9).tolist()
-        item["angular_error_rad"] = np.round(s.angular_error_rad, 9).tolist()
+        item["position_error_m"] = np.round(s.position_error_m, 9)
+        item["angular_error_rad"] = np.round(s.angular_error_rad, 9)
     if s.proposal is not None:
         item["proposal"] = [PROPOSALS[k] for k in s.proposal.tolist()]
     if s.distance_to_seed is not None:
-        item["distance_to_seed"] = np.round(s.distance_to_seed, 7).tolist()
+        item["distance_to_seed"] = np.round(s.distance_to_seed, 7)
     if options.verify:
-        item["env_collision"] = None if s.env_collision is None else s.env_collision.tolist()
+        item["env_collision"] = None if s.env_collision is None else np.asarray(s.env_collision, bool)
     return item
 
 
@@ -108,7 +111,22 @@ def _respond(solutions, options, model_id: str, timing: dict, started: float, hi
 
 
 def _encode(payload: dict) -> bytes:
-    return SolveResponse.model_validate(payload).model_dump_json(exclude_unset=True).encode()
+    """The response body. Checked against the declared schema (extra fields forbidden) on a
+    copy cut to one solution per array, which checks every field's name and type, then
+    encoded whole by orjson, numpy arrays included (a fifth of the time of building Python
+    lists for pydantic: about 0.5 ms against 3 ms for 1000 solutions)."""
+    SolveResponse.model_validate(_cut(payload))
+    return orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def _cut(value):
+    if isinstance(value, np.ndarray):
+        return value[:1].tolist()
+    if isinstance(value, dict):
+        return {k: _cut(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_cut(v) for v in value[:1]] if value and not isinstance(value[0], dict) else [_cut(v) for v in value]
+    return value
 
 
 async def _watch_disconnect(request: Request, cancel: threading.Event) -> None:
