@@ -479,3 +479,36 @@ def test_map_mode_runs_no_flow_where_the_probe_finds_the_set_all_free(engine, im
     assert r["timings_ms"]["sample"] == 0, "the flow was not run"
     assert all(s == -1 for s in res["self_collision_score"])    # no raw flow sample: the exact label
     assert len(set(map(tuple, np.round(res["configurations"], 6)))) == 300, "distinct solutions"
+
+
+def test_map_mode_does_not_idle_rounds_waiting_for_an_untried_flow(engine, images, monkeypatch):
+    """A target whose closed-form pool is poor (about 6 % of its solution set is free in env-5)
+    with the flow never tried: every round must draw until the need is met. (A round-ending
+    rule once counted the untried flow's prior rate as the better pool, so rounds 2-7 ended
+    at once and the request came back partial or used all 8 rounds.)"""
+    import viik.inference.engine as engine_module
+
+    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 0.0)
+    rounds = []
+    probe = Engine._probe
+
+    def counting(self, *args, **kwargs):
+        rounds.append(1)
+        return probe(self, *args, **kwargs)
+
+    monkeypatch.setattr(Engine, "_probe", counting)
+    R = np.array([[-0.528739791676485, -0.39973266943000235, 0.7487643325428047],
+                  [0.5115538693882047, -0.8540179011878483, -0.09468929804713219],
+                  [0.6773085496373591, 0.33296729184871476, 0.6560380409298455]])
+    from viik.geometry import matrix_to_quaternion
+
+    w, x, y, z = matrix_to_quaternion(R[None])[0].tolist()
+    pose = {"position": [-0.1788026718672864, -0.20645779311129359, 0.2081001148171095],
+            "orientation": {"w": w, "x": x, "y": y, "z": z}}
+    for seed in range(3):
+        rounds.clear()
+        r = call(engine, "POST", "/v1/solve", json=body(images, poses=[pose], num_solutions=300, collision_free_only=True,
+                                                        refine=True, verify=True, scene_id="env-5", seed=seed)).json()
+        result = r["results"][0]
+        assert result["status"] == "ok" and result["found"] == 300, (seed, result["status"], result["found"])
+        assert len(rounds) <= 4, (seed, len(rounds))

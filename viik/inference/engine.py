@@ -589,7 +589,10 @@ class Engine:
                         size = int(min(10000, 1.25 * shortfall * 0.9 / max(seen[0], 0.05)))
                     else:
                         size = max(32, int(0.1 * shortfall))
-                    uniform_sizes.append(int(min(10000, 64 + 1.25 * shortfall / max(seen[1], 0.02))))
+                    # Twice the expected need, and at least 256: chunks are sized to the need, so the
+                    # slack costs nothing where the rate holds, and a small shortfall at a low rate
+                    # (a few goals at 5 % free) is not left to the luck of one chunk per round.
+                    uniform_sizes.append(int(min(10000, 256 + 2.5 * shortfall / max(seen[1], 0.02))))
                 sizes.append(size)
             prefetch: dict = {}
             if map_mode:
@@ -692,9 +695,11 @@ class Engine:
                         rates = (arm_free[i] + 1) / (arm_checked[i] + 2) / cost
                         unseen = [k for k in left if arm_checked[i][k] == 0]
                         k = unseen[0] if unseen else max(left, key=lambda a: rates[a])
-                        if map_mode and not unseen and rates[k] < 0.5 * rates.max() and \
+                        if map_mode and not unseen and rates[k] < 0.5 * rates[arm_checked[i] > 0].max() and \
                                 round_index < self.max_rounds - 1:
                             # The better pool is used up: end the round, the next one draws more of it.
+                            # (Only a pool already drawn from counts: an untried flow's prior rate is
+                            # no reason to end a round that will not try it.)
                             break
                         if map_mode and k == 1 and arm_checked[i][0] == 0 and arm_checked[i][1] >= FLOW_TRY_AFTER \
                                 and arm_free[i][1] < FLOW_TRY_RATE * arm_checked[i][1] and \
