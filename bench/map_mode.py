@@ -23,7 +23,10 @@ A dense closed-form sweep (q7 every 0.004 rad, all 8 branches) checked by FCL gi
 reference free cells (q7 bins of 0.1 rad x branches); coverage is the share of those cells
 the K = 1000 goals of a route fall in.
 
-Run: ``python -m bench.map_mode [--targets 5] [--json docs/benchmarks.json]`` (``make bench``).
+Each route runs ``--repeats`` times per target and K (default 3, interleaved, a different seed each
+time); the tables give the per-target median, then the median over targets.
+
+Run: ``python -m bench.map_mode [--targets 5] [--repeats 3] [--json docs/benchmarks.json]`` (``make bench``).
 """
 
 from __future__ import annotations
@@ -175,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", default=None)
     parser.add_argument("--targets", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=3, help="requests / calls per route, target and K (median)")
     parser.add_argument("--unseen-seed", type=int, default=WORKCELL_TEST_SEEDS[0] + 7)
     parser.add_argument("--hard", action="store_true",
                         help="targets whose solution set is 2-50 %% free (where a prior can save checks)")
@@ -213,12 +217,12 @@ def main(argv: list[str] | None = None) -> int:
             scene_json = scene.model_dump(mode="json")
             check_pool(PANDA.sample_configurations(600, 0))          # warm: the workers build this scene's checker
 
-            def solve(T, k, scene_json=scene_json, images=images):
+            def solve(T, k, scene_json=scene_json, images=images, seed=0):
                 p = T[:3, 3].tolist()
                 w, x, y, z = matrix_to_quaternion(T[None, :3, :3])[0].tolist()
                 body = {"images": images, "poses": [{"position": p, "orientation": {"w": w, "x": x, "y": y, "z": z}}],
                         "num_solutions": k, "collision_free_only": True, "refine": True, "verify": True,
-                        "scene": scene_json, "seed": 0}
+                        "scene": scene_json, "seed": seed}
                 r = http.post("/v1/solve", json=body)
                 r.raise_for_status()
                 data = r.json()
@@ -232,25 +236,37 @@ def main(argv: list[str] | None = None) -> int:
             for t, T in enumerate(targets):
                 reference = _reference_cells(T, checker)
                 for k in KS:
-                    t0 = time.perf_counter()
-                    res = solve(T, k)
-                    t_viik = time.perf_counter() - t0
-                    t0 = time.perf_counter()
-                    q_b, checked_b = _closed_form_route(T, k, check_one, np.random.default_rng(t))
-                    t_b = time.perf_counter() - t0
-                    t0 = time.perf_counter()
-                    q_b2, _ = _closed_form_route(T, k, check_pool, np.random.default_rng(t))
-                    t_b2 = time.perf_counter() - t0
-                    closed_form._sweep.cache_clear()           # (b3) pays for its own sweep, as viik does
-                    t0 = time.perf_counter()
-                    q_b3, checked_b3 = _screened_route(T, k, check_pool, self_free, np.random.default_rng(t))
-                    t_b3 = time.perf_counter() - t0
-                    t0 = time.perf_counter()
-                    q_c, calls_c, checked_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t))
-                    t_c = time.perf_counter() - t0
+                    # Every route ``repeats`` times, interleaved (a different seed each time); the
+                    # row holds each route's median time and the first repeat's goals.
+                    times: dict[str, list[float]] = {"a": [], "b": [], "b2": [], "b3": [], "c": []}
+                    found_least, statuses = None, set()
+                    for r in range(args.repeats):
+                        t0 = time.perf_counter()
+                        answer = solve(T, k, seed=r)
+                        times["a"].append(time.perf_counter() - t0)
+                        t0 = time.perf_counter()
+                        route_b = _closed_form_route(T, k, check_one, np.random.default_rng(t + 1000 * r))
+                        times["b"].append(time.perf_counter() - t0)
+                        t0 = time.perf_counter()
+                        _closed_form_route(T, k, check_pool, np.random.default_rng(t + 1000 * r))
+                        times["b2"].append(time.perf_counter() - t0)
+                        closed_form._sweep.cache_clear()           # (b3) pays for its own sweep, as viik does
+                        t0 = time.perf_counter()
+                        route_b3 = _screened_route(T, k, check_pool, self_free, np.random.default_rng(t + 1000 * r))
+                        times["b3"].append(time.perf_counter() - t0)
+                        t0 = time.perf_counter()
+                        route_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t + 1000 * r))
+                        times["c"].append(time.perf_counter() - t0)
+                        if r == 0:
+                            res, (q_b, checked_b), (q_b3, checked_b3), (q_c, calls_c, _) = \
+                                answer, route_b, route_b3, route_c
+                        found_least = answer["found"] if found_least is None else min(answer["found"], found_least)
+                        statuses.add(answer["status"])
+                    t_viik, t_b, t_b2, t_b3, t_c = (float(np.median(times[key])) for key in ("a", "b", "b2", "b3", "c"))
                     row = {"scene": label, "target": t, "k": k, "free_share": _free_share(T, checker),
-                           "viik_s": t_viik, "viik_found": res["found"],
-                           "viik_status": res["status"], "closed_form_s": t_b, "closed_form_checked": checked_b,
+                           "viik_s": t_viik, "viik_found": found_least,
+                           "viik_status": "ok" if statuses == {"ok"} else ",".join(sorted(statuses)),
+                           "repeats": args.repeats, "closed_form_s": t_b, "closed_form_checked": checked_b,
                            "closed_form_pool_s": t_b2, "screened_pool_s": t_b3, "screened_checked": checked_b3,
                            "trac_ik_s": t_c, "trac_ik_found": len(q_c),
                            "trac_ik_calls": calls_c, "reference_cells": len(reference),
