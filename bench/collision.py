@@ -22,11 +22,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
+    from viik import sphere_kernels
     from viik.collision import CollisionChecker, LabelPool
     from viik.robot import sample_configurations
     from viik.scenes import Box, Scene, load_scene
 
     q = sample_configurations(args.n, 0)
+    # Compiled (or loaded from numba's cache) before any timing, as the service's warm-up does.
+    sphere_kernels.warm_up()
+    CollisionChecker(None).link_transforms(q[:2])
     rng = np.random.default_rng(1)
     # Ten obstacles: the table top and nine boxes in the workspace.
     table = Box(size=(1.8, 1.8, 0.05), position=(0.3, 0.0, -0.025))

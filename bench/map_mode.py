@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import gc
 import io
 import json
 import time
@@ -71,6 +72,21 @@ def _png_views(scene: Scene, q: np.ndarray) -> dict[str, str]:
         buf = io.BytesIO()
         Image.fromarray(pixels).save(buf, format="PNG")
         out[name] = base64.b64encode(buf.getvalue()).decode()
+    return out
+
+
+def _timed(into: list[float], call, *args, **kwargs):
+    """``call(*args, **kwargs)``, its wall time appended to ``into``; with this process's garbage
+    collector off meanwhile, as ``timeit`` does (a full collection of the benchmark's own heap,
+    tens of milliseconds, would land on whichever route it happened to interrupt)."""
+    gc.collect()
+    gc.disable()
+    try:
+        t0 = time.perf_counter()
+        out = call(*args, **kwargs)
+        into.append(time.perf_counter() - t0)
+    finally:
+        gc.enable()
     return out
 
 
@@ -241,22 +257,16 @@ def main(argv: list[str] | None = None) -> int:
                     times: dict[str, list[float]] = {"a": [], "b": [], "b2": [], "b3": [], "c": []}
                     found_least, statuses = None, set()
                     for r in range(args.repeats):
-                        t0 = time.perf_counter()
-                        answer = solve(T, k, seed=r)
-                        times["a"].append(time.perf_counter() - t0)
-                        t0 = time.perf_counter()
-                        route_b = _closed_form_route(T, k, check_one, np.random.default_rng(t + 1000 * r))
-                        times["b"].append(time.perf_counter() - t0)
-                        t0 = time.perf_counter()
-                        _closed_form_route(T, k, check_pool, np.random.default_rng(t + 1000 * r))
-                        times["b2"].append(time.perf_counter() - t0)
+                        rng_r = np.random.default_rng(t + 1000 * r)
+                        answer = _timed(times["a"], solve, T, k, seed=r)
+                        route_b = _timed(times["b"], _closed_form_route, T, k, check_one, rng_r)
+                        rng_r = np.random.default_rng(t + 1000 * r)
+                        _timed(times["b2"], _closed_form_route, T, k, check_pool, rng_r)
                         closed_form._sweep.cache_clear()           # (b3) pays for its own sweep, as viik does
-                        t0 = time.perf_counter()
-                        route_b3 = _screened_route(T, k, check_pool, self_free, np.random.default_rng(t + 1000 * r))
-                        times["b3"].append(time.perf_counter() - t0)
-                        t0 = time.perf_counter()
-                        route_c = _trac_ik_route(T, k, check_one, solver, np.random.default_rng(t + 1000 * r))
-                        times["c"].append(time.perf_counter() - t0)
+                        route_b3 = _timed(times["b3"], _screened_route, T, k, check_pool, self_free,
+                                          np.random.default_rng(t + 1000 * r))
+                        route_c = _timed(times["c"], _trac_ik_route, T, k, check_one, solver,
+                                         np.random.default_rng(t + 1000 * r))
                         if r == 0:
                             res, (q_b, checked_b), (q_b3, checked_b3), (q_c, calls_c, _) = \
                                 answer, route_b, route_b3, route_c

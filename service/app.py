@@ -12,6 +12,7 @@ are 500 with the request id.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -178,6 +179,11 @@ async def _load_engine(app: FastAPI, settings: Settings) -> None:
                 settings.check_processes, settings.cache_bytes)
         if not engine.ready:
             await run_in_threadpool(engine.warm_up)
+        # Everything loaded so far (the model, onnxruntime, numba's compiled kernels, the
+        # framework) lives as long as the process: frozen out of the collector's sight, so a
+        # full collection during a request no longer walks it (one of it took 13-62 ms here).
+        gc.collect()
+        gc.freeze()
         app.state.engine = engine
         logging.getLogger("viik").info("model %s ready", engine.model_id)
     except Exception as exc:  # any failure to load is fatal, with its reason
