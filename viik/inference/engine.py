@@ -470,7 +470,7 @@ class Engine:
         Map mode (``collision_free_only`` with ``refine``, ``verify``, a scene and a closed
         form): a second pool of candidates comes from the closed form alone, drawn uniformly
         over the target's feasible (q7, branch) set (the robot's ``uniform_solutions``, else
-        uniform seeds projected), at about 5 us each against about 45 us for a flow candidate
+        uniform seeds projected), at about 1.5 us each to draw against about 45 us for a flow candidate
         (sampling, refinement, scores). Uniform candidates are drawn, checked and, the free
         ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
         time as the checks ask for them; one chunk starts before the flow samples, so the
@@ -571,7 +571,7 @@ class Engine:
                 size = shortfall if not collision_free_only else \
                     int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02))))
                 if map_mode:
-                    # Flow candidates cost ~45 us each here, closed-form ones ~5 us in the workers: the
+                    # Flow candidates cost ~45 us each here, closed-form ones ~1.5 us to draw in the workers: the
                     # flow, once tried, gets most of the need while its checked candidates are the more
                     # often free per cost (Laplace-smoothed rates), only a tenth to explore once they
                     # are not, and none where the probe found the solution set (nearly) all free.
@@ -796,7 +796,7 @@ FLOW_FIRST_SHARE = 0.25
 FLOW_COST_RATIO = 1.5
 #: The flow is first tried for a target once this many closed-form candidates were checked
 #: and fewer than FLOW_TRY_RATE of them were free: where the guided pool does well, the
-#: flow's candidates (about 45 us each, sampled in this process, against about 5 us to draw a
+#: flow's candidates (about 45 us each, sampled in this process, against about 1.5 us to draw a
 #: guided one; both then cost an exact check of about 40 us) cost more than they save: at
 #: r_guided free, the flow pays only above about 2 r_guided, and its sampling runs here while
 #: the workers wait. Measured in-process (scratch-free: ``Engine.solve`` on bench.map_mode's
