@@ -797,9 +797,9 @@ FLOW_COST_RATIO = 1.5
 #: The flow is first tried for a target once this many closed-form candidates were checked
 #: and fewer than FLOW_TRY_RATE of them were free: where the guided pool does well, the
 #: flow's candidates (about 45 us each, sampled in this process, against about 1.5 us to draw a
-#: guided one; both then cost an exact check of about 40 us) cost more than they save: at
+#: guided one; both then cost an exact check, 10-60 us) cost more than they save: at
 #: r_guided free, the flow pays only above about 2 r_guided, and its sampling runs here while
-#: the workers wait. Measured in-process (scratch-free: ``Engine.solve`` on bench.map_mode's
+#: the workers wait. Measured in-process (``Engine.solve`` on bench.map_mode's
 #: --hard targets, 2026-12-14): at 0.3 the flow ran on 3 of the 15 targets and made all three
 #: slower than never trying it (env-5 #1, 9 % free overall: 305 -> 274 ms; workcell-900007 #2:
 #: 119 -> 89 ms; #4: 159 -> 120 ms); at 0.45 the two targets it added were 1.6x slower. So
