@@ -97,3 +97,35 @@ def test_primitive_table_distances_equal_obstacle_distance():
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
         if o < 4:   # each kind's inside and outside are both sampled
             assert (want < 0).any() and (want > 0).any()
+
+
+def test_box_face_axes_never_separate_a_hull_that_fcl_finds_touching_the_box():
+    """Links placed at random around rotated boxes: wherever FCL says the link's convex hull
+    touches the box, the face-axis test must not call them apart; and it does prune most of
+    the pairs that are apart."""
+    import fcl
+
+    from viik.collision import _link_hull_vertices, _link_hulls
+    from viik.scenes import Scene
+    from viik.sdf import PrimitiveTable
+
+    rotated = {"orientation": {"w": 0.9, "x": 0.1, "y": 0.3, "z": -0.3}}
+    scene = Scene(obstacles=[{"type": "box", "size": [0.4, 0.2, 0.3], "position": [0.4, 0.0, 0.4], **rotated},
+                             {"type": "box", "size": [1.0, 1.0, 0.05], "position": [0.3, 0.0, -0.03]}])
+    table = PrimitiveTable.from_scene(scene)
+    vertices, offsets = _link_hull_vertices(PANDA)
+    hulls = _link_hulls(PANDA)
+    frames = PANDA.frames(PANDA.sample_configurations(400, 9))[:, :len(PANDA.link_names)]
+    k, link, o = np.meshgrid(np.arange(len(frames)), np.arange(1, len(PANDA.link_names)), [0, 1], indexing="ij")
+    k, link, o = k.ravel(), link.ravel(), o.ravel()
+    apart = table.box_separates(vertices, offsets, link, frames[k, link], o)
+    request = fcl.CollisionRequest()
+    touching = np.zeros(len(k), bool)
+    for p in range(len(k)):
+        T, box = frames[k[p], link[p]], scene.obstacles[o[p]]
+        hull = fcl.CollisionObject(hulls[link[p]], fcl.Transform(T[:3, :3], T[:3, 3]))
+        Tb = box.transform()
+        solid = fcl.CollisionObject(fcl.Box(*box.size), fcl.Transform(Tb[:3, :3], Tb[:3, 3]))
+        touching[p] = fcl.collide(hull, solid, request, fcl.CollisionResult()) > 0
+    assert touching.any() and not (apart & touching).any()
+    assert apart[~touching].mean() > 0.5

@@ -131,6 +131,14 @@ def _link_hulls(robot: Robot) -> list:
     return _per_robot("hull", robot, build)
 
 
+def _link_hull_vertices(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """The links' convex-hull vertices, concatenated (V, 3), and each link's slice offsets (L + 1,)."""
+    def build(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+        parts = [np.asarray(robot.link_mesh(name).convex_hull.vertices, float) for name in robot.link_names]
+        return np.concatenate(parts), np.cumsum([0] + [len(v) for v in parts]).astype(np.int64)
+    return _per_robot("hull-vertices", robot, build)
+
+
 def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
     """(min(k, n), 3) of the (n, 3) ``points`` by farthest-point sampling (Gonzalez, 1985),
     starting from the point farthest from their mean: spread over the whole set.
@@ -278,6 +286,7 @@ class CollisionChecker:
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
         self._primitives = PrimitiveTable.from_scene(scene)
+        self._hull_vertices = _link_hull_vertices(robot)
         self._bound_grid: np.ndarray | None = None
         self._configurations_checked = 0
         self.env_links = robot.env_links
@@ -467,6 +476,26 @@ class CollisionChecker:
         near[out] = False
         return out
 
+    def _box_prune(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """Clear the candidate pairs of ``near`` (N, L', O) (of configurations ``rows`` only, when
+        given) whose box obstacle a face axis of the box separates from the link's convex hull
+        (exact: the hull holds the mesh): about 1 us a pair, where FCL's hull test costs about
+        6 (most near box pairs in env-5)."""
+        if rows is not None:
+            sub = near[rows]
+            self._box_prune(transforms[rows], sub)
+            near[rows] = sub
+            return
+        k, li, o = np.unravel_index(np.flatnonzero(near), near.shape)
+        boxes = self._primitives.kind[o] == 0
+        if not boxes.any():
+            return
+        k, li, o = k[boxes], li[boxes], o[boxes]
+        links = self._env_links_array[li]
+        vertices, offsets = self._hull_vertices
+        apart = self._primitives.box_separates(vertices, offsets, links, transforms[k, links], o)
+        near[k[apart], li[apart], o[apart]] = False
+
     def _env_narrow(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """(len(rows),) FCL verdicts of the candidate pairs ``near`` (N, L', O) of configurations ``rows``."""
         out = np.zeros(len(rows), dtype=bool)
@@ -486,6 +515,7 @@ class CollisionChecker:
             return out
         near = self._env_candidates(transforms, centres)
         out |= self._witness_hits(transforms, near)
+        self._box_prune(transforms, near)
         rows = np.flatnonzero(near.any((1, 2)))
         out[rows] = self._env_narrow(transforms, near, rows)
         return out
@@ -539,6 +569,8 @@ class CollisionChecker:
         out[rows] = ~self.self_collision_from_transforms(transforms[rows], q[rows], centres[rows])
         if with_env:
             rows = np.flatnonzero(out & near.any((1, 2)))
+            self._box_prune(transforms, near, rows)
+            rows = rows[near[rows].any((1, 2))]
             out[rows] = ~self._env_narrow(transforms, near, rows)
         return out
 

@@ -115,6 +115,17 @@ class PrimitiveTable:
         """(O,) True for the obstacles with a closed-form distance."""
         return self.kind >= 0
 
+    def box_separates(self, vertices: np.ndarray, offsets: np.ndarray, part: np.ndarray, transforms: np.ndarray,
+                      which: np.ndarray) -> np.ndarray:
+        """(P,) True where box obstacle which[p] provably misses the convex set spanned by
+        vertices[offsets[part[p]]:offsets[part[p] + 1]] (a part's frame), placed by
+        transforms[p] (P, 4, 4): on one of the box's face axes the set's projection lies wholly
+        beyond the box's (the separating-axis test, restricted to the box's three axes: a
+        sufficient condition, so False says nothing). False for every other kind."""
+        return _box_separates(np.ascontiguousarray(vertices, dtype=float), np.asarray(offsets, np.int64),
+                              np.asarray(part, np.int64), np.asarray(transforms, dtype=float),
+                              np.asarray(which, np.int64), self.kind, self.rotation, self.position, self.size)
+
     def distances(self, points: np.ndarray, which: np.ndarray) -> np.ndarray:
         """(M,) signed distance of points (M, 3) to obstacles ``which`` (M,), each a primitive:
         :func:`obstacle_distance`'s formulas in one compiled loop, without its per-call cost."""
@@ -149,4 +160,30 @@ def _primitive_distances(points, which, kind, rotation, position, size):
             out[t] = np.sqrt(x * x + y * y + zc * zc) - size[o, 0]
         else:
             out[t] = np.nan
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _box_separates(vertices, offsets, part, transforms, which, kind, rotation, position, size):
+    out = np.zeros(part.shape[0], np.bool_)
+    for p in range(part.shape[0]):
+        o = which[p]
+        if kind[o] != 0:
+            continue
+        T, R = transforms[p], rotation[o]
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for v in range(offsets[part[p]], offsets[part[p] + 1]):
+            x, y, z = vertices[v, 0], vertices[v, 1], vertices[v, 2]
+            wx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3] - position[o, 0]
+            wy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3] - position[o, 1]
+            wz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3] - position[o, 2]
+            for a in range(3):
+                c = wx * R[0, a] + wy * R[1, a] + wz * R[2, a]
+                lo[a] = min(lo[a], c)
+                hi[a] = max(hi[a], c)
+        for a in range(3):
+            if lo[a] > size[o, a] or hi[a] < -size[o, a]:
+                out[p] = True
+                break
     return out

@@ -185,8 +185,16 @@ def trilinear(grid: np.ndarray, lo: np.ndarray, step: float, points: np.ndarray,
 
 def warm_up() -> None:
     """Compile every kernel (or load it from numba's on-disk cache) for the argument types the
-    checks and scores pass, link frames both contiguous and sliced from a larger array, so
-    that no request pays for it (about 1 s to compile all, 0.1 s to load)."""
+    checks and scores pass, link frames both contiguous and sliced from a larger array, and
+    :mod:`viik.sdf`'s primitive loops, so that no request pays for it (about 1 s to compile
+    all, 0.1 s to load)."""
+    from viik.scenes import Scene
+    from viik.sdf import PrimitiveTable
+
+    table = PrimitiveTable.from_scene(Scene(obstacles=[{"type": "box", "size": [0.1, 0.1, 0.1]}]))
+    table.distances(np.zeros((1, 3)), np.zeros(1, np.int64))
+    table.box_separates(np.zeros((1, 3)), np.array([0, 1]), np.zeros(1, np.int64), np.eye(4)[None],
+                        np.zeros(1, np.int64))
     frames = np.tile(np.eye(4), (2, 3, 1, 1))
     link, local = np.zeros(2, np.int64), np.zeros((2, 3))
     grid, lo = np.zeros((2, 2, 2), np.float32), np.zeros(3)
