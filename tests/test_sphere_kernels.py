@@ -129,3 +129,26 @@ def test_box_face_axes_never_separate_a_hull_that_fcl_finds_touching_the_box():
         touching[p] = fcl.collide(hull, solid, request, fcl.CollisionResult()) > 0
     assert touching.any() and not (apart & touching).any()
     assert apart[~touching].mean() > 0.5
+
+
+def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
+    """Every self pair of random configurations: where FCL says the two links' convex hulls
+    touch, the centroid-axis test must not call them apart; it clears most that are apart."""
+    import fcl
+
+    from viik.collision import _hulls_apart, _link_hulls
+
+    checker = CollisionChecker(None)
+    frames = PANDA.frames(PANDA.sample_configurations(300, 21))[:, :len(PANDA.link_names)]
+    k, p = np.meshgrid(np.arange(len(frames)), np.arange(len(checker.self_pairs)), indexing="ij")
+    k, p = k.ravel(), p.ravel()
+    a, b = checker.self_pairs[p, 0], checker.self_pairs[p, 1]
+    vertices, offsets = checker._hull_vertices
+    apart = _hulls_apart(vertices, offsets, checker._hull_centroids, a, b, frames, k)
+    hulls, request = _link_hulls(PANDA), fcl.CollisionRequest()
+    touching = np.array([fcl.collide(
+        fcl.CollisionObject(hulls[a[i]], fcl.Transform(frames[k[i], a[i], :3, :3], frames[k[i], a[i], :3, 3])),
+        fcl.CollisionObject(hulls[b[i]], fcl.Transform(frames[k[i], b[i], :3, :3], frames[k[i], b[i], :3, 3])),
+        request, fcl.CollisionResult()) > 0 for i in range(len(k))])
+    assert touching.any() and not (apart & touching).any()
+    assert apart[~touching].mean() > 0.5

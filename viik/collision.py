@@ -46,6 +46,7 @@ from pathlib import Path
 import fcl
 import numpy as np
 import trimesh
+from numba import njit
 
 from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
@@ -198,6 +199,38 @@ def _obstacle_geometry(obstacle) -> tuple[fcl.CollisionGeometry, np.ndarray]:
     raise TypeError(f"unsupported obstacle type {type(obstacle).__name__}")
 
 
+@njit(cache=True, nogil=True)
+def _hulls_apart(vertices, offsets, centroids, first, second, transforms, config) -> np.ndarray:
+    """(P,) True where the convex hulls of links first[p] and second[p] of configuration
+    config[p] project onto disjoint intervals of the axis through their centroids: a
+    separating axis, so the hulls do not touch (False says nothing)."""
+    out = np.zeros(first.shape[0], np.bool_)
+    for p in range(first.shape[0]):
+        Ta, Tb = transforms[config[p], first[p]], transforms[config[p], second[p]]
+        n = np.empty(3)
+        for r in range(3):
+            ca = Ta[r, 0] * centroids[first[p], 0] + Ta[r, 1] * centroids[first[p], 1] + \
+                Ta[r, 2] * centroids[first[p], 2] + Ta[r, 3]
+            cb = Tb[r, 0] * centroids[second[p], 0] + Tb[r, 1] * centroids[second[p], 1] + \
+                Tb[r, 2] * centroids[second[p], 2] + Tb[r, 3]
+            n[r] = ca - cb
+        bounds = np.empty(4)      # min, max of a's projection; min, max of b's
+        for side in range(2):
+            T, link = (Ta, first[p]) if side == 0 else (Tb, second[p])
+            # the axis in the link's frame: projections need only the local vertices
+            ux = T[0, 0] * n[0] + T[1, 0] * n[1] + T[2, 0] * n[2]
+            uy = T[0, 1] * n[0] + T[1, 1] * n[1] + T[2, 1] * n[2]
+            uz = T[0, 2] * n[0] + T[1, 2] * n[1] + T[2, 2] * n[2]
+            shift = T[0, 3] * n[0] + T[1, 3] * n[1] + T[2, 3] * n[2]
+            lo, hi = np.inf, -np.inf
+            for v in range(offsets[link], offsets[link + 1]):
+                c = vertices[v, 0] * ux + vertices[v, 1] * uy + vertices[v, 2] * uz
+                lo, hi = min(lo, c), max(hi, c)
+            bounds[2 * side], bounds[2 * side + 1] = lo + shift, hi + shift
+        out[p] = bounds[0] > bounds[3] or bounds[2] > bounds[1]
+    return out
+
+
 class _Placements(dict):
     """One configuration's FCL link transforms, each built once on first use (building one
     costs about 2 us, more than a GJK test of two hulls)."""
@@ -275,6 +308,10 @@ class CollisionChecker:
                                        if self._wrist_table is not None else [], dtype=int)
         self._request = fcl.CollisionRequest()
         self._witnesses = _link_witnesses(robot)
+        self._hull_vertices = _link_hull_vertices(robot)
+        vertices, offsets = self._hull_vertices
+        self._hull_centroids = np.array([vertices[offsets[i]:offsets[i + 1]].mean(0) if offsets[i + 1] > offsets[i]
+                                         else np.zeros(3) for i in range(len(offsets) - 1)])
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
         for obstacle in scene.obstacles if scene is not None else []:
@@ -286,7 +323,6 @@ class CollisionChecker:
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
         self._primitives = PrimitiveTable.from_scene(scene)
-        self._hull_vertices = _link_hull_vertices(robot)
         self._bound_grid: np.ndarray | None = None
         self._configurations_checked = 0
         self.env_links = robot.env_links
@@ -374,6 +410,15 @@ class CollisionChecker:
         if q is not None and self._wrist_columns.size:
             clear = self._wrist_table.clear(np.asarray(q, float))
             near[np.ix_(clear, self._wrist_columns)] = False
+        # The hulls' projections on the line through their centroids: apart there, the hulls
+        # (and the meshes inside them) are apart (exact; about 1 us against 6 for FCL's hull
+        # test; it clears about half of the near pairs of map mode's candidates).
+        k, p = np.nonzero(near)
+        if len(k):
+            a, b = self.self_pairs[p, 0], self.self_pairs[p, 1]
+            vertices, offsets = self._hull_vertices
+            apart = _hulls_apart(vertices, offsets, self._hull_centroids, a, b, np.asarray(transforms, dtype=float), k)
+            near[k[apart], p[apart]] = False
         for k in np.flatnonzero(near.any(1)):
             placed = _Placements(transforms[k])
             for p in np.flatnonzero(near[k]):
