@@ -512,3 +512,25 @@ def test_map_mode_does_not_idle_rounds_waiting_for_an_untried_flow(engine, image
         result = r["results"][0]
         assert result["status"] == "ok" and result["found"] == 300, (seed, result["status"], result["found"])
         assert len(rounds) <= 4, (seed, len(rounds))
+
+
+def test_the_response_encoder_takes_arrays_of_any_memory_layout():
+    """orjson encodes only C-ordered numpy arrays: a result whose arrays are Fortran-ordered or
+    strided views (as a concatenation or a transpose can leave them) still encodes, to the
+    same numbers."""
+    from viik.inference.engine import PoseSolution
+    from viik.service.routers.solve import _encode, _result
+    from viik.service.schemas import SolveOptions
+
+    q = np.asfortranarray(np.random.default_rng(0).uniform(-1, 1, (6, 7)))
+    score = np.arange(12.0)[::2]                                   # a strided view
+    s = PoseSolution(q, score, score, flow_env_score=score, env_probability=score / 20,
+                     position_error_m=score * 1e-4, angular_error_rad=score * 1e-4,
+                     self_collision=np.zeros(6, bool), env_collision=np.zeros(6, bool))
+    s.valid, s.status, s.requested, s.found = np.ones(6, bool), "ok", 6, 6
+    options = SolveOptions(poses=[POSE], verify=True)
+    payload = {"model": "m", "results": [_result(s, options)], "image_cache_hit": True,
+               "timings_ms": {k: 0.0 for k in ("decode", "encode", "sample", "refine", "score", "verify", "total")}}
+    body = json.loads(_encode(payload))
+    np.testing.assert_allclose(body["results"][0]["configurations"], np.round(q, 7), atol=0)
+    assert body["results"][0]["env_collision_score"] == [0.0, 2.0, 4.0, 6.0, 8.0, 10.0]

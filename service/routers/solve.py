@@ -40,32 +40,38 @@ _ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 413, 415, 4
 
 
 def _result(s, options) -> dict:
-    """One pose's result as the response's fields, the per-solution ones as numpy arrays
-    (encoded by orjson directly; :func:`_encode`)."""
+    """One pose's result as the response's fields, the per-solution ones as C-ordered numpy
+    arrays (encoded by orjson directly, which takes no other layout; :func:`_encode`)."""
     # 1e-7 rad / 1e-6 score resolution: far below the refinement tolerance, and the shorter
     # numbers make encoding and parsing 1000 x 7 floats markedly cheaper.
+    def rounded(values, digits: int) -> np.ndarray:
+        return np.ascontiguousarray(np.round(np.asarray(values, float), digits))
+
+    def flags(values) -> np.ndarray:
+        return np.ascontiguousarray(values, dtype=bool)
+
     item = {
-        "configurations": np.round(s.configurations, 7),
-        "self_collision_score": np.round(s.self_score, 6),
-        "env_collision_score": np.round(s.env_score, 6),
-        "env_collision_probability": np.round(s.env_probability, 6),
-        "flow_env_collision_score": np.round(s.flow_env_score, 6),
-        "self_collision": np.asarray(s.self_collision, bool),
+        "configurations": rounded(s.configurations, 7),
+        "self_collision_score": rounded(s.self_score, 6),
+        "env_collision_score": rounded(s.env_score, 6),
+        "env_collision_probability": rounded(s.env_probability, 6),
+        "flow_env_collision_score": rounded(s.flow_env_score, 6),
+        "self_collision": flags(s.self_collision),
         "target_env_score": None if s.target_env_score is None else round(float(s.target_env_score), 6),
-        "valid": np.asarray(s.valid, bool),
+        "valid": flags(s.valid),
         "status": s.status,
         "requested": int(s.requested),
         "found": int(s.found),
     }
     if s.position_error_m is not None:
-        item["position_error_m"] = np.round(s.position_error_m, 9)
-        item["angular_error_rad"] = np.round(s.angular_error_rad, 9)
+        item["position_error_m"] = rounded(s.position_error_m, 9)
+        item["angular_error_rad"] = rounded(s.angular_error_rad, 9)
     if s.proposal is not None:
         item["proposal"] = [PROPOSALS[k] for k in s.proposal.tolist()]
     if s.distance_to_seed is not None:
-        item["distance_to_seed"] = np.round(s.distance_to_seed, 7)
+        item["distance_to_seed"] = rounded(s.distance_to_seed, 7)
     if options.verify:
-        item["env_collision"] = None if s.env_collision is None else np.asarray(s.env_collision, bool)
+        item["env_collision"] = None if s.env_collision is None else flags(s.env_collision)
     return item
 
 
