@@ -113,7 +113,7 @@ def test_box_face_axes_never_separate_a_hull_that_fcl_finds_touching_the_box():
     scene = Scene(obstacles=[{"type": "box", "size": [0.4, 0.2, 0.3], "position": [0.4, 0.0, 0.4], **rotated},
                              {"type": "box", "size": [1.0, 1.0, 0.05], "position": [0.3, 0.0, -0.03]}])
     table = PrimitiveTable.from_scene(scene)
-    vertices, offsets = _link_hull_vertices(PANDA)
+    vertices, offsets, _ = _link_hull_vertices(PANDA)
     hulls = _link_hulls(PANDA)
     frames = PANDA.frames(PANDA.sample_configurations(400, 9))[:, :len(PANDA.link_names)]
     k, link, o = np.meshgrid(np.arange(len(frames)), np.arange(1, len(PANDA.link_names)), [0, 1], indexing="ij")
@@ -143,7 +143,7 @@ def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
     k, p = np.meshgrid(np.arange(len(frames)), np.arange(len(checker.self_pairs)), indexing="ij")
     k, p = k.ravel(), p.ravel()
     a, b = checker.self_pairs[p, 0], checker.self_pairs[p, 1]
-    vertices, offsets = checker._hull_vertices
+    vertices, offsets = checker._hull_vertices, checker._hull_offsets
     apart = _hulls_apart(vertices, offsets, checker._hull_centroids, a, b, frames, k)
     hulls, request = _link_hulls(PANDA), fcl.CollisionRequest()
     touching = np.array([fcl.collide(

@@ -132,11 +132,13 @@ def _link_hulls(robot: Robot) -> list:
     return _per_robot("hull", robot, build)
 
 
-def _link_hull_vertices(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
-    """The links' convex-hull vertices, concatenated (V, 3), and each link's slice offsets (L + 1,)."""
-    def build(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+def _link_hull_vertices(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The links' convex-hull vertices, concatenated (V, 3), each link's slice offsets (L + 1,)
+    and each hull's vertex centroid (L, 3), built on first use and shared by every checker."""
+    def build(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         parts = [np.asarray(robot.link_mesh(name).convex_hull.vertices, float) for name in robot.link_names]
-        return np.concatenate(parts), np.cumsum([0] + [len(v) for v in parts]).astype(np.int64)
+        centroids = np.array([v.mean(0) if len(v) else np.zeros(3) for v in parts]).reshape(-1, 3)
+        return np.concatenate(parts), np.cumsum([0] + [len(v) for v in parts]).astype(np.int64), centroids
     return _per_robot("hull-vertices", robot, build)
 
 
@@ -308,10 +310,7 @@ class CollisionChecker:
                                        if self._wrist_table is not None else [], dtype=int)
         self._request = fcl.CollisionRequest()
         self._witnesses = _link_witnesses(robot)
-        self._hull_vertices = _link_hull_vertices(robot)
-        vertices, offsets = self._hull_vertices
-        self._hull_centroids = np.array([vertices[offsets[i]:offsets[i + 1]].mean(0) if offsets[i + 1] > offsets[i]
-                                         else np.zeros(3) for i in range(len(offsets) - 1)])
+        self._hull_vertices, self._hull_offsets, self._hull_centroids = _link_hull_vertices(robot)
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
         for obstacle in scene.obstacles if scene is not None else []:
@@ -416,8 +415,8 @@ class CollisionChecker:
         k, p = np.nonzero(near)
         if len(k):
             a, b = self.self_pairs[p, 0], self.self_pairs[p, 1]
-            vertices, offsets = self._hull_vertices
-            apart = _hulls_apart(vertices, offsets, self._hull_centroids, a, b, np.asarray(transforms, dtype=float), k)
+            apart = _hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_centroids, a, b,
+                                 np.asarray(transforms, dtype=float), k)
             near[k[apart], p[apart]] = False
         for k in np.flatnonzero(near.any(1)):
             placed = _Placements(transforms[k])
@@ -537,8 +536,7 @@ class CollisionChecker:
             return
         k, li, o = k[boxes], li[boxes], o[boxes]
         links = self._env_links_array[li]
-        vertices, offsets = self._hull_vertices
-        apart = self._primitives.box_separates(vertices, offsets, links, transforms[k, links], o)
+        apart = self._primitives.box_separates(self._hull_vertices, self._hull_offsets, links, transforms[k, links], o)
         near[k[apart], li[apart], o[apart]] = False
 
     def _env_narrow(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray) -> np.ndarray:
