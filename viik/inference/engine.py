@@ -204,7 +204,7 @@ class Engine:
 
     # -- images --------------------------------------------------------------------------
     def has_feature(self, key: str) -> bool:
-        return self.cache.get(key) is not None
+        return self.cached_code(key) is not None
 
     def cached_code(self, key: str) -> ImageCode | None:
         """The cached :class:`ImageCode` of the image set ``key``, or None."""
@@ -710,19 +710,19 @@ class Engine:
                         # than the shortfall; later chunks grow with what the first ones showed.
                         need = shortfall - len(flow_free) - n_uniform
                         rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
-                        size = min(ROW_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))   # a bounded batch
+                        size = max(64, int(1.05 * need / max(rate, 0.05)))
                         if k == 0:
-                            chunk = order[used:used + size]
+                            chunk = order[used:used + min(ROW_CHUNK, size)]   # a bounded batch
                             used += len(chunk)
                             pending = self.checks.submit_free(sub.configurations[chunk], scene, exact_env, self.robot)
                             free = self._wait(pending, timings)
                             flow_free += list(chunk[free])
                             n_checked, n_free = len(chunk), int(free.sum())
                         else:
-                            # Closed-form draws: not bounded by ROW_CHUNK (no flow rows), so a pool
-                            # measured poor needs fewer round trips (measured: 5 % less time summed
-                            # over the 15 hard targets than at 2048, scratch A/B in one process).
-                            m = min(budget, UNIFORM_CHUNK, max(64, int(1.05 * need / max(rate, 0.05))))
+                            # Closed-form draws: bounded by UNIFORM_CHUNK, not ROW_CHUNK (no flow rows),
+                            # so a pool measured poor needs fewer round trips (measured: 5 % less time
+                            # summed over the 15 hard targets than at 2048, an A/B in one process).
+                            m = min(budget, UNIFORM_CHUNK, size)
                             budget -= m
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
                                                              guided.get(i) or plain.get(i)), timings)
