@@ -13,8 +13,9 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
 (b3) the strongest no-learning route here: (b2) with viik's exact self-collision screen, i.e.
     closed-form solutions drawn from the sweep's cells (at most 0.05 rad of q7 on one branch)
     weighted by whether the cell's centre configuration self-collides (exact, FCL; it needs no
-    map), the screen and the checks on two processes: what viik's guided pool does without the
-    image field.
+    map), and re-weighted after each chunk by what its exact checks found
+    (:mod:`viik.cell_posterior`), the screen and the checks on two processes: what viik's
+    guided pool does without the image field.
 (c) TRAC-IK (pytracik: Speed, 5 ms, eps 1e-3, one random seed per solution) + the same
     exact checks, one thread, until K are free.
 
@@ -43,6 +44,7 @@ import numpy as np
 
 from viik import analytic_ik as closed_form
 from viik.analytic_ik import analytic_ik, cell_solutions, feasible_q7, sweep_cells
+from viik.cell_posterior import CellPosterior
 from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
 from viik.geometry import matrix_to_quaternion
@@ -111,19 +113,23 @@ def _closed_form_route(T: np.ndarray, k: int, check, rng: np.random.Generator) -
 
 def _screened_route(T: np.ndarray, k: int, check, self_free, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """(k free goals, candidates checked): route (b3), the sweep's cells weighted by exact
-    self-collision at their centres (no map, no learning), drawn and checked in chunks."""
+    self-collision at their centres (no map, no learning), drawn and checked in chunks, the
+    cells re-weighted after each chunk by what its checks found (viik.cell_posterior, with
+    viik's first-chunk cap), as viik's guided pool is."""
     first, last, branch = sweep_cells(T)
     _, solutions, _ = feasible_q7(T)
     centre = solutions[(first + last) // 2, branch]
-    weight = (last - first + 1) * np.where(self_free(centre), 1.0, GUIDE_SELF_FLOOR)
+    posterior = CellPosterior(first, last, branch, np.where(self_free(centre), 1.0, GUIDE_SELF_FLOOR))
     free, checked, rate = [], 0, 0.95
     while sum(len(f) for f in free) < k and checked < 100 * k:
         need = k - sum(len(f) for f in free)
-        chunk = cell_solutions(T, max(64, int(1.05 * need / max(rate, 0.05))), rng, first, last, branch, weight)
+        m = posterior.chunk(max(64, int(1.05 * need / max(rate, 0.05))))
+        chunk, cell = cell_solutions(T, m, rng, *posterior.cells(), return_cells=True)
         mask = check(chunk)
         checked += len(chunk)
         free.append(chunk[mask])
-        rate = sum(len(f) for f in free) / checked
+        posterior.update(np.bincount(cell, minlength=len(first)), np.bincount(cell[mask], minlength=len(first)))
+        rate = posterior.expected_rate()
     return np.concatenate(free)[:k], checked
 
 

@@ -91,3 +91,39 @@ def test_a_scorer_crosses_to_the_workers_once_and_a_worker_without_it_gets_it_ag
     np.testing.assert_array_equal(again.q, first.q)
     np.testing.assert_array_equal(again.env_score, first.env_score)
     assert first.env_score is not None and len(first.q) > 0
+
+
+def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
+    """Map mode's cell draws come back with per-cell counts of draws checked and found free
+    (what the posterior learns from): they add up to the batch, agree with each returned
+    solution's own cell, and equal what this process counts for the same seed."""
+    from viik.analytic_ik import feasible_q7, sweep_cells
+    from viik.collision import free_configurations
+    from viik.inference.check_pool import uniform_batch
+
+    scene = load_scene("env-5")
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
+    first, last, branch = sweep_cells(T)
+    cells = (first, last, branch, (last - first + 1).astype(float))
+    inline = uniform_batch(CollisionChecker(scene), PANDA, T, 300, 3, 0.0, None, cells)
+    pool = CheckPool(processes=2)
+    try:
+        batch = pool.submit_uniform(T, 600, scene, PANDA, seed=3, cells=cells).result()
+    finally:
+        pool.close()
+    for b, m in ((inline, 300), (batch, 600)):
+        assert b.cell_checked.shape == b.cell_free.shape == first.shape
+        assert b.cell_checked.sum() == b.checked == m and b.cell_free.sum() == len(b.q)
+        assert (b.cell_free <= b.cell_checked).all() and 0 < len(b.q) < m
+    # each free solution's own cell: its branch's closed form at its q7, q7 within the cell's sweep points
+    q7, solutions, _ = feasible_q7(T)
+    step = q7[1] - q7[0]
+    k = np.round((inline.q[:, 6] - q7[0]) / step).astype(int)
+    owner = [np.flatnonzero((first <= kk) & (kk <= last) & (np.abs(solutions[kk, branch] - q).sum(-1) < 0.05))
+             for kk, q in zip(k, inline.q)]
+    assert all(len(o) == 1 for o in owner)
+    np.testing.assert_array_equal(np.bincount([o[0] for o in owner], minlength=len(first)), inline.cell_free)
+    # the first worker's part (300 draws, seed 3) is the inline batch: same solutions, and its
+    # counts are part of the whole batch's
+    np.testing.assert_array_equal(batch.q[:len(inline.q)], inline.q)
+    assert (batch.cell_checked >= inline.cell_checked).all() and (batch.cell_free >= inline.cell_free).all()

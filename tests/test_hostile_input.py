@@ -303,10 +303,13 @@ def test_map_mode_stops_at_once_where_no_solution_is_inside_the_margin(engine, i
     assert time.perf_counter() - t0 < 1.0
 
 
-def test_map_mode_leaves_misleading_guidance_for_uniform_draws(engine, images, monkeypatch):
-    """Guidance that avoids the only free cells (every weight but the floors inverted): map mode
-    sees the guided pool far less often free than the probe's uniform draws, goes back to them,
-    and still finds every goal."""
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch, adaptive):
+    """Guidance that avoids the only free cells (every weight but the floors inverted) costs
+    checks, never goals. With the cells re-weighted by the exact checks (the default), the
+    draws follow what the checks find, not the prediction: fewer of them than uniform draws
+    would need. Without (``ADAPTIVE_CELLS`` off), map mode sees the guided pool far less often
+    free than the probe's uniform draws and goes back to them."""
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker, free_configurations
     from viik.robot import PANDA
@@ -328,10 +331,16 @@ def test_map_mode_leaves_misleading_guidance_for_uniform_draws(engine, images, m
         return first, last, branch, np.where(free, 1e-9, 1.0)
 
     monkeypatch.setattr(engine_module.Engine, "_guided_cells", misleading)
+    monkeypatch.setattr(engine_module, "ADAPTIVE_CELLS", adaptive)
     monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
     monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 0.0)       # no flow to fall back on
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
     assert res.status == "ok" and res.valid.all()
     kinds = [engine_module.PROPOSALS[k] for k in res.proposal]
-    assert kinds.count("uniform_q7") > engine_module.PROBE_SIZE, "uniform draws beyond the probe's"
+    if adaptive:
+        # measured: 394 draws for a set 62 % free (uniform draws: about 480); 6581 without
+        uniform_need = 300 / checker.free(solutions[valid][::5]).mean()
+        assert res.drawn < uniform_need, (res.drawn, uniform_need)
+    else:
+        assert kinds.count("uniform_q7") > engine_module.PROBE_SIZE, "uniform draws beyond the probe's"

@@ -255,15 +255,26 @@ def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> 
 
 
 def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: np.ndarray, last: np.ndarray,
-                   branch: np.ndarray, p: np.ndarray) -> np.ndarray:
+                   branch: np.ndarray, p: np.ndarray, return_cells: bool = False):
     """(m, 7) exact solutions of one TCP target (4, 4) drawn from :func:`sweep_cells` cells with
     probabilities ``p``: a sweep point drawn uniformly in the cell, its q7 jittered within the
     grid step and solved on the cell's branch (the grid point's own solution where the jitter
     leaves the band). With ``p`` proportional to the cells' widths this is
-    :func:`uniform_solutions`' distribution; map mode weights it by predictions.
+    :func:`uniform_solutions`' distribution; map mode weights it by predictions and by what
+    the exact checks of earlier draws found (:class:`viik.cell_posterior.CellPosterior`).
+    ``return_cells``: also each solution's cell index, (m,).
+
+    Example:
+        >>> from viik.robot import PANDA
+        >>> T = PANDA.tcp_transform(PANDA.ready[None])[0]
+        >>> first, last, branch = sweep_cells(T)
+        >>> q, cell = cell_solutions(T, 20, np.random.default_rng(0), first, last, branch,
+        ...                          (last - first + 1.0), return_cells=True)
+        >>> q.shape, bool(np.abs(PANDA.tcp_transform(q) - T).max() < 1e-6), bool((branch[cell] >= 0).all())
+        ((20, 7), True, True)
     """
     if m <= 0 or not len(p):
-        return np.zeros((0, 7))
+        return (np.zeros((0, 7)), np.zeros(0, int)) if return_cells else np.zeros((0, 7))
     T = np.asarray(T_tcp, float)
     q7 = sweep_grid()
     step = q7[1] - q7[0]
@@ -278,7 +289,7 @@ def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: n
     if len(bad):
         grid, _ = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)), q7[k[bad]])
         out[bad] = grid[np.arange(len(bad)), b[bad]]
-    return out
+    return (out, pick) if return_cells else out
 
 
 def reachable(T_tcp: np.ndarray) -> bool:

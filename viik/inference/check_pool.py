@@ -105,14 +105,22 @@ class UniformBatch:
     position_error_m: np.ndarray
     angular_error_rad: np.ndarray
     checked: int
+    #: Drawn from cells: per cell, how many were checked and how many of them were free.
+    cell_checked: np.ndarray | None = None
+    cell_free: np.ndarray | None = None
 
     @staticmethod
     def concat(parts: list[UniformBatch]) -> UniformBatch:
         def cat(name):
             values = [getattr(p, name) for p in parts]
             return None if values[0] is None else np.concatenate(values)
+
+        def total(name):
+            values = [getattr(p, name) for p in parts]
+            return None if any(v is None for v in values) else np.sum(values, axis=0)
         return UniformBatch(cat("q"), cat("env_score"), cat("arm_env_score"), cat("position_error_m"),
-                            cat("angular_error_rad"), sum(p.checked for p in parts))
+                            cat("angular_error_rad"), sum(p.checked for p in parts), total("cell_checked"),
+                            total("cell_free"))
 
 
 def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
@@ -122,13 +130,15 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     ``cells`` (first, last, branch, weight; :func:`viik.analytic_ik.sweep_cells`), from those
     cells by weight; those inside the joint-limit ``margin`` checked by
     :meth:`CollisionChecker.free`, and the free ones FK-checked and scored: one task of map
-    mode's closed-form pool."""
+    mode's closed-form pool. Drawn from cells, the batch also counts per cell the draws
+    checked and found free (what :class:`viik.cell_posterior.CellPosterior` learns from)."""
     rng = np.random.default_rng(seed)
     sampler = robot.uniform_solutions()
+    cell = None
     if cells is not None:
         from viik.analytic_ik import cell_solutions
 
-        q = cell_solutions(T, m, rng, *cells)
+        q, cell = cell_solutions(T, m, rng, *cells, return_cells=True)
     elif sampler is not None:
         q = sampler(T, m, rng)
     else:
@@ -136,20 +146,27 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
         q, found = robot.closed_form()(T, seeds)
         q = q[found]
     if margin > 0:
-        q = q[((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)]
+        inside = ((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)
+        q, cell = q[inside], None if cell is None else cell[inside]
     checked = len(q)
     n_links = len(robot.link_names)
     frames = robot.frames(q)                  # once: for the checks, the pose errors and the scores
+    free = np.ones(checked, bool)
     if checked:
         free = checker.free(q, transforms=frames[:, :n_links])
         q, frames = q[free], frames[free]
+    cell_checked = cell_free = None
+    if cell is not None:
+        n_cells = len(cells[0])
+        cell_checked = np.bincount(cell, minlength=n_cells)
+        cell_free = np.bincount(cell[free], minlength=n_cells)
     pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
     env = arm = None
     if scorer is not None:
         # All are solutions of T: the links rigid with the TCP are scored once.
         env, arm = scorer.scores_at_one_pose(frames[:, :n_links], robot.tcp_rigid_links) if len(q) else \
             (np.zeros(0), np.zeros(0))
-    return UniformBatch(q, env, arm, pos, ang, checked)
+    return UniformBatch(q, env, arm, pos, ang, checked, cell_checked, cell_free)
 
 
 _scorers: OrderedDict = OrderedDict()

@@ -41,6 +41,7 @@ import numpy as np
 import onnxruntime as ort
 
 from viik.analytic_ik import feasible_q7, reflect_into, sweep_cells
+from viik.cell_posterior import CellPosterior
 from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
 from viik.inference.check_pool import UniformBatch, shared_pool
@@ -377,7 +378,8 @@ class Engine:
         same in every solution) and self-freedom is exact (FCL; it needs no map). The floors
         keep every cell drawable, so a wrong prediction costs checks, never solutions; and
         where the guided pool proves less than half as often free as the probe's uniform
-        draws, map mode goes back to uniform ones. (A defensive mixture, 10 % of the draws
+        draws, map mode goes back to uniform ones (with the cells re-weighted by the checks,
+        :mod:`viik.cell_posterior`, a misleading prior is mostly corrected before that). (A defensive mixture, 10 % of the draws
         uniform, was measured and not kept: 15-62 % slower on 7 of the 15 hard targets,
         in-process.) None for a robot without the Panda's closed-form sweep or an unreachable
         target. ``field`` and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave
@@ -418,10 +420,12 @@ class Engine:
 
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list, probe_counts: dict, plain: dict, expired=None) -> list[int]:
+               drawn: list, accepted: list, probe_counts: dict, plain: dict, posterior: dict,
+               expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored; their free rate says whether the flow is worth
-        running, and the free ones are kept. Returns the targets whose sweep has no feasible
+        running, and the free ones are kept; its per-cell results start the target's
+        :class:`CellPosterior` (``posterior``). Returns the targets whose sweep has no feasible
         point inside the joint-limit margin: nothing can be found for them. ``expired()`` true
         stops before the next target's probe."""
         for i in probe:
@@ -438,6 +442,10 @@ class Engine:
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
+            if ADAPTIVE_CELLS and batch.cell_checked is not None and len(batch.q) < PROBE_ALL_FREE * batch.checked:
+                # Not where the set is (nearly) all free: nothing to learn, and small chunks would cost round trips.
+                posterior[i] = CellPosterior(*plain[i][:3], prior=(len(batch.q) + 1) / (batch.checked + 2))
+                posterior[i].update(batch.cell_checked, batch.cell_free)
             drawn[i] += batch.checked
             accepted[i] += len(batch.q)
             keep = min(len(batch.q), n - have[i])
@@ -475,13 +483,17 @@ class Engine:
         ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
         time as the checks ask for them; one chunk starts before the flow samples, so the
         workers check while this process samples. A probe of PROBE_SIZE uniform candidates
-        is checked first: at PROBE_ALL_FREE or more free, the flow is not run for that
-        target (a prior has nothing to save). Otherwise the first round asks the flow for
-        half the need, and later rounds for 90 % while its checked candidates are the more
-        often free (Laplace-smoothed ``(free + 1) / (checked + 2)``), a tenth when they are
-        not. Each chunk of exact checks is taken from the pool more often free so far (each
-        pool once first), and a round ends when the better pool is used up, so the next
-        draws more of it. A kept uniform candidate has no raw flow sample: its flow-flag
+        is checked first: at PROBE_ALL_FREE or more free, the closed-form pool stays uniform
+        and the flow is not run for that target (a prior has nothing to save). Otherwise the
+        closed-form pool is guided (:meth:`_guided_cells`) and, after each chunk, its cells
+        are re-weighted by what their exact checks found (:class:`CellPosterior`, the
+        probe's checks included; chunks of at most ``cell_posterior.FIRST_CHUNK`` draws until
+        that many were checked). The flow is tried only where that pool proves poor (under FLOW_TRY_RATE
+        free), and then gets 90 % of a round's need while its checked candidates are the
+        more often free per cost (Laplace-smoothed ``(free + 1) / (checked + 2)``), a tenth
+        when they are not. Each chunk of exact checks is taken from the pool more often free
+        so far (each pool once first), and a round ends when the better pool is used up, so
+        the next draws more of it. A kept uniform candidate has no raw flow sample: its flow-flag
         fields hold -1, its exact label, and ``proposal`` says which pool it came from.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
@@ -523,6 +535,16 @@ class Engine:
             return free_u / max(checked_u, 1)
         guided: dict[int, tuple | None] = {}
         plain: dict[int, tuple | None] = {}
+        # Per target: what the exact checks showed of each cell, re-weighting the closed-form
+        # pool's next draws (viik.cell_posterior).
+        posterior: dict[int, CellPosterior] = {}
+
+        def pool_cells(i: int) -> tuple | None:
+            return posterior[i].cells() if i in posterior else (guided.get(i) or plain.get(i))
+
+        def learn(i: int, batch: UniformBatch) -> None:
+            if i in posterior and batch.cell_checked is not None:
+                posterior[i].update(batch.cell_checked, batch.cell_free)
         # A flow candidate costs about nine times a closed-form one: the flow is the better pool
         # only when its candidates are this many times as often free.
         cost = np.array([FLOW_COST_RATIO, 1.0])
@@ -541,7 +563,7 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, expired):
+                                     probe_counts, plain, posterior, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -551,6 +573,8 @@ class Engine:
                         free_u, checked_u = probe_counts[i]
                         if (arm_free[i][1] + 1) / (arm_checked[i][1] + 2) < 0.5 * (free_u + 1) / (checked_u + 2):
                             guided[i] = None   # the predictions mislead here: back to uniform draws
+                            if i in posterior:
+                                posterior[i].set_prior((free_u + 1) / (checked_u + 2))
                     if i in guided or i not in probe_counts:
                         continue     # guided already, or its probe stopped by the deadline
                     if expired():
@@ -560,6 +584,9 @@ class Engine:
                         guided[i] = self._guided_cells(code, targets[i], timings, margin=margin)
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
+                            if i in posterior:
+                                first, last, _, weight = guided[i]
+                                posterior[i].set_prior(weight / (last - first + 1))
                     else:
                         guided[i] = None
             sizes, uniform_sizes = [], []
@@ -608,7 +635,7 @@ class Engine:
                     # Not where the flow has already shown itself the better pool: the chunk would be wasted.
                     if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
                         prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                    guided.get(i) or plain.get(i)), m)
+                                                    pool_cells(i)), m)
                         uniform_sizes[j] -= m
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
@@ -677,6 +704,7 @@ class Engine:
                     if i in prefetch:
                         pending, m = prefetch.pop(i)
                         batch = self._wait(pending, timings)
+                        learn(i, batch)
                         uniform_kept.append(batch)
                         uniform_drawn += m
                         n_uniform += len(batch.q)
@@ -710,6 +738,8 @@ class Engine:
                         # than the shortfall; later chunks grow with what the first ones showed.
                         need = shortfall - len(flow_free) - n_uniform
                         rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
+                        if k == 1 and i in posterior:
+                            rate = posterior[i].expected_rate()   # what the re-weighted draws should give
                         size = max(64, int(1.05 * need / max(rate, 0.05)))
                         if k == 0:
                             chunk = order[used:used + min(ROW_CHUNK, size)]   # a bounded batch
@@ -723,9 +753,12 @@ class Engine:
                             # so a pool measured poor needs fewer round trips (measured: 5 % less time
                             # summed over the 15 hard targets than at 2048, an A/B in one process).
                             m = min(budget, UNIFORM_CHUNK, size)
+                            if guided.get(i) is not None and i in posterior:
+                                m = posterior[i].chunk(m)   # small first chunks: the re-weighting starts sooner
                             budget -= m
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                             guided.get(i) or plain.get(i)), timings)
+                                                             pool_cells(i)), timings)
+                            learn(i, batch)
                             uniform_kept.append(batch)
                             uniform_drawn += m
                             n_checked, n_free = batch.checked, len(batch.q)
@@ -813,6 +846,10 @@ GUIDE_FLOOR = 0.02
 GUIDE_SELF_FLOOR = 0.05
 #: The per-solution ``proposal`` values, by PoseSolution.proposal index.
 PROPOSALS = ("flow", "uniform_q7", "guided_q7")
+
+#: Map mode re-weights the closed-form pool's cells by what the exact checks of earlier draws
+#: found (:mod:`viik.cell_posterior`); False draws them from the fixed prior (an ablation).
+ADAPTIVE_CELLS = True
 
 #: The largest chunk of closed-form draws (map mode): about 0.1 s of checks for hard targets,
 #: the granularity at which a deadline is noticed.

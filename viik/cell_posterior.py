@@ -1,0 +1,115 @@
+"""What the exact checks have shown about each cell of a target's solution set, and the draw
+weights that follow from it.
+
+A target's solution set is a union of 1-D self-motion curves, cut into cells of at most
+0.05 rad of q7 on one branch (:func:`viik.analytic_ik.sweep_cells`). Collisions are coherent
+along a curve: a cell in which one draw was free is nearly always free at its other q7
+values, and so, less surely, are its neighbours on the same branch. So map mode's closed-form
+pool does not draw i.i.d. from a fixed prior: after each chunk of exact checks it re-weights
+the cells by their posterior free rate
+
+    r_c = (a p_c + sum_d k_d F_(c+d)) / (a + sum_d k_d N_(c+d)),   d in {-1, 0, +1},
+
+with ``p_c`` the prior free probability of cell c (the image field and the self screen, or a
+constant), ``N`` and ``F`` the draws checked and found free in each cell, ``a`` the prior's
+weight in draws, and ``k_0 = 1``, ``k_(+-1) = 1/2`` for the adjacent cells of the same branch
+(contiguous in q7). The next draws take cell c with probability proportional to
+``width_c * r_c ** beta``. Every ``r_c`` stays above zero (``p_c`` is floored), so a cell
+that a wrong prediction or an unlucky draw marks down costs checks, never solutions.
+
+Measured in-process on bench.map_mode's 15 hard targets (2026-12-14, scratch experiment with
+the engine's guided priors and the exact checker): the checks to 1000 free goals summed over
+the targets went from 42 400 drawn i.i.d. to 22 400 re-weighted after each chunk (beta 2),
+and the checker's time from 0.94 to 0.47 s, coverage of the free cells unchanged (0.89-1.00);
+capping the first chunk at 512 draws, so that the re-weighting starts sooner, brought it to
+0.44 s.
+
+Example:
+    >>> first, last, branch = np.array([0, 13, 0]), np.array([12, 25, 12]), np.array([0, 0, 1])
+    >>> post = CellPosterior(first, last, branch, prior=np.full(3, 0.5))
+    >>> post.update(np.array([4, 4, 0]), np.array([4, 0, 0]))   # cell 0 all free, cell 1 none
+    >>> r = post.rates()
+    >>> bool(r[0] > r[2] == 0.5 > r[1] > 0)   # cell 2: another branch, no draws: its prior
+    True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["CellPosterior", "PRIOR_WEIGHT", "NEIGHBOUR_WEIGHT", "SHARPNESS", "PRIOR_FLOOR", "FIRST_CHUNK"]
+
+#: ``a``: the prior counts as this many draws of the cell.
+PRIOR_WEIGHT = 1.0
+#: ``k_(+-1)``: an adjacent cell's draws count this much.
+NEIGHBOUR_WEIGHT = 0.5
+#: ``beta``: the draw weights' power of the posterior free rate (1: proportional; higher
+#: concentrates on cells shown free; measured 1, 2, 4: 0.49, 0.47, 0.46 s, coverage 1.00,
+#: 0.98, 0.97 on the worst target).
+SHARPNESS = 2.0
+#: The prior free probabilities are clipped to [PRIOR_FLOOR, 1 - PRIOR_FLOOR].
+PRIOR_FLOOR = 0.02
+#: A pool's draws come in chunks of at most this many until that many have been checked, so
+#: the re-weighting starts early (measured caps 256 / 384 / 512 / 768 / none: 0.45 / 0.44 /
+#: 0.44 / 0.46 / 0.47 s of checks; 512 keeps the best coverage).
+FIRST_CHUNK = 512
+
+
+class CellPosterior:
+    """The posterior free rate of each cell (first, last, branch: :func:`viik.analytic_ik.sweep_cells`)
+    of one target, from a prior and the exact checks of earlier draws (module docstring)."""
+
+    def __init__(self, first: np.ndarray, last: np.ndarray, branch: np.ndarray, prior: np.ndarray | float) -> None:
+        self.first, self.last, self.branch = (np.asarray(a, int) for a in (first, last, branch))
+        self.width = (self.last - self.first + 1).astype(float)
+        n = len(self.first)
+        self.checked, self.free = np.zeros(n), np.zeros(n)
+        self.set_prior(prior)
+        # Each cell's neighbours: the cell of the same branch that starts where it ends (+1).
+        order = np.lexsort((self.first, self.branch))
+        a, b = order[:-1], order[1:]
+        adjacent = (self.branch[a] == self.branch[b]) & (self.first[b] == self.last[a] + 1)
+        self._left, self._right = a[adjacent], b[adjacent]   # pairs (c, its next on the branch)
+
+    def set_prior(self, prior: np.ndarray | float) -> None:
+        """Replace the prior free probabilities (per cell, or one for all); the counts stay."""
+        p = np.broadcast_to(np.asarray(prior, float), self.width.shape)
+        self.prior = np.clip(p, PRIOR_FLOOR, 1 - PRIOR_FLOOR)
+
+    @property
+    def observed(self) -> int:
+        """Draws checked so far."""
+        return int(self.checked.sum())
+
+    def update(self, checked: np.ndarray, free: np.ndarray) -> None:
+        """Add per-cell counts of draws checked and found free."""
+        self.checked += checked
+        self.free += free
+
+    def _smoothed(self, counts: np.ndarray) -> np.ndarray:
+        out = counts.copy()
+        out[self._left] += NEIGHBOUR_WEIGHT * counts[self._right]
+        out[self._right] += NEIGHBOUR_WEIGHT * counts[self._left]
+        return out
+
+    def rates(self) -> np.ndarray:
+        """``r_c`` (module docstring): each cell's posterior free rate."""
+        return (PRIOR_WEIGHT * self.prior + self._smoothed(self.free)) / (PRIOR_WEIGHT + self._smoothed(self.checked))
+
+    def weights(self) -> np.ndarray:
+        """The next draws' cell weights: ``width_c * r_c ** SHARPNESS``."""
+        return self.width * self.rates() ** SHARPNESS
+
+    def expected_rate(self) -> float:
+        """The free rate the next draws should have: ``sum w r / sum w``."""
+        r = self.rates()
+        w = self.width * r ** SHARPNESS
+        return float((w * r).sum() / w.sum()) if w.sum() > 0 else 0.0
+
+    def cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(first, last, branch, weight): what :func:`viik.analytic_ik.cell_solutions` draws from."""
+        return self.first, self.last, self.branch, self.weights()
+
+    def chunk(self, size: int) -> int:
+        """``size`` capped at FIRST_CHUNK while fewer than FIRST_CHUNK draws were checked."""
+        return min(size, FIRST_CHUNK) if self.observed < FIRST_CHUNK else size
