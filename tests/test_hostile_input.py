@@ -339,7 +339,7 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
     assert res.status == "ok" and res.valid.all()
     kinds = [engine_module.PROPOSALS[k] for k in res.proposal]
     if adaptive:
-        # measured: 394 draws for a set 62 % free (uniform draws: about 480); 6581 without
+        # measured: 405 draws for a set 62 % free (uniform draws: about 480); 6581 without
         uniform_need = 300 / checker.free(solutions[valid][::5]).mean()
         assert res.drawn < uniform_need, (res.drawn, uniform_need)
     else:

@@ -14,15 +14,18 @@ with ``p_c`` the prior free probability of cell c (the image field and the self 
 constant), ``N`` and ``F`` the draws checked and found free in each cell, ``a`` the prior's
 weight in draws, and ``k_0 = 1``, ``k_(+-1) = 1/2`` for the adjacent cells of the same branch
 (contiguous in q7). The next draws take cell c with probability proportional to
-``width_c * r_c ** beta``. Every ``r_c`` stays above zero (``p_c`` is floored), so a cell
-that a wrong prediction or an unlucky draw marks down costs checks, never solutions.
+``width_c * r_c ** beta`` (beta = SHARPNESS). Every ``r_c`` stays above zero (``p_c`` is
+floored), so a cell that a wrong prediction or an unlucky draw marks down costs checks,
+never solutions.
 
-Measured in-process on bench.map_mode's 15 hard targets (2026-12-14, scratch experiment with
-the engine's guided priors and the exact checker): the checks to 1000 free goals summed over
-the targets went from 42 400 drawn i.i.d. to 22 400 re-weighted after each chunk (beta 2),
-and the checker's time from 0.94 to 0.47 s, coverage of the free cells unchanged (0.89-1.00);
-capping the first chunk at 512 draws, so that the re-weighting starts sooner, brought it to
-0.44 s.
+Measured on bench.map_mode's 15 hard targets (2026-12-14, ``python -m bench.adaptive_cells``:
+``Engine.solve`` in-process, 1000 verified-free goals, 4 repeats of each setting alternated in
+one process): candidates checked, summed over the targets, 41 314 -> 18 942, time 729 -> 507
+ms, coverage of the free (q7, branch) cells unchanged (worst target 92 -> 94 %). Without the
+image field in the prior (the self screen alone) the re-weighted pool checked 24 465 in 553
+ms: the learned prior still saves a fifth of the checks. With beta = 2 the checks were fewer
+still, but the image field's confident priors (0.02 after clipping) went unexplored: the
+worst target's coverage fell to 80 %.
 
 Example:
     >>> first, last, branch = np.array([0, 13, 0]), np.array([12, 25, 12]), np.array([0, 0, 1])
@@ -43,15 +46,16 @@ __all__ = ["CellPosterior", "PRIOR_WEIGHT", "NEIGHBOUR_WEIGHT", "SHARPNESS", "PR
 PRIOR_WEIGHT = 1.0
 #: ``k_(+-1)``: an adjacent cell's draws count this much.
 NEIGHBOUR_WEIGHT = 0.5
-#: ``beta``: the draw weights' power of the posterior free rate (1: proportional; higher
-#: concentrates on cells shown free; measured 1, 2, 4: 0.49, 0.47, 0.46 s, coverage 1.00,
-#: 0.98, 0.97 on the worst target).
-SHARPNESS = 2.0
+#: ``beta``: the draw weights' power of the posterior free rate (1: proportional; 2
+#: concentrates on cells shown free, but starves the cells the prior marks down: coverage
+#: of the worst hard target 80 % against 92 %).
+SHARPNESS = 1.0
 #: The prior free probabilities are clipped to [PRIOR_FLOOR, 1 - PRIOR_FLOOR].
 PRIOR_FLOOR = 0.02
-#: A pool's draws come in chunks of at most this many until that many have been checked, so
-#: the re-weighting starts early (measured caps 256 / 384 / 512 / 768 / none: 0.45 / 0.44 /
-#: 0.44 / 0.46 / 0.47 s of checks; 512 keeps the best coverage).
+#: A guided pool's draws come in chunks of at most this many until that many have been
+#: checked, so that the re-weighting starts early (a scratch simulation over the 15 hard
+#: targets, the checker's time: caps 256 / 384 / 512 / 768: 0.45 / 0.44 / 0.44 / 0.46 s;
+#: 512 kept the best coverage).
 FIRST_CHUNK = 512
 
 
@@ -103,7 +107,7 @@ class CellPosterior:
     def expected_rate(self) -> float:
         """The free rate the next draws should have: ``sum w r / sum w``."""
         r = self.rates()
-        w = self.width * r ** SHARPNESS
+        w = self.weights()
         return float((w * r).sum() / w.sum()) if w.sum() > 0 else 0.0
 
     def cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

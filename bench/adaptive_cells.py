@@ -1,0 +1,108 @@
+"""What re-weighting the cells by the exact checks buys map mode, and what the image field
+still adds to it (ablations).
+
+For each hard target of ``bench.map_mode --hard`` (solution sets 2-50 % free; env-1, env-5
+and the unseen workcell, 5 targets each): ``Engine.solve`` in map mode (1000 verified-free
+goals, shipped model, the workcell's own rendered images, two check processes), with the
+closed-form pool's cells re-weighted after each chunk by what their checks found
+(:mod:`viik.cell_posterior`, the default) and without (``ADAPTIVE_CELLS`` off: the cells drawn
+from the fixed prior, as before 2026-12-14's fourth session), and re-weighted but with the
+image field left out of the prior (the exact self-collision screen alone: the learned part's
+ablation). The settings alternate per repeat in one process (the order reversed every other
+repeat). Per target: the median time,
+candidates checked (``drawn``) and coverage of the free (q7, branch) cells (the reference of
+``bench.map_mode``).
+
+Run: ``python -m bench.adaptive_cells [--repeats 4] [--json docs/bench/adaptive_cells.json]`` (``make bench``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import viik.inference.engine as engine_module
+from bench.map_mode import _cells, _reference_cells, _targets
+from viik import analytic_ik
+from viik.collision import CollisionChecker
+from viik.files import atomic_write_text
+from viik.inference import Engine
+from viik.render import render_views
+from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
+from viik.shipped_models import DEFAULT_MODEL_DIR
+
+#: name -> (ADAPTIVE_CELLS, the image field in the guided pool's prior)
+SETTINGS = {"fixed prior": (False, True), "re-weighted by the checks": (True, True),
+            "re-weighted, no image field": (True, False)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--json", default=None, help="also write the table to this file")
+    args = parser.parse_args(argv)
+    engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=2)
+    engine.warm_up()
+    scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
+              ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))
+    jobs = []
+    for label, scene in scenes:
+        robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
+        views = render_views(scene, robot_q)
+        code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
+        engine.solve(code, [targets[0]], 1000, True, True, scene, 0, True)     # warm: the workers' checkers
+        checker = CollisionChecker(scene)
+        jobs += [(label, j, code, T, scene, _reference_cells(T, checker)) for j, T in enumerate(targets)]
+    runs: dict[str, dict[tuple[str, int], list]] = {name: {} for name in SETTINGS}
+    names = list(SETTINGS)
+    saved = engine_module.ADAPTIVE_CELLS
+    guided = engine._guided_cells
+    try:
+        for r in range(args.repeats):
+            for name in names if r % 2 == 0 else names[::-1]:
+                engine_module.ADAPTIVE_CELLS, field = SETTINGS[name]
+                # The ablation of the learned part: the guided pool's prior from the exact
+                # self-collision screen alone (what route (b3) of bench.map_mode uses).
+                engine._guided_cells = lambda *a, field=field, **k: guided(*a, **k, field=field)
+                for label, j, code, T, scene, reference in jobs:
+                    analytic_ik._sweep.cache_clear()        # each call pays for its own sweep
+                    t0 = time.perf_counter()
+                    [res], _ = engine.solve(code, [T], 1000, True, True, scene, r, True)
+                    seconds = time.perf_counter() - t0
+                    coverage = len(_cells(T, res.configurations) & reference) / len(reference)
+                    runs[name].setdefault((label, j), []).append((seconds, res.drawn, coverage, res.status))
+    finally:
+        engine_module.ADAPTIVE_CELLS = saved
+        engine._guided_cells = guided
+    rows = []
+    print(f"{'scene':16} {'target':>6} " + " ".join(f"{name + ': ms, checked, coverage':>44}" for name in names))
+    for label, j, *_ in jobs:
+        row = {"scene": label, "target": j}
+        for name in names:
+            values = runs[name][(label, j)]
+            row[name] = {"ms": 1000 * float(np.median([v[0] for v in values])),
+                         "checked": int(np.median([v[1] for v in values])),
+                         "coverage": float(np.median([v[2] for v in values])),
+                         "statuses": sorted({v[3] for v in values})}
+        rows.append(row)
+        print(f"{label:16} {j:6d} " + " ".join(
+            f"{row[n]['ms']:27.1f} {row[n]['checked']:7d} {100 * row[n]['coverage']:7.1f} %" for n in names))
+    summary = {name: {"ms_sum": sum(row[name]["ms"] for row in rows),
+                      "checked_sum": sum(row[name]["checked"] for row in rows),
+                      "coverage_min": min(row[name]["coverage"] for row in rows),
+                      "scene_median_ms": {label: float(np.median([row[name]["ms"] for row in rows
+                                                                  if row["scene"] == label])) for label, _ in scenes},
+                      "all_ok": all(row[name]["statuses"] == ["ok"] for row in rows)} for name in names}
+    print(json.dumps(summary, indent=1))
+    if args.json:
+        atomic_write_text(Path(args.json), json.dumps({"repeats": args.repeats, "rows": rows, "summary": summary},
+                                                      indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
