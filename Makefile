@@ -52,6 +52,7 @@ bench: install
 	$(BIN)/python -m bench.map_mode --hard --json docs/benchmarks-hard.json --figure docs/map-mode-hard.png
 	$(BIN)/python -m bench.prior_free_rate --json docs/bench/prior_free_rate.json
 	$(BIN)/python -m bench.adaptive_cells --json docs/bench/adaptive_cells.json
+	$(BIN)/python -m bench.idle_latency --json docs/bench/idle_latency.json
 
 # Load on loopback: 1, 4, 16, 64 clients and an open-loop overload at twice capacity (about 1 minute).
 load: install

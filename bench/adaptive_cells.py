@@ -35,9 +35,9 @@ from viik.render import render_views
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 
-#: name -> (ADAPTIVE_CELLS, the image field in the guided pool's prior)
-SETTINGS = {"fixed prior": (False, True), "re-weighted by the checks": (True, True),
-            "re-weighted, no image field": (True, False)}
+#: name -> (ADAPTIVE_CELLS, the image field in the guided pool's prior, the exact self screen in it)
+SETTINGS = {"fixed prior": (False, True, True), "re-weighted by the checks": (True, True, True),
+            "re-weighted, no image field": (True, False, True), "re-weighted, no self screen": (True, True, False)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,10 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for r in range(args.repeats):
             for name in names if r % 2 == 0 else names[::-1]:
-                engine_module.ADAPTIVE_CELLS, field = SETTINGS[name]
-                # The ablation of the learned part: the guided pool's prior from the exact
-                # self-collision screen alone (what route (b3) of bench.map_mode uses).
-                engine._guided_cells = lambda *a, field=field, **k: guided(*a, **k, field=field)
+                engine_module.ADAPTIVE_CELLS, field, screen = SETTINGS[name]
+                # The ablations of the prior's two parts: without the image field (the learned
+                # part: what route (b3) of bench.map_mode uses), without the exact self screen.
+                engine._guided_cells = lambda *a, field=field, screen=screen, **k: guided(
+                    *a, **k, field=field, self_screen=screen)
                 for label, j, code, T, scene, reference in jobs:
                     analytic_ik._sweep.cache_clear()        # each call pays for its own sweep
                     t0 = time.perf_counter()

@@ -20,9 +20,9 @@ never solutions.
 
 Measured on bench.map_mode's 15 hard targets (2026-12-14, ``python -m bench.adaptive_cells``:
 ``Engine.solve`` in-process, 1000 verified-free goals, 4 repeats of each setting alternated in
-one process): candidates checked, summed over the targets, 41 314 -> 18 942, time 729 -> 507
+one process): candidates checked, summed over the targets, 41 314 -> 18 942, time 794 -> 484
 ms, coverage of the free (q7, branch) cells unchanged (worst target 92 -> 94 %). Without the
-image field in the prior (the self screen alone) the re-weighted pool checked 24 465 in 553
+image field in the prior (the self screen alone) the re-weighted pool checked 24 465 in 538
 ms: the learned prior still saves a fifth of the checks. With beta = 2 the checks were fewer
 still, but the image field's confident priors (0.02 after clipping) went unexplored: the
 worst target's coverage fell to 80 %.

@@ -1,0 +1,81 @@
+"""The same map-mode request back to back and after the machine idled: what an idle gap costs.
+
+A planner calls viik between its own computations, so a request often arrives at idle
+processes. This starts ``viik serve`` (VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2), renders env-1's
+views, and sends the same map-mode request (``collision_free_only``, ``refine``, ``verify``,
+the scene inline, 1000 goals, one random target of ``bench.map_mode``) ``--requests`` times in
+each of three ways, alternated: back to back, after ``--gap-s`` of sleep in the client, and
+after ``--gap-s`` of CPU work in the client (numpy on one core). Each figure is the median
+client-side latency, with the server's own total.
+
+Run: ``python -m bench.idle_latency [--requests 12] [--gap-s 0.3] [--json docs/bench/idle_latency.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from bench.map_mode import _png_views, _targets
+from viik.files import atomic_write_text
+from viik.geometry import matrix_to_quaternion
+from viik.scenes import load_scene
+from viik.server_process import ServerProcess
+
+WAYS = ("back to back", "after a sleep", "after CPU work")
+
+
+def _gap(way: str, seconds: float) -> None:
+    if way == "after a sleep":
+        time.sleep(seconds)
+    elif way == "after CPU work":
+        x, t0 = np.random.default_rng(0).random((1000, 1000)), time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            x = np.sqrt(x + 1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default=None)
+    parser.add_argument("--requests", type=int, default=12)
+    parser.add_argument("--gap-s", type=float, default=0.3)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    scene = load_scene("env-1")
+    robot_q, targets = _targets(scene, 1, False, np.random.default_rng(0))
+    T = targets[0]
+    w, x, y, z = matrix_to_quaternion(T[None, :3, :3])[0].tolist()
+    body = {"images": _png_views(scene, robot_q),
+            "poses": [{"position": T[:3, 3].tolist(), "orientation": {"w": w, "x": x, "y": y, "z": z}}],
+            "num_solutions": 1000, "collision_free_only": True, "refine": True, "verify": True,
+            "scene": scene.model_dump(mode="json"), "seed": 0}
+    env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
+    times: dict[str, list[tuple[float, float]]] = {way: [] for way in WAYS}
+    with ServerProcess(args.model, env=env) as server, httpx.Client(base_url=server.url, timeout=60) as http:
+        for _ in range(3):
+            http.post("/v1/solve", json=body).raise_for_status()     # warm: image code, checkers, sweep
+        for i in range(args.requests):
+            for way in WAYS if i % 2 == 0 else WAYS[::-1]:
+                _gap(way, args.gap_s)
+                t0 = time.perf_counter()
+                r = http.post("/v1/solve", json=body)
+                seconds = time.perf_counter() - t0
+                r.raise_for_status()
+                times[way].append((1000 * seconds, r.json()["timings_ms"]["total"]))
+    summary = {way: {"client_ms_median": float(np.median([t[0] for t in v])),
+                     "server_ms_median": float(np.median([t[1] for t in v]))} for way, v in times.items()}
+    for way, row in summary.items():
+        print(f"{way:16} client {row['client_ms_median']:6.1f} ms   server {row['server_ms_median']:6.1f} ms")
+    if args.json:
+        atomic_write_text(Path(args.json), json.dumps({"gap_s": args.gap_s, "requests": args.requests,
+                                                       "summary": summary}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
