@@ -6,7 +6,9 @@ views, and sends the same map-mode request (``collision_free_only``, ``refine``,
 the scene inline, 1000 goals, one random target of ``bench.map_mode``) ``--requests`` times in
 each of three ways, alternated: back to back, after ``--gap-s`` of sleep in the client, and
 after ``--gap-s`` of CPU work in the client (numpy on one core). Each figure is the median
-client-side latency, with the server's own total.
+client-side latency, with the server's own total; then route (b) of ``bench.map_mode`` (the
+closed form at uniform q7 + the same checks, in this process) for the same target, the same
+three ways.
 
 Run: ``python -m bench.idle_latency [--requests 12] [--gap-s 0.3] [--json docs/bench/idle_latency.json]``.
 """
@@ -21,7 +23,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.map_mode import _png_views, _targets
+from bench.map_mode import _closed_form_route, _png_views, _targets
+from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
 from viik.geometry import matrix_to_quaternion
 from viik.scenes import load_scene
@@ -67,10 +70,23 @@ def main(argv: list[str] | None = None) -> int:
                 seconds = time.perf_counter() - t0
                 r.raise_for_status()
                 times[way].append((1000 * seconds, r.json()["timings_ms"]["total"]))
+    # Route (b) of bench.map_mode for the same target, in this process, for comparison.
+    checker = CollisionChecker(scene)
+    b_times: dict[str, list[float]] = {way: [] for way in WAYS}
+    for i in range(3):
+        _closed_form_route(T, 1000, checker.free, np.random.default_rng(i))
+    for i in range(args.requests):
+        for way in WAYS if i % 2 == 0 else WAYS[::-1]:
+            _gap(way, args.gap_s)
+            t0 = time.perf_counter()
+            _closed_form_route(T, 1000, checker.free, np.random.default_rng(i))
+            b_times[way].append(1000 * (time.perf_counter() - t0))
     summary = {way: {"client_ms_median": float(np.median([t[0] for t in v])),
-                     "server_ms_median": float(np.median([t[1] for t in v]))} for way, v in times.items()}
+                     "server_ms_median": float(np.median([t[1] for t in v])),
+                     "closed_form_ms_median": float(np.median(b_times[way]))} for way, v in times.items()}
     for way, row in summary.items():
-        print(f"{way:16} client {row['client_ms_median']:6.1f} ms   server {row['server_ms_median']:6.1f} ms")
+        print(f"{way:16} viik: client {row['client_ms_median']:6.1f} ms, server {row['server_ms_median']:6.1f} ms"
+              f"   (b) in-process {row['closed_form_ms_median']:6.1f} ms")
     if args.json:
         atomic_write_text(Path(args.json), json.dumps({"gap_s": args.gap_s, "requests": args.requests,
                                                        "summary": summary}, indent=1) + "\n")
