@@ -379,9 +379,9 @@ class Engine:
         keep every cell drawable, so a wrong prediction costs checks, never solutions; and
         where the guided pool proves less than half as often free as the probe's uniform
         draws, map mode goes back to uniform ones (with the cells re-weighted by the checks,
-        :mod:`viik.cell_posterior`, a misleading prior is mostly corrected before that). (A defensive mixture, 10 % of the draws
-        uniform, was measured and not kept: 15-62 % slower on 7 of the 15 hard targets,
-        in-process.) None for a robot without the Panda's closed-form sweep or an unreachable
+        :mod:`viik.cell_posterior`, a misleading prior is mostly corrected before that). (A
+        defensive mixture, 10 % of the draws uniform, was measured and not kept: 15-62 %
+        slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's closed-form sweep or an unreachable
         target. ``field`` and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave
         either factor out."""
         t0 = time.perf_counter()
@@ -488,13 +488,14 @@ class Engine:
         closed-form pool is guided (:meth:`_guided_cells`) and, after each chunk, its cells
         are re-weighted by what their exact checks found (:class:`CellPosterior`, the
         probe's checks included; chunks of at most ``cell_posterior.FIRST_CHUNK`` draws until
-        that many were checked). The flow is tried only where that pool proves poor (under FLOW_TRY_RATE
-        free), and then gets 90 % of a round's need while its checked candidates are the
-        more often free per cost (Laplace-smoothed ``(free + 1) / (checked + 2)``), a tenth
-        when they are not. Each chunk of exact checks is taken from the pool more often free
-        so far (each pool once first), and a round ends when the better pool is used up, so
-        the next draws more of it. A kept uniform candidate has no raw flow sample: its flow-flag
-        fields hold -1, its exact label, and ``proposal`` says which pool it came from.
+        that many were checked). The flow is tried only where that pool proves poor (under
+        FLOW_TRY_RATE free), and then gets 90 % of a round's need while its checked
+        candidates are the more often free per cost (Laplace-smoothed ``(free + 1) /
+        (checked + 2)``), a tenth when they are not. Each chunk of exact checks is taken from
+        the pool more often free so far (each pool once first), and a round ends when the
+        better pool is used up, so the next draws more of it. A kept uniform candidate has no
+        raw flow sample: its flow-flag fields hold -1, its exact label, and ``proposal`` says
+        which pool it came from.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks): what
