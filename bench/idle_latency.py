@@ -1,10 +1,12 @@
-"""The same map-mode request back to back and after the machine idled: what an idle gap costs.
+"""The same map-mode request back to back and after the machine idled: what an idle gap costs,
+and what pinning the check workers (VIIK_PIN_CHECK_WORKERS) buys.
 
 A planner calls viik between its own computations, so a request often arrives at idle
-processes. This starts ``viik serve`` (VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2), renders env-1's
-views, and sends the same map-mode request (``collision_free_only``, ``refine``, ``verify``,
-the scene inline, 1000 goals, one random target of ``bench.map_mode``) ``--requests`` times in
-each of three ways, alternated: back to back, after ``--gap-s`` of sleep in the client, and
+processes. This starts two ``viik serve`` (VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2; one with
+VIIK_PIN_CHECK_WORKERS=true), renders env-1's views, and sends each the same map-mode request
+(``collision_free_only``, ``refine``, ``verify``, the scene inline, 1000 goals, one random
+target of ``bench.map_mode``) ``--requests`` times in each of three ways, alternated (and
+alternated between the servers): back to back, after ``--gap-s`` of sleep in the client, and
 after ``--gap-s`` of CPU work in the client (numpy on one core). Each figure is the median
 client-side latency, with the server's own total; then route (b) of ``bench.map_mode`` (the
 closed form at uniform q7 + the same checks, in this process) for the same target, the same
@@ -31,6 +33,7 @@ from viik.scenes import load_scene
 from viik.server_process import ServerProcess
 
 WAYS = ("back to back", "after a sleep", "after CPU work")
+PINNING = (False, True)
 
 
 def _gap(way: str, seconds: float) -> None:
@@ -57,19 +60,31 @@ def main(argv: list[str] | None = None) -> int:
             "poses": [{"position": T[:3, 3].tolist(), "orientation": {"w": w, "x": x, "y": y, "z": z}}],
             "num_solutions": 1000, "collision_free_only": True, "refine": True, "verify": True,
             "scene": scene.model_dump(mode="json"), "seed": 0}
-    env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
-    times: dict[str, list[tuple[float, float]]] = {way: [] for way in WAYS}
-    with ServerProcess(args.model, env=env) as server, httpx.Client(base_url=server.url, timeout=60) as http:
-        for _ in range(3):
-            http.post("/v1/solve", json=body).raise_for_status()     # warm: image code, checkers, sweep
+    servers = {}
+    for pin in PINNING:
+        env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None,
+               "VIIK_PIN_CHECK_WORKERS": str(pin).lower()}
+        servers[pin] = ServerProcess(args.model, env=env).start()
+    times: dict[tuple[bool, str], list[tuple[float, float]]] = {(pin, way): [] for pin in PINNING for way in WAYS}
+    try:
+        clients = {pin: httpx.Client(base_url=server.url, timeout=60) for pin, server in servers.items()}
+        for http in clients.values():
+            for _ in range(3):
+                http.post("/v1/solve", json=body).raise_for_status()     # warm: image code, checkers, sweep
         for i in range(args.requests):
-            for way in WAYS if i % 2 == 0 else WAYS[::-1]:
-                _gap(way, args.gap_s)
-                t0 = time.perf_counter()
-                r = http.post("/v1/solve", json=body)
-                seconds = time.perf_counter() - t0
-                r.raise_for_status()
-                times[way].append((1000 * seconds, r.json()["timings_ms"]["total"]))
+            for pin in PINNING if i % 2 == 0 else PINNING[::-1]:
+                for way in WAYS if i % 2 == 0 else WAYS[::-1]:
+                    _gap(way, args.gap_s)
+                    t0 = time.perf_counter()
+                    r = clients[pin].post("/v1/solve", json=body)
+                    seconds = time.perf_counter() - t0
+                    r.raise_for_status()
+                    times[pin, way].append((1000 * seconds, r.json()["timings_ms"]["total"]))
+        for http in clients.values():
+            http.close()
+    finally:
+        for server in servers.values():
+            server.stop()
     # Route (b) of bench.map_mode for the same target, in this process, for comparison.
     checker = CollisionChecker(scene)
     b_times: dict[str, list[float]] = {way: [] for way in WAYS}
@@ -81,11 +96,14 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             _closed_form_route(T, 1000, checker.free, np.random.default_rng(i))
             b_times[way].append(1000 * (time.perf_counter() - t0))
-    summary = {way: {"client_ms_median": float(np.median([t[0] for t in v])),
-                     "server_ms_median": float(np.median([t[1] for t in v])),
-                     "closed_form_ms_median": float(np.median(b_times[way]))} for way, v in times.items()}
+    def median(pin: bool, way: str, k: int) -> float:
+        return float(np.median([t[k] for t in times[pin, way]]))
+    summary = {way: {"client_ms_median": median(False, way, 0), "server_ms_median": median(False, way, 1),
+                     "pinned_client_ms_median": median(True, way, 0), "pinned_server_ms_median": median(True, way, 1),
+                     "closed_form_ms_median": float(np.median(b_times[way]))} for way in WAYS}
     for way, row in summary.items():
-        print(f"{way:16} viik: client {row['client_ms_median']:6.1f} ms, server {row['server_ms_median']:6.1f} ms"
+        print(f"{way:16} viik: client {row['client_ms_median']:6.1f} ms (server {row['server_ms_median']:5.1f}), "
+              f"workers pinned {row['pinned_client_ms_median']:6.1f} ms (server {row['pinned_server_ms_median']:5.1f})"
               f"   (b) in-process {row['closed_form_ms_median']:6.1f} ms")
     if args.json:
         atomic_write_text(Path(args.json), json.dumps({"gap_s": args.gap_s, "requests": args.requests,

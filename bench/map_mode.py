@@ -5,7 +5,8 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
 
 (a) viik over HTTP: ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``
     and the scene (image code cached: the workcell's images were sent once before);
-    VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2.
+    VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2, VIIK_PIN_CHECK_WORKERS=true (the machine is the
+    benchmark's; the routes' own two check workers are pinned the same way).
 (b) no learning: the Panda's closed-form IK at uniformly drawn q7, every branch, then the
     exact checks in random order until K are free (checked in chunks, as viik does), in
     one process; (b2) the same with the checks over the same two worker processes viik
@@ -214,9 +215,11 @@ def main(argv: list[str] | None = None) -> int:
                               pytracik.SolveType.Speed)
     scenes = [("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               (f"workcell-{args.unseen_seed} (unseen)", generate_workcell(args.unseen_seed))]
-    pool = CheckPool(processes=2)
+    # The machine is the benchmark's: viik's check workers and the routes' own are pinned, one per CPU.
+    pool = CheckPool(processes=2, pin=True)
     rows = []
-    env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
+    env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_PIN_CHECK_WORKERS": "true",
+           "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
     with ServerProcess(args.model, env=env) as server, httpx.Client(base_url=server.url, timeout=120) as http:
         for label, scene in scenes:
             rng = np.random.default_rng(0)

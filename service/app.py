@@ -176,7 +176,7 @@ async def _load_engine(app: FastAPI, settings: Settings) -> None:
         if engine is None:
             engine = await run_in_threadpool(
                 Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
-                settings.check_processes, settings.cache_bytes)
+                settings.check_processes, settings.cache_bytes, settings.pin_check_workers)
         if not engine.ready:
             await run_in_threadpool(engine.warm_up)
         # Everything loaded so far (the model, onnxruntime, numba's compiled kernels, the

@@ -41,6 +41,8 @@ class Settings(BaseSettings):
     api_key: str | None = Field(None, description="when set, requests need 'Authorization: Bearer <key>'")
     max_rounds: int = Field(8, ge=1, le=64, description="sampling rounds for collision_free_only")
     check_processes: int = Field(2, ge=1, le=64, description="worker processes for the exact (FCL) collision checks")
+    pin_check_workers: bool = Field(False, description="pin each check worker to its own CPU (a machine given to "
+                                                       "viik; off where other work shares the CPUs)")
     log_requests: bool = Field(True, description="one JSON access-log line per request")
     max_request_solutions: int = Field(20_000, ge=1, le=640_000,
                                        description="budget of one request: poses x num_solutions")

@@ -1,6 +1,10 @@
 """Exact checks over worker processes give the verdicts of the checks in this process."""
 
+import os
+import time
+
 import numpy as np
+import pytest
 
 from viik.collision import CollisionChecker
 from viik.inference.check_pool import MIN_POOL_BATCH, CheckPool
@@ -127,3 +131,27 @@ def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
     # counts are part of the whole batch's
     np.testing.assert_array_equal(batch.q[:len(inline.q)], inline.q)
     assert (batch.cell_checked >= inline.cell_checked).all() and (batch.cell_free >= inline.cell_free).all()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs CPU affinity and two CPUs")
+def test_pinned_workers_each_run_on_their_own_cpu():
+    """With ``pin``, each worker's affinity is one CPU of this process's set, a different one
+    per worker; without, the workers keep the whole set."""
+    from viik.inference.check_pool import _worker_affinity
+
+    allowed = sorted(os.sched_getaffinity(0))
+    for pin in (True, False):
+        pool = CheckPool(processes=2, pin=pin)
+        seen, deadline = {}, time.monotonic() + 60
+        try:
+            while len(seen) < 2 and time.monotonic() < deadline:   # until the second worker is up too
+                seen.update(f.result() for f in [pool._pool().submit(_worker_affinity) for _ in range(4)])
+        finally:
+            pool.close()
+        assert len(seen) == 2, "both workers answered"
+        if pin:
+            cpus = [tuple(c) for c in seen.values()]
+            assert all(len(c) == 1 and c[0] in allowed for c in cpus) and len(set(cpus)) == 2, seen
+        else:
+            assert all(c == allowed for c in seen.values()), seen

@@ -50,8 +50,10 @@ _WORKER_CHECKERS = 8
 _checkers: OrderedDict = OrderedDict()
 
 
-def _worker_init() -> None:
+def _worker_init(counter=None) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if counter is not None:
+        _pin(counter)
     # A worker must not outlive its parent: a server killed by a signal runs no atexit hooks,
     # so each worker watches its parent and exits when it is gone (reparented).
     parent = os.getppid()
@@ -66,6 +68,27 @@ def _worker_init() -> None:
     from viik import sphere_kernels
 
     sphere_kernels.warm_up()
+
+
+def _pin(counter) -> None:
+    """Pin this worker to one CPU of the allowed set: the next in turn (``counter`` counts the
+    workers started). Where the platform has no affinity call or refuses it, nothing changes."""
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    with counter.get_lock():
+        index = counter.value
+        counter.value += 1
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpus[index % len(cpus)]})
+    except OSError:
+        pass
+
+
+def _worker_affinity() -> tuple[int, list[int]]:
+    """(pid, allowed CPUs) of the worker that runs it (tests)."""
+    time.sleep(0.05)      # long enough that each worker takes one of a batch of these
+    return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
 def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker:
@@ -191,10 +214,17 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
 
 
 class CheckPool:
-    """Self- and environment-collision checks of configuration batches over ``processes`` workers."""
+    """Self- and environment-collision checks of configuration batches over ``processes`` workers.
 
-    def __init__(self, processes: int | None = None) -> None:
+    ``pin``: each worker is pinned to its own CPU of the allowed set, in turn (on a machine
+    given to viik: the workers never share a core and find their caches where they left them;
+    ``bench.idle_latency``, a 1000-goal map-mode request after 0.3 s idle: 20.3 -> 16.8 ms,
+    back to back unchanged). Leave it off where other work shares the CPUs: a pinned worker
+    cannot move off a busy one."""
+
+    def __init__(self, processes: int | None = None, pin: bool = False) -> None:
         self.processes = processes or min(2, os.cpu_count() or 1)
+        self.pin = pin
         self._executor = None
         self._lock = threading.Lock()
         self._scorers_sent: OrderedDict = OrderedDict()     # scorer token -> tasks that carried it
@@ -202,8 +232,10 @@ class CheckPool:
     def _pool(self) -> ProcessPoolExecutor:
         with self._lock:
             if self._executor is None:
-                self._executor = ProcessPoolExecutor(self.processes, mp_context=mp.get_context("spawn"),
-                                                     initializer=_worker_init)
+                context = mp.get_context("spawn")
+                counter = context.Value("i", 0) if self.pin else None
+                self._executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_worker_init,
+                                                     initargs=(counter,))
             return self._executor
 
     def warm_up(self, scene: Scene | None = None) -> None:
@@ -325,13 +357,13 @@ def _known(robot: Robot) -> bool:
     return shipped.link_names == robot.link_names and shipped.self_collision_pairs == robot.self_collision_pairs
 
 
-_shared: dict[int, CheckPool] = {}
+_shared: dict[tuple[int, bool], CheckPool] = {}
 _shared_lock = threading.Lock()
 
 
-def shared_pool(processes: int) -> CheckPool:
-    """One pool per process count for the whole process (engines share their workers)."""
+def shared_pool(processes: int, pin: bool = False) -> CheckPool:
+    """One pool per process count (and pinning) for the whole process (engines share their workers)."""
     with _shared_lock:
-        if processes not in _shared:
-            _shared[processes] = CheckPool(processes)
-        return _shared[processes]
+        if (processes, pin) not in _shared:
+            _shared[processes, pin] = CheckPool(processes, pin)
+        return _shared[processes, pin]

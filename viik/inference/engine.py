@@ -147,7 +147,8 @@ class Engine:
     """A loaded model: ``encode`` images once, ``solve`` poses many times."""
 
     def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8,
-                 check_processes: int = 1, cache_bytes: int = 256 * 1024 * 1024) -> None:
+                 check_processes: int = 1, cache_bytes: int = 256 * 1024 * 1024,
+                 pin_check_workers: bool = False) -> None:
         self.model_dir = Path(model_dir)
         self.card = load_model_card(self.model_dir)
         self.model_id = self.card.model_id
@@ -179,7 +180,7 @@ class Engine:
         self.cache = FeatureCache(cache_size, cache_bytes)
         self._n_links = len(self.robot.link_names)
         # Exact checks of large batches run in worker processes (FCL holds the GIL).
-        self.checks = shared_pool(check_processes)
+        self.checks = shared_pool(check_processes, pin_check_workers)
         self.ready = False
 
     @property
