@@ -152,3 +152,59 @@ def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
         request, fcl.CollisionResult()) > 0 for i in range(len(k))])
     assert touching.any() and not (apart & touching).any()
     assert apart[~touching].mean() > 0.5
+
+
+def test_box_face_axes_verdicts_equal_the_full_projection_of_every_vertex():
+    """The compiled test (bounding sphere first, the vertex loop stopped once no axis can
+    separate) against the plain expression: every vertex of the hull projected onto the
+    box's three face axes, separated where one axis's interval lies beyond the box's."""
+    from viik.collision import _link_hull_vertices
+    from viik.scenes import Scene
+    from viik.sdf import PrimitiveTable
+
+    rotated = {"orientation": {"w": 0.9, "x": 0.1, "y": 0.3, "z": -0.3}}
+    scene = Scene(obstacles=[{"type": "box", "size": [0.4, 0.2, 0.3], "position": [0.4, 0.0, 0.4], **rotated},
+                             {"type": "box", "size": [1.0, 1.0, 0.05], "position": [0.3, 0.0, -0.03]},
+                             {"type": "box", "size": [0.05, 0.6, 0.5], "position": [0.55, 0.2, 0.3]}])
+    table = PrimitiveTable.from_scene(scene)
+    vertices, offsets, _ = _link_hull_vertices(PANDA)
+    frames = PANDA.frames(PANDA.sample_configurations(300, 4))[:, :len(PANDA.link_names)]
+    k, link, o = np.meshgrid(np.arange(len(frames)), np.arange(1, len(PANDA.link_names)), [0, 1, 2], indexing="ij")
+    k, link, o = k.ravel(), link.ravel(), o.ravel()
+    apart = table.box_separates(vertices, offsets, link, frames[k, link], o)
+    expected = np.zeros(len(k), bool)
+    for p in range(len(k)):
+        T, box = frames[k[p], link[p]], scene.obstacles[o[p]]
+        world = vertices[offsets[link[p]]:offsets[link[p] + 1]] @ T[:3, :3].T + T[:3, 3]
+        Tb = box.transform()
+        local = (world - Tb[:3, 3]) @ Tb[:3, :3]            # coordinates along the box's axes
+        half = np.asarray(box.size) / 2                     # a Box's size is its full extent
+        expected[p] = ((local.min(0) > half) | (local.max(0) < -half)).any()
+    assert expected.any() and (~expected).any()
+    np.testing.assert_array_equal(apart, expected)
+
+
+def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
+    """The compiled test (the smaller hull projected whole, the other until the intervals
+    overlap) against the plain expression: both hulls' vertices projected onto the axis through
+    their centroids, apart where the two intervals are disjoint."""
+    from viik.collision import _hulls_apart
+
+    checker = CollisionChecker(None)
+    frames = PANDA.frames(PANDA.sample_configurations(200, 5))[:, :len(PANDA.link_names)]
+    k, p = np.meshgrid(np.arange(len(frames)), np.arange(len(checker.self_pairs)), indexing="ij")
+    k, p = k.ravel(), p.ravel()
+    a, b = checker.self_pairs[p, 0], checker.self_pairs[p, 1]
+    vertices, offsets, centroids = checker._hull_vertices, checker._hull_offsets, checker._hull_centroids
+    apart = _hulls_apart(vertices, offsets, centroids, a, b, frames, k)
+
+    def world(link, T):
+        return vertices[offsets[link]:offsets[link + 1]] @ T[:3, :3].T + T[:3, 3]
+    expected = np.zeros(len(k), bool)
+    for i in range(len(k)):
+        Ta, Tb = frames[k[i], a[i]], frames[k[i], b[i]]
+        axis = (Ta[:3, :3] @ centroids[a[i]] + Ta[:3, 3]) - (Tb[:3, :3] @ centroids[b[i]] + Tb[:3, 3])
+        pa, pb = world(a[i], Ta) @ axis, world(b[i], Tb) @ axis
+        expected[i] = pa.min() > pb.max() or pb.min() > pa.max()
+    assert expected.any() and (~expected).any()
+    np.testing.assert_array_equal(apart, expected)

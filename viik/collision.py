@@ -205,20 +205,28 @@ def _obstacle_geometry(obstacle) -> tuple[fcl.CollisionGeometry, np.ndarray]:
 def _hulls_apart(vertices, offsets, centroids, first, second, transforms, config) -> np.ndarray:
     """(P,) True where the convex hulls of links first[p] and second[p] of configuration
     config[p] project onto disjoint intervals of the axis through their centroids: a
-    separating axis, so the hulls do not touch (False says nothing)."""
+    separating axis, so the hulls do not touch (False says nothing). The hull with fewer
+    vertices is projected whole, the other only until its interval overlaps: the verdicts
+    of projecting both whole, in less time."""
     out = np.zeros(first.shape[0], np.bool_)
+    n = np.empty(3)
     for p in range(first.shape[0]):
         Ta, Tb = transforms[config[p], first[p]], transforms[config[p], second[p]]
-        n = np.empty(3)
         for r in range(3):
             ca = Ta[r, 0] * centroids[first[p], 0] + Ta[r, 1] * centroids[first[p], 1] + \
                 Ta[r, 2] * centroids[first[p], 2] + Ta[r, 3]
             cb = Tb[r, 0] * centroids[second[p], 0] + Tb[r, 1] * centroids[second[p], 1] + \
                 Tb[r, 2] * centroids[second[p], 2] + Tb[r, 3]
             n[r] = ca - cb
-        bounds = np.empty(4)      # min, max of a's projection; min, max of b's
+        size_a = offsets[first[p] + 1] - offsets[first[p]]
+        size_b = offsets[second[p] + 1] - offsets[second[p]]
+        whole_lo, whole_hi = np.inf, -np.inf
+        apart = True
         for side in range(2):
-            T, link = (Ta, first[p]) if side == 0 else (Tb, second[p])
+            # side 0: the smaller hull, whole; side 1: the other, until the intervals overlap
+            small_is_a = size_a <= size_b
+            use_a = small_is_a if side == 0 else not small_is_a
+            T, link = (Ta, first[p]) if use_a else (Tb, second[p])
             # the axis in the link's frame: projections need only the local vertices
             ux = T[0, 0] * n[0] + T[1, 0] * n[1] + T[2, 0] * n[2]
             uy = T[0, 1] * n[0] + T[1, 1] * n[1] + T[2, 1] * n[2]
@@ -226,10 +234,16 @@ def _hulls_apart(vertices, offsets, centroids, first, second, transforms, config
             shift = T[0, 3] * n[0] + T[1, 3] * n[1] + T[2, 3] * n[2]
             lo, hi = np.inf, -np.inf
             for v in range(offsets[link], offsets[link + 1]):
-                c = vertices[v, 0] * ux + vertices[v, 1] * uy + vertices[v, 2] * uz
+                c = vertices[v, 0] * ux + vertices[v, 1] * uy + vertices[v, 2] * uz + shift
                 lo, hi = min(lo, c), max(hi, c)
-            bounds[2 * side], bounds[2 * side + 1] = lo + shift, hi + shift
-        out[p] = bounds[0] > bounds[3] or bounds[2] > bounds[1]
+                if side == 1 and lo <= whole_hi and hi >= whole_lo:
+                    apart = False     # neither ordering of the intervals can hold any more
+                    break
+            if side == 0:
+                whole_lo, whole_hi = lo, hi
+            elif apart:
+                apart = lo > whole_hi or hi < whole_lo
+        out[p] = apart
     return out
 
 
