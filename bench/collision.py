@@ -1,4 +1,5 @@
-"""Collision-check speed: per configuration on one core, labels per second on two.
+"""Collision-check speed: per configuration on one core, labels per second on two, and the
+free mask on what map mode checks (1000 exact solutions of one target, env-5).
 
 Run: ``make bench`` or ``python -m bench.collision [--n 20000] [--label-n 100000]``.
 """
@@ -61,6 +62,26 @@ def main(argv: list[str] | None = None) -> int:
             "self_collision_rate": float(self_flags.mean()),
             "env_collision_rate": float(env_flags.mean()),
         }
+    # What map mode checks: exact solutions of one target each (bench.map_mode's targets in
+    # env-5, 1000 closed-form solutions at uniform q7 per target), the free mask per 1000.
+    from bench.map_mode import _targets
+    from viik.analytic_ik import uniform_solutions
+
+    env5 = load_scene("env-5")
+    checker = CollisionChecker(env5)
+    for label, hard in (("env-5 random targets", False), ("env-5 hard targets", True)):
+        _, targets = _targets(env5, 5, hard, np.random.default_rng(0))
+        solutions = [uniform_solutions(T, 1000, np.random.default_rng(1)) for T in targets]
+        for s in solutions:
+            checker.free(s)                        # warm: the distance bound is built
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for s in solutions:
+                checker.free(s)
+            times.append((time.perf_counter() - t0) / len(solutions))
+        rows[label] = {"targets": len(targets), "solutions_per_target": 1000,
+                       "free_mask_ms_per_1000": 1000 * float(np.median(times))}
     q_big = sample_configurations(args.label_n, 2)
     with LabelPool(load_scene(args.scene), processes=2) as pool:
         pool.label(q_big[:4000])  # start-up outside the timing
@@ -72,10 +93,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'scene':14} {'obst':>4} {'FK ms':>7} {'self ms':>8} {'env ms':>8} {'self+env ms':>12} {'free ms':>8}"
           "  (per configuration, 1 core)")
     for name, r in rows.items():
-        if name == "labelling":
+        if name == "labelling" or "targets" in name:
             continue
         print(f"{name:14} {r['obstacles']:>4} {r['fk_ms_per_config']:>7.4f} {r['self_ms_per_config']:>8.4f} "
               f"{r['env_ms_per_config']:>8.4f} {r['self_plus_env_ms_per_config']:>12.4f} {r['free_mask_ms_per_config']:>8.4f}")
+    for name, r in rows.items():
+        if "targets" in name:
+            print(f"{name}: free mask {r['free_mask_ms_per_1000']:.1f} ms per 1000 solutions of one target (1 core)")
     lab = rows["labelling"]
     print(f"labels (FK + self + env, {lab['scene']}): {lab['labels_per_second']:.0f} configurations/s on 2 processes "
           f"({lab['configurations']} in {lab['seconds']:.1f} s)")
