@@ -13,7 +13,8 @@ repeat). Per target: the median time,
 candidates checked (``drawn``) and coverage of the free (q7, branch) cells (the reference of
 ``bench.map_mode``).
 
-Run: ``python -m bench.adaptive_cells [--repeats 4] [--json docs/bench/adaptive_cells.json]`` (``make bench``).
+Run: ``python -m bench.adaptive_cells [--repeats 4] [--json docs/bench/adaptive_cells.json]`` (``make bench``);
+``--sharpness`` and ``--first-chunk`` set :mod:`viik.cell_posterior`'s constants for the run.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 
 import viik.inference.engine as engine_module
 from bench.map_mode import _cells, _reference_cells, _targets
-from viik import analytic_ik
+from viik import analytic_ik, cell_posterior
 from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
 from viik.inference import Engine
@@ -44,7 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--json", default=None, help="also write the table to this file")
+    parser.add_argument("--sharpness", type=float, default=None,
+                        help="viik.cell_posterior.SHARPNESS for this run (the draw weights' power of r)")
+    parser.add_argument("--first-chunk", type=int, default=None, help="viik.cell_posterior.FIRST_CHUNK for this run")
     args = parser.parse_args(argv)
+    if args.sharpness is not None:
+        cell_posterior.SHARPNESS = args.sharpness
+    if args.first_chunk is not None:
+        cell_posterior.FIRST_CHUNK = args.first_chunk
     engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=2)
     engine.warm_up()
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),

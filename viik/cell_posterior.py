@@ -23,9 +23,9 @@ Measured on bench.map_mode's 15 hard targets (2026-12-14, ``python -m bench.adap
 one process): candidates checked, summed over the targets, 41 314 -> 18 942, time 794 -> 484
 ms, coverage of the free (q7, branch) cells unchanged (worst target 92 -> 94 %). Without the
 image field in the prior (the self screen alone) the re-weighted pool checked 24 465 in 538
-ms: the learned prior still saves a fifth of the checks. With beta = 2 the checks were fewer
-still, but the image field's confident priors (0.02 after clipping) went unexplored: the
-worst target's coverage fell to 80 %.
+ms: the learned prior still saves a fifth of the checks. With beta = 2 (``--sharpness 2``, 2
+repeats) the checks were fewer still (17 235, 394 ms), but the cells the image field marks
+down (0.02 after clipping) went unexplored: the worst target's coverage fell to 70 %.
 
 Example:
     >>> first, last, branch = np.array([0, 13, 0]), np.array([12, 25, 12]), np.array([0, 0, 1])
@@ -47,15 +47,15 @@ PRIOR_WEIGHT = 1.0
 #: ``k_(+-1)``: an adjacent cell's draws count this much.
 NEIGHBOUR_WEIGHT = 0.5
 #: ``beta``: the draw weights' power of the posterior free rate (1: proportional; 2
-#: concentrates on cells shown free, but starves the cells the prior marks down: coverage
-#: of the worst hard target 80 % against 92 %).
+#: concentrates on cells shown free, but starves the cells the prior marks down: the worst
+#: hard target's coverage 70 % against 94 %, ``bench.adaptive_cells --sharpness 2``).
 SHARPNESS = 1.0
 #: The prior free probabilities are clipped to [PRIOR_FLOOR, 1 - PRIOR_FLOOR].
 PRIOR_FLOOR = 0.02
 #: A guided pool's draws come in chunks of at most this many until that many have been
-#: checked, so that the re-weighting starts early (a scratch simulation over the 15 hard
-#: targets, the checker's time: caps 256 / 384 / 512 / 768: 0.45 / 0.44 / 0.44 / 0.46 s;
-#: 512 kept the best coverage).
+#: checked, so that the re-weighting starts early (``bench.adaptive_cells --first-chunk N``, 2
+#: repeats: 256: 19 627 checked, worst coverage 85 %; no cap: 29 848 checked, 563 ms, and the
+#: image field then no help at all; 512, the default run with 4 repeats: 18 942, 94 %).
 FIRST_CHUNK = 512
 
 
