@@ -344,3 +344,27 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
         assert res.drawn < uniform_need, (res.drawn, uniform_need)
     else:
         assert kinds.count("uniform_q7") > engine_module.PROBE_SIZE, "uniform draws beyond the probe's"
+
+
+def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
+    """Two closed-form draws can be the same configuration (a narrow band's grid point, where
+    every jitter leaves the band). Drawn here as every solution twice: map mode keeps one of
+    each, still finds every goal, and no two returned configurations are equal."""
+    import viik.analytic_ik as analytic_ik
+    from viik.collision import free_configurations
+    from viik.robot import PANDA
+
+    real = analytic_ik.cell_solutions
+
+    def twice(T, m, rng, *cells, return_cells=False):
+        q, cell = real(T, (m + 1) // 2, rng, *cells, return_cells=True)
+        q, cell = np.repeat(q, 2, axis=0)[:m], np.repeat(cell, 2)[:m]
+        return (q, cell) if return_cells else q
+
+    monkeypatch.setattr(analytic_ik, "cell_solutions", twice)
+    scene = load_scene("env-1")
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 3))[0]
+    [res], _ = engine.solve(code, [T], 200, True, True, scene, 0, collision_free_only=True)
+    assert res.status == "ok" and res.valid.all()
+    assert len(np.unique(res.configurations, axis=0)) == len(res.configurations) == 200

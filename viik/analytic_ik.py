@@ -258,8 +258,8 @@ def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: n
                    branch: np.ndarray, p: np.ndarray, return_cells: bool = False):
     """(m, 7) exact solutions of one TCP target (4, 4) drawn from :func:`sweep_cells` cells with
     probabilities ``p``: a sweep point drawn uniformly in the cell, its q7 jittered within the
-    grid step and solved on the cell's branch (the grid point's own solution where the jitter
-    leaves the band). With ``p`` proportional to the cells' widths this is
+    grid step and solved on the cell's branch (a jitter that leaves the band is halved, twice;
+    then the grid point's own solution is taken). With ``p`` proportional to the cells' widths this is
     :func:`uniform_solutions`' distribution; map mode weights it by predictions and by what
     the exact checks of earlier draws found (:class:`viik.cell_posterior.CellPosterior`).
     ``return_cells``: also each solution's cell index, (m,).
@@ -282,10 +282,22 @@ def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: n
     k = rng.integers(first[pick], last[pick] + 1)
     b = branch[pick]
     rows = np.arange(m)
-    jittered = np.clip(q7[k] + rng.uniform(-step / 2, step / 2, m), JOINT_LOWER[6], JOINT_UPPER[6])
-    exact, ok = analytic_ik(np.broadcast_to(T, (m, 4, 4)), jittered)
+    offset = rng.uniform(-step / 2, step / 2, m)
+    exact, ok = analytic_ik(np.broadcast_to(T, (m, 4, 4)), np.clip(q7[k] + offset, JOINT_LOWER[6], JOINT_UPPER[6]))
     out = exact[rows, b]
     bad = np.flatnonzero(~ok[rows, b])
+    # A jitter that left the band is halved towards its (feasible) grid point, twice, before
+    # the grid point's own solution is taken: two draws of one grid point that both fell back
+    # would be the same configuration twice.
+    for _ in range(2):
+        if not len(bad):
+            break
+        offset[bad] /= 2
+        again, ok = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)),
+                                np.clip(q7[k[bad]] + offset[bad], JOINT_LOWER[6], JOINT_UPPER[6]))
+        hit = ok[np.arange(len(bad)), b[bad]]
+        out[bad[hit]] = again[np.flatnonzero(hit), b[bad[hit]]]
+        bad = bad[~hit]
     if len(bad):
         grid, _ = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)), q7[k[bad]])
         out[bad] = grid[np.arange(len(bad)), b[bad]]

@@ -132,6 +132,13 @@ class UniformBatch:
     cell_checked: np.ndarray | None = None
     cell_free: np.ndarray | None = None
 
+    def select(self, rows: np.ndarray) -> UniformBatch:
+        """The batch with only the free solutions ``rows``; what was checked is unchanged."""
+        def pick(values):
+            return None if values is None else values[rows]
+        return UniformBatch(self.q[rows], pick(self.env_score), pick(self.arm_env_score), self.position_error_m[rows],
+                            self.angular_error_rad[rows], self.checked, self.cell_checked, self.cell_free)
+
     @staticmethod
     def concat(parts: list[UniformBatch]) -> UniformBatch:
         def cat(name):

@@ -422,7 +422,7 @@ class Engine:
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
                timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
                drawn: list, accepted: list, probe_counts: dict, plain: dict, posterior: dict,
-               expired=None) -> list[int]:
+               distinct, expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored; their free rate says whether the flow is worth
         running, and the free ones are kept; its per-cell results start the target's
@@ -449,6 +449,7 @@ class Engine:
                 posterior[i].update(batch.cell_checked, batch.cell_free)
             drawn[i] += batch.checked
             accepted[i] += len(batch.q)
+            batch = distinct(i, batch)
             keep = min(len(batch.q), n - have[i])
             if keep:
                 kept[i].append(_select(self._uniform_part(batch), np.arange(keep)))
@@ -547,6 +548,21 @@ class Engine:
         def learn(i: int, batch: UniformBatch) -> None:
             if i in posterior and batch.cell_checked is not None:
                 posterior[i].update(batch.cell_checked, batch.cell_free)
+
+        # Per target: the closed-form solutions found free so far. Two draws can give the same
+        # configuration (a narrow band's grid point, where every jitter leaves the band): the
+        # second is dropped, so that no goal is returned twice.
+        found_free: dict[int, set[bytes]] = {}
+
+        def distinct(i: int, batch: UniformBatch) -> UniformBatch:
+            seen = found_free.setdefault(i, set())
+            rows = []
+            for r, row in enumerate(np.ascontiguousarray(batch.q)):
+                key = row.tobytes()
+                if key not in seen:
+                    seen.add(key)
+                    rows.append(r)
+            return batch if len(rows) == len(batch.q) else batch.select(np.array(rows, int))
         # A flow candidate costs about nine times a closed-form one: the flow is the better pool
         # only when its candidates are this many times as often free.
         cost = np.array([FLOW_COST_RATIO, 1.0])
@@ -565,7 +581,7 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, expired):
+                                     probe_counts, plain, posterior, distinct, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -707,12 +723,13 @@ class Engine:
                         pending, m = prefetch.pop(i)
                         batch = self._wait(pending, timings)
                         learn(i, batch)
+                        arm_free[i][1] += len(batch.q)
+                        batch = distinct(i, batch)
                         uniform_kept.append(batch)
                         uniform_drawn += m
                         n_uniform += len(batch.q)
                         checked += batch.checked
                         arm_checked[i][1] += batch.checked
-                        arm_free[i][1] += len(batch.q)
 
                     while len(flow_free) + n_uniform < shortfall:
                         left = ([0] if used < len(order) else []) + ([1] if budget > 0 else [])
@@ -761,10 +778,11 @@ class Engine:
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
                                                              pool_cells(i)), timings)
                             learn(i, batch)
+                            n_checked, n_free = batch.checked, len(batch.q)
+                            batch = distinct(i, batch)
                             uniform_kept.append(batch)
                             uniform_drawn += m
-                            n_checked, n_free = batch.checked, len(batch.q)
-                            n_uniform += n_free
+                            n_uniform += len(batch.q)
                         checked += n_checked
                         arm_checked[i][k] += n_checked
                         arm_free[i][k] += n_free
