@@ -140,3 +140,38 @@ def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
     own, self_only, blank = (float(np.mean(v)) for v in rates.values())
     assert own > self_only + 0.1, rates
     assert own > blank + 0.1, rates
+
+
+def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shipped, codes):
+    """What the user waits for: map mode (1000 verified-free goals, the cells re-weighted by
+    the exact checks) on env-5 targets whose solution sets are 10-50 % free checks fewer
+    candidates with env-5's own images than with the field left out (the self screen alone)
+    and than with the table-only images' field. Measured at this commit: 6969 against 8589
+    and 8443 over the six targets; an ignored or constant field would tie them."""
+    from viik.analytic_ik import feasible_q7
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.robot import PANDA
+
+    code, scenes = codes
+    env5 = scenes["env-5"]
+    checker = CollisionChecker(env5)
+    targets = []
+    for T in PANDA.tcp_transform(free_configurations(env5, 300, 3)):
+        _, solutions, valid = feasible_q7(T)
+        if 0.1 <= checker.free(solutions[valid][::7]).mean() <= 0.5:
+            targets.append(T)
+        if len(targets) == 6:
+            break
+    assert len(targets) >= 4
+    real = type(shipped)._guided_cells
+    checked = {}
+    for name, image, field in (("own", "env-5", True), ("self only", "env-5", False), ("blank images", "blank", True)):
+        shipped._guided_cells = lambda *a, field=field, **k: real(shipped, *a, **k, field=field)
+        try:
+            results = [shipped.solve(code[image], [T], 1000, True, True, env5, 0, True)[0][0] for T in targets]
+        finally:
+            del shipped._guided_cells
+        assert all(r.status == "ok" and r.valid.all() for r in results)
+        checked[name] = sum(r.drawn for r in results)
+    assert checked["own"] < 0.9 * checked["self only"], checked
+    assert checked["own"] < 0.9 * checked["blank images"], checked
