@@ -116,20 +116,12 @@ def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
     self-collision) on env-1 targets whose solution sets are 10-50 % free: with env-1's images it
     finds free goals more often than with the self-collision screen alone, and than with the
     table-only images' field. A constant or ignored field would tie them."""
-    from viik.analytic_ik import cell_solutions, feasible_q7
-    from viik.collision import CollisionChecker, free_configurations
-    from viik.robot import PANDA
+    from viik.analytic_ik import cell_solutions
+    from viik.collision import CollisionChecker
 
     code, scenes = codes
     checker = CollisionChecker(scenes["env-1"])
-    targets = []
-    for T in PANDA.tcp_transform(free_configurations(scenes["env-1"], 200, 3)):
-        _, solutions, valid = feasible_q7(T)
-        if 0.1 <= checker.free(solutions[valid][::7]).mean() <= 0.5:
-            targets.append(T)
-        if len(targets) == 6:
-            break
-    assert len(targets) >= 4
+    targets = _partly_free_targets(scenes["env-1"], checker, 200)
     rates = {"own": [], "self only": [], "blank images": []}
     for T in targets:
         for name, kwargs in (("own", {}), ("self only", {"field": False}), ("blank images", {})):
@@ -148,21 +140,11 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
     candidates with env-5's own images than with the field left out (the self screen alone)
     and than with the table-only images' field. Measured at this commit: 6969 against 8589
     and 8443 over the six targets; an ignored or constant field would tie them."""
-    from viik.analytic_ik import feasible_q7
-    from viik.collision import CollisionChecker, free_configurations
-    from viik.robot import PANDA
+    from viik.collision import CollisionChecker
 
     code, scenes = codes
     env5 = scenes["env-5"]
-    checker = CollisionChecker(env5)
-    targets = []
-    for T in PANDA.tcp_transform(free_configurations(env5, 300, 3)):
-        _, solutions, valid = feasible_q7(T)
-        if 0.1 <= checker.free(solutions[valid][::7]).mean() <= 0.5:
-            targets.append(T)
-        if len(targets) == 6:
-            break
-    assert len(targets) >= 4
+    targets = _partly_free_targets(env5, CollisionChecker(env5), 300)
     real = type(shipped)._guided_cells
     checked = {}
     for name, image, field in (("own", "env-5", True), ("self only", "env-5", False), ("blank images", "blank", True)):
@@ -175,3 +157,21 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
         checked[name] = sum(r.drawn for r in results)
     assert checked["own"] < 0.9 * checked["self only"], checked
     assert checked["own"] < 0.9 * checked["blank images"], checked
+
+
+def _partly_free_targets(scene, checker, candidates: int) -> list:
+    """Up to six TCP targets of free configurations of ``scene`` whose solution sets (every
+    seventh point of the closed form's sweep) are 10-50 % free; at least four."""
+    from viik.analytic_ik import feasible_q7
+    from viik.collision import free_configurations
+    from viik.robot import PANDA
+
+    targets = []
+    for T in PANDA.tcp_transform(free_configurations(scene, candidates, 3)):
+        _, solutions, valid = feasible_q7(T)
+        if 0.1 <= checker.free(solutions[valid][::7]).mean() <= 0.5:
+            targets.append(T)
+        if len(targets) == 6:
+            break
+    assert len(targets) >= 4
+    return targets
