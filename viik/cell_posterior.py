@@ -107,7 +107,7 @@ class CellPosterior:
     def expected_rate(self) -> float:
         """The free rate the next draws should have: ``sum w r / sum w``."""
         r = self.rates()
-        w = self.weights()
+        w = self.width * r ** SHARPNESS
         return float((w * r).sum() / w.sum()) if w.sum() > 0 else 0.0
 
     def cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

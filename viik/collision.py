@@ -50,7 +50,7 @@ from numba import njit
 
 from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
-from viik.sdf import PrimitiveTable
+from viik.sdf import PrimitiveTable, part_spheres
 from viik.sphere_kernels import bound_clear, box_touches, pairs_near, place_spheres
 from viik.wrist_table import load_wrist_table
 
@@ -325,6 +325,7 @@ class CollisionChecker:
         self._request = fcl.CollisionRequest()
         self._witnesses = _link_witnesses(robot)
         self._hull_vertices, self._hull_offsets, self._hull_centroids = _link_hull_vertices(robot)
+        self._hull_spheres = _per_robot("hull-spheres", robot, lambda r: part_spheres(*_link_hull_vertices(r)[:2]))
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
         for obstacle in scene.obstacles if scene is not None else []:
@@ -550,7 +551,8 @@ class CollisionChecker:
             return
         k, li, o = k[boxes], li[boxes], o[boxes]
         links = self._env_links_array[li]
-        apart = self._primitives.box_separates(self._hull_vertices, self._hull_offsets, links, transforms[k, links], o)
+        apart = self._primitives.box_separates(self._hull_vertices, self._hull_offsets, links, transforms[k, links], o,
+                                               self._hull_spheres)
         near[k[apart], li[apart], o[apart]] = False
 
     def _env_narrow(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray) -> np.ndarray:

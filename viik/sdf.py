@@ -27,7 +27,7 @@ from numba import njit
 
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 
-__all__ = ["obstacle_distance", "scene_distance", "PrimitiveTable"]
+__all__ = ["obstacle_distance", "scene_distance", "PrimitiveTable", "part_spheres"]
 
 _KIND = {Box: 0, Sphere: 1, Cylinder: 2, Capsule: 3}
 
@@ -116,7 +116,7 @@ class PrimitiveTable:
         return self.kind >= 0
 
     def box_separates(self, vertices: np.ndarray, offsets: np.ndarray, part: np.ndarray, transforms: np.ndarray,
-                      which: np.ndarray) -> np.ndarray:
+                      which: np.ndarray, spheres: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """(P,) True where box obstacle which[p] provably misses the convex set spanned by
         vertices[offsets[part[p]]:offsets[part[p] + 1]] (a part's frame), placed by
         transforms[p] (P, 4, 4): on one of the box's face axes the set's projection lies wholly
@@ -125,10 +125,11 @@ class PrimitiveTable:
 
         Each part's bounding sphere about its vertices' centroid decides first (its projection
         beyond the box's on an axis: so is every vertex's), and the vertex loop stops as soon
-        as no axis can separate any more: the verdicts of the whole test, in less time."""
+        as no axis can separate any more: the verdicts of the whole test, in less time.
+        ``spheres``: :func:`part_spheres` of the same vertices, where the caller keeps them."""
         vertices = np.ascontiguousarray(vertices, dtype=float)
         offsets = np.asarray(offsets, np.int64)
-        centres, radii = _part_spheres(vertices, offsets)
+        centres, radii = part_spheres(vertices, offsets) if spheres is None else spheres
         return _box_separates(vertices, offsets, centres, radii, np.asarray(part, np.int64),
                               np.asarray(transforms, dtype=float), np.asarray(which, np.int64), self.kind,
                               self.rotation, self.position, self.size)
@@ -170,26 +171,23 @@ def _primitive_distances(points, which, kind, rotation, position, size):
     return out
 
 
-_SPHERES: dict = {}
-
-
-def _part_spheres(vertices: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def part_spheres(vertices: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each part's vertex centroid (K, 3) and the radius (K,) of the sphere about it that holds
-    all the part's vertices; kept for the last few vertex arrays (a checker passes the same one)."""
-    key = (id(vertices), vertices.shape, offsets.tobytes())
-    hit = _SPHERES.get(key)
-    if hit is None or hit[0] is not vertices:
-        centres = np.zeros((len(offsets) - 1, 3))
-        radii = np.zeros(len(offsets) - 1)
-        for j in range(len(offsets) - 1):
-            v = vertices[offsets[j]:offsets[j + 1]]
-            if len(v):
-                centres[j] = v.mean(0)
-                radii[j] = np.sqrt(((v - centres[j]) ** 2).sum(1)).max() * (1 + 1e-9) + 1e-12
-        if len(_SPHERES) > 8:
-            _SPHERES.clear()
-        hit = _SPHERES[key] = (vertices, centres, radii)
-    return hit[1], hit[2]
+    all of vertices[offsets[k]:offsets[k + 1]] (padded against rounding).
+
+    Example:
+        >>> centres, radii = part_spheres(np.array([[0.0, 0, 0], [2, 0, 0], [5, 5, 5]]), np.array([0, 2, 3]))
+        >>> centres.tolist(), bool(abs(radii[0] - 1) < 1e-6 and radii[1] < 1e-6)
+        ([[1.0, 0.0, 0.0], [5.0, 5.0, 5.0]], True)
+    """
+    centres = np.zeros((len(offsets) - 1, 3))
+    radii = np.zeros(len(offsets) - 1)
+    for j in range(len(offsets) - 1):
+        v = vertices[offsets[j]:offsets[j + 1]]
+        if len(v):
+            centres[j] = v.mean(0)
+            radii[j] = np.sqrt(((v - centres[j]) ** 2).sum(1)).max() * (1 + 1e-9) + 1e-12
+    return centres, radii
 
 
 @njit(cache=True, nogil=True)

@@ -603,8 +603,7 @@ class Engine:
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                             if i in posterior:
-                                first, last, _, weight = guided[i]
-                                posterior[i].set_prior(weight / (last - first + 1))
+                                posterior[i].set_prior(guided[i][3] / posterior[i].width)
                     else:
                         guided[i] = None
             sizes, uniform_sizes = [], []
