@@ -26,6 +26,17 @@ def test_closed_form_recovers_the_configuration_and_every_branch_is_exact():
     assert (ok >= JOINT_LOWER - 1e-9).all() and (ok <= JOINT_UPPER + 1e-9).all()
 
 
+def test_one_branch_solve_equals_that_branch_of_the_full_solve():
+    q = sample_configurations(500, 5)
+    T, q7 = _targets(q), np.random.default_rng(0).uniform(JOINT_LOWER[6], JOINT_UPPER[6], 500)
+    full, ok = analytic_ik(T, q7)
+    branch = np.random.default_rng(1).integers(0, 8, 500)
+    one, ok_one = analytic_ik(T, q7, branch=branch)
+    rows = np.arange(500)
+    assert np.array_equal(ok_one[rows, branch], ok[rows, branch]) and ok_one.sum() == ok[rows, branch].sum() > 20
+    assert np.array_equal(one[rows, branch][ok[rows, branch]], full[rows, branch][ok[rows, branch]])
+
+
 def test_nearest_solution_keeps_q7_where_it_can():
     q = sample_configurations(50, 1)
     noisy = q + np.random.default_rng(0).normal(0, 0.1, q.shape)

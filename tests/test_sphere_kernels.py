@@ -9,7 +9,7 @@ from scipy.ndimage import map_coordinates
 from viik.collision import DISTANCE_BOUND_BOX, DISTANCE_BOUND_STEP_M, CollisionChecker
 from viik.robot import PANDA
 from viik.scenes import load_scene
-from viik.sphere_kernels import bound_clear, pairs_near, place_spheres, trilinear
+from viik.sphere_kernels import bound_clear, max_penetrations, pairs_near, place_spheres, trilinear
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +39,28 @@ def test_trilinear_equals_map_coordinates_inside_outside_and_on_the_edges():
     got = trilinear(grid, lo, step, points, 0.15)
     np.testing.assert_array_equal(got[inside], want[inside])
     assert (got[~inside] == 0.15).all() and (~inside).sum() > 1000 and inside.sum() > 1000
+
+
+def test_max_penetrations_equals_placing_reading_and_taking_the_maxima(frames):
+    # The fused scorer kernel against its three steps (place_spheres, trilinear, max), on a
+    # grid the robot partly leaves (the outside value) and a subset of links: equal numbers.
+    model = PANDA.sphere_model()
+    rng = np.random.default_rng(1)
+    grid = rng.normal(0.05, 0.1, (30, 30, 20)).astype(np.float32)
+    lo, step = np.array([-0.6, -0.6, -0.1]), 0.04
+    idx = np.flatnonzero(model.link >= 2)
+    link, local, radii = model.link[idx], model.centre[idx], model.radii[idx] + 0.01
+    arm = link <= 6
+    whole, arm_max = max_penetrations(frames, link, local, radii, arm, grid, lo, step, 0.15)
+    centres = place_spheres(frames, link, local)
+    pen = radii - trilinear(grid, lo, step, centres.reshape(-1, 3), 0.15).reshape(len(frames), -1)
+    np.testing.assert_array_equal(whole, pen.max(1))
+    np.testing.assert_array_equal(arm_max, pen[:, arm].max(1))
+    outside = (np.abs(centres[..., :2]) > 0.6).any(-1)
+    assert outside.any() and (~outside).any()
+    none, _ = max_penetrations(frames[:3], link, local, radii, np.zeros(len(link), bool), grid, lo, step, 0.15)
+    assert np.isneginf(max_penetrations(frames[:3], link, local, radii, np.zeros(len(link), bool), grid, lo, step,
+                                        0.15)[1]).all() and np.array_equal(none, whole[:3])
 
 
 def test_pairs_near_equals_every_sphere_pair(frames):

@@ -39,18 +39,32 @@ _ALPHA = A3**2 - D3 * D5
 _BETA = A3 * D5 + D3 * A3
 
 
-def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray, branch: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All closed-form solutions for TCP targets (N, 4, 4) and joint-7 angles (N,).
 
     Returns (N, 8, 7) joint angles and an (N, 8) mask of the branches that are real and
     within the joint limits. Branch index = 4 i4 + 2 i5 + i2 for the q4, q5 and q2 choices.
     The steps of the module docstring, per target in one compiled loop (numba: about 1.4 us
     per target and q7 on this project's machine, against 2.3 us as numpy expressions).
+    ``branch`` (N,): only that branch of each row is solved (the others' mask is False and
+    their angles unset; the solved one's numbers are those of the full solve), for callers
+    that draw (q7, branch) pairs: a quarter of the cost.
+
+    Example:
+        >>> from viik.robot import PANDA
+        >>> T = PANDA.tcp_transform(PANDA.ready[None])
+        >>> full, ok = analytic_ik(T, PANDA.ready[None, 6])
+        >>> b = int(np.flatnonzero(ok[0])[0])
+        >>> one, ok_one = analytic_ik(T, PANDA.ready[None, 6], branch=np.array([b]))
+        >>> bool(ok_one[0, b] and ok_one.sum() == 1 and np.array_equal(one[0, b], full[0, b]))
+        True
     """
     T = np.ascontiguousarray(np.asarray(T_tcp, float).reshape(-1, 4, 4))
     q7 = np.ascontiguousarray(np.asarray(q7, float).reshape(-1))
+    only = np.full(0, -1, np.int64) if branch is None else \
+        np.ascontiguousarray(np.broadcast_to(np.asarray(branch, np.int64), (len(T),)))
     return _analytic_ik(T, np.broadcast_to(q7, (len(T),)).copy() if len(q7) != len(T) else q7,
-                        JOINT_LOWER.astype(float), JOINT_UPPER.astype(float))
+                        JOINT_LOWER.astype(float), JOINT_UPPER.astype(float), only)
 
 
 @njit(cache=True, nogil=True)
@@ -65,8 +79,9 @@ def _wrap(q: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.ndarray):
+def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.ndarray, only: np.ndarray):
     n = T.shape[0]
+    every = only.shape[0] == 0
     full = np.empty((n, 8, 7))
     ok = np.zeros((n, 8), np.bool_)
     radius, phi = np.hypot(_ALPHA, _BETA), np.arctan2(_BETA, _ALPHA)
@@ -94,7 +109,10 @@ def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.nda
         c = (_U2 + _V2 - L2) / 2 / radius
         ok4 = abs(c) <= 1
         delta = np.arccos(min(max(c, -1.0), 1.0))
+        want = -1 if every else only[t]
         for i4 in range(2):
+            if want >= 0 and i4 != want >> 2:
+                continue
             q4 = _wrap(phi + delta if i4 == 0 else phi - delta, lower[3], upper[3])
             s4, c4 = np.sin(q4), np.cos(q4)
             P = A3 - A3 * c4 - D3 * s4
@@ -103,6 +121,8 @@ def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.nda
             ok5 = abs(ratio) <= 1
             a5 = np.arcsin(min(max(ratio, -1.0), 1.0))
             for i5 in range(2):
+                if want >= 0 and i5 != (want >> 1) & 1:
+                    continue
                 q5 = _wrap(a5 if i5 == 0 else np.pi - a5, lower[4], upper[4])
                 c5, s5 = np.cos(q5), np.sin(q5)
                 q6 = _wrap(np.arctan2(Q, P * c5) - np.arctan2(S6[1], S6[0]), lower[5], upper[5])
@@ -119,6 +139,8 @@ def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.nda
                 q2p = np.arctan2(np.hypot(m02, m12), m22)
                 for i2 in range(2):
                     b = 4 * i4 + 2 * i5 + i2
+                    if want >= 0 and b != want:
+                        continue
                     if i2 == 0:
                         q1, q2, q3 = np.arctan2(m12, m02), q2p, np.arctan2(m21, -m20)
                     else:
@@ -283,7 +305,8 @@ def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: n
     b = branch[pick]
     rows = np.arange(m)
     offset = rng.uniform(-step / 2, step / 2, m)
-    exact, ok = analytic_ik(np.broadcast_to(T, (m, 4, 4)), np.clip(q7[k] + offset, JOINT_LOWER[6], JOINT_UPPER[6]))
+    exact, ok = analytic_ik(np.broadcast_to(T, (m, 4, 4)), np.clip(q7[k] + offset, JOINT_LOWER[6], JOINT_UPPER[6]),
+                            branch=b)
     out = exact[rows, b]
     bad = np.flatnonzero(~ok[rows, b])
     # A jitter that left the band is halved towards its (feasible) grid point, twice, before
@@ -294,12 +317,12 @@ def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: n
             break
         offset[bad] /= 2
         again, ok = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)),
-                                np.clip(q7[k[bad]] + offset[bad], JOINT_LOWER[6], JOINT_UPPER[6]))
+                                np.clip(q7[k[bad]] + offset[bad], JOINT_LOWER[6], JOINT_UPPER[6]), branch=b[bad])
         hit = ok[np.arange(len(bad)), b[bad]]
         out[bad[hit]] = again[np.flatnonzero(hit), b[bad[hit]]]
         bad = bad[~hit]
     if len(bad):
-        grid, _ = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)), q7[k[bad]])
+        grid, _ = analytic_ik(np.broadcast_to(T, (len(bad), 4, 4)), q7[k[bad]], branch=b[bad])
         out[bad] = grid[np.arange(len(bad)), b[bad]]
     return (out, pick) if return_cells else out
 

@@ -23,13 +23,14 @@ Example:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from viik.grid import GridSpec
 from viik.robot import PANDA, Robot
-from viik.sphere_kernels import trilinear
+from viik.sphere_kernels import max_penetrations, trilinear
 from viik.spheres import SphereModel
 
 __all__ = ["interpolate_grid", "environment_scores", "sphere_penetrations", "FieldScorer", "ENV_SPHERE_LINKS",
@@ -124,13 +125,36 @@ class FieldScorer:
     #: serving process; "" for none), so that the grid crosses to each worker once.
     token: str = field(default="", compare=False)
 
+    @functools.cached_property
+    def _grid32(self) -> np.ndarray:
+        return np.ascontiguousarray(self.grid, np.float32)
+
+    @functools.cached_property
+    def _sphere_sets(self) -> dict:
+        return {}
+
+    def _spheres_on(self, links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(link, link-frame centre, radius + margin, on the arm) of the spheres on ``links``,
+        kept per link set (a scorer serves many batches)."""
+        hit = self._sphere_sets.get(links)
+        if hit is None:
+            idx = self.spheres.subset(links)
+            link = self.spheres.link[idx]
+            hit = self._sphere_sets[links] = (
+                np.ascontiguousarray(link), np.ascontiguousarray(self.spheres.centre[idx], float),
+                self.spheres.radii[idx] + self.margin, np.isin(link, self.arm_links))
+        return hit
+
+    def _max_penetrations(self, transforms: np.ndarray, links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        link, local, radii, arm = self._spheres_on(links)
+        return max_penetrations(np.asarray(transforms, float), link, local, radii, arm, self._grid32,
+                                np.asarray(self.spec.lo, float), float(self.spec.step), float(self.truncation))
+
     def scores(self, transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(whole-robot score (N,), arm score (N,)) from (N, L, 4, 4) link transforms: the max of
-        :func:`sphere_penetrations` over all scored spheres, and over the arm's (-inf without any)."""
-        pen, link = sphere_penetrations(self.grid, self.spec, transforms, self.margin, self.spheres, self.truncation,
-                                        links=self.env_links)
-        arm = np.isin(link, self.arm_links)
-        return pen.max(1), (pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf))
+        :func:`sphere_penetrations` over all scored spheres, and over the arm's (-inf without
+        any); one compiled pass (:func:`viik.sphere_kernels.max_penetrations`)."""
+        return self._max_penetrations(transforms, self.env_links)
 
     def scores_at_one_pose(self, transforms: np.ndarray, rigid_links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`scores` of configurations that all put the TCP at one pose (exact solutions of
@@ -142,10 +166,6 @@ class FieldScorer:
         fixed = tuple(link for link in self.env_links if link in rigid_links)
         if not len(transforms) or not fixed or not set(self.arm_links) <= set(moving):
             return self.scores(transforms)
-        pen, link = sphere_penetrations(self.grid, self.spec, transforms, self.margin, self.spheres, self.truncation,
-                                        links=moving)
-        hand, _ = sphere_penetrations(self.grid, self.spec, transforms[:1], self.margin, self.spheres, self.truncation,
-                                      links=fixed)
-        arm = np.isin(link, self.arm_links)
-        arm_score = pen[:, arm].max(1) if arm.any() else np.full(len(pen), -np.inf)
-        return np.maximum(pen.max(1), hand.max()), arm_score
+        whole, arm_score = self._max_penetrations(transforms, moving)
+        hand, _ = self._max_penetrations(transforms[:1], fixed)
+        return np.maximum(whole, hand[0]), arm_score

@@ -22,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["place_spheres", "bound_clear", "pairs_near", "box_touches", "trilinear", "warm_up"]
+__all__ = ["place_spheres", "bound_clear", "pairs_near", "box_touches", "trilinear", "max_penetrations",
+           "warm_up"]
 
 
 @njit(cache=True, nogil=True)
@@ -151,6 +152,28 @@ def box_touches(transforms: np.ndarray, centres: np.ndarray, clear: np.ndarray, 
 
 
 @njit(cache=True, nogil=True)
+def _trilinear_at(grid: np.ndarray, lo32: np.ndarray, step32, x: float, y: float, z: float, outside: float) -> float:
+    # Index coordinates in float32, the weights in float64 and the result rounded to float32:
+    # what interpolate_grid's map_coordinates call computes.
+    nx, ny, nz = grid.shape
+    u = np.float64((np.float32(x) - lo32[0]) / step32)
+    v = np.float64((np.float32(y) - lo32[1]) / step32)
+    w = np.float64((np.float32(z) - lo32[2]) / step32)
+    if not (0 <= u <= nx - 1 and 0 <= v <= ny - 1 and 0 <= w <= nz - 1):
+        return outside
+    i, j, k = min(int(u), nx - 2), min(int(v), ny - 2), min(int(w), nz - 2)
+    fu, fv, fw = u - i, v - j, w - k
+    g = grid
+    c00 = np.float64(g[i, j, k]) * (1 - fu) + np.float64(g[i + 1, j, k]) * fu
+    c01 = np.float64(g[i, j, k + 1]) * (1 - fu) + np.float64(g[i + 1, j, k + 1]) * fu
+    c10 = np.float64(g[i, j + 1, k]) * (1 - fu) + np.float64(g[i + 1, j + 1, k]) * fu
+    c11 = np.float64(g[i, j + 1, k + 1]) * (1 - fu) + np.float64(g[i + 1, j + 1, k + 1]) * fu
+    c0 = c00 * (1 - fv) + c10 * fv
+    c1 = c01 * (1 - fv) + c11 * fv
+    return np.float64(np.float32(c0 * (1 - fw) + c1 * fw))
+
+
+@njit(cache=True, nogil=True)
 def trilinear(grid: np.ndarray, lo: np.ndarray, step: float, points: np.ndarray, outside: float) -> np.ndarray:
     """(M,) trilinear interpolation of ``grid`` (X, Y, Z) (node (i, j, k) at lo + (i, j, k) step)
     at ``points`` (M, 3); ``outside`` for a point beyond the outermost nodes.
@@ -158,29 +181,40 @@ def trilinear(grid: np.ndarray, lo: np.ndarray, step: float, points: np.ndarray,
     The same numbers as scipy's ``map_coordinates(order=1, mode="constant")`` in float32
     index coordinates, without its per-call set-up."""
     m = points.shape[0]
-    nx, ny, nz = grid.shape
     out = np.empty(m)
     lo32, step32 = lo.astype(np.float32), np.float32(step)
     for t in range(m):
-        # Index coordinates in float32, the weights in float64 and the result rounded to float32:
-        # what interpolate_grid's map_coordinates call computes.
-        u = np.float64((np.float32(points[t, 0]) - lo32[0]) / step32)
-        v = np.float64((np.float32(points[t, 1]) - lo32[1]) / step32)
-        w = np.float64((np.float32(points[t, 2]) - lo32[2]) / step32)
-        if not (0 <= u <= nx - 1 and 0 <= v <= ny - 1 and 0 <= w <= nz - 1):
-            out[t] = outside
-            continue
-        i, j, k = min(int(u), nx - 2), min(int(v), ny - 2), min(int(w), nz - 2)
-        fu, fv, fw = u - i, v - j, w - k
-        g = grid
-        c00 = np.float64(g[i, j, k]) * (1 - fu) + np.float64(g[i + 1, j, k]) * fu
-        c01 = np.float64(g[i, j, k + 1]) * (1 - fu) + np.float64(g[i + 1, j, k + 1]) * fu
-        c10 = np.float64(g[i, j + 1, k]) * (1 - fu) + np.float64(g[i + 1, j + 1, k]) * fu
-        c11 = np.float64(g[i, j + 1, k + 1]) * (1 - fu) + np.float64(g[i + 1, j + 1, k + 1]) * fu
-        c0 = c00 * (1 - fv) + c10 * fv
-        c1 = c01 * (1 - fv) + c11 * fv
-        out[t] = np.float64(np.float32(c0 * (1 - fw) + c1 * fw))
+        out[t] = _trilinear_at(grid, lo32, step32, points[t, 0], points[t, 1], points[t, 2], outside)
     return out
+
+
+@njit(cache=True, nogil=True)
+def max_penetrations(transforms: np.ndarray, link: np.ndarray, local: np.ndarray, radii: np.ndarray,
+                     arm: np.ndarray, grid: np.ndarray, lo: np.ndarray, step: float,
+                     outside: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per configuration, the largest predicted penetration r_j - D(c_j) over spheres j (on
+    links ``link`` (S,), link-frame centres ``local`` (S, 3), radii (S,) with any margin
+    added), and the largest over those with ``arm[j]`` (-inf where none): place_spheres, then
+    trilinear at each centre, then the two maxima, in one pass with no (N, S, 3) temporary
+    (the numbers of those three steps, exactly)."""
+    n, s = transforms.shape[0], link.shape[0]
+    whole, arm_max = np.full(n, -np.inf), np.full(n, -np.inf)
+    lo32, step32 = lo.astype(np.float32), np.float32(step)
+    for k in range(n):
+        best, best_arm = -np.inf, -np.inf
+        for j in range(s):
+            T = transforms[k, link[j]]
+            x, y, z = local[j, 0], local[j, 1], local[j, 2]
+            cx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+            cy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+            cz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+            pen = radii[j] - _trilinear_at(grid, lo32, step32, cx, cy, cz, outside)
+            if pen > best:
+                best = pen
+            if arm[j] and pen > best_arm:
+                best_arm = pen
+        whole[k], arm_max[k] = best, best_arm
+    return whole, arm_max
 
 
 def warm_up() -> None:
@@ -204,6 +238,8 @@ def warm_up() -> None:
     pairs_near(centres, centres, np.zeros((1, 2), np.int64), np.ones(1), np.array([0, 1]), link[:1], link[:1],
                np.ones(1))
     trilinear(grid, lo, 0.05, local, 0.1)
+    for transforms in (frames, frames[:, :2], frames[:1]):
+        max_penetrations(transforms, link, local, np.ones(2), np.ones(2, np.bool_), grid, lo, 0.05, 0.1)
     for transforms in (frames, frames[:, :2]):
         box_touches(transforms, centres, np.zeros((2, 2), np.bool_), link, np.zeros((2, 1), np.int64),
                     np.ones((2, 1), np.bool_), local, np.ones(2), local, local, np.ones(2))

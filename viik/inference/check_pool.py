@@ -38,7 +38,8 @@ from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene, scene_hash
 
-__all__ = ["CheckPool", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH", "MIN_POOL_UNIFORM"]
+__all__ = ["CheckPool", "PreparedScene", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH",
+           "MIN_POOL_UNIFORM"]
 
 #: Batches smaller than this are checked inline.
 MIN_POOL_BATCH = 256
@@ -114,6 +115,28 @@ def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarr
 
 def _worker_free(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool) -> np.ndarray:
     return _worker_checker(robot_name, key, scene_json).free(q, env=env)
+
+
+@dataclass(frozen=True)
+class PreparedScene:
+    """A scene with what its worker tasks carry (its hash and JSON), computed once: a caller
+    that sends many tasks for one scene (map mode's chunks) passes this instead of the
+    scene (hashing and dumping a workcell costs about 0.25 ms a task). The scene must not
+    change while it is in use."""
+
+    scene: Scene
+    key: str
+    json: str
+
+    @staticmethod
+    def of(scene: Scene | PreparedScene | None) -> PreparedScene | None:
+        if scene is None or isinstance(scene, PreparedScene):
+            return scene
+        return PreparedScene(scene, scene_hash(scene), scene.model_dump_json())
+
+
+def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:
+    return scene.scene if isinstance(scene, PreparedScene) else scene
 
 
 @dataclass
@@ -255,7 +278,7 @@ class CheckPool:
         """(self-collision (m,), env collision (m,) or None) of configurations (m, dof)."""
         return self.submit(q, scene, env, robot).result()
 
-    def submit(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA) -> _Pending:
+    def submit(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA) -> _Pending:
         """Start the checks and return at once; ``.result()`` waits for them. Large batches run in
         the workers meanwhile, so the caller can score while they check; small ones run here, now."""
         q = np.asarray(q, float)
@@ -267,7 +290,7 @@ class CheckPool:
         futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
         return _Pending(futures=futures, env=env)
 
-    def submit_free(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA,
+    def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA,
                     min_batch: int = MIN_POOL_BATCH) -> _Pending:
         """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
         configuration's checks stop at its first contact). ``min_batch``: the smallest batch
@@ -280,7 +303,8 @@ class CheckPool:
                    for part in np.array_split(q, self.processes)]
         return _Pending(futures=futures, combine=np.concatenate)
 
-    def submit_uniform(self, T: np.ndarray, m: int, scene: Scene, robot: Robot, seed: int, margin: float = 0.0,
+    def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
+                       margin: float = 0.0,
                        scorer: FieldScorer | None = None, cells: tuple | None = None) -> _Pending:
         """Start :func:`uniform_batch` for m draws (split over the workers from
         :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``); ``.result()`` is the
@@ -312,16 +336,18 @@ class CheckPool:
         return scorer if sent < 2 * self.processes else scorer.token
 
     @staticmethod
-    def _scene_args(scene: Scene | None) -> tuple[str, str | None]:
-        return (scene_hash(scene), scene.model_dump_json()) if scene is not None else ("none", None)
+    def _scene_args(scene: Scene | PreparedScene | None) -> tuple[str, str | None]:
+        prepared = PreparedScene.of(scene)
+        return (prepared.key, prepared.json) if prepared is not None else ("none", None)
 
     @staticmethod
-    def _here(scene: Scene | None, robot: Robot, work):
+    def _here(scene: Scene | PreparedScene | None, robot: Robot, work):
         """``work(checker)`` in this process, on the serving process's shared checker for the
         scene, under its lock (a checker's FCL objects are stateful)."""
         from viik.inference.verify import checker_for, checker_lock
 
-        checker = checker_for(scene, robot)
+        key = scene.key if isinstance(scene, PreparedScene) else None
+        checker = checker_for(_scene_of(scene), robot, scene_key=key)
         with checker_lock(checker):
             return work(checker)
 

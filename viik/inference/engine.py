@@ -44,7 +44,7 @@ from viik.analytic_ik import feasible_q7, reflect_into, sweep_cells
 from viik.cell_posterior import CellPosterior
 from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
-from viik.inference.check_pool import UniformBatch, shared_pool
+from viik.inference.check_pool import PreparedScene, UniformBatch, shared_pool
 from viik.inference.model_card import load_model_card
 from viik.refine import refine_samples
 from viik.scenes import Scene
@@ -357,8 +357,8 @@ class Engine:
             (batch.angular_error_rad <= SOLUTION_ANGULAR_TOLERANCE_RAD)
         return part
 
-    def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene, rng, margin: float, timings: dict,
-                 cells: tuple | None = None):
+    def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene | PreparedScene, rng, margin: float,
+                 timings: dict, cells: tuple | None = None):
         """Start one closed-form pool task (drawn, checked and scored in the workers): uniform,
         or from :meth:`_guided_cells` when given."""
         seed = int(rng.integers(2**62))
@@ -368,7 +368,8 @@ class Engine:
         return pending
 
     def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, field: bool = True,
-                      self_screen: bool = True, margin: float = 0.0) -> tuple | None:
+                      self_screen: bool = True, margin: float = 0.0,
+                      field_free: np.ndarray | None = None) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
         (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
@@ -382,9 +383,10 @@ class Engine:
         draws, map mode goes back to uniform ones (with the cells re-weighted by the checks,
         :mod:`viik.cell_posterior`, a misleading prior is mostly corrected before that). (A
         defensive mixture, 10 % of the draws uniform, was measured and not kept: 15-62 %
-        slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's closed-form sweep or an unreachable
-        target. ``field`` and ``self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave
-        either factor out."""
+        slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's
+        closed-form sweep or an unreachable target. ``field`` and ``self_screen`` (ablations,
+        :mod:`bench.prior_free_rate`) leave either factor out; ``field_free``: the field's
+        factor (:meth:`_field_free`) where the probe already computed it."""
         t0 = time.perf_counter()
         cells = self._uniform_cells(T, margin)
         if cells is None:
@@ -392,10 +394,10 @@ class Engine:
         first, last, branch, weight = cells
         _, solutions, _ = feasible_q7(T)
         centre = solutions[(first + last) // 2, branch]
-        scorer = self.scorer(code) if field else None
-        if scorer is not None:
-            _, arm = scorer.scores(self.link_frames(centre)[:, :self._n_links])
-            weight *= 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50))) + GUIDE_FLOOR
+        if field and field_free is None:
+            field_free = self._field_free(code, T, cells)
+        if field and field_free is not None:
+            weight *= field_free + GUIDE_FLOOR
         if self_screen:
             # Over the workers from 64 centres on: the cells of a target with a guided pool are
             # often near self-contact, where one exact check takes 50-100 us.
@@ -403,6 +405,19 @@ class Engine:
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
+
+    def _field_free(self, code: ImageCode, T: np.ndarray, cells: tuple) -> np.ndarray | None:
+        """Per cell of ``cells`` (:meth:`_uniform_cells`), the image field's predicted chance that
+        its centre configuration is free of the environment, sigmoid(-arm_score /
+        GUIDE_TEMPERATURE_M) (links 1-6: the hand is the same in every solution); None without
+        a field."""
+        scorer = self.scorer(code)
+        if scorer is None:
+            return None
+        first, last, branch = cells[:3]
+        _, solutions, _ = feasible_q7(T)
+        _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
+        return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
     def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
@@ -419,16 +434,20 @@ class Engine:
         timings["verify"] += time.perf_counter() - t0
         return out
 
-    def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int, scene: Scene, rng,
-               timings: dict, margin: float, arm_checked: np.ndarray, arm_free: np.ndarray, kept: list, have: list,
-               drawn: list, accepted: list, probe_counts: dict, plain: dict, posterior: dict,
-               distinct, expired=None) -> list[int]:
+    def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int,
+               scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
+               arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
+               plain: dict, posterior: dict, predicted: dict, distinct, expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored; their free rate says whether the flow is worth
         running, and the free ones are kept; its per-cell results start the target's
-        :class:`CellPosterior` (``posterior``). Returns the targets whose sweep has no feasible
-        point inside the joint-limit margin: nothing can be found for them. ``expired()`` true
-        stops before the next target's probe."""
+        :class:`CellPosterior` (``posterior``). Where the image field predicts the target's
+        solution set all but free (at least PROBE_SKIP_PREDICTED of it, width-weighted over
+        its cells; ``predicted`` keeps the per-cell predictions for the guided pool), the probe
+        is the whole need instead, drawn over the workers: one round trip where the probe and
+        the first chunk would take two, and its rate serves as the probe's. Returns the
+        targets whose sweep has no feasible point inside the joint-limit margin: nothing can
+        be found for them. ``expired()`` true stops before the next target's probe."""
         for i in probe:
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
             # that no worker repeats the sweep.
@@ -438,8 +457,15 @@ class Engine:
         for i in probe:
             if expired is not None and expired():
                 break
-            batch = self._wait(self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings, plain[i]),
-                               timings)
+            size = PROBE_SIZE
+            if plain[i] is not None:
+                t0 = time.perf_counter()
+                predicted[i] = self._field_free(code, targets[i], plain[i])
+                timings["score"] += time.perf_counter() - t0
+                width = plain[i][3]
+                if predicted[i] is not None and (width * predicted[i]).sum() >= PROBE_SKIP_PREDICTED * width.sum():
+                    size = max(PROBE_SIZE, int(PROBE_SKIP_SLACK * (n - have[i])) + 16)
+            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i]), timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
@@ -514,6 +540,8 @@ class Engine:
         rng = np.random.default_rng(seed)
         timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
         exact_env = verify and scene is not None
+        # Hashed and dumped once for every check task of this call.
+        scene = PreparedScene.of(scene)
         on_target_needed = refine or verify
         margin = float(joint_limit_margin)
         inner_lower, inner_upper = self.robot.lower + margin, self.robot.upper - margin
@@ -541,6 +569,7 @@ class Engine:
         # Per target: what the exact checks showed of each cell, re-weighting the closed-form
         # pool's next draws (viik.cell_posterior).
         posterior: dict[int, CellPosterior] = {}
+        predicted: dict[int, np.ndarray | None] = {}     # per target, the field's per-cell free chance
 
         def pool_cells(i: int) -> tuple | None:
             return posterior[i].cells() if i in posterior else (guided.get(i) or plain.get(i))
@@ -556,13 +585,20 @@ class Engine:
 
         def distinct(i: int, batch: UniformBatch) -> UniformBatch:
             seen = found_free.setdefault(i, set())
+            q = np.ascontiguousarray(batch.q)
+            # Each row's bytes as one bytes object (a void view's tolist), the common case (no
+            # repeat at all) decided by set operations.
+            keys = q.view(np.dtype((np.void, q.dtype.itemsize * q.shape[1]))).ravel().tolist() if q.size else []
+            fresh = set(keys)
+            if len(fresh) == len(keys) and seen.isdisjoint(fresh):
+                seen |= fresh
+                return batch
             rows = []
-            for r, row in enumerate(np.ascontiguousarray(batch.q)):
-                key = row.tobytes()
+            for r, key in enumerate(keys):
                 if key not in seen:
                     seen.add(key)
                     rows.append(r)
-            return batch if len(rows) == len(batch.q) else batch.select(np.array(rows, int))
+            return batch.select(np.array(rows, int))
         # A flow candidate costs about nine times a closed-form one: the flow is the better pool
         # only when its candidates are this many times as often free.
         cost = np.array([FLOW_COST_RATIO, 1.0])
@@ -581,7 +617,7 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, distinct, expired):
+                                     probe_counts, plain, posterior, predicted, distinct, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -599,7 +635,8 @@ class Engine:
                         break
                     if probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
-                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin)
+                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin,
+                                                       field_free=predicted.get(i))
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                             if i in posterior:
@@ -839,6 +876,13 @@ class Engine:
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
+#: The probe is the whole need (PROBE_SKIP_SLACK times it, over the workers) where the image
+#: field predicts at least this share of the solution set free. On 300 targets (TCP poses of
+#: free configurations in env-1, env-3, env-5 and two unseen workcells, shipped model,
+#: scratch study 2026-12-14), 85 were predicted at >= 0.98: 82 of them were >= 90 % free and
+#: none below 85 % (a wrong prediction costs one uniform chunk, whose free goals are kept).
+PROBE_SKIP_PREDICTED = 0.98
+PROBE_SKIP_SLACK = 1.05
 #: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
 MIN_PREFETCH = 64
 #: The flow's share of the first round's need where the probe found the set not all free (it

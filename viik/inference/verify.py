@@ -44,9 +44,10 @@ def _weight(scene: Scene | None) -> int:
     return len(scene.obstacles) + sum(len(o.triangles()[1]) for o in scene.obstacles if isinstance(o, Mesh))
 
 
-def checker_for(scene: Scene | None, robot: Robot = PANDA) -> CollisionChecker:
-    """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds)."""
-    key = (scene_hash(scene) if scene is not None else "none", id(robot))
+def checker_for(scene: Scene | None, robot: Robot = PANDA, scene_key: str | None = None) -> CollisionChecker:
+    """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds).
+    ``scene_key``: the scene's :func:`viik.scenes.scene_hash`, where the caller has it."""
+    key = (scene_key or (scene_hash(scene) if scene is not None else "none"), id(robot))
     with _cache_guard:
         hit = _cache.get(key)
         if hit is not None:
