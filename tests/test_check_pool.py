@@ -1,7 +1,6 @@
 """Exact checks over worker processes give the verdicts of the checks in this process."""
 
 import os
-import time
 
 import numpy as np
 import pytest
@@ -143,10 +142,8 @@ def test_pinned_workers_each_run_on_their_own_cpu():
     allowed = sorted(os.sched_getaffinity(0))
     for pin in (True, False):
         pool = CheckPool(processes=2, pin=pin)
-        seen, deadline = {}, time.monotonic() + 60
         try:
-            while len(seen) < 2 and time.monotonic() < deadline:   # until the second worker is up too
-                seen.update(f.result() for f in [pool._pool().submit(_worker_affinity) for _ in range(4)])
+            seen = dict(pool.run_on_each(_worker_affinity))
         finally:
             pool.close()
         assert len(seen) == 2, "both workers answered"
@@ -155,3 +152,64 @@ def test_pinned_workers_each_run_on_their_own_cpu():
             assert all(len(c) == 1 and c[0] in allowed for c in cpus) and len(set(cpus)) == 2, seen
         else:
             assert all(c == allowed for c in seen.values()), seen
+
+
+def test_many_tasks_in_flight_from_many_threads_each_get_their_own_answer():
+    """Threads that each start several batches before waiting for any (map mode's prefetch
+    does) get each batch's own verdicts, equal to this process's, with no deadlock."""
+    import threading
+
+    scene = load_scene("env-5")
+    checker = CollisionChecker(scene)
+    batches = [PANDA.sample_configurations(MIN_POOL_BATCH + 40 * i, 100 + i) for i in range(12)]
+    reference = [checker.free(q) for q in batches]
+    pool = CheckPool(processes=2)
+    got, errors = {}, []
+
+    def client(first: int) -> None:
+        try:
+            pending = [(i, pool.submit_free(batches[i], scene, env=True)) for i in range(first, first + 3)]
+            for i, p in reversed(pending):          # collected in another order than started
+                got[i] = p.result()
+        except Exception as exc:   # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    try:
+        threads = [threading.Thread(target=client, args=(3 * t,)) for t in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        assert not any(t.is_alive() for t in threads), "a client never got its answers"
+    finally:
+        pool.close()
+    assert not errors, errors
+    for i, want in enumerate(reference):
+        np.testing.assert_array_equal(got[i], want)
+
+
+def test_a_dead_worker_is_replaced_and_an_error_in_a_worker_is_raised_here():
+    """A worker killed between tasks is started again and the next task answers correctly;
+    an exception in a worker is raised in the caller; a task that kills its worker every
+    time is given up with an error that says so, and the pool goes on working."""
+    import signal
+
+    from viik.inference.check_pool import _worker_affinity
+
+    scene = load_scene("env-1")
+    q = PANDA.sample_configurations(2 * MIN_POOL_BATCH, 3)
+    want = CollisionChecker(scene).free(q)
+    pool = CheckPool(processes=2)
+    try:
+        before = [pid for pid, _ in pool.run_on_each(_worker_affinity)]
+        os.kill(before[0], signal.SIGKILL)
+        np.testing.assert_array_equal(pool.submit_free(q, scene, env=True).result(), want)
+        after = [pid for pid, _ in pool.run_on_each(_worker_affinity)]
+        assert after[0] != before[0] and after[1] == before[1]
+        with pytest.raises(ZeroDivisionError):
+            pool.run_on_each(divmod, 1, 0)
+        with pytest.raises(RuntimeError, match="died on this task"):
+            pool.run_on_each(os._exit, 3)
+        np.testing.assert_array_equal(pool.submit_free(q, scene, env=True).result(), want)
+    finally:
+        pool.close()

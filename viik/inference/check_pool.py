@@ -6,6 +6,14 @@ hash, builds a scene's BVHs once, and checks the configurations it is sent (it d
 itself: configurations are far smaller to send than link frames). Small batches are checked
 in the caller's process: below :data:`MIN_POOL_BATCH` the hand-off costs more than it saves.
 
+Each worker is one process with one pipe, written and read by the threads that submit and
+wait (no manager or feeder thread between them, as ``ProcessPoolExecutor`` has): a round trip
+wakes two threads instead of five, which after an idle spell is what a round trip costs
+(two parts to two workers after 0.5 s idle: 1.0 ms against 1.8 ms with the executor,
+``scratch`` study 2026-12-14). A worker holds at most one task; the others wait here, in
+order, so neither end of a pipe ever blocks writing while the other writes. A worker that
+dies is started again and its task sent once more.
+
 Three kinds of task: labels (self- and environment-collision flags, :meth:`CheckPool.submit`),
 a free mask (:meth:`CheckPool.submit_free`, :meth:`CollisionChecker.free`'s short cuts), and
 map mode's no-learning pool (:meth:`CheckPool.submit_uniform`): closed-form solutions at
@@ -26,8 +34,7 @@ import multiprocessing as mp
 import os
 import threading
 import time
-from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,10 +58,13 @@ _WORKER_CHECKERS = 8
 _checkers: OrderedDict = OrderedDict()
 
 
-def _worker_init(counter=None) -> None:
+def _worker_init(cpu: int | None = None) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    if counter is not None:
-        _pin(counter)
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError:
+            pass    # the platform refuses: nothing changes
     # A worker must not outlive its parent: a server killed by a signal runs no atexit hooks,
     # so each worker watches its parent and exits when it is gone (reparented).
     parent = os.getppid()
@@ -71,24 +81,32 @@ def _worker_init(counter=None) -> None:
     sphere_kernels.warm_up()
 
 
-def _pin(counter) -> None:
-    """Pin this worker to one CPU of the allowed set: the next in turn (``counter`` counts the
-    workers started). Where the platform has no affinity call or refuses it, nothing changes."""
-    if not hasattr(os, "sched_setaffinity"):
-        return
-    with counter.get_lock():
-        index = counter.value
-        counter.value += 1
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpus[index % len(cpus)]})
-    except OSError:
-        pass
+def _worker_main(conn, cpu: int | None) -> None:
+    """A check worker: run each ``(function, args)`` it is sent and send back ``("ok", result)``
+    or ``("error", exception)``, until it is sent None or its parent is gone."""
+    _worker_init(cpu)
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        function, args = message
+        try:
+            out = ("ok", function(*args))
+        except Exception as exc:    # the caller raises it
+            out = ("error", exc)
+        try:
+            conn.send(out)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:    # a result or an exception that does not pickle
+            conn.send(("error", RuntimeError(f"check worker could not send its result: {exc!r}")))
 
 
 def _worker_affinity() -> tuple[int, list[int]]:
     """(pid, allowed CPUs) of the worker that runs it (tests)."""
-    time.sleep(0.05)      # long enough that each worker takes one of a batch of these
     return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
@@ -243,6 +261,134 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
     return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells)
 
 
+class _Task:
+    """One function call sent to a worker; ``tries``: how many times it was sent."""
+
+    __slots__ = ("function", "args", "done", "status", "value", "tries")
+
+    def __init__(self, function, args: tuple) -> None:
+        self.function, self.args = function, args
+        self.done, self.status, self.value, self.tries = False, None, None, 0
+
+    def finish(self, status: str, value) -> None:
+        self.status, self.value, self.done = status, value, True
+
+    def outcome(self):
+        if self.status == "ok":
+            return self.value
+        raise self.value
+
+
+class _Worker:
+    """One check process and its pipe. At most one task is in the process at a time; the
+    others wait in ``waiting``, in order. The thread that wants a result reads the pipe for
+    whichever task is in the process (another thread's, or its own), keeps that result on
+    its task, and sends the next waiting one: no thread of this process only relays."""
+
+    #: A task whose worker died this many times is given up (the task itself kills it).
+    MAX_TRIES = 2
+
+    def __init__(self, context, cpu: int | None) -> None:
+        self._context, self._cpu = context, cpu
+        self.lock = threading.Lock()
+        self.busy: _Task | None = None
+        self.waiting: deque[_Task] = deque()
+        self.closed = False
+        self._start()
+
+    def _start(self) -> None:
+        self.conn, child = self._context.Pipe()
+        self.proc = self._context.Process(target=_worker_main, args=(child, self._cpu), daemon=True,
+                                          name="viik-check-worker")
+        self.proc.start()
+        child.close()
+
+    def submit(self, function, args: tuple) -> _Task:
+        task = _Task(function, args)
+        with self.lock:
+            if self.closed:
+                task.finish("error", RuntimeError("the check pool is closed"))
+            elif self.busy is None:
+                self._send(task)
+            else:
+                self.waiting.append(task)
+        return task
+
+    def _send(self, task: _Task) -> None:
+        # Under self.lock, with no task in the process (it is reading its pipe).
+        task.tries += 1
+        self.busy = task
+        try:
+            self.conn.send((task.function, task.args))
+        except (EOFError, OSError):
+            pass    # the process is gone: the next read sees it and restarts it
+        except Exception as exc:   # arguments that do not pickle: the caller's error
+            self.busy = None
+            task.finish("error", exc)
+
+    def wait(self, task: _Task):
+        """``task``'s result (its exception raised), reading the pipe as long as it takes."""
+        while True:
+            with self.lock:
+                if task.done:
+                    break
+                if self.busy is None:    # a task failed to send above: start the next one
+                    if not self.waiting:
+                        raise RuntimeError("check task lost")   # a bug, not bad input
+                    self._send(self.waiting.popleft())
+                    continue
+                busy = self.busy
+                try:
+                    status, value = self.conn.recv()
+                except (EOFError, OSError):
+                    status, value = self._died(busy)
+                if status is not None:
+                    busy.finish(status, value)
+                    self.busy = None
+                    if self.waiting and not self.closed:
+                        self._send(self.waiting.popleft())
+        return task.outcome()
+
+    def _died(self, busy: _Task) -> tuple[str | None, object]:
+        """The process died with ``busy`` in it: start a new one and send ``busy`` again, or
+        give it up after MAX_TRIES (then the next waiting task goes to the new process)."""
+        if self.closed:
+            return "error", RuntimeError("the check pool is closed")
+        code = self.proc.exitcode if not self.proc.is_alive() else None
+        self.proc.join(timeout=1.0)
+        self._start()
+        if busy.tries >= self.MAX_TRIES:
+            return "error", RuntimeError(f"a check worker died on this task {busy.tries} times (exit code {code})")
+        self.busy = None
+        self._send(busy)
+        return None, None
+
+    def close(self) -> None:
+        with self.lock:
+            self.closed = True
+            for task in self.waiting:
+                task.finish("error", RuntimeError("the check pool is closed"))
+            self.waiting.clear()
+        # The task in the process, if any, finishes first: the stop message waits behind it.
+        try:
+            with self.lock:
+                if self.busy is not None and not self.busy.done:
+                    try:
+                        status, value = self.conn.recv()
+                    except (EOFError, OSError):
+                        status, value = "error", RuntimeError("the check pool is closed")
+                    self.busy.finish(status, value)
+                    self.busy = None
+                self.conn.send(None)
+        except (EOFError, OSError):
+            pass
+        self.proc.join(timeout=5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=5.0)
+        self.conn.close()
+
+
 class CheckPool:
     """Self- and environment-collision checks of configuration batches over ``processes`` workers.
 
@@ -255,18 +401,29 @@ class CheckPool:
     def __init__(self, processes: int | None = None, pin: bool = False) -> None:
         self.processes = processes or min(2, os.cpu_count() or 1)
         self.pin = pin
-        self._executor = None
+        self._workers: list[_Worker] | None = None
         self._lock = threading.Lock()
         self._scorers_sent: OrderedDict = OrderedDict()     # scorer token -> tasks that carried it
 
-    def _pool(self) -> ProcessPoolExecutor:
+    def _pool(self) -> list[_Worker]:
+        """The workers, started on first use (spawned: a fork of a threaded server is unsafe)."""
         with self._lock:
-            if self._executor is None:
+            if self._workers is None:
                 context = mp.get_context("spawn")
-                counter = context.Value("i", 0) if self.pin else None
-                self._executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_worker_init,
-                                                     initargs=(counter,))
-            return self._executor
+                cpus = sorted(os.sched_getaffinity(0)) if self.pin and hasattr(os, "sched_getaffinity") else None
+                self._workers = [_Worker(context, cpus[i % len(cpus)] if cpus else None)
+                                 for i in range(self.processes)]
+            return self._workers
+
+    def _start_parts(self, function, parts: list[tuple]) -> list[tuple[_Worker, _Task]]:
+        """Part p to worker p (a part and its retry, or a scorer's first tasks, meet the same one)."""
+        workers = self._pool()
+        return [(workers[p % len(workers)], workers[p % len(workers)].submit(function, args))
+                for p, args in enumerate(parts)]
+
+    def run_on_each(self, function, *args) -> list:
+        """``function(*args)`` once in every worker (tests, warm-ups): their results, in worker order."""
+        return _Pending(parts=self._start_parts(function, [args] * self.processes), combine=list).result()
 
     def warm_up(self, scene: Scene | None = None) -> None:
         """Start the workers and build the no-scene checker in each (the first request pays nothing)."""
@@ -286,9 +443,8 @@ class CheckPool:
             labels = self._here(scene if env else None, robot, lambda checker: checker.check(q, env=env))
             return _Pending(done=(labels.self_collision, labels.env_collision))
         key, scene_json = self._scene_args(scene)
-        parts = np.array_split(q, self.processes)
-        futures = [self._pool().submit(_worker_check, robot.name, key, scene_json, part, env) for part in parts]
-        return _Pending(futures=futures, env=env)
+        parts = [(robot.name, key, scene_json, part, env) for part in np.array_split(q, self.processes)]
+        return _Pending(parts=self._start_parts(_worker_check, parts), env=env)
 
     def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA,
                     min_batch: int = MIN_POOL_BATCH) -> _Pending:
@@ -299,9 +455,8 @@ class CheckPool:
         if self.processes <= 1 or len(q) < max(min_batch, 2) or not _known(robot):
             return _Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
-        futures = [self._pool().submit(_worker_free, robot.name, key, scene_json, part, env)
-                   for part in np.array_split(q, self.processes)]
-        return _Pending(futures=futures, combine=np.concatenate)
+        parts = [(robot.name, key, scene_json, part, env) for part in np.array_split(q, self.processes)]
+        return _Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate)
 
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,
@@ -316,11 +471,15 @@ class CheckPool:
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
 
-        def start(p: int, full: bool = False):
-            return self._pool().submit(_worker_uniform, robot.name, key, scene_json, T, sizes[p], seed + p, margin,
-                                       scorer if full else self._scorer_arg(scorer), cells)
-        return _Pending(futures=[start(p) for p in range(len(sizes))], combine=UniformBatch.concat,
-                        retry=lambda p: start(p, full=True))
+        def args(p: int, full: bool = False) -> tuple:
+            return (robot.name, key, scene_json, T, sizes[p], seed + p, margin,
+                    scorer if full else self._scorer_arg(scorer), cells)
+
+        def retry(p: int) -> tuple[_Worker, _Task]:
+            worker = self._pool()[p % self.processes]
+            return worker, worker.submit(_worker_uniform, args(p, full=True))
+        return _Pending(parts=self._start_parts(_worker_uniform, [args(p) for p in range(len(sizes))]),
+                        combine=UniformBatch.concat, retry=retry)
 
     def _scorer_arg(self, scorer: FieldScorer | None) -> FieldScorer | str | None:
         """The scorer itself for its first few tasks (each worker keeps it by its token), its
@@ -352,10 +511,11 @@ class CheckPool:
             return work(checker)
 
     def close(self) -> None:
+        """Stop the workers (each finishes the task in it); a later task starts fresh ones."""
         with self._lock:
-            if self._executor is not None:
-                self._executor.shutdown(wait=True, cancel_futures=True)
-                self._executor = None
+            workers, self._workers = self._workers, None
+        for worker in workers or []:
+            worker.close()
 
 
 class _Pending:
@@ -363,16 +523,18 @@ class _Pending:
     results; by default they are (self flags, env flags or None) pairs. ``retry(p)`` resubmits
     part p where it came back None."""
 
-    def __init__(self, done=None, futures=None, env: bool = False, combine=None, retry=None) -> None:
-        self._done, self._futures, self._env, self._combine, self._retry = done, futures, env, combine, retry
+    def __init__(self, done=None, parts=None, env: bool = False, combine=None, retry=None) -> None:
+        self._done, self._parts, self._env, self._combine, self._retry = done, parts, env, combine, retry
 
     def result(self):
         if self._done is None:
-            results = [f.result() for f in self._futures]
+            results = [worker.wait(task) for worker, task in self._parts]
             # A part that came back None lacked something its worker had not kept: ``retry(p)``
             # sends it again in full.
-            results = [r if r is not None or self._retry is None else self._retry(p).result()
-                       for p, r in enumerate(results)]
+            for p, r in enumerate(results):
+                if r is None and self._retry is not None:
+                    worker, task = self._retry(p)
+                    results[p] = worker.wait(task)
             if self._combine is not None:
                 self._done = self._combine(results)
             else:
