@@ -34,6 +34,10 @@ __all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solv
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
 
 
+#: JSON bodies up to this size are parsed on the event loop (a millisecond at most).
+INLINE_PARSE_BYTES = 128 * 1024
+
+
 def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
@@ -218,8 +222,13 @@ async def solve_input(request: Request, engine: Engine = Depends(get_engine),
                                [("Content-Type", f"{content_type!r}; send application/json or multipart/form-data")])
         body = await _read_body(request, limit, settings.body_timeout_s)
         async with gate.parsing():
-            # Parsing and validating a large body takes milliseconds: off the event loop.
-            options = await run_in_threadpool(_parse_json_request, body)
+            # Parsing and validating a large body takes milliseconds: off the event loop. A small
+            # one (a request with the images' cache hit, 56 KB: about 0.5 ms) is parsed here:
+            # the two thread switches would cost as much, more after an idle spell.
+            if len(body) <= INLINE_PARSE_BYTES:
+                options = _parse_json_request(body)
+            else:
+                options = await run_in_threadpool(_parse_json_request, body)
             _budget(options, settings)
             images, key, seconds = await _decode(engine, decode_base64_views, options.images)
     scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)

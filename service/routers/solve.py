@@ -37,6 +37,8 @@ REQUEST_BODY_DOC = {
     }
 }
 _ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 413, 415, 422, 503)}
+#: Responses of up to this many solutions are encoded on the event loop.
+INLINE_RESPONSE_SOLUTIONS = 2000
 
 
 def _result(s, options) -> dict:
@@ -101,9 +103,13 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input), eng
     metrics.solutions.inc(sum(len(s.configurations) for s in solutions))
     timing = {"decode": inputs.decode_s * 1000, "encode": t_encode * 1000, **timings}
     # The results are built, checked against the declared schema (extra fields forbidden) and
-    # encoded off the event loop, in one hop (a 1000-solution response is milliseconds of work,
-    # a 64-pose one megabytes).
-    encoded, timing = await run_in_threadpool(_respond, solutions, options, engine.model_id, timing, started, hit)
+    # encoded: here for up to INLINE_RESPONSE_SOLUTIONS (1000 solutions: about 0.5 ms, less than
+    # two thread switches), off the event loop beyond (a 64-pose response is megabytes).
+    if sum(len(s.configurations) for s in solutions) <= INLINE_RESPONSE_SOLUTIONS:
+        encoded, timing = _respond(solutions, options, engine.model_id, timing, started, hit)
+    else:
+        encoded, timing = await run_in_threadpool(_respond, solutions, options, engine.model_id, timing, started,
+                                                  hit)
     request.state.timings = timing
     return Response(encoded, media_type="application/json")
 
