@@ -11,6 +11,7 @@ import contextlib
 import json
 import secrets
 import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,9 +208,23 @@ async def _decode(engine: Engine, decoder, payload) -> tuple[object, str, float]
     return images, key, time.perf_counter() - t0
 
 
-async def solve_input(request: Request, engine: Engine = Depends(get_engine),
-                      settings: Settings = Depends(get_settings), gate: Gate = Depends(gate_ticket)) -> SolveInput:
-    """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view)."""
+async def solve_input(request: Request) -> AsyncIterator[SolveInput]:
+    """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view).
+
+    The engine (503 while loading), the settings and the admission gate (:func:`gate_ticket`,
+    entered before the body is read, left when the request is done) are taken here rather
+    than as dependencies of their own: each dependency costs FastAPI's resolver time on every
+    request."""
+    engine, settings = get_engine(request), get_settings(request)
+    gate = request.app.state.gate
+    gate.enter()
+    try:
+        yield await _solve_input(request, engine, settings, gate)
+    finally:
+        gate.leave()
+
+
+async def _solve_input(request: Request, engine: Engine, settings: Settings, gate: Gate) -> SolveInput:
     content_type = request.headers.get("content-type", "")
     limit = settings.max_body_bytes
     if content_type.startswith("multipart/form-data"):

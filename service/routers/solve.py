@@ -14,7 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
 from viik.inference.engine import PROPOSALS
-from viik.service.deps import SolveInput, get_engine, get_metrics, solve_input
+from viik.service.deps import SolveInput, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse
 
 router = APIRouter(tags=["solve"])
@@ -79,8 +79,10 @@ def _result(s, options) -> dict:
 
 @router.post("/solve", summary="IK solutions for target poses from the workcell's images",
              response_model=SolveResponse, openapi_extra=REQUEST_BODY_DOC, responses=_ERRORS)
-async def solve(request: Request, inputs: SolveInput = Depends(solve_input), engine: Engine = Depends(get_engine),
-                metrics=Depends(get_metrics)) -> Response:
+async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> Response:
+    # The engine (ready: solve_input checked) and the metrics read directly, not as dependencies.
+    engine: Engine = request.app.state.engine
+    metrics = request.app.state.metrics
     started = request.state.started
     options = inputs.options
     async with request.app.state.gate.admit():
