@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                 engine._guided_cells = lambda *a, field=field, screen=screen, **k: guided(
                     *a, **k, field=field, self_screen=screen)
                 for label, j, code, T, scene, reference in jobs:
-                    analytic_ik._sweep.cache_clear()        # each call pays for its own sweep
+                    analytic_ik.clear_caches()        # each call pays for its own sweep and cells
                     t0 = time.perf_counter()
                     [res], _ = engine.solve(code, [T], 1000, True, True, scene, r, True)
                     seconds = time.perf_counter() - t0

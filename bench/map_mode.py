@@ -4,7 +4,9 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
 :meth:`viik.collision.CollisionChecker.free`, for every route):
 
 (a) viik over HTTP: ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``
-    and the scene (image code cached: the workcell's images were sent once before);
+    and the scene (image code cached: the workcell's images were sent once before; the target
+    moved by a fraction of a nanometre per request, so that no per-target cache of the
+    server's carries over between repeats);
     VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2, VIIK_PIN_CHECK_WORKERS=true (the machine is the
     benchmark's; the routes' own two check workers are pinned the same way).
 (b) no learning: the Panda's closed-form IK at uniformly drawn q7, every branch, then the
@@ -37,6 +39,7 @@ import argparse
 import base64
 import gc
 import io
+import itertools
 import json
 import time
 from pathlib import Path
@@ -217,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
               (f"workcell-{args.unseen_seed} (unseen)", generate_workcell(args.unseen_seed))]
     # The machine is the benchmark's: viik's check workers and the routes' own are pinned, one per CPU.
     pool = CheckPool(processes=2, pin=True)
+    request_count = itertools.count(1)
     rows = []
     env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_PIN_CHECK_WORKERS": "true",
            "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
@@ -244,6 +248,10 @@ def main(argv: list[str] | None = None) -> int:
 
             def solve(T, k, scene_json=scene_json, images=images, seed=0):
                 p = T[:3, 3].tolist()
+                # A new target for the server every time (moved by a multiple of 0.1 nm): its
+                # per-target caches (the q7 sweep and its cells, ~2 ms) do not carry over from
+                # one repeat to the next, as for a planner that asks for new targets.
+                p[0] += next(request_count) * 1e-10
                 w, x, y, z = matrix_to_quaternion(T[None, :3, :3])[0].tolist()
                 body = {"images": images, "poses": [{"position": p, "orientation": {"w": w, "x": x, "y": y, "z": z}}],
                         "num_solutions": k, "collision_free_only": True, "refine": True, "verify": True,
@@ -271,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
                         route_b = _timed(times["b"], _closed_form_route, T, k, check_one, rng_r)
                         rng_r = np.random.default_rng(t + 1000 * r)
                         _timed(times["b2"], _closed_form_route, T, k, check_pool, rng_r)
-                        closed_form._sweep.cache_clear()           # (b3) pays for its own sweep, as viik does
+                        closed_form.clear_caches()           # (b3) pays for its own sweep and cells, as viik does
                         route_b3 = _timed(times["b3"], _screened_route, T, k, check_pool, self_free,
                                           np.random.default_rng(t + 1000 * r))
                         route_c = _timed(times["c"], _trac_ik_route, T, k, check_one, solver,

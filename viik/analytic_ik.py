@@ -28,7 +28,7 @@ from numba import njit
 from viik.robot import JOINT_LOWER, JOINT_UPPER
 
 __all__ = ["analytic_ik", "nearest_analytic_solution", "feasible_q7", "reachable", "uniform_solutions", "reflect_into",
-           "sweep_grid", "sweep_cells", "cell_solutions",
+           "sweep_grid", "sweep_cells", "cell_solutions", "clear_caches",
            "Q7_SWEEP_STEP"]
 
 D1, D3, D5, A3, A6, D_FLANGE, TCP_OFFSET = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107, 0.1034
@@ -248,6 +248,7 @@ def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> 
     Returns (first sweep index, last sweep index, branch), one entry per cell; a narrow band
     is one cell of its own, so every feasible band has at least one. With ``margin``
     (radians), only sweep points whose every joint is that far inside its limits count.
+    The last few targets' cells are cached with their sweeps (read-only arrays).
 
     Example:
         >>> from viik.robot import PANDA
@@ -255,6 +256,13 @@ def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> 
         >>> bool(len(lo) > 0 and (hi >= lo).all() and ((hi - lo) * Q7_SWEEP_STEP <= 0.05).all())
         True
     """
+    T = np.ascontiguousarray(T_tcp, dtype=float)
+    return _cells(T.tobytes(), float(width), float(margin))
+
+
+@functools.lru_cache(maxsize=32)
+def _cells(T_bytes: bytes, width: float, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    T_tcp = np.frombuffer(T_bytes, dtype=float).reshape(4, 4)
     _, solutions, valid = feasible_q7(T_tcp)
     if margin > 0:
         valid = valid & ((solutions >= JOINT_LOWER + margin) & (solutions <= JOINT_UPPER - margin)).all(-1)
@@ -271,9 +279,17 @@ def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> 
         first.append(ks[starts])
         last.append(ks[ends])
         branches.append(np.full(len(starts), b))
-    if not first:
-        return np.zeros(0, int), np.zeros(0, int), np.zeros(0, int)
-    return np.concatenate(first), np.concatenate(last), np.concatenate(branches)
+    out = (np.concatenate(first), np.concatenate(last), np.concatenate(branches)) if first else \
+        (np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
+    for a in out:
+        a.setflags(write=False)   # shared through the cache
+    return out
+
+
+def clear_caches() -> None:
+    """Forget the cached sweeps and cells (benchmarks that make a route pay for its own)."""
+    _sweep.cache_clear()
+    _cells.cache_clear()
 
 
 def cell_solutions(T_tcp: np.ndarray, m: int, rng: np.random.Generator, first: np.ndarray, last: np.ndarray,

@@ -30,6 +30,7 @@ Example:
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import threading
@@ -76,9 +77,44 @@ def _worker_init(cpu: int | None = None) -> None:
                 os._exit(0)
 
     threading.Thread(target=watch, name="viik-parent-watch", daemon=True).start()
+    warm_paths()
+
+
+def warm_up_scene() -> Scene:
+    """A small workcell with one obstacle of every kind, rotated, in reach of the Panda: what
+    :func:`warm_paths` checks against."""
+    turned = {"w": 0.9238795, "x": 0.0, "y": 0.0, "z": 0.3826834}       # 45 deg about z
+    tipped = {"w": 0.9238795, "x": 0.3826834, "y": 0.0, "z": 0.0}       # 45 deg about x
+    return Scene(obstacles=[
+        {"type": "box", "size": [0.3, 0.2, 0.3], "position": [0.45, 0.0, 0.2], "orientation": turned},
+        {"type": "sphere", "radius": 0.12, "position": [0.3, 0.35, 0.45]},
+        {"type": "cylinder", "radius": 0.06, "length": 0.5, "position": [0.3, -0.35, 0.35], "orientation": tipped},
+        {"type": "capsule", "radius": 0.06, "length": 0.4, "position": [-0.3, 0.3, 0.5], "orientation": turned},
+        {"type": "mesh", "position": [0.5, 0.3, 0.65], "orientation": tipped,
+         "vertices": [[0, 0, 0], [0.2, 0, 0], [0, 0.2, 0], [0, 0, 0.2]], "faces": [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]},
+    ])
+
+
+def warm_paths() -> None:
+    """Load every compiled kernel (:func:`viik.sphere_kernels.warm_up`) and run every stage of
+    the exact checks once, in this process: the free mask and the labels of random
+    configurations (some in contact with each obstacle kind, some with the robot itself) in
+    :func:`warm_up_scene`, with and without the scene, and a batch of map mode's cell draws.
+    Each process pays its first call of a code path (numba loading a kernel from its cache,
+    FCL's first narrow phase of a shape pair): measured, the first map-mode request on a new
+    target took up to 2-3x its later ones; after this a server's first requests do not."""
     from viik import sphere_kernels
+    from viik.analytic_ik import sweep_cells
 
     sphere_kernels.warm_up()
+    checker = CollisionChecker(warm_up_scene())
+    q = PANDA.sample_configurations(256, 0)
+    checker.free(q)
+    checker.check(q)
+    checker.free(q, env=False)
+    T = PANDA.tcp_transform(PANDA.ready[None])[0]
+    first, last, branch = sweep_cells(T)
+    uniform_batch(checker, PANDA, T, 64, 0, 0.0, None, (first, last, branch, (last - first + 1.0)))
 
 
 def _worker_main(conn, cpu: int | None) -> None:
@@ -354,8 +390,9 @@ class _Worker:
         give it up after MAX_TRIES (then the next waiting task goes to the new process)."""
         if self.closed:
             return "error", RuntimeError("the check pool is closed")
-        code = self.proc.exitcode if not self.proc.is_alive() else None
         self.proc.join(timeout=1.0)
+        code = self.proc.exitcode
+        logging.getLogger("viik").warning("a check worker exited (code %s) with a task in it: starting another", code)
         self._start()
         if busy.tries >= self.MAX_TRIES:
             return "error", RuntimeError(f"a check worker died on this task {busy.tries} times (exit code {code})")

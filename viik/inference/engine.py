@@ -194,9 +194,9 @@ class Engine:
 
     def warm_up(self) -> None:
         """One encode and one full solve, so the first request pays no lazy initialisation."""
-        from viik import sphere_kernels
+        from viik.inference.check_pool import warm_paths
 
-        sphere_kernels.warm_up()
+        warm_paths()       # the kernels and every check path, in this process (the workers do their own)
         images = np.zeros((len(self.rig.views), 3, self.rig.height, self.rig.width), np.uint8)
         code = self.encode_images(images)
         T = self.robot.tcp_transform(self.robot.ready[None])[0]
