@@ -21,6 +21,17 @@ def test_folded_arm_self_collides():
     assert CollisionChecker().check(FOLDED[None]).self_collision[0]
 
 
+def test_self_free_proofs_are_never_wrong_and_prove_most_free_configurations():
+    """The cheap self-collision proof (no narrow phase) never calls a colliding configuration
+    free, and proves most of the free ones free (map mode's probe skip relies on both)."""
+    checker = CollisionChecker(None)
+    q = PANDA.sample_configurations(3000, 21)
+    colliding = checker.check(q, env=False).self_collision
+    proven = checker.self_free_proven(q)
+    assert colliding.sum() > 50 and not (proven & colliding).any()
+    assert proven[~colliding].mean() > 0.6
+
+
 def test_box_around_the_hand_collides_and_far_box_does_not():
     checker = CollisionChecker(Scene(obstacles=[Box(size=(0.1, 0.1, 0.1), position=(0.0, 0.0, 0.0))]))
     # The ready pose's TCP is at (0.307, 0, 0.487), between the open fingers; the hand body

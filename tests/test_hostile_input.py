@@ -368,3 +368,37 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
     [res], _ = engine.solve(code, [T], 200, True, True, scene, 0, collision_free_only=True)
     assert res.status == "ok" and res.valid.all()
     assert len(np.unique(res.configurations, axis=0)) == len(res.configurations) == 200
+
+
+def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, images, monkeypatch):
+    """A field that calls a partly free target all free makes the probe the whole need (one
+    uniform chunk over the workers): that costs checks, never goals. Every goal still comes
+    back exact and verified free, and the first chunk was the whole need."""
+    import viik.inference.engine as engine_module
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.robot import PANDA
+
+    scene = load_scene("env-1")
+    checker = CollisionChecker(scene)
+    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):   # a target with colliding stretches
+        _, solutions, valid = engine_module.feasible_q7(T)
+        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
+            break
+    everything = lambda self, *args: np.ones(len(args[-1][0]))   # noqa: E731 - every cell called free
+    monkeypatch.setattr(engine_module.Engine, "_field_free", everything)
+    monkeypatch.setattr(engine_module.Engine, "_self_free_proven", everything)
+    sizes = []
+    real = engine_module.Engine._uniform
+
+    def spy(self, code, T, m, *args, **kwargs):
+        sizes.append(m)
+        return real(self, code, T, m, *args, **kwargs)
+
+    monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+    assert sizes[0] == int(engine_module.PROBE_SKIP_SLACK * 300) + 16 > engine_module.PROBE_SIZE
+    assert res.status == "ok" and res.found == 300 and res.valid.all()
+    labels = checker.check(res.configurations)
+    assert not labels.self_collision.any() and not labels.env_collision.any()
+    assert res.position_error_m.max() <= 1e-3

@@ -409,6 +409,31 @@ class CollisionChecker:
                           self._pair_bound_reach, self._pair_offsets, self._pair_first, self._pair_second,
                           self._pair_reach)
 
+    def self_free_proven(self, q: np.ndarray) -> np.ndarray:
+        """(N,) True where the cheap exact stages alone prove a configuration free of
+        self-collision (inflated spheres apart, a clear wrist-table cell, the hulls apart on
+        their centroid axis); False means not proven, not colliding. No narrow phase runs:
+        about 2 us a configuration, for a screen that must not cost a check's time.
+
+        Example:
+            >>> from viik.robot import PANDA
+            >>> CollisionChecker(None).self_free_proven(PANDA.ready[None]).tolist()
+            [True]
+        """
+        q = np.asarray(q, float)
+        transforms = self.link_transforms(q)
+        if len(self.self_pairs) == 0:
+            return np.ones(len(q), bool)
+        near = self.self_pair_candidates(transforms)
+        if self._wrist_columns.size:
+            near[np.ix_(self._wrist_table.clear(q), self._wrist_columns)] = False
+        k, p = np.nonzero(near)
+        if len(k):
+            apart = _hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_centroids,
+                                 self.self_pairs[p, 0], self.self_pairs[p, 1], transforms, k)
+            near[k[apart], p[apart]] = False
+        return ~near.any(1)
+
     def self_collision_from_transforms(self, transforms: np.ndarray, q: np.ndarray | None = None,
                                        centres: np.ndarray | None = None) -> np.ndarray:
         """(N,) self-collision flags from (N, L, 4, 4) link transforms.

@@ -419,6 +419,31 @@ class Engine:
         _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
+    def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
+        """The share of a target's solution set predicted free before any map is used: the
+        cells' widths w, the image field's per-cell env prediction f (:meth:`_field_free`) and
+        whether the cell's centre is proven self-free by the checks' cheap exact stages s
+        (the field cannot see self-collision), sum(w f s) / sum(w); 0 without a field. The
+        self proof runs only where sum(w f) / sum(w) already reaches PROBE_SKIP_PREDICTED."""
+        if field_free is None:
+            return 0.0
+        width = cells[3]
+        share = float((width * field_free).sum() / width.sum())
+        if share < PROBE_SKIP_PREDICTED:
+            return share
+        return float((width * field_free * self._self_free_proven(T, cells)).sum() / width.sum())
+
+    def _self_free_proven(self, T: np.ndarray, cells: tuple) -> np.ndarray:
+        """Per cell, whether its centre configuration is proven free of self-collision by the
+        exact checks' cheap stages (:meth:`CollisionChecker.self_free_proven`, this process)."""
+        from viik.inference.verify import checker_for, checker_lock
+
+        first, last, branch = cells[:3]
+        _, solutions, _ = feasible_q7(T)
+        checker = checker_for(None, self.robot)
+        with checker_lock(checker):
+            return checker.self_free_proven(solutions[(first + last) // 2, branch])
+
     def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
         uniformly over the feasible (q7, branch) set (inside the joint-limit ``margin``); None
@@ -462,8 +487,7 @@ class Engine:
                 t0 = time.perf_counter()
                 predicted[i] = self._field_free(code, targets[i], plain[i])
                 timings["score"] += time.perf_counter() - t0
-                width = plain[i][3]
-                if predicted[i] is not None and (width * predicted[i]).sum() >= PROBE_SKIP_PREDICTED * width.sum():
+                if self.predicted_free_share(targets[i], plain[i], predicted[i]) >= PROBE_SKIP_PREDICTED:
                     size = max(PROBE_SIZE, int(PROBE_SKIP_SLACK * (n - have[i])) + 16)
             batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i]), timings)
             arm_checked[i][1] += batch.checked
@@ -511,7 +535,8 @@ class Engine:
         ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
         time as the checks ask for them; one chunk starts before the flow samples, so the
         workers check while this process samples. A probe of PROBE_SIZE uniform candidates
-        is checked first: at PROBE_ALL_FREE or more free, the closed-form pool stays uniform
+        is checked first (the whole need, over the workers, where the image field predicts
+        at least PROBE_SKIP_PREDICTED of the set free): at PROBE_ALL_FREE or more free, the closed-form pool stays uniform
         and the flow is not run for that target (a prior has nothing to save). Otherwise the
         closed-form pool is guided (:meth:`_guided_cells`) and, after each chunk, its cells
         are re-weighted by what their exact checks found (:class:`CellPosterior`, the
@@ -877,10 +902,13 @@ class Engine:
 PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
 #: The probe is the whole need (PROBE_SKIP_SLACK times it, over the workers) where the image
-#: field predicts at least this share of the solution set free. On 300 targets (TCP poses of
-#: free configurations in env-1, env-3, env-5 and two unseen workcells, shipped model,
-#: scratch study 2026-12-14), 85 were predicted at >= 0.98: 82 of them were >= 90 % free and
-#: none below 85 % (a wrong prediction costs one uniform chunk, whose free goals are kept).
+#: field predicts at least this share of the solution set free of the environment and the
+#: checks' cheap exact stages prove the same share self-free (the field cannot see
+#: self-collision: one env-1 target predicted 99 % env-free, and env-free, was 49 %
+#: self-free). On 300 targets (TCP poses of free configurations in env-1, env-3, env-5 and two
+#: unseen workcells, shipped model, scratch study 2026-12-14) the field alone called 85 free:
+#: 82 of them >= 90 % free, none below 85 % (a wrong call costs one uniform chunk, whose free
+#: goals are kept).
 PROBE_SKIP_PREDICTED = 0.98
 PROBE_SKIP_SLACK = 1.05
 #: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
