@@ -431,8 +431,8 @@ class CheckPool:
 
     ``pin``: each worker is pinned to its own CPU of the allowed set, in turn (on a machine
     given to viik: the workers never share a core and find their caches where they left them;
-    ``bench.idle_latency``, a 1000-goal map-mode request after 0.3 s idle: 20.3 -> 16.8 ms,
-    back to back unchanged). Leave it off where other work shares the CPUs: a pinned worker
+    ``bench.idle_latency``, a 1000-goal map-mode request after 0.3 s idle: 16.3 -> 12.5 ms,
+    back to back 12.1 -> 10.0 ms). Leave it off where other work shares the CPUs: a pinned worker
     cannot move off a busy one."""
 
     def __init__(self, processes: int | None = None, pin: bool = False) -> None:
