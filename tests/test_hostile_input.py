@@ -370,35 +370,44 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
     assert len(np.unique(res.configurations, axis=0)) == len(res.configurations) == 200
 
 
-def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, images, monkeypatch):
-    """A field that calls a partly free target all free makes the probe the whole need (one
-    uniform chunk over the workers): that costs checks, never goals. Every goal still comes
-    back exact and verified free, and the first chunk was the whole need."""
+def test_map_mode_probe_is_one_task_where_the_set_is_nearly_free_and_stops_early_where_not(engine, monkeypatch):
+    """The probe's checks go on to the whole need in the same task only where its first
+    PROBE_SIZE checks are at least PROBE_ALL_FREE free: a nearly free target is done in one
+    task; a partly free one stops after PROBE_SIZE checks (then guided draws take over), and
+    both return every goal exact and verified free."""
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker, free_configurations
     from viik.robot import PANDA
 
     scene = load_scene("env-1")
     checker = CollisionChecker(scene)
-    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):   # a target with colliding stretches
+    shares = []
+    for T in PANDA.tcp_transform(free_configurations(scene, 60, 4)):
         _, solutions, valid = engine_module.feasible_q7(T)
-        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
-            break
-    everything = lambda self, *args: np.ones(len(args[-1][0]))   # noqa: E731 - every cell called free
-    monkeypatch.setattr(engine_module.Engine, "_field_free", everything)
-    monkeypatch.setattr(engine_module.Engine, "_self_free_proven", everything)
-    sizes = []
+        shares.append((checker.free(solutions[valid][::3]).mean(), T))
+    free_T = max(shares, key=lambda s: s[0])[1]
+    partly_T = next(T for share, T in shares if 0.2 < share < 0.6)
+    tasks = []
     real = engine_module.Engine._uniform
 
     def spy(self, code, T, m, *args, **kwargs):
-        sizes.append(m)
-        return real(self, code, T, m, *args, **kwargs)
+        pending = real(self, code, T, m, *args, **kwargs)
+        tasks.append((m, pending.result().checked, kwargs.get("stop_below", 0.0)))
+        return pending
 
     monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-    [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
-    assert sizes[0] == int(engine_module.PROBE_SKIP_SLACK * 300) + 16 > engine_module.PROBE_SIZE
-    assert res.status == "ok" and res.found == 300 and res.valid.all()
-    labels = checker.check(res.configurations)
-    assert not labels.self_collision.any() and not labels.env_collision.any()
-    assert res.position_error_m.max() <= 1e-3
+    for T, nearly_free in ((free_T, True), (partly_T, False)):
+        tasks.clear()
+        [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+        assert res.status == "ok" and res.found == 300 and res.valid.all()
+        labels = checker.check(res.configurations)
+        assert not labels.self_collision.any() and not labels.env_collision.any()
+        assert res.position_error_m.max() <= 1e-3
+        m, checked, stop_below = tasks[0]
+        assert stop_below == engine_module.PROBE_ALL_FREE and m > 300
+        if nearly_free:
+            assert len(tasks) == 1 and 300 <= checked < m, tasks
+        else:
+            assert checked == engine_module.PROBE_SIZE and len(tasks) > 1, tasks
+

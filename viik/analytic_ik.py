@@ -82,7 +82,7 @@ def _wrap(q: float, lo: float, hi: float) -> float:
 def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.ndarray, only: np.ndarray):
     n = T.shape[0]
     every = only.shape[0] == 0
-    full = np.empty((n, 8, 7))
+    full = np.zeros((n, 8, 7))
     ok = np.zeros((n, 8), np.bool_)
     radius, phi = np.hypot(_ALPHA, _BETA), np.arctan2(_BETA, _ALPHA)
     c45, s45 = np.cos(np.pi / 4), np.sin(np.pi / 4)
@@ -108,6 +108,8 @@ def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.nda
         # 3. q4 from the shoulder-wrist distance.
         c = (_U2 + _V2 - L2) / 2 / radius
         ok4 = abs(c) <= 1
+        if not ok4:
+            continue    # the wrist is out of the elbow's reach at this q7: no branch (rows stay zero)
         delta = np.arccos(min(max(c, -1.0), 1.0))
         want = -1 if every else only[t]
         for i4 in range(2):
@@ -119,6 +121,8 @@ def _analytic_ik(T: np.ndarray, q7: np.ndarray, lower: np.ndarray, upper: np.nda
             Q = A3 * s4 - D3 * c4 - D5
             ratio = S6[2] / (1e-12 if abs(P) < 1e-12 else P)
             ok5 = abs(ratio) <= 1
+            if not ok5:
+                continue
             a5 = np.arcsin(min(max(ratio, -1.0), 1.0))
             for i5 in range(2):
                 if want >= 0 and i5 != (want >> 1) & 1:

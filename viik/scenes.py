@@ -42,6 +42,7 @@ __all__ = [
     "builtin_scene_ids",
     "generate_scene",
     "scene_hash",
+    "scene_cache_key",
     "default_training_scenes",
     "unseen_test_scenes",
     "generate_workcell",
@@ -204,9 +205,23 @@ class Scene(BaseModel):
 
 
 def scene_hash(scene: Scene) -> str:
-    """sha256 of the scene's canonical JSON: names a scene in manifests and caches."""
+    """sha256 of the scene's canonical JSON: names a scene in manifests."""
     text = json.dumps(scene.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def scene_cache_key(scene: Scene, dumped: str | None = None) -> str:
+    """A key for caches within one process and version (the collision checkers): sha256 of the
+    scene's JSON as pydantic writes it (fields in the model's order), a third of
+    :func:`scene_hash`'s cost (about 0.1 ms for a workcell against 0.26 ms), which every map-mode
+    request pays. ``dumped``: ``scene.model_dump_json()`` where the caller has it.
+
+    Example:
+        >>> a, b = load_scene("env-1"), load_scene("env-2")
+        >>> scene_cache_key(a) == scene_cache_key(load_scene("env-1")) != scene_cache_key(b)
+        True
+    """
+    return "j" + hashlib.sha256((scene.model_dump_json() if dumped is None else dumped).encode()).hexdigest()
 
 
 # ---------------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ from viik.collision import CollisionChecker
 from viik.env_score import FieldScorer
 from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot, robot_by_name
-from viik.scenes import Scene, scene_hash
+from viik.scenes import Scene, scene_cache_key
 
 __all__ = ["CheckPool", "PreparedScene", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH",
            "MIN_POOL_UNIFORM"]
@@ -173,9 +173,9 @@ def _worker_free(robot_name: str, key: str, scene_json: str | None, q: np.ndarra
 
 @dataclass(frozen=True)
 class PreparedScene:
-    """A scene with what its worker tasks carry (its hash and JSON), computed once: a caller
-    that sends many tasks for one scene (map mode's chunks) passes this instead of the
-    scene (hashing and dumping a workcell costs about 0.25 ms a task). The scene must not
+    """A scene with what its worker tasks carry (its cache key, :func:`viik.scenes.scene_cache_key`,
+    and JSON), computed once: a caller that sends many tasks for one scene (map mode's chunks)
+    passes this instead of the scene (keying and dumping a workcell costs about 0.2 ms a task). The scene must not
     change while it is in use."""
 
     scene: Scene
@@ -186,7 +186,8 @@ class PreparedScene:
     def of(scene: Scene | PreparedScene | None) -> PreparedScene | None:
         if scene is None or isinstance(scene, PreparedScene):
             return scene
-        return PreparedScene(scene, scene_hash(scene), scene.model_dump_json())
+        dumped = scene.model_dump_json()
+        return PreparedScene(scene, scene_cache_key(scene, dumped), dumped)
 
 
 def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:
@@ -231,14 +232,34 @@ class UniformBatch:
 
 
 def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
-                  scorer: FieldScorer | None, cells: tuple | None = None) -> UniformBatch:
+                  scorer: FieldScorer | None, cells: tuple | None = None, want: int | None = None,
+                  first: int = 0, stop_below: float = 0.0) -> UniformBatch:
     """m exact solutions of T drawn uniformly over its solution set (the robot's
     ``uniform_solutions``, else uniform seeds projected by its closed form) or, with
     ``cells`` (first, last, branch, weight; :func:`viik.analytic_ik.sweep_cells`), from those
     cells by weight; those inside the joint-limit ``margin`` checked by
     :meth:`CollisionChecker.free`, and the free ones FK-checked and scored: one task of map
     mode's closed-form pool. Drawn from cells, the batch also counts per cell the draws
-    checked and found free (what :class:`viik.cell_posterior.CellPosterior` learns from)."""
+    checked and found free (what :class:`viik.cell_posterior.CellPosterior` learns from).
+
+    ``want``: the checks stop once that many are free (drawing is cheap, checking is not: a
+    caller draws generously and pays only for the checks it needs, with no second round trip
+    where the free rate is a little lower than it guessed). They run in stages: about 1.1
+    ``want`` draws first, then each next stage sized to the shortfall at the rate seen so far,
+    ``1.1 (want - free) / rate + 8``, the stages meeting at ``first`` checks where that is set.
+    ``stop_below``: at ``first`` checks, stop where fewer than that share were free (map mode's
+    probe: a set that is not nearly all free is better drawn from guided cells than checked
+    uniformly to the end; past it, at the rate it showed, checking on costs less than guiding
+    would). A need met before ``first`` checks ends them there.
+
+    Example:
+        >>> from viik.collision import CollisionChecker
+        >>> from viik.robot import PANDA
+        >>> T = PANDA.tcp_transform(PANDA.ready[None])[0]
+        >>> batch = uniform_batch(CollisionChecker(None), PANDA, T, 400, 0, 0.0, None, want=50)
+        >>> bool(50 <= len(batch.q) <= batch.checked < 400)
+        True
+    """
     rng = np.random.default_rng(seed)
     sampler = robot.uniform_solutions()
     cell = None
@@ -255,18 +276,35 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     if margin > 0:
         inside = ((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)
         q, cell = q[inside], None if cell is None else cell[inside]
-    checked = len(q)
     n_links = len(robot.link_names)
     frames = robot.frames(q)                  # once: for the checks, the pose errors and the scores
-    free = np.ones(checked, bool)
-    if checked:
-        free = checker.free(q, transforms=frames[:, :n_links])
-        q, frames = q[free], frames[free]
+    free = np.zeros(len(q), bool)
+    checked = 0
+    size = len(q) if want is None else int(1.1 * want) + 8
+    tested = not first
+    if not tested:
+        size = min(size, first)
+    while checked < len(q):
+        stop = min(len(q), checked + max(size, 1))
+        free[checked:stop] = checker.free(q[checked:stop], transforms=frames[checked:stop, :n_links])
+        checked = stop
+        have = int(free[:checked].sum())
+        if want is None or have >= want:
+            break
+        rate = have / checked
+        if not tested and checked >= first:
+            tested = True
+            if stop_below > 0 and rate < stop_below:
+                break
+        size = int(1.1 * (want - have) / max(rate, 0.05)) + 8
+        if not tested:
+            size = min(size, first - checked)   # the rate test comes at ``first`` checks
     cell_checked = cell_free = None
     if cell is not None:
         n_cells = len(cells[0])
-        cell_checked = np.bincount(cell, minlength=n_cells)
-        cell_free = np.bincount(cell[free], minlength=n_cells)
+        cell_checked = np.bincount(cell[:checked], minlength=n_cells)
+        cell_free = np.bincount(cell[:checked][free[:checked]], minlength=n_cells)
+    q, frames = q[free], frames[free]
     pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
     env = arm = None
     if scorer is not None:
@@ -281,7 +319,8 @@ _WORKER_SCORERS = 8
 
 
 def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
-                    margin: float, scorer: FieldScorer | str | None, cells: tuple | None) -> UniformBatch | None:
+                    margin: float, scorer: FieldScorer | str | None, cells: tuple | None,
+                    stages: tuple = (None, 0, 0.0)) -> UniformBatch | None:
     """:func:`uniform_batch` in a worker. ``scorer`` is a FieldScorer (kept by its token) or the
     token of one sent before; None back when this worker has not kept it (the caller resends)."""
     if isinstance(scorer, str):
@@ -294,7 +333,8 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
         while len(_scorers) > _WORKER_SCORERS:
             _scorers.popitem(last=False)
     robot = robot_by_name(robot_name)
-    return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells)
+    return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells,
+                         *stages)
 
 
 class _Task:
@@ -497,20 +537,25 @@ class CheckPool:
 
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,
-                       scorer: FieldScorer | None = None, cells: tuple | None = None) -> _Pending:
+                       scorer: FieldScorer | None = None, cells: tuple | None = None, want: int | None = None,
+                       first: int = 0, stop_below: float = 0.0) -> _Pending:
         """Start :func:`uniform_batch` for m draws (split over the workers from
-        :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``); ``.result()`` is the
-        :class:`UniformBatch` of them all."""
+        :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``, with its share of
+        ``want`` and ``first``); ``.result()`` is the :class:`UniformBatch` of them all."""
         T = np.asarray(T, float)
         if self.processes <= 1 or m < MIN_POOL_UNIFORM or not _known(robot):
             return _Pending(done=self._here(scene, robot, lambda checker: uniform_batch(
-                checker, robot, T, m, seed, margin, scorer, cells)))
+                checker, robot, T, m, seed, margin, scorer, cells, want, first, stop_below)))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
 
+        def share(total: int | None, p: int) -> int | None:
+            return None if total is None else -(-total * sizes[p] // m)     # rounded up
+
         def args(p: int, full: bool = False) -> tuple:
             return (robot.name, key, scene_json, T, sizes[p], seed + p, margin,
-                    scorer if full else self._scorer_arg(scorer), cells)
+                    scorer if full else self._scorer_arg(scorer), cells,
+                    (share(want, p), share(first, p) or 0, stop_below))
 
         def retry(p: int) -> tuple[_Worker, _Task]:
             worker = self._pool()[p % self.processes]

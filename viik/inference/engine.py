@@ -358,12 +358,15 @@ class Engine:
         return part
 
     def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene | PreparedScene, rng, margin: float,
-                 timings: dict, cells: tuple | None = None):
+                 timings: dict, cells: tuple | None = None, want: int | None = None, first: int = 0,
+                 stop_below: float = 0.0):
         """Start one closed-form pool task (drawn, checked and scored in the workers): uniform,
-        or from :meth:`_guided_cells` when given."""
+        or from :meth:`_guided_cells` when given; checked until ``want`` are free
+        (:func:`viik.inference.check_pool.uniform_batch`)."""
         seed = int(rng.integers(2**62))
         t0 = time.perf_counter()
-        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code), cells)
+        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code), cells,
+                                             want, first, stop_below)
         timings["verify"] += time.perf_counter() - t0
         return pending
 
@@ -399,9 +402,15 @@ class Engine:
         if field and field_free is not None:
             weight *= field_free + GUIDE_FLOOR
         if self_screen:
-            # Over the workers from 64 centres on: the cells of a target with a guided pool are
-            # often near self-contact, where one exact check takes 50-100 us.
-            self_free = self.checks.submit_free(centre, None, env=False, robot=self.robot, min_batch=64).result()
+            # The centres the checks' cheap exact stages prove self-free (most free ones) need no
+            # narrow phase; the rest are checked exactly, over the workers from 64 centres on: the
+            # cells of a target with a guided pool are often near self-contact, where one exact
+            # check takes 50-100 us.
+            self_free = self._self_free_proven(centre)
+            doubt = np.flatnonzero(~self_free)
+            if len(doubt):
+                self_free[doubt] = self.checks.submit_free(centre[doubt], None, env=False, robot=self.robot,
+                                                           min_batch=64).result()
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
@@ -419,30 +428,15 @@ class Engine:
         _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
-    def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
-        """The share of a target's solution set predicted free before any map is used: the
-        cells' widths w, the image field's per-cell env prediction f (:meth:`_field_free`) and
-        whether the cell's centre is proven self-free by the checks' cheap exact stages s
-        (the field cannot see self-collision), sum(w f s) / sum(w); 0 without a field. The
-        self proof runs only where sum(w f) / sum(w) already reaches PROBE_SKIP_PREDICTED."""
-        if field_free is None:
-            return 0.0
-        width = cells[3]
-        share = float((width * field_free).sum() / width.sum())
-        if share < PROBE_SKIP_PREDICTED:
-            return share
-        return float((width * field_free * self._self_free_proven(T, cells)).sum() / width.sum())
-
-    def _self_free_proven(self, T: np.ndarray, cells: tuple) -> np.ndarray:
-        """Per cell, whether its centre configuration is proven free of self-collision by the
-        exact checks' cheap stages (:meth:`CollisionChecker.self_free_proven`, this process)."""
+    def _self_free_proven(self, q: np.ndarray) -> np.ndarray:
+        """Per configuration, whether it is proven free of self-collision by the exact checks'
+        cheap stages (:meth:`CollisionChecker.self_free_proven`, this process; never wrong,
+        False where unsure)."""
         from viik.inference.verify import checker_for, checker_lock
 
-        first, last, branch = cells[:3]
-        _, solutions, _ = feasible_q7(T)
         checker = checker_for(None, self.robot)
         with checker_lock(checker):
-            return checker.self_free_proven(solutions[(first + last) // 2, branch])
+            return checker.self_free_proven(q)
 
     def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
@@ -462,17 +456,18 @@ class Engine:
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int,
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
-               plain: dict, posterior: dict, predicted: dict, distinct, expired=None) -> list[int]:
-        """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
-        exactly and the free ones scored; their free rate says whether the flow is worth
-        running, and the free ones are kept; its per-cell results start the target's
-        :class:`CellPosterior` (``posterior``). Where the image field predicts the target's
-        solution set all but free (at least PROBE_SKIP_PREDICTED of it, width-weighted over
-        its cells; ``predicted`` keeps the per-cell predictions for the guided pool), the probe
-        is the whole need instead, drawn over the workers: one round trip where the probe and
-        the first chunk would take two, and its rate serves as the probe's. Returns the
-        targets whose sweep has no feasible point inside the joint-limit margin: nothing can
-        be found for them. ``expired()`` true stops before the next target's probe."""
+               plain: dict, posterior: dict, distinct, expired=None) -> list[int]:
+        """Map mode's first look at each new target: uniform candidates, checked exactly and the
+        free ones scored, in one task (:func:`viik.inference.check_pool.uniform_batch`): at
+        PROBE_SIZE checked (sooner where the need is met before), where fewer than
+        PROBE_ALL_FREE of them are free, the checks stop there (the probe: its free rate says
+        whether the flow is worth running, and its per-cell results start the target's
+        :class:`CellPosterior` in ``posterior``);
+        otherwise they go on until the whole need is free, from draws enough for about 77 %
+        free (drawing is cheap, only the checks made cost): where the set is nearly all free,
+        one round trip does it all. The free ones are kept. Returns the targets whose sweep
+        has no feasible point inside the joint-limit margin: nothing can be found for them.
+        ``expired()`` true stops before the next target's probe."""
         for i in probe:
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
             # that no worker repeats the sweep.
@@ -482,14 +477,10 @@ class Engine:
         for i in probe:
             if expired is not None and expired():
                 break
-            size = PROBE_SIZE
-            if plain[i] is not None:
-                t0 = time.perf_counter()
-                predicted[i] = self._field_free(code, targets[i], plain[i])
-                timings["score"] += time.perf_counter() - t0
-                if self.predicted_free_share(targets[i], plain[i], predicted[i]) >= PROBE_SKIP_PREDICTED:
-                    size = max(PROBE_SIZE, int(PROBE_SKIP_SLACK * (n - have[i])) + 16)
-            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i]), timings)
+            need = n - have[i]
+            size = int(min(10000, PROBE_SIZE + PROBE_DRAW_SLACK * need))
+            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i],
+                                             want=need, first=PROBE_SIZE, stop_below=PROBE_ALL_FREE), timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
@@ -535,9 +526,10 @@ class Engine:
         ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
         time as the checks ask for them; one chunk starts before the flow samples, so the
         workers check while this process samples. A probe of PROBE_SIZE uniform candidates
-        is checked first (the whole need, over the workers, where the image field predicts
-        at least PROBE_SKIP_PREDICTED of the set free): at PROBE_ALL_FREE or more free, the closed-form pool stays uniform
-        and the flow is not run for that target (a prior has nothing to save). Otherwise the
+        is checked first (:meth:`_probe`; where at least PROBE_ALL_FREE of them are free its
+        checks go on to the whole need, in the same task): at PROBE_ALL_FREE or more free, the
+        closed-form pool stays uniform and the flow is not run for that target (a prior has
+        nothing to save). Otherwise the
         closed-form pool is guided (:meth:`_guided_cells`) and, after each chunk, its cells
         are re-weighted by what their exact checks found (:class:`CellPosterior`, the
         probe's checks included; chunks of at most ``cell_posterior.FIRST_CHUNK`` draws until
@@ -594,7 +586,6 @@ class Engine:
         # Per target: what the exact checks showed of each cell, re-weighting the closed-form
         # pool's next draws (viik.cell_posterior).
         posterior: dict[int, CellPosterior] = {}
-        predicted: dict[int, np.ndarray | None] = {}     # per target, the field's per-cell free chance
 
         def pool_cells(i: int) -> tuple | None:
             return posterior[i].cells() if i in posterior else (guided.get(i) or plain.get(i))
@@ -642,7 +633,7 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, predicted, distinct, expired):
+                                     probe_counts, plain, posterior, distinct, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -660,8 +651,7 @@ class Engine:
                         break
                     if probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
-                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin,
-                                                       field_free=predicted.get(i))
+                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin)
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                             if i in posterior:
@@ -901,16 +891,9 @@ class Engine:
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
-#: The probe is the whole need (PROBE_SKIP_SLACK times it, over the workers) where the image
-#: field predicts at least this share of the solution set free of the environment and the
-#: checks' cheap exact stages prove the same share self-free (the field cannot see
-#: self-collision: one env-1 target predicted 99 % env-free, and env-free, was 49 %
-#: self-free). On 300 targets (TCP poses of free configurations in env-1, env-3, env-5 and two
-#: unseen workcells, shipped model, scratch study 2026-12-14) the field alone called 85 free:
-#: 82 of them >= 90 % free, none below 85 % (a wrong call costs one uniform chunk, whose free
-#: goals are kept).
-PROBE_SKIP_PREDICTED = 0.98
-PROBE_SKIP_SLACK = 1.05
+#: The probe's draws per goal still needed (beyond PROBE_SIZE): enough for the whole need at
+#: about 77 % free. Only the checks it makes cost (they stop once the need is met).
+PROBE_DRAW_SLACK = 1.3
 #: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
 MIN_PREFETCH = 64
 #: The flow's share of the first round's need where the probe found the set not all free (it

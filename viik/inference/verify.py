@@ -17,7 +17,7 @@ import numpy as np
 from viik.collision import CollisionChecker
 from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot
-from viik.scenes import Mesh, Scene, scene_hash
+from viik.scenes import Mesh, Scene, scene_cache_key
 
 __all__ = ["Verification", "verify_configurations", "checker_for", "checker_lock"]
 
@@ -46,8 +46,8 @@ def _weight(scene: Scene | None) -> int:
 
 def checker_for(scene: Scene | None, robot: Robot = PANDA, scene_key: str | None = None) -> CollisionChecker:
     """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds).
-    ``scene_key``: the scene's :func:`viik.scenes.scene_hash`, where the caller has it."""
-    key = (scene_key or (scene_hash(scene) if scene is not None else "none"), id(robot))
+    ``scene_key``: the scene's :func:`viik.scenes.scene_cache_key`, where the caller has it."""
+    key = (scene_key or (scene_cache_key(scene) if scene is not None else "none"), id(robot))
     with _cache_guard:
         hit = _cache.get(key)
         if hit is not None:
