@@ -215,39 +215,39 @@ def test_a_dead_worker_is_replaced_and_an_error_in_a_worker_is_raised_here():
         pool.close()
 
 
-def test_staged_checks_stop_at_the_need_and_equal_a_prefix_of_the_full_batch():
-    """With ``want`` the checks stop once that many are free, and what comes back is exactly
-    the free ones among the first ``checked`` draws of the same seed's full batch (the same
-    draws, checked in stages); with ``stop_below`` they stop after the first stage where it
-    was less free than that. Over the workers each part checks to its share of ``want``."""
+def test_staged_checks_stop_at_the_need():
+    """With ``want`` the draws and checks stop once that many are free (every one exact and
+    free, the per-cell counts those of what was checked, stages after the first where it fell
+    short); over the workers each part checks to its share of ``want``."""
     from viik.analytic_ik import sweep_cells
     from viik.collision import free_configurations
     from viik.inference.check_pool import uniform_batch
 
     scene = load_scene("env-5")
     checker = CollisionChecker(scene)
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
-    first, last, branch = sweep_cells(T)
-    cells = (first, last, branch, (last - first + 1).astype(float))
-    full = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells)
-    rate = len(full.q) / full.checked
-    assert 0.1 < rate < 0.95
+    for T in PANDA.tcp_transform(free_configurations(scene, 30, 5)):   # a target 30-80 % free
+        first, last, branch = sweep_cells(T)
+        cells = (first, last, branch, (last - first + 1).astype(float))
+        full = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells)
+        rate = len(full.q) / full.checked
+        if 0.3 < rate < 0.8:
+            break
+    assert 0.3 < rate < 0.8 and full.checked == 800
     want = int(0.4 * len(full.q))
-    staged = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells, want=want, first=64)
+    staged = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells, want=want)
     assert want <= len(staged.q) and staged.checked < full.checked
+    assert staged.checked > int(1.1 * want) + 8, "the first stage fell short: later stages drew the rest"
     assert staged.cell_checked.sum() == staged.checked and staged.cell_free.sum() == len(staged.q)
-    # the same draws: the staged batch's free ones are the full batch's free ones, in order, up to a point
-    assert np.array_equal(staged.q, full.q[:len(staged.q)])
-    stopped = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells, want=want, first=64,
-                            stop_below=min(1.0, rate + 0.3))
-    assert stopped.checked == 64 and len(stopped.q) < want
-    carried_on = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells, want=want, first=64,
-                               stop_below=rate / 3)
-    assert carried_on.checked == staged.checked
+    labels = checker.check(staged.q)
+    assert not labels.self_collision.any() and not labels.env_collision.any()
+    assert np.abs(PANDA.tcp_transform(staged.q) - T).max() < 1e-6
+    short = uniform_batch(checker, PANDA, T, 100, 3, 0.0, None, cells, want=10 * len(full.q))
+    assert short.checked == 100, "a need the draws cannot meet checks every draw"
     pool = CheckPool(processes=2)
     try:
-        parts = pool.submit_uniform(T, 800, scene, PANDA, seed=3, cells=cells, want=want, first=64).result()
+        parts = pool.submit_uniform(T, 800, scene, PANDA, seed=3, cells=cells, want=want).result()
     finally:
         pool.close()
     assert want <= len(parts.q) and parts.checked < 800
-    assert not checker.check(parts.q).self_collision.any() and not checker.check(parts.q).env_collision.any()
+    labels = checker.check(parts.q)
+    assert not labels.self_collision.any() and not labels.env_collision.any()

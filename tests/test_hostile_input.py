@@ -370,11 +370,11 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
     assert len(np.unique(res.configurations, axis=0)) == len(res.configurations) == 200
 
 
-def test_map_mode_probe_is_one_task_where_the_set_is_nearly_free_and_stops_early_where_not(engine, monkeypatch):
-    """The probe's checks go on to the whole need in the same task only where its first
-    PROBE_SIZE checks are at least PROBE_ALL_FREE free: a nearly free target is done in one
-    task; a partly free one stops after PROBE_SIZE checks (then guided draws take over), and
-    both return every goal exact and verified free."""
+def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
+    """Closed-form tasks are checked only until their need is met: a nearly free target's 10
+    goals cost one probe of about 19 checks, not 64; 300 goals cost the probe and one chunk
+    (drawn generously, checked to the need: no third task); a partly free target still gets
+    every goal exact and verified free."""
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker, free_configurations
     from viik.robot import PANDA
@@ -392,22 +392,21 @@ def test_map_mode_probe_is_one_task_where_the_set_is_nearly_free_and_stops_early
 
     def spy(self, code, T, m, *args, **kwargs):
         pending = real(self, code, T, m, *args, **kwargs)
-        tasks.append((m, pending.result().checked, kwargs.get("stop_below", 0.0)))
+        tasks.append((m, pending.result().checked, kwargs.get("want")))
         return pending
 
     monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-    for T, nearly_free in ((free_T, True), (partly_T, False)):
+    for T, n in ((free_T, 10), (free_T, 300), (partly_T, 300)):
         tasks.clear()
-        [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
-        assert res.status == "ok" and res.found == 300 and res.valid.all()
+        [res], _ = engine.solve(code, [T], n, True, True, scene, 0, collision_free_only=True)
+        assert res.status == "ok" and res.found == n and res.valid.all()
         labels = checker.check(res.configurations)
         assert not labels.self_collision.any() and not labels.env_collision.any()
         assert res.position_error_m.max() <= 1e-3
-        m, checked, stop_below = tasks[0]
-        assert stop_below == engine_module.PROBE_ALL_FREE and m > 300
-        if nearly_free:
-            assert len(tasks) == 1 and 300 <= checked < m, tasks
-        else:
-            assert checked == engine_module.PROBE_SIZE and len(tasks) > 1, tasks
+        assert all(want is not None for _, _, want in tasks)
+        if T is free_T and n == 10:
+            assert len(tasks) == 1 and tasks[0][1] < engine_module.PROBE_SIZE, tasks
+        elif T is free_T:
+            assert len(tasks) == 2 and tasks[1][1] < tasks[1][0], tasks
 

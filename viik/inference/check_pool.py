@@ -198,7 +198,8 @@ def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:
 class UniformBatch:
     """Map mode's no-learning candidates for one target, after the exact checks: the free ones
     (``q`` (k, dof)), their predicted scores (whole robot, arm; None without a field), pose
-    errors, and how many were checked."""
+    errors, and how many were checked and drawn (drawn >= checked: draws outside a joint-limit
+    margin are not checked)."""
 
     q: np.ndarray
     env_score: np.ndarray | None
@@ -209,13 +210,14 @@ class UniformBatch:
     #: Drawn from cells: per cell, how many were checked and how many of them were free.
     cell_checked: np.ndarray | None = None
     cell_free: np.ndarray | None = None
+    drawn: int = 0
 
     def select(self, rows: np.ndarray) -> UniformBatch:
         """The batch with only the free solutions ``rows``; what was checked is unchanged."""
         def pick(values):
             return None if values is None else values[rows]
         return UniformBatch(self.q[rows], pick(self.env_score), pick(self.arm_env_score), self.position_error_m[rows],
-                            self.angular_error_rad[rows], self.checked, self.cell_checked, self.cell_free)
+                            self.angular_error_rad[rows], self.checked, self.cell_checked, self.cell_free, self.drawn)
 
     @staticmethod
     def concat(parts: list[UniformBatch]) -> UniformBatch:
@@ -228,12 +230,11 @@ class UniformBatch:
             return None if any(v is None for v in values) else np.sum(values, axis=0)
         return UniformBatch(cat("q"), cat("env_score"), cat("arm_env_score"), cat("position_error_m"),
                             cat("angular_error_rad"), sum(p.checked for p in parts), total("cell_checked"),
-                            total("cell_free"))
+                            total("cell_free"), sum(p.drawn for p in parts))
 
 
 def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
-                  scorer: FieldScorer | None, cells: tuple | None = None, want: int | None = None,
-                  first: int = 0, stop_below: float = 0.0) -> UniformBatch:
+                  scorer: FieldScorer | None, cells: tuple | None = None, want: int | None = None) -> UniformBatch:
     """m exact solutions of T drawn uniformly over its solution set (the robot's
     ``uniform_solutions``, else uniform seeds projected by its closed form) or, with
     ``cells`` (first, last, branch, weight; :func:`viik.analytic_ik.sweep_cells`), from those
@@ -242,15 +243,11 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     mode's closed-form pool. Drawn from cells, the batch also counts per cell the draws
     checked and found free (what :class:`viik.cell_posterior.CellPosterior` learns from).
 
-    ``want``: the checks stop once that many are free (drawing is cheap, checking is not: a
-    caller draws generously and pays only for the checks it needs, with no second round trip
-    where the free rate is a little lower than it guessed). They run in stages: about 1.1
-    ``want`` draws first, then each next stage sized to the shortfall at the rate seen so far,
-    ``1.1 (want - free) / rate + 8``, the stages meeting at ``first`` checks where that is set.
-    ``stop_below``: at ``first`` checks, stop where fewer than that share were free (map mode's
-    probe: a set that is not nearly all free is better drawn from guided cells than checked
-    uniformly to the end; past it, at the rate it showed, checking on costs less than guiding
-    would). A need met before ``first`` checks ends them there.
+    ``want``: the draws and checks stop once that many are free (a caller asks for up to m
+    and pays only for the draws and checks it needs, with no second round trip where the free
+    rate is a little lower than it guessed). Drawn and checked in stages: about 1.1 ``want``
+    first, then each next stage sized to the shortfall at the rate seen so far,
+    ``1.1 (want - free) / rate + 8``.
 
     Example:
         >>> from viik.collision import CollisionChecker
@@ -262,56 +259,64 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     """
     rng = np.random.default_rng(seed)
     sampler = robot.uniform_solutions()
-    cell = None
-    if cells is not None:
-        from viik.analytic_ik import cell_solutions
-
-        q, cell = cell_solutions(T, m, rng, *cells, return_cells=True)
-    elif sampler is not None:
-        q = sampler(T, m, rng)
-    else:
-        seeds = rng.uniform(robot.lower, robot.upper, (m, robot.dof))
-        q, found = robot.closed_form()(T, seeds)
-        q = q[found]
-    if margin > 0:
-        inside = ((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)
-        q, cell = q[inside], None if cell is None else cell[inside]
     n_links = len(robot.link_names)
-    frames = robot.frames(q)                  # once: for the checks, the pose errors and the scores
-    free = np.zeros(len(q), bool)
-    checked = 0
-    size = len(q) if want is None else int(1.1 * want) + 8
-    tested = not first
-    if not tested:
-        size = min(size, first)
-    while checked < len(q):
-        stop = min(len(q), checked + max(size, 1))
-        free[checked:stop] = checker.free(q[checked:stop], transforms=frames[checked:stop, :n_links])
-        checked = stop
-        have = int(free[:checked].sum())
-        if want is None or have >= want:
+
+    def draw(k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        # k more candidates (fewer outside the margin), drawn only when a stage checks them.
+        cell = None
+        if cells is not None:
+            from viik.analytic_ik import cell_solutions
+
+            q, cell = cell_solutions(T, k, rng, *cells, return_cells=True)
+        elif sampler is not None:
+            q = sampler(T, k, rng)
+        else:
+            seeds = rng.uniform(robot.lower, robot.upper, (k, robot.dof))
+            q, found = robot.closed_form()(T, seeds)
+            q = q[found]
+        if margin > 0:
+            inside = ((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)
+            q, cell = q[inside], None if cell is None else cell[inside]
+        return q, cell
+
+    free_q, free_frames, drawn_cells, drawn_free = [], [], [], []
+    drawn = checked = have = 0
+    size = m if want is None else int(1.1 * want) + 8
+    while drawn < m:
+        k = min(max(size, 1), m - drawn)
+        q, cell = draw(k)
+        drawn += k
+        if len(q):
+            frames = robot.frames(q)      # once: for the checks, the pose errors and the scores
+            free = checker.free(q, transforms=frames[:, :n_links])
+            free_q.append(q[free])
+            free_frames.append(frames[free])
+            checked += len(q)
+            have += int(free.sum())
+            if cell is not None:
+                drawn_cells.append(cell)
+                drawn_free.append(free)
+        if want is None:
+            continue      # one stage of all m
+        if have >= want:
             break
-        rate = have / checked
-        if not tested and checked >= first:
-            tested = True
-            if stop_below > 0 and rate < stop_below:
-                break
-        size = int(1.1 * (want - have) / max(rate, 0.05)) + 8
-        if not tested:
-            size = min(size, first - checked)   # the rate test comes at ``first`` checks
+        size = int(1.1 * (want - have) / max(have / max(checked, 1), 0.05)) + 8
+    q = np.concatenate(free_q) if free_q else np.zeros((0, robot.dof))
+    frames = np.concatenate(free_frames) if free_frames else np.zeros((0, n_links + 1, 4, 4))
     cell_checked = cell_free = None
-    if cell is not None:
+    if cells is not None:
         n_cells = len(cells[0])
-        cell_checked = np.bincount(cell[:checked], minlength=n_cells)
-        cell_free = np.bincount(cell[:checked][free[:checked]], minlength=n_cells)
-    q, frames = q[free], frames[free]
+        cell = np.concatenate(drawn_cells) if drawn_cells else np.zeros(0, int)
+        free = np.concatenate(drawn_free) if drawn_free else np.zeros(0, bool)
+        cell_checked = np.bincount(cell, minlength=n_cells)
+        cell_free = np.bincount(cell[free], minlength=n_cells)
     pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
     env = arm = None
     if scorer is not None:
         # All are solutions of T: the links rigid with the TCP are scored once.
         env, arm = scorer.scores_at_one_pose(frames[:, :n_links], robot.tcp_rigid_links) if len(q) else \
             (np.zeros(0), np.zeros(0))
-    return UniformBatch(q, env, arm, pos, ang, checked, cell_checked, cell_free)
+    return UniformBatch(q, env, arm, pos, ang, checked, cell_checked, cell_free, drawn)
 
 
 _scorers: OrderedDict = OrderedDict()
@@ -320,7 +325,7 @@ _WORKER_SCORERS = 8
 
 def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
                     margin: float, scorer: FieldScorer | str | None, cells: tuple | None,
-                    stages: tuple = (None, 0, 0.0)) -> UniformBatch | None:
+                    want: int | None = None) -> UniformBatch | None:
     """:func:`uniform_batch` in a worker. ``scorer`` is a FieldScorer (kept by its token) or the
     token of one sent before; None back when this worker has not kept it (the caller resends)."""
     if isinstance(scorer, str):
@@ -334,7 +339,7 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
             _scorers.popitem(last=False)
     robot = robot_by_name(robot_name)
     return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells,
-                         *stages)
+                         want)
 
 
 class _Task:
@@ -537,15 +542,15 @@ class CheckPool:
 
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,
-                       scorer: FieldScorer | None = None, cells: tuple | None = None, want: int | None = None,
-                       first: int = 0, stop_below: float = 0.0) -> _Pending:
+                       scorer: FieldScorer | None = None, cells: tuple | None = None,
+                       want: int | None = None) -> _Pending:
         """Start :func:`uniform_batch` for m draws (split over the workers from
         :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``, with its share of
-        ``want`` and ``first``); ``.result()`` is the :class:`UniformBatch` of them all."""
+        ``want``); ``.result()`` is the :class:`UniformBatch` of them all."""
         T = np.asarray(T, float)
         if self.processes <= 1 or m < MIN_POOL_UNIFORM or not _known(robot):
             return _Pending(done=self._here(scene, robot, lambda checker: uniform_batch(
-                checker, robot, T, m, seed, margin, scorer, cells, want, first, stop_below)))
+                checker, robot, T, m, seed, margin, scorer, cells, want)))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
 
@@ -554,8 +559,7 @@ class CheckPool:
 
         def args(p: int, full: bool = False) -> tuple:
             return (robot.name, key, scene_json, T, sizes[p], seed + p, margin,
-                    scorer if full else self._scorer_arg(scorer), cells,
-                    (share(want, p), share(first, p) or 0, stop_below))
+                    scorer if full else self._scorer_arg(scorer), cells, share(want, p))
 
         def retry(p: int) -> tuple[_Worker, _Task]:
             worker = self._pool()[p % self.processes]

@@ -358,15 +358,14 @@ class Engine:
         return part
 
     def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene | PreparedScene, rng, margin: float,
-                 timings: dict, cells: tuple | None = None, want: int | None = None, first: int = 0,
-                 stop_below: float = 0.0):
+                 timings: dict, cells: tuple | None = None, want: int | None = None):
         """Start one closed-form pool task (drawn, checked and scored in the workers): uniform,
         or from :meth:`_guided_cells` when given; checked until ``want`` are free
         (:func:`viik.inference.check_pool.uniform_batch`)."""
         seed = int(rng.integers(2**62))
         t0 = time.perf_counter()
         pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code), cells,
-                                             want, first, stop_below)
+                                             want)
         timings["verify"] += time.perf_counter() - t0
         return pending
 
@@ -402,15 +401,9 @@ class Engine:
         if field and field_free is not None:
             weight *= field_free + GUIDE_FLOOR
         if self_screen:
-            # The centres the checks' cheap exact stages prove self-free (most free ones) need no
-            # narrow phase; the rest are checked exactly, over the workers from 64 centres on: the
-            # cells of a target with a guided pool are often near self-contact, where one exact
-            # check takes 50-100 us.
-            self_free = self._self_free_proven(centre)
-            doubt = np.flatnonzero(~self_free)
-            if len(doubt):
-                self_free[doubt] = self.checks.submit_free(centre[doubt], None, env=False, robot=self.robot,
-                                                           min_batch=64).result()
+            # Over the workers from 64 centres on: the cells of a target with a guided pool are
+            # often near self-contact, where one exact check takes 50-100 us.
+            self_free = self.checks.submit_free(centre, None, env=False, robot=self.robot, min_batch=64).result()
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
@@ -427,16 +420,6 @@ class Engine:
         _, solutions, _ = feasible_q7(T)
         _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
-
-    def _self_free_proven(self, q: np.ndarray) -> np.ndarray:
-        """Per configuration, whether it is proven free of self-collision by the exact checks'
-        cheap stages (:meth:`CollisionChecker.self_free_proven`, this process; never wrong,
-        False where unsure)."""
-        from viik.inference.verify import checker_for, checker_lock
-
-        checker = checker_for(None, self.robot)
-        with checker_lock(checker):
-            return checker.self_free_proven(q)
 
     def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
@@ -457,17 +440,12 @@ class Engine:
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
                plain: dict, posterior: dict, distinct, expired=None) -> list[int]:
-        """Map mode's first look at each new target: uniform candidates, checked exactly and the
-        free ones scored, in one task (:func:`viik.inference.check_pool.uniform_batch`): at
-        PROBE_SIZE checked (sooner where the need is met before), where fewer than
-        PROBE_ALL_FREE of them are free, the checks stop there (the probe: its free rate says
-        whether the flow is worth running, and its per-cell results start the target's
-        :class:`CellPosterior` in ``posterior``);
-        otherwise they go on until the whole need is free, from draws enough for about 77 %
-        free (drawing is cheap, only the checks made cost): where the set is nearly all free,
-        one round trip does it all. The free ones are kept. Returns the targets whose sweep
-        has no feasible point inside the joint-limit margin: nothing can be found for them.
-        ``expired()`` true stops before the next target's probe."""
+        """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
+        exactly and the free ones scored (fewer where a small need is met first); their free rate
+        says whether the flow is worth running, and the free ones are kept; its per-cell results
+        start the target's :class:`CellPosterior` (``posterior``). Returns the targets whose
+        sweep has no feasible point inside the joint-limit margin: nothing can be found for
+        them. ``expired()`` true stops before the next target's probe."""
         for i in probe:
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
             # that no worker repeats the sweep.
@@ -477,10 +455,10 @@ class Engine:
         for i in probe:
             if expired is not None and expired():
                 break
-            need = n - have[i]
-            size = int(min(10000, PROBE_SIZE + PROBE_DRAW_SLACK * need))
-            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i],
-                                             want=need, first=PROBE_SIZE, stop_below=PROBE_ALL_FREE), timings)
+            # In this process (measured: on hard targets the 64 checks here cost less than a round
+            # trip to the workers), ending early where a small need is met.
+            batch = self._wait(self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings, plain[i],
+                                             want=n - have[i]), timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
@@ -526,10 +504,10 @@ class Engine:
         ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
         time as the checks ask for them; one chunk starts before the flow samples, so the
         workers check while this process samples. A probe of PROBE_SIZE uniform candidates
-        is checked first (:meth:`_probe`; where at least PROBE_ALL_FREE of them are free its
-        checks go on to the whole need, in the same task): at PROBE_ALL_FREE or more free, the
-        closed-form pool stays uniform and the flow is not run for that target (a prior has
-        nothing to save). Otherwise the
+        is checked first (:meth:`_probe`): at PROBE_ALL_FREE or more free, the closed-form pool
+        stays uniform and the flow is not run for that target (a prior has nothing to save);
+        closed-form chunks are drawn generously and checked only until the need is met
+        (:func:`viik.inference.check_pool.uniform_batch`). Otherwise the
         closed-form pool is guided (:meth:`_guided_cells`) and, after each chunk, its cells
         are re-weighted by what their exact checks found (:class:`CellPosterior`, the
         probe's checks included; chunks of at most ``cell_posterior.FIRST_CHUNK`` draws until
@@ -777,7 +755,7 @@ class Engine:
                         arm_free[i][1] += len(batch.q)
                         batch = distinct(i, batch)
                         uniform_kept.append(batch)
-                        uniform_drawn += m
+                        uniform_drawn += batch.drawn
                         n_uniform += len(batch.q)
                         checked += batch.checked
                         arm_checked[i][1] += batch.checked
@@ -822,17 +800,20 @@ class Engine:
                             # Closed-form draws: bounded by UNIFORM_CHUNK, not ROW_CHUNK (no flow rows),
                             # so a pool measured poor needs fewer round trips (measured: 5 % less time
                             # summed over the 15 hard targets than at 2048, an A/B in one process).
-                            m = min(budget, UNIFORM_CHUNK, size)
+                            # Drawn generously (CHUNK_DRAW_SLACK) and checked only until the need is
+                            # met (staged checks in the workers): a rate a little lower than the one
+                            # measured so far costs no further round trip.
+                            m = min(budget, UNIFORM_CHUNK, int(CHUNK_DRAW_SLACK * size))
                             if guided.get(i) is not None and i in posterior:
                                 m = posterior[i].chunk(m)   # small first chunks: the re-weighting starts sooner
-                            budget -= m
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                             pool_cells(i)), timings)
+                                                             pool_cells(i), want=need), timings)
+                            budget -= max(batch.drawn, 1)
                             learn(i, batch)
                             n_checked, n_free = batch.checked, len(batch.q)
                             batch = distinct(i, batch)
                             uniform_kept.append(batch)
-                            uniform_drawn += m
+                            uniform_drawn += batch.drawn      # what the need took of the m asked for
                             n_uniform += len(batch.q)
                         checked += n_checked
                         arm_checked[i][k] += n_checked
@@ -891,9 +872,10 @@ class Engine:
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
-#: The probe's draws per goal still needed (beyond PROBE_SIZE): enough for the whole need at
-#: about 77 % free. Only the checks it makes cost (they stop once the need is met).
-PROBE_DRAW_SLACK = 1.3
+#: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
+#: checks stop once the need is met, so the slack costs only where the rate was lower than
+#: measured, and then saves a round trip.
+CHUNK_DRAW_SLACK = 1.25
 #: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
 MIN_PREFETCH = 64
 #: The flow's share of the first round's need where the probe found the set not all free (it
