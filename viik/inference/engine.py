@@ -401,9 +401,14 @@ class Engine:
         if field and field_free is not None:
             weight *= field_free + GUIDE_FLOOR
         if self_screen:
-            # Over the workers from 64 centres on: the cells of a target with a guided pool are
-            # often near self-contact, where one exact check takes 50-100 us.
-            self_free = self.checks.submit_free(centre, None, env=False, robot=self.robot, min_batch=64).result()
+            # The centres the checks' cheap exact stages prove self-free (about 2 us each, here)
+            # need no more; the rest are near self-contact, where one exact check takes 50-100 us:
+            # over the workers, however few.
+            self_free = self._self_free_proven(centre)
+            doubt = np.flatnonzero(~self_free)
+            if len(doubt):
+                self_free[doubt] = self.checks.submit_free(centre[doubt], None, env=False, robot=self.robot,
+                                                           min_batch=2).result()
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
@@ -420,6 +425,16 @@ class Engine:
         _, solutions, _ = feasible_q7(T)
         _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
+
+    def _self_free_proven(self, q: np.ndarray) -> np.ndarray:
+        """Per configuration, whether the exact checks' cheap stages prove it free of
+        self-collision (:meth:`CollisionChecker.self_free_proven`, this process; never wrong,
+        False where unsure)."""
+        from viik.inference.verify import checker_for, checker_lock
+
+        checker = checker_for(None, self.robot)
+        with checker_lock(checker):
+            return checker.self_free_proven(q)
 
     def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
         """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
