@@ -372,8 +372,8 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
 
 def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
     """Closed-form tasks are checked only until their need is met: a nearly free target's 10
-    goals cost one probe of about 19 checks, not 64; 300 goals cost the probe and one chunk
-    (drawn generously, checked to the need: no third task); a partly free target still gets
+    goals cost one probe of about 19 checks, not 64; 300 goals cost at most the probe and one
+    chunk (drawn generously, checked to the need: no third task); a partly free target still gets
     every goal exact and verified free."""
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker, free_configurations
@@ -408,5 +408,38 @@ def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
         if T is free_T and n == 10:
             assert len(tasks) == 1 and tasks[0][1] < engine_module.PROBE_SIZE, tasks
         elif T is free_T:
-            assert len(tasks) == 2 and tasks[1][1] < tasks[1][0], tasks
+            # the probe and one chunk (or, where the field calls the set free, one task)
+            assert len(tasks) <= 2 and tasks[-1][1] < tasks[-1][0], tasks
 
+
+def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeypatch):
+    """A field that calls a partly free target all free makes the probe the whole need (one
+    task over the workers, drawn generously and checked until the need is met): that costs
+    checks, never goals. Every goal still comes back exact and verified free."""
+    import viik.inference.engine as engine_module
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.robot import PANDA
+
+    scene = load_scene("env-1")
+    checker = CollisionChecker(scene)
+    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):   # a target with colliding stretches
+        _, solutions, valid = engine_module.feasible_q7(T)
+        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
+            break
+    monkeypatch.setattr(engine_module.Engine, "_field_free", lambda self, code, T, cells: np.ones(len(cells[0])))
+    monkeypatch.setattr(engine_module.Engine, "_self_free_proven", lambda self, q: np.ones(len(q), bool))
+    sizes = []
+    real = engine_module.Engine._uniform
+
+    def spy(self, code, T, m, *args, **kwargs):
+        sizes.append(m)
+        return real(self, code, T, m, *args, **kwargs)
+
+    monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+    assert sizes[0] == int(engine_module.CHUNK_DRAW_SLACK * engine_module.PROBE_SKIP_SLACK * 300 + 16)
+    assert res.status == "ok" and res.found == 300 and res.valid.all()
+    labels = checker.check(res.configurations)
+    assert not labels.self_collision.any() and not labels.env_collision.any()
+    assert res.position_error_m.max() <= 1e-3

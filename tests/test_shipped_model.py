@@ -175,3 +175,36 @@ def _partly_free_targets(scene, checker, candidates: int) -> list:
             break
     assert len(targets) >= 4
     return targets
+
+
+def test_shipped_field_skips_the_probe_only_where_the_set_is_nearly_free(shipped, codes):
+    """Map mode skips its probe where the image field predicts a target's solution set at
+    least PROBE_SKIP_PREDICTED free of the environment (and the cheap exact stages prove it
+    self-free). With env-1's own images that call is right: every target it is made for is
+    at least 80 % free by FCL and no 10-50 %-free target is called free. With the table-only
+    images' field (nothing predicted), hard targets are called free: the call depends on the
+    images."""
+    from viik.analytic_ik import feasible_q7
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.inference.engine import PROBE_SKIP_PREDICTED
+    from viik.robot import PANDA
+
+    code, scenes = codes
+    env1 = scenes["env-1"]
+    checker = CollisionChecker(env1)
+
+    def predicted(image, T):
+        cells = shipped._uniform_cells(T)
+        return shipped.predicted_free_share(T, cells, shipped._field_free(code[image], T, cells))
+
+    def free_share(T):
+        _, solutions, valid = feasible_q7(T)
+        return float(checker.free(solutions[valid][::3]).mean())
+
+    random_targets = PANDA.tcp_transform(free_configurations(env1, 40, 11))
+    called = [T for T in random_targets if predicted("env-1", T) >= PROBE_SKIP_PREDICTED]
+    assert len(called) >= 3, len(called)
+    assert min(free_share(T) for T in called) >= 0.8
+    hard = _partly_free_targets(env1, checker, 300)
+    assert max(predicted("env-1", T) for T in hard) < PROBE_SKIP_PREDICTED
+    assert max(predicted("blank", T) for T in hard) >= PROBE_SKIP_PREDICTED

@@ -426,6 +426,23 @@ class Engine:
         _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
+    def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
+        """The share of a target's solution set predicted free before any map is used: the
+        cells' widths w, the image field's per-cell env prediction f (:meth:`_field_free`) and
+        whether the cell's centre is proven self-free by the checks' cheap exact stages s
+        (the field cannot see self-collision), sum(w f s) / sum(w); 0 without a field. The
+        self proof runs only where sum(w f) / sum(w) already reaches PROBE_SKIP_PREDICTED."""
+        if field_free is None:
+            return 0.0
+        width = cells[3]
+        share = float((width * field_free).sum() / width.sum())
+        if share < PROBE_SKIP_PREDICTED:
+            return share
+        first, last, branch = cells[:3]
+        _, solutions, _ = feasible_q7(T)
+        proven = self._self_free_proven(solutions[(first + last) // 2, branch])
+        return float((width * field_free * proven).sum() / width.sum())
+
     def _self_free_proven(self, q: np.ndarray) -> np.ndarray:
         """Per configuration, whether the exact checks' cheap stages prove it free of
         self-collision (:meth:`CollisionChecker.self_free_proven`, this process; never wrong,
@@ -454,11 +471,17 @@ class Engine:
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int,
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
-               plain: dict, posterior: dict, distinct, expired=None) -> list[int]:
+               plain: dict, posterior: dict, predicted: dict, distinct, expired=None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
-        start the target's :class:`CellPosterior` (``posterior``). Returns the targets whose
+        start the target's :class:`CellPosterior` (``posterior``). Where more than PROBE_SIZE
+        goals are needed and the image field predicts the target's solution set all but free
+        (at least PROBE_SKIP_PREDICTED of it, width-weighted over its cells, the cell centres
+        proven self-free; ``predicted`` keeps the per-cell predictions for the guided pool),
+        the probe is the whole need instead, drawn generously over the workers and checked only
+        until the need is met: one round trip where the probe and the first chunk would take
+        two, its rate serving as the probe's. Returns the targets whose
         sweep has no feasible point inside the joint-limit margin: nothing can be found for
         them. ``expired()`` true stops before the next target's probe."""
         for i in probe:
@@ -472,8 +495,15 @@ class Engine:
                 break
             # In this process (measured: on hard targets the 64 checks here cost less than a round
             # trip to the workers), ending early where a small need is met.
-            batch = self._wait(self._uniform(code, targets[i], PROBE_SIZE, scene, rng, margin, timings, plain[i],
-                                             want=n - have[i]), timings)
+            need, size = n - have[i], PROBE_SIZE
+            if plain[i] is not None and need > PROBE_SIZE:
+                t0 = time.perf_counter()
+                predicted[i] = self._field_free(code, targets[i], plain[i])
+                timings["score"] += time.perf_counter() - t0
+                if self.predicted_free_share(targets[i], plain[i], predicted[i]) >= PROBE_SKIP_PREDICTED:
+                    size = int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16))
+            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i],
+                                             want=need), timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
@@ -579,6 +609,7 @@ class Engine:
         # Per target: what the exact checks showed of each cell, re-weighting the closed-form
         # pool's next draws (viik.cell_posterior).
         posterior: dict[int, CellPosterior] = {}
+        predicted: dict[int, np.ndarray | None] = {}     # per target, the field's per-cell free chance
 
         def pool_cells(i: int) -> tuple | None:
             return posterior[i].cells() if i in posterior else (guided.get(i) or plain.get(i))
@@ -626,7 +657,7 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, distinct, expired):
+                                     probe_counts, plain, posterior, predicted, distinct, expired):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -644,7 +675,8 @@ class Engine:
                         break
                     if probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
-                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin)
+                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin,
+                                                       field_free=predicted.get(i))
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                             if i in posterior:
@@ -887,6 +919,16 @@ class Engine:
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
 PROBE_ALL_FREE = 0.9
+#: The probe is the whole need (PROBE_SKIP_SLACK times it, drawn CHUNK_DRAW_SLACK times
+#: generously, over the workers) where more than PROBE_SIZE goals are needed and the image
+#: field predicts at least this share of the solution set free of the environment and the
+#: checks' cheap exact stages prove the same share self-free (the field cannot see
+#: self-collision: one env-1 target predicted 99 % env-free, and env-free, was 49 %
+#: self-free). On 300 targets (TCP poses of free configurations in env-1, env-3, env-5 and two
+#: unseen workcells, shipped model, scratch study 2026-12-14) the field alone called 85 free:
+#: 82 of them >= 90 % free, none below 85 % (a wrong call costs checks, whose free goals are kept).
+PROBE_SKIP_PREDICTED = 0.98
+PROBE_SKIP_SLACK = 1.05
 #: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
 #: checks stop once the need is met, so the slack costs only where the rate was lower than
 #: measured, and then saves a round trip.
