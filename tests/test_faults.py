@@ -182,3 +182,29 @@ def test_served_connections_have_nagle_off():
         client.close()
     finally:
         listener.close()
+
+
+def test_headers_over_the_cap_are_refused_and_the_server_stays_up(tiny_model_dir):
+    """The served parser caps a request's headers at 64 KiB (README, VIIK_MAX_CONNECTIONS'
+    row): more is refused without a response body being built, and the next request is
+    served. (uvicorn picks httptools where it is installed, which has no such cap: the
+    server names h11.)"""
+    env = {"VIIK_MODEL_DIR": str(tiny_model_dir), "VIIK_THREADS": "1", "VIIK_API_KEY": None,
+           "VIIK_CHECK_PROCESSES": "1"}
+    with ServerProcess(env=env) as srv:
+        def get(header_bytes: int) -> bytes:
+            with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as c:
+                try:
+                    c.sendall(b"GET /v1/healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * header_bytes +
+                              b"\r\nConnection: close\r\n\r\n")
+                    reply = b""
+                    while chunk := c.recv(65536):
+                        reply += chunk
+                except (ConnectionResetError, BrokenPipeError):
+                    return b"connection reset"    # refused: the server closed it mid-request
+                return reply.split(b"\r\n", 1)[0]
+
+        assert b" 200 " in get(30_000)
+        refused = get(200_000)
+        assert b" 200 " not in refused, refused
+        assert b" 200 " in get(10)

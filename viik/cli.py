@@ -431,7 +431,10 @@ def cmd_serve(args) -> int:
           file=sys.stderr, flush=True)
     app = create_app(settings)
     # Bounded connections, idle keep-alive, header size and a drain on SIGTERM (README, Settings).
+    # h11 named, not left to uvicorn's choice: httptools, where installed, would be picked instead
+    # and has no header-size cap (a request with 200 KB of headers was served).
     config = uvicorn.Config(app, log_level=args.log_level if args.log_level != "info" else "warning", access_log=False,
+                            http="h11",
                             limit_concurrency=settings.max_connections,
                             timeout_keep_alive=max(1, round(settings.keep_alive_s)),
                             timeout_graceful_shutdown=max(1, round(settings.shutdown_timeout_s)),
