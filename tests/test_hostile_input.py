@@ -311,15 +311,11 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
     would need. Without (``ADAPTIVE_CELLS`` off), map mode sees the guided pool far less often
     free than the probe's uniform draws and goes back to them."""
     import viik.inference.engine as engine_module
-    from viik.collision import CollisionChecker, free_configurations
-    from viik.robot import PANDA
+    from viik.collision import CollisionChecker
 
     scene = load_scene("env-1")
     checker = CollisionChecker(scene)
-    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):   # a target with colliding stretches
-        _, solutions, valid = engine_module.feasible_q7(T)
-        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
-            break
+    T, solutions, valid = _target_with_colliding_stretches(scene, checker)
     real = engine_module.Engine._guided_cells
 
     def misleading(self, code, T, timings, **kwargs):
@@ -417,15 +413,11 @@ def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeyp
     task over the workers, drawn generously and checked until the need is met): that costs
     checks, never goals. Every goal still comes back exact and verified free."""
     import viik.inference.engine as engine_module
-    from viik.collision import CollisionChecker, free_configurations
-    from viik.robot import PANDA
+    from viik.collision import CollisionChecker
 
     scene = load_scene("env-1")
     checker = CollisionChecker(scene)
-    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):   # a target with colliding stretches
-        _, solutions, valid = engine_module.feasible_q7(T)
-        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
-            break
+    T, solutions, valid = _target_with_colliding_stretches(scene, checker)
     monkeypatch.setattr(engine_module.Engine, "_field_free", lambda self, code, T, cells: np.ones(len(cells[0])))
     monkeypatch.setattr(engine_module.Engine, "_self_free_proven", lambda self, q: np.ones(len(q), bool))
     sizes = []
@@ -443,3 +435,17 @@ def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeyp
     labels = checker.check(res.configurations)
     assert not labels.self_collision.any() and not labels.env_collision.any()
     assert res.position_error_m.max() <= 1e-3
+
+
+def _target_with_colliding_stretches(scene, checker):
+    """(T, sweep solutions, valid) of the first of ``scene``'s free-configuration TCP targets
+    (seed 4) whose solution set (every fifth sweep point) is 20-70 % free."""
+    from viik.analytic_ik import feasible_q7
+    from viik.collision import free_configurations
+    from viik.robot import PANDA
+
+    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):
+        _, solutions, valid = feasible_q7(T)
+        if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
+            return T, solutions, valid
+    raise AssertionError("no target with colliding stretches")
