@@ -47,7 +47,8 @@ def analytic_ik(T_tcp: np.ndarray, q7: np.ndarray, branch: np.ndarray | None = N
     The steps of the module docstring, per target in one compiled loop (numba: about 1.4 us
     per target and q7 on this project's machine, against 2.3 us as numpy expressions).
     ``branch`` (N,): only that branch of each row is solved (the others' mask is False and
-    their angles unset; the solved one's numbers are those of the full solve), for callers
+    their angles zero, as are those of every branch that does not exist at its q7; the solved
+    one's numbers are those of the full solve), for callers
     that draw (q7, branch) pairs: a quarter of the cost.
 
     Example:

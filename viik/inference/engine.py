@@ -394,8 +394,7 @@ class Engine:
         if cells is None:
             return None
         first, last, branch, weight = cells
-        _, solutions, _ = feasible_q7(T)
-        centre = solutions[(first + last) // 2, branch]
+        centre = _cell_centres(T, cells)
         if field and field_free is None:
             field_free = self._field_free(code, T, cells)
         if field and field_free is not None:
@@ -421,9 +420,7 @@ class Engine:
         scorer = self.scorer(code)
         if scorer is None:
             return None
-        first, last, branch = cells[:3]
-        _, solutions, _ = feasible_q7(T)
-        _, arm = scorer.scores(self.link_frames(solutions[(first + last) // 2, branch])[:, :self._n_links])
+        _, arm = scorer.scores(self.link_frames(_cell_centres(T, cells))[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
     def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
@@ -438,9 +435,7 @@ class Engine:
         share = float((width * field_free).sum() / width.sum())
         if share < PROBE_SKIP_PREDICTED:
             return share
-        first, last, branch = cells[:3]
-        _, solutions, _ = feasible_q7(T)
-        proven = self._self_free_proven(solutions[(first + last) // 2, branch])
+        proven = self._self_free_proven(_cell_centres(T, cells))
         return float((width * field_free * proven).sum() / width.sum())
 
     def _self_free_proven(self, q: np.ndarray) -> np.ndarray:
@@ -493,8 +488,8 @@ class Engine:
         for i in probe:
             if expired is not None and expired():
                 break
-            # In this process (measured: on hard targets the 64 checks here cost less than a round
-            # trip to the workers), ending early where a small need is met.
+            # PROBE_SIZE draws run in this process (measured: on hard targets those 64 checks here
+            # cost less than a round trip to the workers), ending early where a small need is met.
             need, size = n - have[i], PROBE_SIZE
             if plain[i] is not None and need > PROBE_SIZE:
                 t0 = time.perf_counter()
@@ -913,6 +908,14 @@ class Engine:
                 result = _order_by_seed(result, np.asarray(seed_configuration, float))
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
+
+
+def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
+    """(C, dof): each cell's centre configuration, the sweep point midway along it (cells of
+    :func:`viik.analytic_ik.sweep_cells`: first, last, branch, ...), from the target's cached sweep."""
+    first, last, branch = cells[:3]
+    _, solutions, _ = feasible_q7(T)
+    return solutions[(first + last) // 2, branch]
 
 
 #: Map mode's probe: uniform candidates checked first for each target, and the free rate among
