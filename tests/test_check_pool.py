@@ -154,6 +154,40 @@ def test_pinned_workers_each_run_on_their_own_cpu():
             assert all(c == allowed for c in seen.values()), seen
 
 
+def test_pinned_parts_go_to_the_worker_on_this_cpu_last(monkeypatch):
+    """With pinned workers, the part for the worker pinned to the sending thread's CPU is sent
+    after the others (a pipe write lets its reader take the writer's CPU at once), and the
+    results still come back in part order; unpinned, parts go out in order."""
+    import viik.inference.check_pool as check_pool
+    from viik.inference.check_pool import _current_cpu, _worker_affinity
+
+    if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("pinning two workers to different CPUs needs two")
+    assert _current_cpu() in os.sched_getaffinity(0), "sched_getcpu reads this thread's CPU"
+    for pin in (True, False):
+        pool = CheckPool(processes=2, pin=pin)
+        try:
+            workers = pool._pool()
+            sent = []
+            original = check_pool._Worker._send
+
+            def recording(self, task, original=original, sent=sent, workers=workers):
+                sent.append(workers.index(self))
+                return original(self, task)
+            monkeypatch.setattr(check_pool._Worker, "_send", recording)
+            for here in (0, 1):
+                sent.clear()
+                # The thread's CPU, as the pool sees it: that of worker `here` when pinned.
+                monkeypatch.setattr(check_pool, "_current_cpu", lambda here=here, workers=workers, pin=pin:
+                                    workers[here].cpu if pin else 0)
+                answers = pool.run_on_each(_worker_affinity)
+                assert [pid for pid, _ in answers] == [w.proc.pid for w in workers], "results in part order"
+                assert sent == ([1 - here, here] if pin else [0, 1]), (pin, here, sent)
+        finally:
+            monkeypatch.undo()
+            pool.close()
+
+
 def test_many_tasks_in_flight_from_many_threads_each_get_their_own_answer():
     """Threads that each start several batches before waiting for any (map mode's prefetch
     does) get each batch's own verdicts, equal to this process's, with no deadlock."""

@@ -141,6 +141,29 @@ def _worker_main(conn, cpu: int | None) -> None:
             conn.send(("error", RuntimeError(f"check worker could not send its result: {exc!r}")))
 
 
+def _load_sched_getcpu():
+    try:
+        import ctypes
+
+        function = ctypes.CDLL(None, use_errno=True).sched_getcpu
+    except (OSError, AttributeError):     # not glibc / not Linux: no ordering, nothing else changes
+        return None
+    function.restype = ctypes.c_int
+    function.argtypes = []
+    return function
+
+
+_SCHED_GETCPU = _load_sched_getcpu()
+
+
+def _current_cpu() -> int | None:
+    """The CPU this thread runs on now (glibc's ``sched_getcpu``, about 0.3 us), or None."""
+    if _SCHED_GETCPU is None:
+        return None
+    cpu = _SCHED_GETCPU()
+    return cpu if cpu >= 0 else None
+
+
 def _worker_affinity() -> tuple[int, list[int]]:
     """(pid, allowed CPUs) of the worker that runs it (tests)."""
     return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
@@ -371,6 +394,7 @@ class _Worker:
 
     def __init__(self, context, cpu: int | None) -> None:
         self._context, self._cpu = context, cpu
+        self.cpu = cpu
         self.lock = threading.Lock()
         self.busy: _Task | None = None
         self.waiting: deque[_Task] = deque()
@@ -498,10 +522,24 @@ class CheckPool:
             return self._workers
 
     def _start_parts(self, function, parts: list[tuple]) -> list[tuple[_Worker, _Task]]:
-        """Part p to worker p (a part and its retry, or a scorer's first tasks, meet the same one)."""
+        """Part p to worker p (a part and its retry, or a scorer's first tasks, meet the same one).
+
+        With pinned workers, the part of the worker pinned to this thread's CPU is sent last.
+        A pipe write wakes its reader as if the writer were about to sleep: a worker pinned to
+        the writer's CPU takes that CPU at once, and the writer, with the other worker's part
+        still to send, waits until the scheduler moves it (3-5 ms of a 1000-goal request's
+        12 on 4 of 5 env-1 targets, ``scratch`` timelines, 2026-12-14). Sent last, that part
+        wakes its worker when the writer has nothing left to do but wait for the results
+        (``Engine.solve`` in-process, 1000 goals, 8 hard targets a scene, alternated: summed
+        257 -> 242, 301 -> 298, 227 -> 210 ms on env-1, env-5 and an unseen workcell).
+        """
         workers = self._pool()
-        return [(workers[p % len(workers)], workers[p % len(workers)].submit(function, args))
-                for p, args in enumerate(parts)]
+        order = list(range(len(parts)))
+        here = _current_cpu() if self.pin and len(parts) > 1 else None
+        if here is not None:
+            order.sort(key=lambda p: workers[p % len(workers)].cpu == here)   # stable: the rest in order
+        started = {p: (workers[p % len(workers)], workers[p % len(workers)].submit(function, parts[p])) for p in order}
+        return [started[p] for p in range(len(parts))]
 
     def run_on_each(self, function, *args) -> list:
         """``function(*args)`` once in every worker (tests, warm-ups): their results, in worker order."""
