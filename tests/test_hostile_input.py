@@ -449,3 +449,69 @@ def _target_with_colliding_stretches(scene, checker):
         if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
             return T, solutions, valid
     raise AssertionError("no target with colliding stretches")
+
+
+def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not(tiny_model_dir, monkeypatch):
+    """Where the field predicts a target's set far from free, the guided pool's self screen
+    starts in one worker before the probe runs in this process. Its verdicts are those of
+    the screen run after the probe (the same cell weights); where the probe then finds the
+    set all free and no guided pool follows, the screen is still read, so that no worker is
+    left holding a result nobody reads (its next task would wait for that)."""
+    import viik.inference.engine as engine_module
+    from viik.collision import CollisionChecker
+    from viik.inference import Engine
+
+    scene = load_scene("env-1")
+    checker = CollisionChecker(scene)
+    T, _, _ = _target_with_colliding_stretches(scene, checker)
+    engine = Engine(tiny_model_dir, threads=1, cache_size=8, check_processes=2)
+    engine.warm_up()
+    # Nothing predicted free (the screen starts early) and no centre proven self-free by the
+    # cheap stages (every centre goes to the worker's exact check).
+    monkeypatch.setattr(engine_module.Engine, "_field_free", lambda self, code, T, cells: np.zeros(len(cells[0])))
+    monkeypatch.setattr(engine_module.Engine, "_self_free_proven", lambda self, q: np.zeros(len(q), bool))
+    started, guided = [], []
+    real_start, real_guided = engine_module.Engine._start_self_screen, engine_module.Engine._guided_cells
+
+    def start(self, centre, one_worker=False):
+        started.append(one_worker)
+        return real_start(self, centre, one_worker)
+
+    def guide(self, code, T, timings, **kwargs):
+        out = real_guided(self, code, T, timings, **kwargs)
+        guided.append((kwargs.get("screen") is not None, out))
+        return out
+
+    import viik.inference.check_pool as check_pool
+
+    queued = []
+    real_submit = check_pool._Worker.submit
+
+    def submit(self, function, args):
+        task = real_submit(self, function, args)
+        queued.append(self.busy is not task)      # behind a task whose result nobody read yet
+        return task
+
+    monkeypatch.setattr(engine_module.Engine, "_start_self_screen", start)
+    monkeypatch.setattr(engine_module.Engine, "_guided_cells", guide)
+    monkeypatch.setattr(check_pool._Worker, "submit", submit)
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    workers = engine.checks._pool()
+    for all_free in (False, True):
+        started.clear()
+        guided.clear()
+        queued.clear()
+        monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 0.0 if all_free else 1.01)
+        [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+        assert res.status == "ok" and res.found == 300 and res.valid.all()
+        labels = checker.check(res.configurations)
+        assert not labels.self_collision.any() and not labels.env_collision.any()
+        assert started[0] is True, started          # the early one, to one worker
+        assert all(w.busy is None and not w.waiting for w in workers), "every worker's result read"
+        assert queued and not any(queued), "every task went to its worker at once"
+        if all_free:
+            assert guided == [], "no guided pool where the probe finds the set all free"
+        else:
+            assert guided and guided[0][0], "the guided pool used the early screen"
+            later = real_guided(engine, code, T, {"score": 0.0}, field_free=np.zeros(len(guided[0][1][0])))
+            assert all(np.array_equal(a, b) for a, b in zip(guided[0][1], later)), "same weights as screened after"

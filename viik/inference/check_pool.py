@@ -567,16 +567,31 @@ class CheckPool:
         return _Pending(parts=self._start_parts(_worker_check, parts), env=env)
 
     def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA,
-                    min_batch: int = MIN_POOL_BATCH) -> _Pending:
+                    min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> _Pending:
         """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
         configuration's checks stop at its first contact). ``min_batch``: the smallest batch
-        sent to the workers (smaller for configurations known to be costly to check)."""
+        sent to the workers (smaller for configurations known to be costly to check).
+        ``one_worker``: all of it to one worker, with pinned workers one not on this thread's
+        CPU (:meth:`other_worker`), so that this thread can go on working meanwhile."""
         q = np.asarray(q, float)
-        if self.processes <= 1 or len(q) < max(min_batch, 2) or not _known(robot):
+        if self.processes <= 1 or len(q) < max(min_batch, 1 if one_worker else 2) or not _known(robot):
             return _Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
+        if one_worker:
+            worker = self._pool()[self.other_worker()]
+            return _Pending(parts=[(worker, worker.submit(_worker_free, (robot.name, key, scene_json, q, env)))],
+                            combine=np.concatenate)
         parts = [(robot.name, key, scene_json, part, env) for part in np.array_split(q, self.processes)]
         return _Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate)
+
+    def other_worker(self) -> int:
+        """The index of a worker not pinned to this thread's CPU (the last one if none or unpinned)."""
+        workers = self._pool()
+        here = _current_cpu() if self.pin else None
+        for index in range(len(workers) - 1, -1, -1):
+            if workers[index].cpu is None or workers[index].cpu != here:
+                return index
+        return len(workers) - 1
 
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,

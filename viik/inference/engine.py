@@ -371,7 +371,7 @@ class Engine:
 
     def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, field: bool = True,
                       self_screen: bool = True, margin: float = 0.0,
-                      field_free: np.ndarray | None = None) -> tuple | None:
+                      field_free: np.ndarray | None = None, screen=None) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
         (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
@@ -388,7 +388,8 @@ class Engine:
         slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's
         closed-form sweep or an unreachable target. ``field`` and ``self_screen`` (ablations,
         :mod:`bench.prior_free_rate`) leave either factor out; ``field_free``: the field's
-        factor (:meth:`_field_free`) where the probe already computed it."""
+        factor (:meth:`_field_free`) where the probe already computed it; ``screen``: the self
+        screen started early (:meth:`_start_self_screen`), collected here."""
         t0 = time.perf_counter()
         cells = self._uniform_cells(T, margin)
         if cells is None:
@@ -400,17 +401,24 @@ class Engine:
         if field and field_free is not None:
             weight *= field_free + GUIDE_FLOOR
         if self_screen:
-            # The centres the checks' cheap exact stages prove self-free (about 2 us each, here)
-            # need no more; the rest are near self-contact, where one exact check takes 50-100 us:
-            # over the workers, however few.
-            self_free = self._self_free_proven(centre)
-            doubt = np.flatnonzero(~self_free)
-            if len(doubt):
-                self_free[doubt] = self.checks.submit_free(centre[doubt], None, env=False, robot=self.robot,
-                                                           min_batch=2).result()
+            self_free, doubt, pending = screen if screen is not None else self._start_self_screen(centre)
+            if pending is not None:
+                self_free[doubt] = pending.result()
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
+
+    def _start_self_screen(self, centre: np.ndarray, one_worker: bool = False) -> tuple:
+        """The guided pool's exact self screen of the cell centres, started: (proven, doubt,
+        pending). The centres the checks' cheap exact stages prove self-free (about 2 us each,
+        here) need no more; the rest (``doubt``) are near self-contact, where one exact check
+        takes 50-100 us: over the workers however few (``pending``, None if none), or with
+        ``one_worker`` to one worker off this CPU while this process goes on."""
+        self_free = self._self_free_proven(centre)
+        doubt = np.flatnonzero(~self_free)
+        pending = self.checks.submit_free(centre[doubt], None, env=False, robot=self.robot, min_batch=2,
+                                          one_worker=one_worker) if len(doubt) else None
+        return self_free, doubt, pending
 
     def _field_free(self, code: ImageCode, T: np.ndarray, cells: tuple) -> np.ndarray | None:
         """Per cell of ``cells`` (:meth:`_uniform_cells`), the image field's predicted chance that
@@ -466,7 +474,8 @@ class Engine:
     def _probe(self, code: ImageCode, targets: list[np.ndarray], probe: list[int], n: int,
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
-               plain: dict, posterior: dict, predicted: dict, distinct, expired=None) -> list[int]:
+               plain: dict, posterior: dict, predicted: dict, distinct, expired=None,
+               screens: dict | None = None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
@@ -476,7 +485,10 @@ class Engine:
         proven self-free; ``predicted`` keeps the per-cell predictions for the guided pool),
         the probe is the whole need instead, drawn generously over the workers and checked only
         until the need is met: one round trip where the probe and the first chunk would take
-        two, its rate serving as the probe's. Returns the targets whose
+        two, its rate serving as the probe's. Where the field predicts less than
+        EARLY_SCREEN_BELOW of the set free (a guided pool is then all but sure to follow), the
+        guided pool's self screen starts in one worker before the probe runs here (``screens``:
+        target -> the started screen, for :meth:`_guided_cells`). Returns the targets whose
         sweep has no feasible point inside the joint-limit margin: nothing can be found for
         them. ``expired()`` true stops before the next target's probe."""
         for i in probe:
@@ -495,8 +507,13 @@ class Engine:
                 t0 = time.perf_counter()
                 predicted[i] = self._field_free(code, targets[i], plain[i])
                 timings["score"] += time.perf_counter() - t0
-                if self.predicted_free_share(targets[i], plain[i], predicted[i]) >= PROBE_SKIP_PREDICTED:
+                share = self.predicted_free_share(targets[i], plain[i], predicted[i])
+                if share >= PROBE_SKIP_PREDICTED:
                     size = int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16))
+                elif share < EARLY_SCREEN_BELOW and screens is not None:
+                    t0 = time.perf_counter()
+                    screens[i] = self._start_self_screen(_cell_centres(targets[i], plain[i]), one_worker=True)
+                    timings["score"] += time.perf_counter() - t0
             batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i],
                                              want=need), timings)
             arm_checked[i][1] += batch.checked
@@ -641,6 +658,7 @@ class Engine:
         def expired() -> bool:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
 
+        screens: dict = {}    # target -> its guided self screen, started with its probe
         stopped_early = False
         for round_index in range(self.max_rounds if collision_free_only else 1):
             todo = [i for i in range(len(targets)) if not stop[i] and have[i] < n]
@@ -652,7 +670,8 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, predicted, distinct, expired):
+                                     probe_counts, plain, posterior, predicted, distinct, expired,
+                                     screens if EARLY_SCREEN_BELOW > 0 else None):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -671,13 +690,14 @@ class Engine:
                     if probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
                         guided[i] = self._guided_cells(code, targets[i], timings, margin=margin,
-                                                       field_free=predicted.get(i))
+                                                       field_free=predicted.get(i), screen=screens.pop(i, None))
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                             if i in posterior:
                                 posterior[i].set_prior(guided[i][3] / posterior[i].width)
                     else:
                         guided[i] = None
+                        _collect(screens.pop(i, None))   # unused: read, so that its worker takes the next task at once
             sizes, uniform_sizes = [], []
             for i in todo:
                 shortfall = n - have[i]
@@ -888,6 +908,8 @@ class Engine:
                     sub.valid &= ~sub.env_collision
                 kept[i].append(sub)
                 have[i] += len(take) if collision_free_only else len(rows)
+        for screen in screens.values():    # started but not used (a deadline): read, as above
+            _collect(screen)
         out = []
         for i, T in enumerate(targets):
             result = _concat(kept[i]) if kept[i] else _empty(self.robot.dof)
@@ -908,6 +930,13 @@ class Engine:
                 result = _order_by_seed(result, np.asarray(seed_configuration, float))
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
+
+
+def _collect(screen: tuple | None) -> None:
+    """Read a started self screen's result (:meth:`Engine._start_self_screen`) and drop it: a
+    worker's next task is sent when its last one is read."""
+    if screen is not None and screen[2] is not None:
+        screen[2].result()
 
 
 def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
@@ -931,6 +960,8 @@ PROBE_ALL_FREE = 0.9
 #: unseen workcells, shipped model, scratch study 2026-12-14) the field alone called 85 free:
 #: 82 of them >= 90 % free, none below 85 % (a wrong call costs checks, whose free goals are kept).
 PROBE_SKIP_PREDICTED = 0.98
+#: Below this predicted free share the guided pool's self screen starts before the probe.
+EARLY_SCREEN_BELOW = 0.8
 PROBE_SKIP_SLACK = 1.05
 #: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
 #: checks stop once the need is met, so the slack costs only where the rate was lower than
