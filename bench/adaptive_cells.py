@@ -75,8 +75,9 @@ def main(argv: list[str] | None = None) -> int:
                 engine_module.ADAPTIVE_CELLS, field, screen = SETTINGS[name]
                 # The ablations of the prior's two parts: without the image field (the learned
                 # part: what route (b3) of bench.map_mode uses), without the exact self screen.
-                engine._guided_cells = lambda *a, field=field, screen=screen, **k: guided(
-                    *a, **k, field=field, self_screen=screen)
+                # (Bound as use_field / use_screen: the engine passes keywords of its own.)
+                engine._guided_cells = lambda *a, use_field=field, use_screen=screen, **k: guided(
+                    *a, **k, field=use_field, self_screen=use_screen)
                 for label, j, code, T, scene, reference in jobs:
                     analytic_ik.clear_caches()        # each call pays for its own sweep and cells
                     t0 = time.perf_counter()

@@ -479,7 +479,7 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
 
     def guide(self, code, T, timings, **kwargs):
         out = real_guided(self, code, T, timings, **kwargs)
-        guided.append((kwargs.get("screen") is not None, out))
+        guided.append((kwargs.get("started_screen") is not None, out))
         return out
 
     import viik.inference.check_pool as check_pool

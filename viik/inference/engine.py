@@ -371,7 +371,7 @@ class Engine:
 
     def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, field: bool = True,
                       self_screen: bool = True, margin: float = 0.0,
-                      field_free: np.ndarray | None = None, screen=None) -> tuple | None:
+                      field_free: np.ndarray | None = None, started_screen=None) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
         (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
@@ -388,11 +388,13 @@ class Engine:
         slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's
         closed-form sweep or an unreachable target. ``field`` and ``self_screen`` (ablations,
         :mod:`bench.prior_free_rate`) leave either factor out; ``field_free``: the field's
-        factor (:meth:`_field_free`) where the probe already computed it; ``screen``: the self
-        screen started early (:meth:`_start_self_screen`), collected here."""
+        factor (:meth:`_field_free`) where the probe already computed it; ``started_screen``: the
+        self screen started early (:meth:`_start_self_screen`), collected here (and read even
+        where ``self_screen`` is off, so that its worker is free for its next task)."""
         t0 = time.perf_counter()
         cells = self._uniform_cells(T, margin)
         if cells is None:
+            _collect(started_screen)
             return None
         first, last, branch, weight = cells
         centre = _cell_centres(T, cells)
@@ -401,10 +403,13 @@ class Engine:
         if field and field_free is not None:
             weight *= field_free + GUIDE_FLOOR
         if self_screen:
-            self_free, doubt, pending = screen if screen is not None else self._start_self_screen(centre)
+            self_free, doubt, pending = started_screen if started_screen is not None else \
+                self._start_self_screen(centre)
             if pending is not None:
                 self_free[doubt] = pending.result()
             weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
+        else:
+            _collect(started_screen)
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
 
@@ -690,7 +695,7 @@ class Engine:
                     if probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
                         guided[i] = self._guided_cells(code, targets[i], timings, margin=margin,
-                                                       field_free=predicted.get(i), screen=screens.pop(i, None))
+                                                       field_free=predicted.get(i), started_screen=screens.pop(i, None))
                         if guided[i] is not None:
                             arm_checked[i][1] = arm_free[i][1] = 0
                             if i in posterior:
