@@ -48,6 +48,7 @@ import numpy as np
 import trimesh
 from numba import njit
 
+from viik.convex_separation import hull_graph, hull_primitive_apart, hulls_apart
 from viik.robot import PANDA, Robot
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 from viik.sdf import PrimitiveTable, part_spheres
@@ -88,6 +89,9 @@ DISTANCE_BOUND_BOX = (np.array([-1.2, -1.2, -0.4]), np.array([1.2, 1.2, 1.5]))
 #: Added to every sphere radius in the broad phase: the spheres cover the surface samples
 #: they were fitted to, and this covers the surface between samples with room to spare.
 BROAD_PHASE_INFLATION_M = 0.01
+#: Hull pairs FCL would test are first tried by a certified separating direction
+#: (:mod:`viik.convex_separation`); off, FCL's hull test decides every one (tests, benchmarks).
+CONVEX_SEPARATION = True
 
 
 def mesh_path(link: str, robot: Robot = PANDA) -> Path:
@@ -140,6 +144,19 @@ def _link_hull_vertices(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarra
         centroids = np.array([v.mean(0) if len(v) else np.zeros(3) for v in parts]).reshape(-1, 3)
         return np.concatenate(parts), np.cumsum([0] + [len(v) for v in parts]).astype(np.int64), centroids
     return _per_robot("hull-vertices", robot, build)
+
+
+def _link_hull_graph(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """Each link's hull vertices' neighbours on the hull (:func:`viik.convex_separation.hull_graph`,
+    indices into :func:`_link_hull_vertices`' array), built on first use and shared."""
+    def build(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+        hulls = [robot.link_mesh(name).convex_hull for name in robot.link_names]
+        offsets, adj_offsets, adj = hull_graph([np.asarray(h.vertices, float) for h in hulls],
+                                               [np.asarray(h.faces) for h in hulls])
+        if not np.array_equal(offsets, _link_hull_vertices(robot)[1]):
+            raise RuntimeError("the links' hulls changed between two builds")
+        return adj_offsets, adj
+    return _per_robot("hull-graph", robot, build)
 
 
 def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
@@ -325,6 +342,7 @@ class CollisionChecker:
         self._request = fcl.CollisionRequest()
         self._witnesses = _link_witnesses(robot)
         self._hull_vertices, self._hull_offsets, self._hull_centroids = _link_hull_vertices(robot)
+        self._hull_adj_offsets, self._hull_adj = _link_hull_graph(robot)
         self._hull_spheres = _per_robot("hull-spheres", robot, lambda r: part_spheres(*_link_hull_vertices(r)[:2]))
         self.scene = scene
         self._obstacles, lo, hi = [], [], []
@@ -337,6 +355,8 @@ class CollisionChecker:
             hi.append(world.max(0))
         self._aabb_lo, self._aabb_hi = np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
         self._primitives = PrimitiveTable.from_scene(scene)
+        # The obstacles viik.convex_separation decides (every kind but a mesh), by identity.
+        self._primitive_objects = {obj for obj, kind in zip(self._obstacles, self._primitives.kind) if kind >= 0}
         self._bound_grid: np.ndarray | None = None
         self._configurations_checked = 0
         self.env_links = robot.env_links
@@ -375,18 +395,24 @@ class CollisionChecker:
                        obstacle: fcl.CollisionObject | None = None) -> bool:
         """Exact verdict of link ``a`` at ``ta`` against link ``b`` at ``tb`` or against
         ``obstacle``: the convex hulls first (clear hulls prove clear meshes), the meshes only
-        where they touch."""
-        hull_a = self._hull_objects[a]
-        hull_a.setTransform(ta)
+        where they touch. With CONVEX_SEPARATION the hulls were tried already (every pair that
+        gets here is one that :mod:`viik.convex_separation` could not prove apart: its hulls
+        touch in all but about 0.1 % of cases), so FCL goes to the meshes at once."""
         if obstacle is None:
-            hull_b = self._hull_objects[b]
-            hull_b.setTransform(tb)
-            if not self._collide(hull_a, hull_b):
-                return False
             mesh_b = self._link_objects[b]
+            if not CONVEX_SEPARATION:
+                hull_a, hull_b = self._hull_objects[a], self._hull_objects[b]
+                hull_a.setTransform(ta)
+                hull_b.setTransform(tb)
+                if not self._collide(hull_a, hull_b):
+                    return False
             mesh_b.setTransform(tb)
-        elif not self._collide(hull_a, obstacle):
-            return False
+        elif not CONVEX_SEPARATION or obstacle not in self._primitive_objects:
+            # A mesh obstacle was not tried: its hull test still saves most mesh tests.
+            hull_a = self._hull_objects[a]
+            hull_a.setTransform(ta)
+            if not self._collide(hull_a, obstacle):
+                return False
         mesh_a = self._link_objects[a]
         mesh_a.setTransform(ta)
         return self._collide(mesh_a, mesh_b if obstacle is None else obstacle)
@@ -427,11 +453,7 @@ class CollisionChecker:
         near = self.self_pair_candidates(transforms)
         if self._wrist_columns.size:
             near[np.ix_(self._wrist_table.clear(q), self._wrist_columns)] = False
-        k, p = np.nonzero(near)
-        if len(k):
-            apart = _hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_centroids,
-                                 self.self_pairs[p, 0], self.self_pairs[p, 1], transforms, k)
-            near[k[apart], p[apart]] = False
+        self._prune_self_pairs(transforms, near)
         return ~near.any(1)
 
     def self_collision_from_transforms(self, transforms: np.ndarray, q: np.ndarray | None = None,
@@ -449,15 +471,7 @@ class CollisionChecker:
         if q is not None and self._wrist_columns.size:
             clear = self._wrist_table.clear(np.asarray(q, float))
             near[np.ix_(clear, self._wrist_columns)] = False
-        # The hulls' projections on the line through their centroids: apart there, the hulls
-        # (and the meshes inside them) are apart (exact; about 1 us against 6 for FCL's hull
-        # test; it clears about half of the near pairs of map mode's candidates).
-        k, p = np.nonzero(near)
-        if len(k):
-            a, b = self.self_pairs[p, 0], self.self_pairs[p, 1]
-            apart = _hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_centroids, a, b,
-                                 np.asarray(transforms, dtype=float), k)
-            near[k[apart], p[apart]] = False
+        self._prune_self_pairs(np.asarray(transforms, dtype=float), near)
         for k in np.flatnonzero(near.any(1)):
             placed = _Placements(transforms[k])
             for p in np.flatnonzero(near[k]):
@@ -466,6 +480,42 @@ class CollisionChecker:
                     out[k] = True
                     break
         return out
+
+    def _prune_self_pairs(self, transforms: np.ndarray, near: np.ndarray) -> None:
+        """Clear the self pairs of ``near`` (N, P) whose convex hulls are proven apart (the
+        meshes inside them then are too): first on the axis through the hulls' centroids
+        (about 1 us; about half of map mode's near pairs), then by a certified separating
+        direction (:func:`viik.convex_separation.hulls_apart`, about 2 us against 7-9 us for
+        FCL's hull test and placing the two objects; 99.9 % of the pairs FCL finds apart)."""
+        k, p = np.nonzero(near)
+        if not len(k):
+            return
+        a, b = self.self_pairs[p, 0], self.self_pairs[p, 1]
+        apart = _hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_centroids, a, b, transforms, k)
+        near[k[apart], p[apart]] = False
+        k, p, a, b = k[~apart], p[~apart], a[~apart], b[~apart]
+        if len(k) and CONVEX_SEPARATION:
+            apart = hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_adj_offsets, self._hull_adj,
+                                transforms, k, a, b)
+            near[k[apart], p[apart]] = False
+
+    def _convex_prune(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray) -> None:
+        """Clear the link-obstacle pairs of ``near`` (N, L', O) of configurations ``rows`` whose
+        link hull a certified separating direction proves apart from its primitive obstacle
+        (:func:`viik.convex_separation.hull_primitive_apart`: about 1 us against 5 for FCL's
+        hull test with the link placed; every primitive kind; a mesh obstacle is left to FCL)."""
+        if not CONVEX_SEPARATION or not len(rows):
+            return
+        sub = near[rows]
+        k, li, o = np.unravel_index(np.flatnonzero(sub), sub.shape)
+        if not len(k):
+            return
+        links = self._env_links_array[li]
+        prim = self._primitives
+        apart = hull_primitive_apart(self._hull_vertices, self._hull_offsets, self._hull_adj_offsets, self._hull_adj,
+                                     self._hull_centroids, np.asarray(transforms, dtype=float), rows[k], links, o,
+                                     prim.kind, prim.rotation, prim.position, prim.size)
+        near[rows[k[apart]], li[apart], o[apart]] = False
 
     def _distance_bound(self) -> np.ndarray | None:
         """The scene's distance bound grid, built on first need after DISTANCE_BOUND_AFTER
@@ -601,6 +651,8 @@ class CollisionChecker:
         out |= self._witness_hits(transforms, near)
         self._box_prune(transforms, near)
         rows = np.flatnonzero(near.any((1, 2)))
+        self._convex_prune(transforms, near, rows)
+        rows = rows[near[rows].any((1, 2))]
         out[rows] = self._env_narrow(transforms, near, rows)
         return out
 
@@ -654,6 +706,8 @@ class CollisionChecker:
         if with_env:
             rows = np.flatnonzero(out & near.any((1, 2)))
             self._box_prune(transforms, near, rows)
+            rows = rows[near[rows].any((1, 2))]
+            self._convex_prune(transforms, near, rows)
             rows = rows[near[rows].any((1, 2))]
             out[rows] = ~self._env_narrow(transforms, near, rows)
         return out
