@@ -25,8 +25,8 @@ def _fcl_hulls_touch(checker, a, Ta, b=None, Tb=None, obstacle=None) -> bool:
 
 def test_self_pairs_near_contact_are_certified_apart_only_where_fcl_finds_them_apart():
     """Self pairs whose inflated spheres overlap (the pairs that reach the hull test), from
-    uniform configurations: every pair certified apart is apart for FCL, and at least 95 % of
-    the pairs FCL finds apart are certified (measured: 99.9 % of all pairs)."""
+    uniform configurations: every pair certified apart is apart for FCL, and at least 97 % of
+    the pairs FCL finds apart are certified (measured: all of them)."""
     checker = CollisionChecker(None)
     q = PANDA.sample_configurations(4000, 3)
     T = checker.link_transforms(q)
@@ -37,17 +37,14 @@ def test_self_pairs_near_contact_are_certified_apart_only_where_fcl_finds_them_a
     touch = np.array([_fcl_hulls_touch(checker, a[i], T[k[i], a[i]], b[i], T[k[i], b[i]]) for i in range(len(k))])
     assert len(k) > 1000 and touch.any() and (~touch).any()
     assert not (mine & touch).any(), "a touching pair called apart"
-    assert (mine & ~touch).sum() >= 0.95 * (~touch).sum(), ((mine & ~touch).sum(), (~touch).sum())
+    assert (mine & ~touch).sum() >= 0.97 * (~touch).sum(), ((mine & ~touch).sum(), (~touch).sum())
 
 
 @pytest.mark.parametrize("scene_name", ["rotated", "env-5"])
 def test_link_primitive_pairs_are_certified_apart_only_where_fcl_finds_them_apart(scene_name):
     """Link-obstacle pairs that pass the sphere broad phase, with rotated primitives of every
     kind and env-5: every pair certified apart is apart for FCL, for every kind of primitive,
-    and a good share of the apart ones are certified (these pairs are near contact, where 16
-    of Gilbert's steps often stop short: measured 88 / 99 / 83 / 92 % of box / sphere /
-    cylinder / capsule pairs with rotated primitives, 57 / 98 / 82 / 41 % in env-5, whose boxes
-    the box face-axis test mostly decides first in the checker; FCL decides the rest)."""
+    and nearly every apart one is certified (measured: all of them)."""
     scene = Scene(obstacles=_shapes()) if scene_name == "rotated" else load_scene(scene_name)
     checker = CollisionChecker(scene)
     q = PANDA.sample_configurations(4000, 5)
@@ -62,11 +59,10 @@ def test_link_primitive_pairs_are_certified_apart_only_where_fcl_finds_them_apar
                       for i in range(len(k))])
     assert not (mine & touch).any(), "a touching pair called apart"
     kinds = prim.kind[o]
-    assert (mine & ~touch).sum() >= 0.5 * (~touch).sum()
     for kind in np.unique(kinds):
         apart = ~touch & (kinds == kind)
         assert apart.sum() > 20 and touch[kinds == kind].any(), (kind, apart.sum())
-        assert (mine & apart).sum() >= 0.3 * apart.sum(), (kind, (mine & apart).sum(), apart.sum())
+        assert (mine & apart).sum() >= 0.97 * apart.sum(), (kind, (mine & apart).sum(), apart.sum())
     if scene_name == "rotated":
         assert set(np.unique(kinds)) == {0, 1, 2, 3}, "every kind of primitive tried"
 

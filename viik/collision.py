@@ -397,7 +397,7 @@ class CollisionChecker:
         ``obstacle``: the convex hulls first (clear hulls prove clear meshes), the meshes only
         where they touch. With CONVEX_SEPARATION the hulls were tried already (every pair that
         gets here is one that :mod:`viik.convex_separation` could not prove apart: its hulls
-        touch in all but about 0.1 % of cases), so FCL goes to the meshes at once."""
+        touch, as far as measured), so FCL goes to the meshes at once."""
         if obstacle is None:
             mesh_b = self._link_objects[b]
             if not CONVEX_SEPARATION:
@@ -486,7 +486,7 @@ class CollisionChecker:
         meshes inside them then are too): first on the axis through the hulls' centroids
         (about 1 us; about half of map mode's near pairs), then by a certified separating
         direction (:func:`viik.convex_separation.hulls_apart`, about 2 us against 7-9 us for
-        FCL's hull test and placing the two objects; 99.9 % of the pairs FCL finds apart)."""
+        FCL's hull test and placing the two objects; every pair FCL finds apart, measured)."""
         k, p = np.nonzero(near)
         if not len(k):
             return
