@@ -93,3 +93,24 @@ def test_hull_graph_links_each_vertex_to_its_hull_neighbours():
         neighbours = cube[adj[adj_offsets[v]:adj_offsets[v + 1]]]
         edges = np.abs(neighbours - cube[v]).sum(1)
         assert (edges == 1).sum() == 3, (v, neighbours)      # the cube's own three edges
+
+
+def test_warm_up_compiles_every_variant_the_checks_call():
+    """After the workers' warm-up, map mode's checks (free masks on frames sliced from FK's,
+    labels, self-only masks) compile nothing more: no request pays for numba."""
+    import viik.convex_separation as convex_separation
+    from viik.inference.check_pool import uniform_batch, warm_paths
+
+    warm_paths()
+    count = {name: len(getattr(convex_separation, name).signatures) for name in ("hulls_apart", "hull_primitive_apart")}
+    checker = CollisionChecker(load_scene("env-5"))
+    q = PANDA.sample_configurations(500, 2)
+    frames = PANDA.frames(q)
+    checker.free(q, transforms=frames[:, :len(PANDA.link_names)])
+    checker.free(q)
+    checker.check(q)
+    checker.free(q, env=False)
+    checker.self_free_proven(q)
+    T = PANDA.tcp_transform(q[:1])[0]
+    uniform_batch(checker, PANDA, T, 300, 0, 0.0, None)
+    assert {name: len(getattr(convex_separation, name).signatures) for name in count} == count

@@ -496,7 +496,7 @@ class CollisionChecker:
         k, p, a, b = k[~apart], p[~apart], a[~apart], b[~apart]
         if len(k) and CONVEX_SEPARATION:
             apart = hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_adj_offsets, self._hull_adj,
-                                transforms, k, a, b)
+                                transforms, np.ascontiguousarray(k), np.ascontiguousarray(a), np.ascontiguousarray(b))
             near[k[apart], p[apart]] = False
 
     def _convex_prune(self, transforms: np.ndarray, near: np.ndarray, rows: np.ndarray) -> None:
@@ -513,7 +513,8 @@ class CollisionChecker:
         links = self._env_links_array[li]
         prim = self._primitives
         apart = hull_primitive_apart(self._hull_vertices, self._hull_offsets, self._hull_adj_offsets, self._hull_adj,
-                                     self._hull_centroids, np.asarray(transforms, dtype=float), rows[k], links, o,
+                                     self._hull_centroids, np.asarray(transforms, dtype=float),
+                                     np.ascontiguousarray(rows[k]), np.ascontiguousarray(links), np.ascontiguousarray(o),
                                      prim.kind, prim.rotation, prim.position, prim.size)
         near[rows[k[apart]], li[apart], o[apart]] = False
 

@@ -51,7 +51,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["hull_graph", "hulls_apart", "hull_primitive_apart", "ITERATIONS"]
+__all__ = ["hull_graph", "hulls_apart", "hull_primitive_apart", "warm_up", "ITERATIONS"]
 
 #: GJK steps before a pair is left to FCL.
 ITERATIONS = 16
@@ -366,3 +366,18 @@ def hulls_apart(vertices, offsets, adj_offsets, adj, transforms, config, first, 
             if n == 4:
                 break      # the origin inside: the hulls overlap
     return out
+
+
+def warm_up() -> None:
+    """Compile both loops (or load them from numba's cache) for the argument types the checks
+    pass, link frames contiguous and sliced from a larger array, so that no request pays."""
+    cube = np.array([[x, y, z] for x in (0.0, 1) for y in (0.0, 1) for z in (0.0, 1)])
+    offsets, adj_offsets, adj = hull_graph([cube, cube])
+    vertices, centroids = np.concatenate([cube, cube]), np.full((2, 3), 0.5)
+    z = np.zeros(1, np.int64)
+    kind, rotation, position, size = np.zeros(1, np.int64), np.eye(3)[None], np.ones((1, 3)) * 3, np.ones((1, 3))
+    frames = np.tile(np.eye(4), (2, 3, 1, 1))     # two configurations: frames[:, :2] is then not contiguous
+    for transforms in (frames, frames[:, :2]):
+        hulls_apart(vertices, offsets, adj_offsets, adj, transforms, z, z, z + 1)
+        hull_primitive_apart(vertices, offsets, adj_offsets, adj, centroids, transforms, z, z, z, kind, rotation,
+                             position, size)

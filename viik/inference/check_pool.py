@@ -103,10 +103,11 @@ def warm_paths() -> None:
     Each process pays its first call of a code path (numba loading a kernel from its cache,
     FCL's first narrow phase of a shape pair): measured, the first map-mode request on a new
     target took up to 2-3x its later ones; after this a server's first requests do not."""
-    from viik import sphere_kernels
+    from viik import convex_separation, sphere_kernels
     from viik.analytic_ik import sweep_cells
 
     sphere_kernels.warm_up()
+    convex_separation.warm_up()
     checker = CollisionChecker(warm_up_scene())
     q = PANDA.sample_configurations(256, 0)
     checker.free(q)
