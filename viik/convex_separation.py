@@ -166,11 +166,6 @@ def _primitive_support(kind, R, p, size, x0, x1, x2):
 
 
 @njit(cache=True, nogil=True)
-def _dot(W, i, x0, x1, x2):
-    return W[i, 0] * x0 + W[i, 1] * x1 + W[i, 2] * x2
-
-
-@njit(cache=True, nogil=True)
 def _keep(W, i, j, k, n):
     """Rewrite W[:n] as rows i, j, k (the first n of them)."""
     rows = (i, j, k)
@@ -269,6 +264,18 @@ def _reduce(W, n):
 
 
 @njit(cache=True, nogil=True)
+def _advance(W, n, x0, x1, x2, xx, s0, s1, s2):
+    """GJK's step: s joins the simplex W[:n] and x becomes the simplex's point nearest the
+    origin, (x0, x1, x2, n); n = 0 ends the walk: no progress (touching, or apart by less than
+    the walk resolves) or the origin inside (the sets overlap)."""
+    if xx - (x0 * s0 + x1 * s1 + x2 * s2) <= 1e-12 * xx:
+        return x0, x1, x2, 0
+    W[n, 0], W[n, 1], W[n, 2] = s0, s1, s2
+    x0, x1, x2, n = _reduce(W, n + 1)
+    return x0, x1, x2, 0 if n == 4 else n
+
+
+@njit(cache=True, nogil=True)
 def hull_primitive_apart(vertices, offsets, adj_offsets, adj, centroids, transforms, config, link,
                          obstacle, kind, rotation, position, size):
     """(P,) True where the convex hull of link[p] (vertices[offsets[l]:offsets[l + 1]], its
@@ -309,13 +316,9 @@ def hull_primitive_apart(vertices, offsets, adj_offsets, adj, centroids, transfo
                 a_min = _hull_extent(vertices, lo, hi, v0, v1, v2, False) + shift
                 out[p] = a_min > b_max + _MARGIN * np.sqrt(xx)
                 break
-            # GJK's step: s joins the simplex; x becomes its point nearest the origin.
-            if xx - (x0 * s0 + x1 * s1 + x2 * s2) <= 1e-12 * xx:
-                break      # no progress: touching, or apart by less than the walk resolves
-            W[n, 0], W[n, 1], W[n, 2] = s0, s1, s2
-            x0, x1, x2, n = _reduce(W, n + 1)
-            if n == 4:
-                break      # the origin inside: the hulls overlap
+            x0, x1, x2, n = _advance(W, n, x0, x1, x2, xx, s0, s1, s2)
+            if n == 0:
+                break
     return out
 
 
@@ -358,13 +361,9 @@ def hulls_apart(vertices, offsets, adj_offsets, adj, transforms, config, first, 
                     x0 * Tb[0, 3] + x1 * Tb[1, 3] + x2 * Tb[2, 3]
                 out[p] = a_min > b_max + _MARGIN * np.sqrt(xx)
                 break
-            # GJK's step: s joins the simplex; x becomes its point nearest the origin.
-            if xx - (x0 * s0 + x1 * s1 + x2 * s2) <= 1e-12 * xx:
-                break      # no progress: touching, or apart by less than the walk resolves
-            W[n, 0], W[n, 1], W[n, 2] = s0, s1, s2
-            x0, x1, x2, n = _reduce(W, n + 1)
-            if n == 4:
-                break      # the origin inside: the hulls overlap
+            x0, x1, x2, n = _advance(W, n, x0, x1, x2, xx, s0, s1, s2)
+            if n == 0:
+                break
     return out
 
 
