@@ -394,8 +394,8 @@ class _Worker:
     MAX_TRIES = 2
 
     def __init__(self, context, cpu: int | None) -> None:
-        self._context, self._cpu = context, cpu
-        self.cpu = cpu
+        self._context = context
+        self.cpu = cpu          # the CPU it is pinned to, or None
         self.lock = threading.Lock()
         self.busy: _Task | None = None
         self.waiting: deque[_Task] = deque()
@@ -404,7 +404,7 @@ class _Worker:
 
     def _start(self) -> None:
         self.conn, child = self._context.Pipe()
-        self.proc = self._context.Process(target=_worker_main, args=(child, self._cpu), daemon=True,
+        self.proc = self._context.Process(target=_worker_main, args=(child, self.cpu), daemon=True,
                                           name="viik-check-worker")
         self.proc.start()
         child.close()
@@ -590,7 +590,7 @@ class CheckPool:
         workers = self._pool()
         here = _current_cpu() if self.pin else None
         for index in range(len(workers) - 1, -1, -1):
-            if workers[index].cpu is None or workers[index].cpu != here:
+            if workers[index].cpu != here:
                 return index
         return len(workers) - 1
 

@@ -675,8 +675,7 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, predicted, distinct, expired,
-                                     screens if EARLY_SCREEN_BELOW > 0 else None):
+                                     probe_counts, plain, posterior, predicted, distinct, expired, screens):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
