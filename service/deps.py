@@ -15,21 +15,21 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import Depends, Request, Security
+from fastapi import Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
-from viik.inference import Engine
+from viik.inference import Engine, ImageCode
 from viik.scenes import Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail
 from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
 from viik.service.schemas import SolveOptions, SolveRequest
 from viik.service.settings import Settings
 
-__all__ = ["get_settings", "get_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput", "bearer", "Gate",
-           "gate_ticket"]
+__all__ = ["get_settings", "get_engine", "ready_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput",
+           "bearer", "Gate", "gate_ticket"]
 
 #: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
@@ -39,11 +39,17 @@ bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_A
 INLINE_PARSE_BYTES = 128 * 1024
 
 
+# The dependencies are ``async def``: FastAPI runs a plain ``def`` dependency in its thread
+# pool, and these only read the app's state. Measured on /v1/solve (uvicorn, loopback, median
+# of 15 1000-goal requests): the sync API-key check and its settings dependency, two thread
+# hops in a row, took 1.0 ms between FastAPI starting the dependencies and the body's parse.
+
+
 def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request):
+async def get_metrics(request: Request):
     return request.app.state.metrics
 
 
@@ -110,9 +116,14 @@ def get_engine(request: Request) -> Engine:
     return engine
 
 
-def require_api_key(credentials: HTTPAuthorizationCredentials | None = Security(bearer),
-                    settings: Settings = Depends(get_settings)) -> None:
+async def ready_engine(request: Request) -> Engine:
+    """:func:`get_engine` as a dependency (on the event loop)."""
+    return get_engine(request)
+
+
+async def require_api_key(request: Request, credentials: HTTPAuthorizationCredentials | None = Security(bearer)) -> None:
     """401 unless the request carries the configured key (no key configured: open)."""
+    settings = get_settings(request)
     if not settings.api_key:
         return
     given = credentials.credentials if credentials is not None else ""
@@ -134,6 +145,8 @@ class SolveInput:
     targets: list[np.ndarray]
     deadline: float = 0.0
     seed_configuration: np.ndarray | None = None
+    #: The image code itself, taken from the cache when the request named its images by image_key.
+    code: ImageCode | None = None
 
 
 def _reject_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
@@ -245,11 +258,26 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
             else:
                 options = await run_in_threadpool(_parse_json_request, body)
             _budget(options, settings)
-            images, key, seconds = await _decode(engine, decode_base64_views, options.images)
+            if options.image_key is None:
+                images, key, seconds = await _decode(engine, decode_base64_views, options.images)
+    code = None
+    if options.image_key is not None:
+        images, key, seconds, code = None, options.image_key, 0.0, _cached_code(engine, options.image_key)
     scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
     return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses],
-                      request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine))
+                      request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine), code)
+
+
+def _cached_code(engine: Engine, key: str) -> ImageCode:
+    """The image code cached under ``key`` (held by the request from here on, whatever the cache
+    evicts meanwhile); 409 when this server has none: the client sends the images again."""
+    code = engine.cached_code(key)
+    if code is None:
+        raise ServiceError(409, "image_key_unknown", [("image_key", (
+            "this server has no images under this key (evicted from its cache, or never sent to it); send the "
+            "images again"))])
+    return code
 
 
 def _seed_configuration(options: SolveOptions, engine: Engine) -> np.ndarray | None:
@@ -294,6 +322,11 @@ async def _parse_multipart(request: Request, engine: Engine, settings: Settings)
         if name == "request":
             continue
         files[name] = value.encode() if isinstance(value, str) else await value.read()
+    if options.image_key is not None:
+        if files:
+            raise ServiceError(422, "invalid_request", [("image_key", (
+                f"give either image parts or image_key, not both (parts: {', '.join(sorted(files))[:200]})"))])
+        return options, None, options.image_key, 0.0
     images, key, seconds = await _decode(engine, decode_views, files)
     return options, images, key, seconds
 

@@ -45,6 +45,10 @@ class SolveOptions(BaseModel):
     joint_limit_margin: float = Field(0.0, ge=0, le=0.5, allow_inf_nan=False,
                                       description="radians: a configuration is valid only when every joint is at "
                                                   "least this far inside its limits")
+    image_key: str | None = Field(
+        None, pattern=r"^[0-9a-f]{64}$",
+        description="instead of the images: the image_key of an earlier response of this server, whose images it "
+                    "still has encoded (409 image_key_unknown when it has not: send the images again)")
 
     @model_validator(mode="after")
     def _one_scene(self) -> SolveOptions:
@@ -63,7 +67,14 @@ class SolveOptions(BaseModel):
 
 
 class SolveRequest(SolveOptions):
-    images: dict[str, str] = Field(description="view name -> base64 PNG or JPEG, one per view of the model's rig")
+    images: dict[str, str] | None = Field(
+        None, description="view name -> base64 PNG or JPEG, one per view of the model's rig (or image_key)")
+
+    @model_validator(mode="after")
+    def _images_or_key(self) -> SolveRequest:
+        if (self.images is None) == (self.image_key is None):
+            raise ValueError("give either images or image_key" + (", not both" if self.images is not None else ""))
+        return self
 
 
 class PoseResult(BaseModel):
@@ -125,6 +136,8 @@ class SolveResponse(BaseModel):
     results: list[PoseResult]
     timings_ms: Timings
     image_cache_hit: bool
+    image_key: str = Field(description="names this request's images on this server: send it as image_key instead "
+                                       "of the same images again (they are not parsed, sent or hashed again)")
 
 
 class ErrorItem(BaseModel):

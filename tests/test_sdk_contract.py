@@ -35,7 +35,8 @@ def test_model_card_fields_exist_on_the_service():
 
 def test_solve_parameters_are_the_request_fields():
     params = set(inspect.signature(Client.solve).parameters) - {"self"}
-    assert params == _properties("SolveRequest")
+    # image_key is the SDK's own business: it sends images it sent before by their key (reuse_images)
+    assert params | {"image_key"} == _properties("SolveRequest")
     assert inspect.signature(Client.solve).parameters.keys() == inspect.signature(AsyncClient.solve).parameters.keys()
 
 

@@ -85,6 +85,50 @@ def test_image_cache_is_hit_on_the_second_request(engine, images):
     assert first["image_cache_hit"] is False and second["image_cache_hit"] is True
 
 
+def test_image_key_stands_for_the_images_until_they_are_evicted(engine, images):
+    """A response names its images; that key in place of the images gives the same solutions
+    (JSON and multipart), and once the cache has dropped them a clear 409 asks for the images."""
+    engine.cache = type(engine.cache)(1)
+    first = call(engine, "POST", "/solve", json=body(images)).json()
+    key = first["image_key"]
+    assert len(key) == 64
+    by_key = call(engine, "POST", "/solve", json={k: v for k, v in body(images, image_key=key).items()
+                                                  if k != "images"})
+    assert by_key.status_code == 200, by_key.text
+    assert by_key.json()["image_cache_hit"] is True and by_key.json()["image_key"] == key
+    assert by_key.json()["results"][0]["configurations"] == first["results"][0]["configurations"]
+    options = json.dumps({k: v for k, v in body(images, image_key=key).items() if k != "images"})
+    multipart = call(engine, "POST", "/solve", files={"request": (None, options)})
+    assert multipart.status_code == 200, multipart.text
+    assert multipart.json()["results"][0]["configurations"] == first["results"][0]["configurations"]
+    # other images take the one cache slot: the key is no longer known
+    other = {name: _png(colour=(200, 30, 30)) for name in images}
+    assert call(engine, "POST", "/solve", json=body(other)).status_code == 200
+    gone = call(engine, "POST", "/solve", json={k: v for k, v in body(images, image_key=key).items() if k != "images"})
+    assert gone.status_code == 409 and gone.json()["error"] == "image_key_unknown"
+    assert gone.json()["detail"][0]["field"] == "image_key" and "send the images" in gone.json()["detail"][0]["message"]
+
+
+@pytest.mark.parametrize("request_body, message", [
+    (lambda images, key: body(images, image_key=key), "not both"),
+    (lambda images, key: {k: v for k, v in body(images).items() if k != "images"}, "either images or image_key"),
+    (lambda images, key: {k: v for k, v in body(images, image_key="xyz").items() if k != "images"}, "image_key"),
+])
+def test_images_and_image_key_are_one_or_the_other(engine, images, request_body, message):
+    key = call(engine, "POST", "/solve", json=body(images)).json()["image_key"]
+    r = call(engine, "POST", "/solve", json=request_body(images, key))
+    assert r.status_code == 422, r.text
+    assert message in json.dumps(r.json()["detail"])
+
+
+def test_multipart_with_image_parts_and_an_image_key_is_refused(engine, images):
+    key = call(engine, "POST", "/solve", json=body(images)).json()["image_key"]
+    files = {name: (f"{name}.png", base64.b64decode(data), "image/png") for name, data in images.items()}
+    options = json.dumps({k: v for k, v in body(images, image_key=key).items() if k != "images"})
+    r = call(engine, "POST", "/solve", files=files, data={"request": options})
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "image_key"
+
+
 def test_refined_solutions_are_within_1mm_by_independent_fk(engine, images):
     r = call(engine, "POST", "/solve", json=body(images, num_solutions=200, refine=True)).json()["results"][0]
     q = np.asarray(r["configurations"])
@@ -529,8 +573,35 @@ def test_the_response_encoder_takes_arrays_of_any_memory_layout():
                      self_collision=np.zeros(6, bool), env_collision=np.zeros(6, bool))
     s.valid, s.status, s.requested, s.found = np.ones(6, bool), "ok", 6, 6
     options = SolveOptions(poses=[POSE], verify=True)
-    payload = {"model": "m", "results": [_result(s, options)], "image_cache_hit": True,
+    payload = {"model": "m", "results": [_result(s, options)], "image_cache_hit": True, "image_key": "0" * 64,
                "timings_ms": {k: 0.0 for k in ("decode", "encode", "sample", "refine", "score", "verify", "total")}}
     body = json.loads(_encode(payload))
     np.testing.assert_allclose(body["results"][0]["configurations"], np.round(q, 7), atol=0)
     assert body["results"][0]["env_collision_score"] == [0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+
+
+def test_no_dependency_runs_in_the_thread_pool(engine, images, monkeypatch):
+    """FastAPI runs a plain ``def`` endpoint or dependency in its thread pool: a thread hop each
+    (measured: the sync API-key check and its settings dependency, 1.0 ms of every solve
+    request). They only read state, so they are ``async``: a model-card request makes no thread
+    hop, and a solve whose images are cached makes one, the solve itself."""
+    import anyio.to_thread
+
+    hops = []
+    run_sync = anyio.to_thread.run_sync
+
+    async def counted(function, *args, **kwargs):
+        function_ = getattr(function, "func", function)           # run_in_threadpool sends a partial
+        hops.append(getattr(function_, "__name__", repr(function_)))
+        return await run_sync(function, *args, **kwargs)
+
+    monkeypatch.setattr(anyio.to_thread, "run_sync", counted)
+    auth = {"Authorization": "Bearer s3cret"}
+    settings = {"api_key": "s3cret"}
+    assert call(engine, "GET", "/v1/model", settings=settings, headers=auth).status_code == 200
+    assert hops == []
+    key = call(engine, "POST", "/v1/solve", settings=settings, headers=auth, json=body(images)).json()["image_key"]
+    hops.clear()
+    r = call(engine, "POST", "/v1/solve", settings=settings, headers=auth,
+             json={k: v for k, v in body(images, image_key=key).items() if k != "images"})
+    assert r.status_code == 200 and hops == ["solve"]

@@ -3,6 +3,7 @@
 import asyncio
 import json
 
+import httpx
 import numpy as np
 import pytest
 from viik_client import AsyncClient, Client, Pose, ViikError, load_views
@@ -57,12 +58,49 @@ def test_async_client_and_access_log(server, rendered_views):
 
     first, again = asyncio.run(go())
     assert len(first.results[0].configurations) == 10 and first.results[0].found == 0   # raw samples: not exact
-    assert not first.image_cache_hit and again.image_cache_hit
+    assert not first.image_cache_hit and again.image_cache_hit and again.image_key == first.image_key
     assert again.results[0].configurations == first.results[0].configurations
     # one JSON access-log line per request, with the stage timings of the solve
     lines = [json.loads(line) for line in srv.log().splitlines() if line.startswith("{")]
     solves = [e for e in lines if e["path"] == "/v1/solve" and e["status"] == 200]
     assert len(solves) >= 2 and all(len(e["request_id"]) == 32 and e["timings_ms"]["total"] > 0 for e in solves)
+
+
+class _Recording(httpx.HTTPTransport):
+    def __init__(self) -> None:
+        super().__init__()
+        self.bodies: list[dict] = []
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/solve"):
+            self.bodies.append(json.loads(request.read()))
+        return super().handle_request(request)
+
+
+def test_client_sends_images_it_sent_before_by_their_key(server, rendered_views):
+    """The second solve with the same images sends their image_key instead (and gets the same
+    solutions); a key the server no longer knows (409) makes the client send the images again."""
+    url, _ = server
+    views = {name: data + b"" for name, data in load_views(rendered_views).items()}
+    views["left"] = _png(np.full((128, 128, 3), 99, np.uint8))      # a set no other test sent
+    pose = [Pose((0.45, 0.1, 0.35), (0.0, 1.0, 0.0, 0.0))]
+    transport = _Recording()
+    with Client(url, api_key="k3y", transport=transport) as client:
+        first = client.solve(views, pose, num_solutions=20, seed=4)
+        again = client.solve(views, pose, num_solutions=20, seed=4)
+        assert "images" in transport.bodies[0] and "image_key" not in transport.bodies[0]
+        assert transport.bodies[1].get("image_key") == first.image_key and "images" not in transport.bodies[1]
+        assert again.image_cache_hit and again.results[0].configurations == first.results[0].configurations
+        # as if the server had restarted: it answers 409 and the client sends the images
+        client._image_keys[next(iter(client._image_keys))] = "f" * 64
+        third = client.solve(views, pose, num_solutions=20, seed=4)
+        assert transport.bodies[2]["image_key"] == "f" * 64 and "images" in transport.bodies[3]
+        assert third.results[0].configurations == first.results[0].configurations
+        assert client._image_keys[next(iter(client._image_keys))] == first.image_key
+    with Client(url, api_key="k3y", transport=(plain := _Recording()), reuse_images=False) as client:
+        client.solve(views, pose, num_solutions=20, seed=4)
+        client.solve(views, pose, num_solutions=20, seed=4)
+        assert all("images" in b and "image_key" not in b for b in plain.bodies)
 
 
 def _png(pixels: np.ndarray) -> bytes:

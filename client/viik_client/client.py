@@ -7,8 +7,10 @@ never disagree on a field, a path or an error.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import time
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 
 import httpx
 
@@ -24,10 +26,49 @@ API_PREFIX = "/v1"
 class _BaseClient:
     """What the sync and async clients share: base URL, auth header, request bodies, parsing."""
 
-    def __init__(self, base_url: str, api_key: str | None, retries: int = 2, max_retry_wait_s: float = 5.0) -> None:
+    #: Image sets whose server-side key is remembered (each a few hundred bytes).
+    IMAGE_KEYS = 16
+
+    def __init__(self, base_url: str, api_key: str | None, retries: int = 2, max_retry_wait_s: float = 5.0,
+                 reuse_images: bool = True) -> None:
         self.base_url = base_url
         self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.retries, self.max_retry_wait_s = retries, max_retry_wait_s
+        self.reuse_images = reuse_images
+        self._image_keys: OrderedDict[str, str] = OrderedDict()
+
+    def _solve_plan(self, images: dict[str, bytes], *options) -> tuple[str, dict | None, Callable[[], dict]]:
+        """(digest of the images, a body naming them by the server's image_key or None, the
+        full body). With ``reuse_images`` the images this client sent before (the same bytes)
+        go as the key their response gave: the server neither receives, parses nor hashes
+        them again (measured on loopback, a 1000-goal map-mode request: see the README)."""
+        digest = hashlib.sha256()
+        for name in sorted(images):
+            data = images[name]
+            digest.update(name.encode() + b"\0" + (data if isinstance(data, bytes) else str(data).encode()) + b"\1")
+        digest = digest.hexdigest()
+        key = self._image_keys.get(digest) if self.reuse_images else None
+        by_key = None
+        if key is not None:
+            by_key = self._solve_body(None, *options)
+            by_key["image_key"] = key
+        return digest, by_key, lambda: self._solve_body(images, *options)
+
+    def _remember(self, digest: str, result: SolveResult) -> SolveResult:
+        key = getattr(result, "image_key", None)
+        if self.reuse_images and isinstance(key, str):
+            self._image_keys[digest] = key
+            self._image_keys.move_to_end(digest)
+            while len(self._image_keys) > self.IMAGE_KEYS:
+                self._image_keys.popitem(last=False)
+        return result
+
+    def _forgotten(self, digest: str, exc: ViikError) -> bool:
+        """Whether ``exc`` says the server no longer has the images (then they are sent again)."""
+        if exc.error != "image_key_unknown":
+            return False
+        self._image_keys.pop(digest, None)
+        return True
 
     def _retry_after(self, response: httpx.Response, attempt: int) -> float | None:
         """Seconds to wait before retrying a shed request (503 + Retry-After), or None to give up."""
@@ -40,20 +81,22 @@ class _BaseClient:
         return min(max(wait, 0.0), self.max_retry_wait_s)
 
     @staticmethod
-    def _solve_body(images: dict[str, bytes], poses: Sequence[Pose], num_solutions: int, collision_free_only: bool,
+    def _solve_body(images: dict[str, bytes] | None, poses: Sequence[Pose], num_solutions: int,
+                    collision_free_only: bool,
                     refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
                     temperature: float | None, deadline_ms: int | None,
                     seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None) -> dict:
         for i, p in enumerate(poses):
             if not isinstance(p, Pose):
                 raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
-        body = {"images": encode_images(images), "poses": [p.to_json() for p in poses],
-                "num_solutions": num_solutions, "collision_free_only": collision_free_only, "refine": refine,
-                "verify": verify}
+        body = {"poses": [p.to_json() for p in poses], "num_solutions": num_solutions,
+                "collision_free_only": collision_free_only, "refine": refine, "verify": verify}
         optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature,
                     "deadline_ms": deadline_ms, "joint_limit_margin": joint_limit_margin,
                     "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration]}
         body.update({k: v for k, v in optional.items() if v is not None})
+        if images is not None:
+            body["images"] = encode_images(images)
         return body
 
     @staticmethod
@@ -77,8 +120,8 @@ class Client(_BaseClient):
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
                  timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.BaseTransport | None = None,
-                 retries: int = 2):
-        super().__init__(base_url, api_key, retries)
+                 retries: int = 2, reuse_images: bool = True):
+        super().__init__(base_url, api_key, retries, reuse_images=reuse_images)
         self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
@@ -114,10 +157,22 @@ class Client(_BaseClient):
 
         ``seed_configuration``: the robot's current joint state; each result comes back valid
         first, then nearest to it (``distance_to_seed``). ``joint_limit_margin`` (radians):
-        only configurations at least that far inside every joint limit are valid."""
-        body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
-                                seed, temperature, deadline_ms, seed_configuration, joint_limit_margin)
-        return self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve", json=body))
+        only configurations at least that far inside every joint limit are valid.
+
+        Images this client sent before go by the ``image_key`` their response gave (unless
+        ``reuse_images=False``); where the server no longer has them, they are sent again."""
+        digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
+                                                scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
+                                                joint_limit_margin)
+        if by_key is not None:
+            try:
+                return self._remember(digest, self._parse(SolveResult, self._request(
+                    "POST", f"{API_PREFIX}/solve", json=by_key)))
+            except ViikError as exc:
+                if not self._forgotten(digest, exc):
+                    raise
+        return self._remember(digest, self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve",
+                                                                             json=full())))
 
     def model(self) -> ModelCard:
         """GET /v1/model: the served model's card."""
@@ -141,8 +196,8 @@ class AsyncClient(_BaseClient):
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
                  timeout: httpx.Timeout | float = DEFAULT_TIMEOUT, transport: httpx.AsyncBaseTransport | None = None,
-                 retries: int = 2):
-        super().__init__(base_url, api_key, retries)
+                 retries: int = 2, reuse_images: bool = True):
+        super().__init__(base_url, api_key, retries, reuse_images=reuse_images)
         self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     async def __aenter__(self) -> AsyncClient:
@@ -174,9 +229,18 @@ class AsyncClient(_BaseClient):
                     seed_configuration: Sequence[float] | None = None,
                     joint_limit_margin: float | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
-        body = self._solve_body(images, poses, num_solutions, collision_free_only, refine, verify, scene, scene_id,
-                                seed, temperature, deadline_ms, seed_configuration, joint_limit_margin)
-        return self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve", json=body))
+        digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
+                                                scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
+                                                joint_limit_margin)
+        if by_key is not None:
+            try:
+                return self._remember(digest, self._parse(SolveResult, await self._request(
+                    "POST", f"{API_PREFIX}/solve", json=by_key)))
+            except ViikError as exc:
+                if not self._forgotten(digest, exc):
+                    raise
+        return self._remember(digest, self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve",
+                                                                                   json=full())))
 
     async def model(self) -> ModelCard:
         return self._parse(ModelCard, await self._request("GET", f"{API_PREFIX}/model"))

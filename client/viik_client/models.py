@@ -148,6 +148,8 @@ class SolveResult(BaseModel):
     results: list[PoseResult]
     timings_ms: Timings
     image_cache_hit: bool
+    #: Names the request's images on the server (send it as ``image_key`` instead of them); None from older servers.
+    image_key: str | None = None
 
 
 class ModelCard(BaseModel):

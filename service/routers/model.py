@@ -7,13 +7,13 @@ from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from viik.inference import Engine, ModelCard
-from viik.service.deps import get_engine, get_metrics
+from viik.service.deps import get_metrics, ready_engine
 
 router = APIRouter(tags=["model"])
 
 
 @router.get("/model", summary="the model card (model.json)", response_model=ModelCard)
-async def model_card(engine: Engine = Depends(get_engine)) -> ModelCard:
+async def model_card(engine: Engine = Depends(ready_engine)) -> ModelCard:
     return engine.card
 
 

@@ -36,7 +36,7 @@ REQUEST_BODY_DOC = {
         },
     }
 }
-_ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 413, 415, 422, 503)}
+_ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 409, 413, 415, 422, 503)}
 #: Responses of up to this many solutions are encoded on the event loop.
 INLINE_RESPONSE_SOLUTIONS = 2000
 
@@ -90,7 +90,8 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
         watcher = asyncio.create_task(_watch_disconnect(request, cancel))
         try:
             t0 = time.perf_counter()
-            code = engine.cached_code(inputs.key)      # a cache hit needs no thread hop
+            # A cache hit (or the code an image_key named, held since the parse) needs no thread hop.
+            code = inputs.code if inputs.code is not None else engine.cached_code(inputs.key)
             hit = code is not None
             if not hit:
                 code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
@@ -108,19 +109,21 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
     # encoded: here for up to INLINE_RESPONSE_SOLUTIONS (1000 solutions: about 0.5 ms, less than
     # two thread switches), off the event loop beyond (a 64-pose response is megabytes).
     if sum(len(s.configurations) for s in solutions) <= INLINE_RESPONSE_SOLUTIONS:
-        encoded, timing = _respond(solutions, options, engine.model_id, timing, started, hit)
+        encoded, timing = _respond(solutions, options, engine.model_id, timing, started, hit, inputs.key)
     else:
         encoded, timing = await run_in_threadpool(_respond, solutions, options, engine.model_id, timing, started,
-                                                  hit)
+                                                  hit, inputs.key)
     request.state.timings = timing
     return Response(encoded, media_type="application/json")
 
 
-def _respond(solutions, options, model_id: str, timing: dict, started: float, hit: bool) -> tuple[bytes, dict]:
+def _respond(solutions, options, model_id: str, timing: dict, started: float, hit: bool,
+             image_key: str) -> tuple[bytes, dict]:
     results = [_result(s, options) for s in solutions]
     timing["total"] = (time.perf_counter() - started) * 1000
     timing = {k: round(v, 3) for k, v in timing.items()}
-    payload = {"model": model_id, "results": results, "timings_ms": timing, "image_cache_hit": hit}
+    payload = {"model": model_id, "results": results, "timings_ms": timing, "image_cache_hit": hit,
+               "image_key": image_key}
     return _encode(payload), timing
 
 
