@@ -3,10 +3,13 @@
 Three routes, on the same targets and the same FCL collision checker (its free-mask path,
 :meth:`viik.collision.CollisionChecker.free`, for every route):
 
-(a) viik over HTTP: ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``
-    and the scene (image code cached: the workcell's images were sent once before; the target
-    moved by a fraction of a nanometre per request, so that no per-target cache of the
-    server's carries over between repeats);
+(a) viik over HTTP, through the SDK (``viik_client.Client.solve``) as a planner calls it:
+    ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``, the scene and
+    ``fields=[]`` (the goals and their validity, what the other routes return too; the
+    workcell's images sent once before, then by their ``image_key``, as the SDK does; the
+    target moved by a fraction of a nanometre per request, so that no per-target cache of the
+    server's carries over between repeats); (a full) the same with every field of the
+    response (the scores, errors, flags and proposals);
     VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2, VIIK_PIN_CHECK_WORKERS=true (the machine is the
     benchmark's; the routes' own two check workers are pinned the same way).
 (b) no learning: the Panda's closed-form IK at uniformly drawn q7, every branch, then the
@@ -211,8 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=str(ROOT / "docs" / "benchmarks.json"))
     parser.add_argument("--figure", default=str(ROOT / "docs" / "map-mode.png"))
     args = parser.parse_args(argv)
-    import httpx
     import pytracik
+    from viik_client import Client, Pose
 
     solver = pytracik.TRAC_IK("panda_link0", "panda_hand_tcp", URDF_PATH.read_text(), 0.005, 1e-3,
                               pytracik.SolveType.Speed)
@@ -224,11 +227,11 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_PIN_CHECK_WORKERS": "true",
            "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None}
-    with ServerProcess(args.model, env=env) as server, httpx.Client(base_url=server.url, timeout=120) as http:
+    with ServerProcess(args.model, env=env) as server, Client(server.url, timeout=120) as client:
         for label, scene in scenes:
             rng = np.random.default_rng(0)
             robot_q, targets = _targets(scene, args.targets, args.hard, rng)
-            images = _png_views(scene, robot_q)
+            views = {name: base64.b64decode(text) for name, text in _png_views(scene, robot_q).items()}
             if args.hard:
                 label = f"{label}, hard"
             checker = CollisionChecker(scene)
@@ -246,20 +249,19 @@ def main(argv: list[str] | None = None) -> int:
             scene_json = scene.model_dump(mode="json")
             check_pool(PANDA.sample_configurations(600, 0))          # warm: the workers build this scene's checker
 
-            def solve(T, k, scene_json=scene_json, images=images, seed=0):
+            def solve(T, k, scene_json=scene_json, views=views, seed=0, fields=()):
                 p = T[:3, 3].tolist()
                 # A new target for the server every time (moved by a multiple of 0.1 nm): its
                 # per-target caches (the q7 sweep and its cells, ~2 ms) do not carry over from
                 # one repeat to the next, as for a planner that asks for new targets.
                 p[0] += next(request_count) * 1e-10
-                w, x, y, z = matrix_to_quaternion(T[None, :3, :3])[0].tolist()
-                body = {"images": images, "poses": [{"position": p, "orientation": {"w": w, "x": x, "y": y, "z": z}}],
-                        "num_solutions": k, "collision_free_only": True, "refine": True, "verify": True,
-                        "scene": scene_json, "seed": seed}
-                r = http.post("/v1/solve", json=body)
-                r.raise_for_status()
-                data = r.json()
-                return {**data["results"][0], "timings_ms": data["timings_ms"]}
+                pose = Pose(tuple(p), tuple(matrix_to_quaternion(T[None, :3, :3])[0].tolist()))
+                answer = client.solve(views, [pose], num_solutions=k, collision_free_only=True, refine=True,
+                                      verify=True, scene=scene_json, seed=seed,
+                                      fields=None if fields is None else list(fields))
+                result = answer.results[0]
+                return {"found": result.found, "status": result.status, "configurations": result.configurations,
+                        "timings_ms": answer.timings_ms.model_dump()}
 
             # Warm every route once on this scene (image code cached, checkers built in every process).
             solve(targets[0], max(KS))
@@ -271,11 +273,18 @@ def main(argv: list[str] | None = None) -> int:
                 for k in KS:
                     # Every route ``repeats`` times, interleaved (a different seed each time); the
                     # row holds each route's median time and the first repeat's goals.
-                    times: dict[str, list[float]] = {"a": [], "b": [], "b2": [], "b3": [], "c": []}
+                    times: dict[str, list[float]] = {"a": [], "a_full": [], "b": [], "b2": [], "b3": [], "c": []}
                     found_least, statuses = None, set()
                     for r in range(args.repeats):
                         rng_r = np.random.default_rng(t + 1000 * r)
-                        answer = _timed(times["a"], solve, T, k, seed=r)
+                        # (a) and (a full) in turn first: the first request after the other routes'
+                        # work finds the server's processes idle, a millisecond or two slower.
+                        if r % 2 == 0:
+                            answer = _timed(times["a"], solve, T, k, seed=r)
+                            full = _timed(times["a_full"], solve, T, k, seed=r, fields=None)
+                        else:
+                            full = _timed(times["a_full"], solve, T, k, seed=r, fields=None)
+                            answer = _timed(times["a"], solve, T, k, seed=r)
                         route_b = _timed(times["b"], _closed_form_route, T, k, check_one, rng_r)
                         rng_r = np.random.default_rng(t + 1000 * r)
                         _timed(times["b2"], _closed_form_route, T, k, check_pool, rng_r)
@@ -287,11 +296,13 @@ def main(argv: list[str] | None = None) -> int:
                         if r == 0:
                             res, (q_b, checked_b), (q_b3, checked_b3), (q_c, calls_c, _) = \
                                 answer, route_b, route_b3, route_c
-                        found_least = answer["found"] if found_least is None else min(answer["found"], found_least)
-                        statuses.add(answer["status"])
-                    t_viik, t_b, t_b2, t_b3, t_c = (float(np.median(times[key])) for key in ("a", "b", "b2", "b3", "c"))
+                        for a in (answer, full):
+                            found_least = a["found"] if found_least is None else min(a["found"], found_least)
+                            statuses.add(a["status"])
+                    t_viik, t_full, t_b, t_b2, t_b3, t_c = (float(np.median(times[key]))
+                                                            for key in ("a", "a_full", "b", "b2", "b3", "c"))
                     row = {"scene": label, "target": t, "k": k, "free_share": _free_share(T, checker),
-                           "viik_s": t_viik, "viik_found": found_least,
+                           "viik_s": t_viik, "viik_full_s": t_full, "viik_found": found_least,
                            "viik_status": "ok" if statuses == {"ok"} else ",".join(sorted(statuses)),
                            "repeats": args.repeats,
                            "times_s": {key: [round(v, 5) for v in values] for key, values in times.items()},
@@ -305,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
                         for name, q in (("viik", q_a), ("closed_form", q_b), ("screened", q_b3), ("trac_ik", q_c)):
                             row[f"{name}_coverage"] = len(_cells(T, q) & reference) / len(reference)
                     rows.append(row)
-                    print(f"{label:28} target {t} K={k:5d}: viik {1000 * t_viik:7.1f} ms ({res['found']} {res['status']})"
+                    print(f"{label:28} target {t} K={k:5d}: viik {1000 * t_viik:7.1f} ms ({res['found']} {res['status']}),"
+                          f" full response {1000 * t_full:7.1f} ms"
                           f"  closed form {1000 * t_b:7.1f} ms ({checked_b} checked), with pool {1000 * t_b2:7.1f} ms"
                           f"  screened {1000 * t_b3:7.1f} ms ({checked_b3})"
                           f"  TRAC-IK {1000 * t_c:8.1f} ms ({len(q_c)})", flush=True)
@@ -326,7 +338,7 @@ def _summary(rows: list[dict]) -> dict:
         for k in KS:
             sel = [r for r in rows if r["scene"] == scene and r["k"] == k]
             entry = {name: float(np.median([r[f"{name}_s"] for r in sel])) * 1000
-                     for name in ("viik", "closed_form", "closed_form_pool", "screened_pool", "trac_ik")}
+                     for name in ("viik", "viik_full", "closed_form", "closed_form_pool", "screened_pool", "trac_ik")}
             entry = {f"{name}_ms": v for name, v in entry.items()}
             entry["all_found"] = all(r["viik_found"] == k for r in sel)
             for name in ("viik", "closed_form", "screened", "trac_ik"):
@@ -345,7 +357,8 @@ def _figure(summary: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, len(summary), figsize=(4.2 * len(summary), 3.4), sharey=True)
     for ax, (scene, entry) in zip(np.atleast_1d(axes), summary.items()):
-        for name, style, label in (("viik", "o-", "(a) viik, HTTP"), ("closed_form", "s--", "(b) closed form + FCL"),
+        for name, style, label in (("viik", "o-", "(a) viik, HTTP"), ("viik_full", "o:", "(a) full response"),
+                                   ("closed_form", "s--", "(b) closed form + FCL"),
                                    ("closed_form_pool", "s:", "(b2) closed form + FCL, 2 processes"),
                                    ("screened_pool", "d:", "(b3) (b2) + self-collision screen"),
                                    ("trac_ik", "^-.", "(c) TRAC-IK + FCL")):

@@ -9,8 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from viik.geometry import Finite, Orientation, Pose
 from viik.scenes import Scene
 
-__all__ = ["Finite", "Orientation", "Pose", "TargetPose", "SolveOptions", "SolveRequest", "PoseResult", "Timings",
-           "SolveResponse", "ErrorItem", "ErrorResponse", "Health", "Readiness"]
+__all__ = ["Finite", "Orientation", "Pose", "TargetPose", "RESULT_FIELDS", "ALWAYS_RETURNED", "SolveOptions",
+           "SolveRequest", "PoseResult", "Timings", "SolveResponse", "ErrorItem", "ErrorResponse", "Health",
+           "Readiness"]
 
 # Responses forbid undeclared fields: the service validates every body it sends against
 # these models, so a field added in code but not here fails the tests instead of drifting.
@@ -18,6 +19,13 @@ _RESPONSE = ConfigDict(extra="forbid")
 
 #: A target pose on the wire (:class:`viik.geometry.Pose`): position [x, y, z] m, orientation {w, x, y, z}.
 TargetPose = Pose
+
+#: The per-result fields a request may leave out (``fields``); the others always come back.
+RESULT_FIELDS = ("self_collision_score", "env_collision_score", "env_collision_probability",
+                 "flow_env_collision_score", "position_error_m", "angular_error_rad", "self_collision",
+                 "env_collision", "target_env_score", "distance_to_seed", "proposal")
+ALWAYS_RETURNED = ("configurations", "valid", "status", "requested", "found")
+ResultField = Literal[RESULT_FIELDS]
 
 
 class SolveOptions(BaseModel):
@@ -45,6 +53,12 @@ class SolveOptions(BaseModel):
     joint_limit_margin: float = Field(0.0, ge=0, le=0.5, allow_inf_nan=False,
                                       description="radians: a configuration is valid only when every joint is at "
                                                   "least this far inside its limits")
+    fields: list[ResultField] | None = Field(
+        None, max_length=len(RESULT_FIELDS),
+        description="the per-result fields to return besides configurations, valid, status, requested and found "
+                    "(default: all). A planner that wants the goals alone sends []: the response is a third the size "
+                    "and, in map mode, the closed-form goals are not scored (env_collision_score or "
+                    "env_collision_probability asks for the scores)")
     image_key: str | None = Field(
         None, pattern=r"^[0-9a-f]{64}$",
         description="instead of the images: the image_key of an earlier response of this server, whose images it "
@@ -55,6 +69,17 @@ class SolveOptions(BaseModel):
         if self.scene is not None and self.scene_id is not None:
             raise ValueError("give either scene or scene_id, not both")
         return self
+
+    @field_validator("fields")
+    @classmethod
+    def _distinct_fields(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and len(set(v)) != len(v):
+            raise ValueError(f"names a field twice: {sorted({f for f in v if v.count(f) > 1})}")
+        return v
+
+    def wants(self, name: str) -> bool:
+        """Whether the response carries the per-result field ``name``."""
+        return self.fields is None or name in self.fields or name in ALWAYS_RETURNED
 
     @field_validator("scene_id")
     @classmethod
@@ -80,11 +105,11 @@ class SolveRequest(SolveOptions):
 class PoseResult(BaseModel):
     model_config = _RESPONSE
     configurations: list[list[float]] = Field(description="n x 7 joint angles, radians")
-    self_collision_score: list[float] = Field(
-        description="the flow's self-collision flag output for the raw sample (the paper's score); < 0 means "
+    self_collision_score: list[float] | None = Field(
+        None, description="the flow's self-collision flag output for the raw sample (the paper's score); < 0 means "
                     "predicted free. The exact answer is self_collision")
-    env_collision_score: list[float] = Field(
-        description="predicted environment collision of the returned configuration (the refined one when refined), "
+    env_collision_score: list[float] | None = Field(
+        None, description="predicted environment collision of the returned configuration (the refined one when refined), "
                     "from the images: the largest link-sphere penetration into the predicted workcell, metres "
                     "(margin included); < 0 means predicted free")
     env_collision_probability: list[float] | None = Field(

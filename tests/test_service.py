@@ -129,6 +129,39 @@ def test_multipart_with_image_parts_and_an_image_key_is_refused(engine, images):
     assert r.status_code == 422 and r.json()["detail"][0]["field"] == "image_key"
 
 
+def test_fields_leave_out_what_the_request_does_not_want_and_change_no_goal(engine, images, monkeypatch):
+    """``fields`` names the per-result fields returned besides the always-returned ones; in map
+    mode leaving the scores out skips scoring the closed-form goals and changes none of them."""
+    from viik.env_score import FieldScorer
+    from viik.inference.check_pool import CheckPool
+    from viik.service.schemas import ALWAYS_RETURNED, RESULT_FIELDS
+
+    request = body(images, num_solutions=40, collision_free_only=True, refine=True, verify=True, scene_id="env-1")
+    scored_here = []
+    one_pose = FieldScorer.scores_at_one_pose
+    monkeypatch.setattr(FieldScorer, "scores_at_one_pose", lambda self, *a: scored_here.append(1) or one_pose(self, *a))
+    monkeypatch.setattr(engine, "checks", CheckPool(processes=1))      # the closed-form pool in this process
+    full = call(engine, "POST", "/solve", json=request).json()["results"][0]
+    assert set(RESULT_FIELDS) - {"distance_to_seed"} <= set(full)
+    assert {"uniform_q7", "guided_q7"} & set(full["proposal"]) and scored_here
+    scored_here.clear()
+    lean = call(engine, "POST", "/solve", json={**request, "fields": []}).json()["results"][0]
+    assert set(lean) == set(ALWAYS_RETURNED) and not scored_here
+    assert lean["configurations"] == full["configurations"] and lean["valid"] == full["valid"] and lean["found"] == 40
+    some = call(engine, "POST", "/solve", json={**request, "fields": ["proposal", "env_collision"]}).json()["results"][0]
+    assert set(some) == set(ALWAYS_RETURNED) | {"proposal", "env_collision"}
+    assert some["proposal"] == full["proposal"] and some["env_collision"] == full["env_collision"]
+    scored = call(engine, "POST", "/solve", json={**request, "fields": ["env_collision_score"]}).json()["results"][0]
+    assert scored["env_collision_score"] == full["env_collision_score"]
+
+
+@pytest.mark.parametrize("fields, message", [(["configuration"], "fields.0"), (["proposal", "proposal"], "twice"),
+                                             ("proposal", "fields")])
+def test_bad_fields_are_named(engine, images, fields, message):
+    r = call(engine, "POST", "/solve", json=body(images, fields=fields))
+    assert r.status_code == 422 and message in json.dumps(r.json()["detail"])
+
+
 def test_refined_solutions_are_within_1mm_by_independent_fk(engine, images):
     r = call(engine, "POST", "/solve", json=body(images, num_solutions=200, refine=True)).json()["results"][0]
     q = np.asarray(r["configurations"])

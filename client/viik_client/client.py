@@ -85,7 +85,8 @@ class _BaseClient:
                     collision_free_only: bool,
                     refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
                     temperature: float | None, deadline_ms: int | None,
-                    seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None) -> dict:
+                    seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None,
+                    fields: Sequence[str] | None = None) -> dict:
         for i, p in enumerate(poses):
             if not isinstance(p, Pose):
                 raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
@@ -93,7 +94,8 @@ class _BaseClient:
                 "collision_free_only": collision_free_only, "refine": refine, "verify": verify}
         optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature,
                     "deadline_ms": deadline_ms, "joint_limit_margin": joint_limit_margin,
-                    "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration]}
+                    "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration],
+                    "fields": None if fields is None else list(fields)}
         body.update({k: v for k, v in optional.items() if v is not None})
         if images is not None:
             body["images"] = encode_images(images)
@@ -151,19 +153,21 @@ class Client(_BaseClient):
               scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
               temperature: float | None = None, deadline_ms: int | None = None,
               seed_configuration: Sequence[float] | None = None,
-              joint_limit_margin: float | None = None) -> SolveResult:
+              joint_limit_margin: float | None = None, fields: Sequence[str] | None = None) -> SolveResult:
         """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
         request (503) is retried after its Retry-After, ``retries`` times.
 
         ``seed_configuration``: the robot's current joint state; each result comes back valid
         first, then nearest to it (``distance_to_seed``). ``joint_limit_margin`` (radians):
-        only configurations at least that far inside every joint limit are valid.
+        only configurations at least that far inside every joint limit are valid. ``fields``:
+        the per-result fields wanted besides configurations, valid, status, requested and found
+        (default all; ``[]`` for the goals alone: a smaller, faster response).
 
         Images this client sent before go by the ``image_key`` their response gave (unless
         ``reuse_images=False``); where the server no longer has them, they are sent again."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin)
+                                                joint_limit_margin, fields)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, self._request(
@@ -227,11 +231,11 @@ class AsyncClient(_BaseClient):
                     scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
                     temperature: float | None = None, deadline_ms: int | None = None,
                     seed_configuration: Sequence[float] | None = None,
-                    joint_limit_margin: float | None = None) -> SolveResult:
+                    joint_limit_margin: float | None = None, fields: Sequence[str] | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin)
+                                                joint_limit_margin, fields)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, await self._request(

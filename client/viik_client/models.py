@@ -76,8 +76,9 @@ class Pose:
 class PoseResult(BaseModel):
     model_config = ConfigDict(extra="allow")
     configurations: list[list[float]]
-    self_collision_score: list[float]
-    env_collision_score: list[float]
+    #: None where the request's ``fields`` left them out.
+    self_collision_score: list[float] | None = None
+    env_collision_score: list[float] | None = None
     env_collision_probability: list[float] | None = None
     flow_env_collision_score: list[float] | None = None
     position_error_m: list[float] | None = None
@@ -100,6 +101,9 @@ class PoseResult(BaseModel):
         """Configurations exactly free of self-collision and predicted free of the environment
         (``env_collision_score`` < 0, from the images); the flow's self score where an older
         server sends no exact ``self_collision``."""
+        if self.env_collision_score is None or (self.self_collision is None and self.self_collision_score is None):
+            raise ValueError("predicted_free() needs env_collision_score and self_collision (or self_collision_score): "
+                             "ask for them in fields")
         exact_self = self.self_collision or [s >= 0 for s in self.self_collision_score]
         return [q for q, s, e in zip(self.configurations, exact_self, self.env_collision_score) if not s and e < 0]
 

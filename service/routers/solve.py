@@ -52,27 +52,37 @@ def _result(s, options) -> dict:
     def flags(values) -> np.ndarray:
         return np.ascontiguousarray(values, dtype=bool)
 
+    wants = options.wants
     item = {
         "configurations": rounded(s.configurations, 7),
-        "self_collision_score": rounded(s.self_score, 6),
-        "env_collision_score": rounded(s.env_score, 6),
-        "env_collision_probability": rounded(s.env_probability, 6),
-        "flow_env_collision_score": rounded(s.flow_env_score, 6),
-        "self_collision": flags(s.self_collision),
-        "target_env_score": None if s.target_env_score is None else round(float(s.target_env_score), 6),
         "valid": flags(s.valid),
         "status": s.status,
         "requested": int(s.requested),
         "found": int(s.found),
     }
+    # Only what the request asked for (``fields``; default all) is built and encoded.
+    if wants("self_collision_score"):
+        item["self_collision_score"] = rounded(s.self_score, 6)
+    if wants("env_collision_score"):
+        item["env_collision_score"] = rounded(s.env_score, 6)
+    if wants("env_collision_probability"):
+        item["env_collision_probability"] = rounded(s.env_probability, 6)
+    if wants("flow_env_collision_score"):
+        item["flow_env_collision_score"] = rounded(s.flow_env_score, 6)
+    if wants("self_collision"):
+        item["self_collision"] = flags(s.self_collision)
+    if wants("target_env_score"):
+        item["target_env_score"] = None if s.target_env_score is None else round(float(s.target_env_score), 6)
     if s.position_error_m is not None:
-        item["position_error_m"] = rounded(s.position_error_m, 9)
-        item["angular_error_rad"] = rounded(s.angular_error_rad, 9)
-    if s.proposal is not None:
+        if wants("position_error_m"):
+            item["position_error_m"] = rounded(s.position_error_m, 9)
+        if wants("angular_error_rad"):
+            item["angular_error_rad"] = rounded(s.angular_error_rad, 9)
+    if s.proposal is not None and wants("proposal"):
         item["proposal"] = [PROPOSALS[k] for k in s.proposal.tolist()]
-    if s.distance_to_seed is not None:
+    if s.distance_to_seed is not None and wants("distance_to_seed"):
         item["distance_to_seed"] = rounded(s.distance_to_seed, 7)
-    if options.verify:
+    if options.verify and wants("env_collision"):
         item["env_collision"] = None if s.env_collision is None else flags(s.env_collision)
     return item
 
@@ -100,7 +110,8 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
             solutions, timings = await run_in_threadpool(
                 engine.solve, code, inputs.targets, options.num_solutions, options.refine, options.verify,
                 inputs.scene, options.seed, options.collision_free_only, options.temperature, inputs.deadline, cancel,
-                options.joint_limit_margin, inputs.seed_configuration)
+                options.joint_limit_margin, inputs.seed_configuration,
+                options.wants("env_collision_score") or options.wants("env_collision_probability"))
         finally:
             watcher.cancel()
     metrics.solutions.inc(sum(len(s.configurations) for s in solutions))

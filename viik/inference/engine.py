@@ -358,14 +358,14 @@ class Engine:
         return part
 
     def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene | PreparedScene, rng, margin: float,
-                 timings: dict, cells: tuple | None = None, want: int | None = None):
-        """Start one closed-form pool task (drawn, checked and scored in the workers): uniform,
-        or from :meth:`_guided_cells` when given; checked until ``want`` are free
-        (:func:`viik.inference.check_pool.uniform_batch`)."""
+                 timings: dict, cells: tuple | None = None, want: int | None = None, scored: bool = True):
+        """Start one closed-form pool task (drawn, checked and, with ``scored``, the free ones
+        scored in the workers): uniform, or from :meth:`_guided_cells` when given; checked until
+        ``want`` are free (:func:`viik.inference.check_pool.uniform_batch`)."""
         seed = int(rng.integers(2**62))
         t0 = time.perf_counter()
-        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin, self.scorer(code), cells,
-                                             want)
+        pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin,
+                                             self.scorer(code) if scored else None, cells, want)
         timings["verify"] += time.perf_counter() - t0
         return pending
 
@@ -480,7 +480,7 @@ class Engine:
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
                plain: dict, posterior: dict, predicted: dict, distinct, expired=None,
-               screens: dict | None = None) -> list[int]:
+               screens: dict | None = None, scored: bool = True) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
@@ -520,7 +520,7 @@ class Engine:
                     screens[i] = self._start_self_screen(_cell_centres(targets[i], plain[i]), one_worker=True)
                     timings["score"] += time.perf_counter() - t0
             batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i],
-                                             want=need), timings)
+                                             want=need, scored=scored), timings)
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
@@ -541,7 +541,7 @@ class Engine:
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
               temperature: float | None = None, deadline: float | None = None,
               cancel: threading.Event | None = None, joint_limit_margin: float = 0.0,
-              seed_configuration: np.ndarray | None = None) -> tuple[list[PoseSolution], dict]:
+              seed_configuration: np.ndarray | None = None, scores: bool = True) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / score / verify) n solutions for each target transform.
 
         All targets of a call are sampled, refined and scored together. Each returned
@@ -591,6 +591,12 @@ class Engine:
         kept). ``seed_configuration`` (the robot's current state, as MoveIt and cuRobo take it)
         orders each result: valid configurations first, each group by joint-space distance
         ``||q - seed||_2`` to it, nearest first; ``distance_to_seed`` holds that distance.
+
+        ``scores=False`` (the caller returns no predicted environment scores): map mode's
+        closed-form candidates are not scored (a third of their workers' time on nearly free
+        sets: the scores are only reported, never used to pick them); their ``env_score``,
+        ``arm_env_score`` and ``env_probability`` are then placeholders. Flow samples are
+        scored as always (their scores order their checks).
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
@@ -675,7 +681,8 @@ class Engine:
             if map_mode:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
-                                     probe_counts, plain, posterior, predicted, distinct, expired, screens):
+                                     probe_counts, plain, posterior, predicted, distinct, expired, screens,
+                                     scores):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -748,7 +755,7 @@ class Engine:
                     # Not where the flow has already shown itself the better pool: the chunk would be wasted.
                     if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
                         prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                    pool_cells(i)), m)
+                                                    pool_cells(i), scored=scores), m)
                         uniform_sizes[j] -= m
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
@@ -873,7 +880,7 @@ class Engine:
                             if guided.get(i) is not None and i in posterior:
                                 m = posterior[i].chunk(m)   # small first chunks: the re-weighting starts sooner
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                             pool_cells(i), want=need), timings)
+                                                             pool_cells(i), want=need, scored=scores), timings)
                             budget -= max(batch.drawn, 1)
                             learn(i, batch)
                             n_checked, n_free = batch.checked, len(batch.q)
