@@ -22,6 +22,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from viik.inference import Engine, ImageCode
+from viik.inference.check_pool import PreparedScene
 from viik.scenes import Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail
 from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
@@ -34,6 +35,9 @@ __all__ = ["get_settings", "get_engine", "ready_engine", "get_metrics", "require
 #: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
 
+
+#: A scene's public key is its cache key (:func:`viik.scenes.scene_cache_key`) without this prefix.
+SCENE_KEY_PREFIX = "j"
 
 #: JSON bodies up to this size are parsed on the event loop (a millisecond at most).
 INLINE_PARSE_BYTES = 128 * 1024
@@ -141,7 +145,7 @@ class SolveInput:
     images: object
     key: str
     decode_s: float
-    scene: Scene | None
+    scene: Scene | PreparedScene | None
     targets: list[np.ndarray]
     deadline: float = 0.0
     seed_configuration: np.ndarray | None = None
@@ -263,10 +267,24 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
     code = None
     if options.image_key is not None:
         images, key, seconds, code = None, options.image_key, 0.0, _cached_code(engine, options.image_key)
-    scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
+    if options.scene_key is not None:
+        scene = _cached_scene(engine, options.scene_key)
+    else:
+        scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else
+                                                                 None)
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
     return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses],
                       request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine), code)
+
+
+def _cached_scene(engine: Engine, key: str) -> PreparedScene:
+    """The prepared scene cached under ``key`` (a response's scene_key); 409 when this server has none."""
+    scene = engine.scenes.get(SCENE_KEY_PREFIX + key)
+    if scene is None:
+        raise ServiceError(409, "scene_key_unknown", [("scene_key", (
+            "this server has no scene under this key (evicted from its cache, or never sent to it); send the "
+            "scene again"))])
+    return scene
 
 
 def _cached_code(engine: Engine, key: str) -> ImageCode:

@@ -40,6 +40,11 @@ class SolveOptions(BaseModel):
     verify: bool = Field(False, strict=True)
     scene: Scene | None = None
     scene_id: str | None = None
+    scene_key: str | None = Field(
+        None, pattern=r"^[0-9a-f]{64}$",
+        description="instead of the scene: the scene_key of an earlier response of this server, whose scene it still "
+                    "has (409 scene_key_unknown when it has not: send the scene again); a mesh of 80 000 faces costs "
+                    "about 0.4 s a request to send, parse and prepare")
     seed: int | None = Field(None, ge=0, le=2**63 - 1, strict=True)
     deadline_ms: int | None = Field(None, ge=1, strict=True,
                                     description="stop at the next batch boundary after this many milliseconds and "
@@ -66,8 +71,9 @@ class SolveOptions(BaseModel):
 
     @model_validator(mode="after")
     def _one_scene(self) -> SolveOptions:
-        if self.scene is not None and self.scene_id is not None:
-            raise ValueError("give either scene or scene_id, not both")
+        given = [name for name in ("scene", "scene_id", "scene_key") if getattr(self, name) is not None]
+        if len(given) > 1:
+            raise ValueError(f"give one of scene, scene_id and scene_key, not {' and '.join(given)}")
         return self
 
     @field_validator("fields")
@@ -163,6 +169,8 @@ class SolveResponse(BaseModel):
     image_cache_hit: bool
     image_key: str = Field(description="names this request's images on this server: send it as image_key instead "
                                        "of the same images again (they are not parsed, sent or hashed again)")
+    scene_key: str | None = Field(None, description="names this request's scene on this server (null without one): "
+                                                    "send it as scene_key instead of the same scene again")
 
 
 class ErrorItem(BaseModel):

@@ -96,6 +96,51 @@ def test_a_scorer_crosses_to_the_workers_once_and_a_worker_without_it_gets_it_ag
     assert first.env_score is not None and len(first.q) > 0
 
 
+def test_a_large_scene_crosses_to_the_workers_once_and_a_worker_without_it_gets_it_again():
+    """A scene whose JSON is over SCENE_JSON_ONCE_BYTES (a mesh) goes with its first tasks only;
+    after that a task carries its key, and a worker without its checker (fresh workers) answers
+    None and gets the part again with the JSON: every kind of task gives the verdicts of the
+    checks in this process."""
+    import trimesh
+
+    from viik.collision import free_configurations
+    from viik.inference.check_pool import SCENE_JSON_ONCE_BYTES, PreparedScene
+    from viik.scenes import Scene
+
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.15)
+    scene = Scene(obstacles=load_scene("env-1").model_dump(mode="json")["obstacles"] + [
+        {"type": "mesh", "vertices": ball.vertices.tolist(), "faces": ball.faces.tolist(), "position": [0.4, 0.0, 0.4]}])
+    prepared = PreparedScene.of(scene)
+    assert len(prepared.json) > SCENE_JSON_ONCE_BYTES
+    checker = CollisionChecker(scene)
+    q = PANDA.sample_configurations(2 * MIN_POOL_BATCH + 5, 3)
+    reference = checker.check(q)
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 4))[0]
+    pool = CheckPool(processes=2)
+    try:
+        for _ in range(2 * pool.processes):
+            np.testing.assert_array_equal(pool.submit_free(q, prepared, env=True).result(),
+                                          ~reference.self_collision & ~reference.env_collision)
+        assert pool._scene_args(prepared)[1] is None                # the workers have it: the key alone
+        for restart in (False, True):
+            if restart:
+                pool.close()                                         # fresh workers: none has the checker
+            self_hit, env_hit = pool.submit(q, prepared, env=True).result()
+            np.testing.assert_array_equal(env_hit, reference.env_collision)
+            np.testing.assert_array_equal(self_hit, reference.self_collision)
+            if restart:
+                pool.close()
+            free = pool.submit_free(q, prepared, env=True, one_worker=True).result()
+            np.testing.assert_array_equal(free, ~reference.self_collision & ~reference.env_collision)
+            if restart:
+                pool.close()
+            batch = pool.submit_uniform(T, 300, prepared, PANDA, seed=2).result()
+            assert len(batch.q) > 0 and checker.free(batch.q).all()
+    finally:
+        pool.close()
+    assert 0 < reference.env_collision.sum() < len(q)
+
+
 def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
     """Map mode's cell draws come back with per-cell counts of draws checked and found free
     (what the posterior learns from): they add up to the batch, agree with each returned

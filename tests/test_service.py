@@ -109,6 +109,27 @@ def test_image_key_stands_for_the_images_until_they_are_evicted(engine, images):
     assert gone.json()["detail"][0]["field"] == "image_key" and "send the images" in gone.json()["detail"][0]["message"]
 
 
+def test_scene_key_stands_for_the_scene_it_names(engine, images):
+    """A response names its scene; that key in place of the scene gives the same goals; a key
+    this server does not have is a clear 409; a scene and a key together are refused."""
+    scene = load_scene("env-1").model_dump(mode="json")
+    request = body(images, num_solutions=30, collision_free_only=True, refine=True, verify=True)
+    by_scene = call(engine, "POST", "/solve", json={**request, "scene": scene}).json()
+    key = by_scene["scene_key"]
+    assert len(key) == 64
+    assert call(engine, "POST", "/solve", json={**request, "scene_id": "env-1"}).json()["scene_key"] == key
+    assert call(engine, "POST", "/solve", json=body(images)).json()["scene_key"] is None
+    by_key = call(engine, "POST", "/solve", json={**request, "scene_key": key})
+    assert by_key.status_code == 200, by_key.text
+    assert by_key.json()["results"][0]["configurations"] == by_scene["results"][0]["configurations"]
+    assert by_key.json()["results"][0]["env_collision"] == by_scene["results"][0]["env_collision"]
+    unknown = call(engine, "POST", "/solve", json={**request, "scene_key": "e" * 64})
+    assert unknown.status_code == 409 and unknown.json()["error"] == "scene_key_unknown"
+    assert unknown.json()["detail"][0]["field"] == "scene_key"
+    both = call(engine, "POST", "/solve", json={**request, "scene_key": key, "scene_id": "env-1"})
+    assert both.status_code == 422 and "scene_id and scene_key" in both.text
+
+
 @pytest.mark.parametrize("request_body, message", [
     (lambda images, key: body(images, image_key=key), "not both"),
     (lambda images, key: {k: v for k, v in body(images).items() if k != "images"}, "either images or image_key"),
@@ -637,4 +658,4 @@ def test_no_dependency_runs_in_the_thread_pool(engine, images, monkeypatch):
     hops.clear()
     r = call(engine, "POST", "/v1/solve", settings=settings, headers=auth,
              json={k: v for k, v in body(images, image_key=key).items() if k != "images"})
-    assert r.status_code == 200 and hops == ["solve"]
+    assert r.status_code == 200 and hops == ["_solve"]

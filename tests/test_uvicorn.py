@@ -97,6 +97,13 @@ def test_client_sends_images_it_sent_before_by_their_key(server, rendered_views)
         assert transport.bodies[2]["image_key"] == "f" * 64 and "images" in transport.bodies[3]
         assert third.results[0].configurations == first.results[0].configurations
         assert client._image_keys[next(iter(client._image_keys))] == first.image_key
+    with Client(url, api_key="k3y", transport=transport) as client:   # the scene by its key
+        scene = {"obstacles": [{"type": "box", "size": [0.2, 0.2, 0.2], "position": [0.5, 0.3, 0.2]}]}
+        first = client.solve(views, pose, num_solutions=20, seed=4, refine=True, verify=True, scene=scene)
+        again = client.solve(views, pose, num_solutions=20, seed=4, refine=True, verify=True,
+                             scene_key=first.scene_key)
+        assert "scene" not in transport.bodies[-1] and transport.bodies[-1]["scene_key"] == first.scene_key
+        assert again.results[0].env_collision == first.results[0].env_collision and again.scene_key == first.scene_key
     with Client(url, api_key="k3y", transport=(plain := _Recording()), reuse_images=False) as client:
         client.solve(views, pose, num_solutions=20, seed=4)
         client.solve(views, pose, num_solutions=20, seed=4)

@@ -86,7 +86,7 @@ class _BaseClient:
                     refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
                     temperature: float | None, deadline_ms: int | None,
                     seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None,
-                    fields: Sequence[str] | None = None) -> dict:
+                    fields: Sequence[str] | None = None, scene_key: str | None = None) -> dict:
         for i, p in enumerate(poses):
             if not isinstance(p, Pose):
                 raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
@@ -95,7 +95,8 @@ class _BaseClient:
         optional = {"scene": scene, "scene_id": scene_id, "seed": seed, "temperature": temperature,
                     "deadline_ms": deadline_ms, "joint_limit_margin": joint_limit_margin,
                     "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration],
-                    "fields": None if fields is None else list(fields)}
+                    "fields": None if fields is None else list(fields),
+                    "scene_key": scene_key}
         body.update({k: v for k, v in optional.items() if v is not None})
         if images is not None:
             body["images"] = encode_images(images)
@@ -153,7 +154,8 @@ class Client(_BaseClient):
               scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
               temperature: float | None = None, deadline_ms: int | None = None,
               seed_configuration: Sequence[float] | None = None,
-              joint_limit_margin: float | None = None, fields: Sequence[str] | None = None) -> SolveResult:
+              joint_limit_margin: float | None = None, fields: Sequence[str] | None = None,
+              scene_key: str | None = None) -> SolveResult:
         """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
         request (503) is retried after its Retry-After, ``retries`` times.
 
@@ -161,13 +163,15 @@ class Client(_BaseClient):
         first, then nearest to it (``distance_to_seed``). ``joint_limit_margin`` (radians):
         only configurations at least that far inside every joint limit are valid. ``fields``:
         the per-result fields wanted besides configurations, valid, status, requested and found
-        (default all; ``[]`` for the goals alone: a smaller, faster response).
+        (default all; ``[]`` for the goals alone: a smaller, faster response). ``scene_key``:
+        a previous result's ``scene_key`` in place of ``scene`` (the server keeps recent scenes;
+        a large mesh then is neither sent nor parsed again).
 
         Images this client sent before go by the ``image_key`` their response gave (unless
         ``reuse_images=False``); where the server no longer has them, they are sent again."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin, fields)
+                                                joint_limit_margin, fields, scene_key)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, self._request(
@@ -231,11 +235,12 @@ class AsyncClient(_BaseClient):
                     scene: dict | None = None, scene_id: str | None = None, seed: int | None = None,
                     temperature: float | None = None, deadline_ms: int | None = None,
                     seed_configuration: Sequence[float] | None = None,
-                    joint_limit_margin: float | None = None, fields: Sequence[str] | None = None) -> SolveResult:
+                    joint_limit_margin: float | None = None, fields: Sequence[str] | None = None,
+                    scene_key: str | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin, fields)
+                                                joint_limit_margin, fields, scene_key)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, await self._request(

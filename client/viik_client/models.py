@@ -154,6 +154,8 @@ class SolveResult(BaseModel):
     image_cache_hit: bool
     #: Names the request's images on the server (send it as ``image_key`` instead of them); None from older servers.
     image_key: str | None = None
+    #: Names the request's scene on the server (pass it as ``scene_key``); None without a scene.
+    scene_key: str | None = None
 
 
 class ModelCard(BaseModel):

@@ -14,7 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
 from viik.inference.engine import PROPOSALS
-from viik.service.deps import SolveInput, solve_input
+from viik.service.deps import SCENE_KEY_PREFIX, SolveInput, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse
 
 router = APIRouter(tags=["solve"])
@@ -107,11 +107,7 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
                 code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
             t_encode = time.perf_counter() - t0
             (metrics.cache_hits if hit else metrics.cache_misses).inc()
-            solutions, timings = await run_in_threadpool(
-                engine.solve, code, inputs.targets, options.num_solutions, options.refine, options.verify,
-                inputs.scene, options.seed, options.collision_free_only, options.temperature, inputs.deadline, cancel,
-                options.joint_limit_margin, inputs.seed_configuration,
-                options.wants("env_collision_score") or options.wants("env_collision_probability"))
+            scene, (solutions, timings) = await run_in_threadpool(_solve, engine, code, inputs, cancel)
         finally:
             watcher.cancel()
     metrics.solutions.inc(sum(len(s.configurations) for s in solutions))
@@ -119,22 +115,33 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
     # The results are built, checked against the declared schema (extra fields forbidden) and
     # encoded: here for up to INLINE_RESPONSE_SOLUTIONS (1000 solutions: about 0.5 ms, less than
     # two thread switches), off the event loop beyond (a 64-pose response is megabytes).
+    scene_key = None if scene is None else scene.key.removeprefix(SCENE_KEY_PREFIX)
     if sum(len(s.configurations) for s in solutions) <= INLINE_RESPONSE_SOLUTIONS:
-        encoded, timing = _respond(solutions, options, engine.model_id, timing, started, hit, inputs.key)
+        encoded, timing = _respond(solutions, options, engine.model_id, timing, started, hit, inputs.key, scene_key)
     else:
         encoded, timing = await run_in_threadpool(_respond, solutions, options, engine.model_id, timing, started,
-                                                  hit, inputs.key)
+                                                  hit, inputs.key, scene_key)
     request.state.timings = timing
     return Response(encoded, media_type="application/json")
 
 
+def _solve(engine: Engine, code, inputs: SolveInput, cancel: threading.Event):
+    """(the prepared scene, kept for a later scene_key, or None; the engine's answer), in one thread hop."""
+    options = inputs.options
+    scene = engine.scenes.prepare(inputs.scene)
+    return scene, engine.solve(
+        code, inputs.targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
+        options.collision_free_only, options.temperature, inputs.deadline, cancel, options.joint_limit_margin,
+        inputs.seed_configuration, options.wants("env_collision_score") or options.wants("env_collision_probability"))
+
+
 def _respond(solutions, options, model_id: str, timing: dict, started: float, hit: bool,
-             image_key: str) -> tuple[bytes, dict]:
+             image_key: str, scene_key: str | None) -> tuple[bytes, dict]:
     results = [_result(s, options) for s in solutions]
     timing["total"] = (time.perf_counter() - started) * 1000
     timing = {k: round(v, 3) for k, v in timing.items()}
     payload = {"model": model_id, "results": results, "timings_ms": timing, "image_cache_hit": hit,
-               "image_key": image_key}
+               "image_key": image_key, "scene_key": scene_key}
     return _encode(payload), timing
 
 

@@ -46,8 +46,11 @@ from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene, scene_cache_key
 
-__all__ = ["CheckPool", "PreparedScene", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH",
+__all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH",
            "MIN_POOL_UNIFORM"]
+
+#: A scene's JSON longer than this goes to each worker once (:meth:`CheckPool._scene_args`).
+SCENE_JSON_ONCE_BYTES = 64 * 1024
 
 #: Batches smaller than this are checked inline.
 MIN_POOL_BATCH = 256
@@ -170,11 +173,16 @@ def _worker_affinity() -> tuple[int, list[int]]:
     return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
-def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker:
+def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker | None:
+    """This worker's checker for the scene ``key``, built from ``scene_json`` where it has none;
+    None where it has none and was sent no JSON (a large scene's JSON crosses once: the caller
+    sends it again, :meth:`CheckPool._scene_args`)."""
     from viik.inference.verify import CHECKER_CACHE_WEIGHT, _weight
 
     entry = (robot_name, key)
     hit = _checkers.get(entry)
+    if hit is None and scene_json is None and key != "none":
+        return None
     if hit is None:
         scene = Scene.model_validate_json(scene_json) if scene_json else None
         hit = _checkers[entry] = (CollisionChecker(scene, robot=robot_by_name(robot_name)), _weight(scene))
@@ -187,12 +195,16 @@ def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> Collis
 
 
 def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):
-    labels = _worker_checker(robot_name, key, scene_json).check(q, env=env)
+    checker = _worker_checker(robot_name, key, scene_json)
+    if checker is None:
+        return None
+    labels = checker.check(q, env=env)
     return labels.self_collision, labels.env_collision
 
 
 def _worker_free(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool) -> np.ndarray:
-    return _worker_checker(robot_name, key, scene_json).free(q, env=env)
+    checker = _worker_checker(robot_name, key, scene_json)
+    return None if checker is None else checker.free(q, env=env)
 
 
 @dataclass(frozen=True)
@@ -212,6 +224,55 @@ class PreparedScene:
             return scene
         dumped = scene.model_dump_json()
         return PreparedScene(scene, scene_cache_key(scene, dumped), dumped)
+
+
+class SceneCache:
+    """The scenes of recent requests, prepared (:class:`PreparedScene`), by key, so that a client
+    can name a scene it sent before (``scene_key``) instead of sending, and the server
+    parsing, validating, dumping and hashing it again (a mesh of 80 000 faces: about 0.4 s a
+    request). Bounded as the checkers' caches are, by weight (obstacles + mesh faces) and count.
+
+    Example:
+        >>> from viik.scenes import load_scene
+        >>> cache = SceneCache()
+        >>> prepared = cache.prepare(load_scene("env-1"))
+        >>> cache.get(prepared.key) is prepared, cache.get("j" + "0" * 64)
+        (True, None)
+    """
+
+    def __init__(self, entries: int = 32, weight: int | None = None) -> None:
+        from viik.inference.verify import CHECKER_CACHE_WEIGHT
+
+        self.entries, self.weight = entries, CHECKER_CACHE_WEIGHT if weight is None else weight
+        self._scenes: OrderedDict[str, tuple[PreparedScene, int]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def prepare(self, scene: Scene | PreparedScene | None) -> PreparedScene | None:
+        """``scene`` prepared, and kept (the cached one where the same scene was prepared before)."""
+        from viik.inference.verify import _weight
+
+        prepared = PreparedScene.of(scene)
+        if prepared is None:
+            return None
+        weight = _weight(prepared.scene)
+        with self._lock:
+            hit = self._scenes.get(prepared.key)
+            if hit is not None:
+                self._scenes.move_to_end(prepared.key)
+                return hit[0]
+            self._scenes[prepared.key] = (prepared, weight)
+            while len(self._scenes) > 1 and (len(self._scenes) > self.entries or
+                                             sum(w for _, w in self._scenes.values()) > self.weight):
+                self._scenes.popitem(last=False)
+        return prepared
+
+    def get(self, key: str) -> PreparedScene | None:
+        with self._lock:
+            hit = self._scenes.get(key)
+            if hit is None:
+                return None
+            self._scenes.move_to_end(key)
+            return hit[0]
 
 
 def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:
@@ -362,8 +423,10 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
         while len(_scorers) > _WORKER_SCORERS:
             _scorers.popitem(last=False)
     robot = robot_by_name(robot_name)
-    return uniform_batch(_worker_checker(robot_name, key, scene_json), robot, T, m, seed, margin, scorer, cells,
-                         want)
+    checker = _worker_checker(robot_name, key, scene_json)
+    if checker is None:
+        return None
+    return uniform_batch(checker, robot, T, m, seed, margin, scorer, cells, want)
 
 
 class _Task:
@@ -511,6 +574,7 @@ class CheckPool:
         self._workers: list[_Worker] | None = None
         self._lock = threading.Lock()
         self._scorers_sent: OrderedDict = OrderedDict()     # scorer token -> tasks that carried it
+        self._scenes_sent: OrderedDict = OrderedDict()      # large scene's key -> tasks that carried its JSON
 
     def _pool(self) -> list[_Worker]:
         """The workers, started on first use (spawned: a fork of a threaded server is unsafe)."""
@@ -564,8 +628,10 @@ class CheckPool:
             labels = self._here(scene if env else None, robot, lambda checker: checker.check(q, env=env))
             return _Pending(done=(labels.self_collision, labels.env_collision))
         key, scene_json = self._scene_args(scene)
-        parts = [(robot.name, key, scene_json, part, env) for part in np.array_split(q, self.processes)]
-        return _Pending(parts=self._start_parts(_worker_check, parts), env=env)
+        chunks = np.array_split(q, self.processes)
+        parts = [(robot.name, key, scene_json, part, env) for part in chunks]
+        return _Pending(parts=self._start_parts(_worker_check, parts), env=env,
+                        retry=self._resend(_worker_check, scene, [(robot.name, part, env) for part in chunks]))
 
     def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA,
                     min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> _Pending:
@@ -579,11 +645,15 @@ class CheckPool:
             return _Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
         if one_worker:
-            worker = self._pool()[self.other_worker()]
+            index = self.other_worker()
+            worker = self._pool()[index]
             return _Pending(parts=[(worker, worker.submit(_worker_free, (robot.name, key, scene_json, q, env)))],
-                            combine=np.concatenate)
-        parts = [(robot.name, key, scene_json, part, env) for part in np.array_split(q, self.processes)]
-        return _Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate)
+                            combine=np.concatenate,
+                            retry=self._resend(_worker_free, scene, [(robot.name, q, env)], first=index))
+        chunks = np.array_split(q, self.processes)
+        parts = [(robot.name, key, scene_json, part, env) for part in chunks]
+        return _Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate,
+                        retry=self._resend(_worker_free, scene, [(robot.name, part, env) for part in chunks]))
 
     def other_worker(self) -> int:
         """The index of a worker not pinned to this thread's CPU (the last one if none or unpinned)."""
@@ -612,8 +682,8 @@ class CheckPool:
             return None if total is None else -(-total * sizes[p] // m)     # rounded up
 
         def args(p: int, full: bool = False) -> tuple:
-            return (robot.name, key, scene_json, T, sizes[p], seed + p, margin,
-                    scorer if full else self._scorer_arg(scorer), cells, share(want, p))
+            return (robot.name, *(self._scene_args(scene, full=True) if full else (key, scene_json)), T, sizes[p],
+                    seed + p, margin, scorer if full else self._scorer_arg(scorer), cells, share(want, p))
 
         def retry(p: int) -> tuple[_Worker, _Task]:
             worker = self._pool()[p % self.processes]
@@ -634,10 +704,33 @@ class CheckPool:
                 self._scorers_sent.popitem(last=False)
         return scorer if sent < 2 * self.processes else scorer.token
 
-    @staticmethod
-    def _scene_args(scene: Scene | PreparedScene | None) -> tuple[str, str | None]:
+    def _scene_args(self, scene: Scene | PreparedScene | None, full: bool = False) -> tuple[str, str | None]:
+        """(key, JSON) of a scene for a worker task. A large scene's JSON (over
+        SCENE_JSON_ONCE_BYTES) goes with its first few tasks only (each worker keeps the checker
+        it builds by the key; one that has not gets None and answers None, and the task is sent
+        again with it, :meth:`_resend`): a mesh of 80 000 faces is 4 MB of JSON, which every task
+        carried (a 1000-goal map-mode request: 59 ms, against 20 ms for the same workcell without
+        the mesh). ``full``: the JSON whatever was sent before."""
         prepared = PreparedScene.of(scene)
-        return (prepared.key, prepared.json) if prepared is not None else ("none", None)
+        if prepared is None:
+            return "none", None
+        if full or len(prepared.json) <= SCENE_JSON_ONCE_BYTES:
+            return prepared.key, prepared.json
+        with self._lock:
+            sent = self._scenes_sent.pop(prepared.key, 0)
+            self._scenes_sent[prepared.key] = sent + 1
+            while len(self._scenes_sent) > 64:
+                self._scenes_sent.popitem(last=False)
+        return prepared.key, prepared.json if sent < 2 * self.processes else None
+
+    def _resend(self, function, scene: Scene | PreparedScene | None, parts: list[tuple], first: int = 0):
+        """``retry(p)`` for :class:`_Pending`: part p (``(robot name, *rest)``) sent again to the
+        same worker with the scene's JSON."""
+        def retry(p: int) -> tuple[_Worker, _Task]:
+            worker = self._pool()[(first + p) % self.processes]
+            name, *rest = parts[p]
+            return worker, worker.submit(function, (name, *self._scene_args(scene, full=True), *rest))
+        return retry
 
     @staticmethod
     def _here(scene: Scene | PreparedScene | None, robot: Robot, work):

@@ -44,7 +44,7 @@ from viik.analytic_ik import feasible_q7, reflect_into, sweep_cells
 from viik.cell_posterior import CellPosterior
 from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
-from viik.inference.check_pool import PreparedScene, UniformBatch, shared_pool
+from viik.inference.check_pool import PreparedScene, SceneCache, UniformBatch, shared_pool
 from viik.inference.model_card import load_model_card
 from viik.refine import refine_samples
 from viik.scenes import Scene
@@ -178,6 +178,8 @@ class Engine:
         self._sampler = ort.InferenceSession(str(self.model_dir / files["sampler"].path), options,
                                              providers=["CPUExecutionProvider"])
         self.cache = FeatureCache(cache_size, cache_bytes)
+        #: The scenes of recent requests, prepared, by key (``scene_key``).
+        self.scenes = SceneCache()
         self._n_links = len(self.robot.link_names)
         # Exact checks of large batches run in worker processes (FCL holds the GIL).
         self.checks = shared_pool(check_processes, pin_check_workers)
