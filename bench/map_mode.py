@@ -6,7 +6,8 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
 (a) viik over HTTP, through the SDK (``viik_client.Client.solve``) as a planner calls it:
     ``POST /v1/solve`` with ``collision_free_only``, ``refine``, ``verify``, the scene and
     ``fields=[]`` (the goals and their validity, what the other routes return too; the
-    workcell's images sent once before, then by their ``image_key``, as the SDK does; the
+    workcell's images and scene sent once before, then by their ``image_key`` (as the SDK
+    does) and ``scene_key`` (as a planner in a static workcell would); the
     target moved by a fraction of a nanometre per request, so that no per-target cache of the
     server's carries over between repeats); (a full) the same with every field of the
     response (the scores, errors, flags and proposals);
@@ -249,16 +250,19 @@ def main(argv: list[str] | None = None) -> int:
             scene_json = scene.model_dump(mode="json")
             check_pool(PANDA.sample_configurations(600, 0))          # warm: the workers build this scene's checker
 
-            def solve(T, k, scene_json=scene_json, views=views, seed=0, fields=()):
+            scene_key: list[str | None] = [None]
+
+            def solve(T, k, scene_json=scene_json, views=views, seed=0, fields=(), scene_key=scene_key):
                 p = T[:3, 3].tolist()
                 # A new target for the server every time (moved by a multiple of 0.1 nm): its
                 # per-target caches (the q7 sweep and its cells, ~2 ms) do not carry over from
                 # one repeat to the next, as for a planner that asks for new targets.
                 p[0] += next(request_count) * 1e-10
                 pose = Pose(tuple(p), tuple(matrix_to_quaternion(T[None, :3, :3])[0].tolist()))
+                by = {"scene": scene_json} if scene_key[0] is None else {"scene_key": scene_key[0]}
                 answer = client.solve(views, [pose], num_solutions=k, collision_free_only=True, refine=True,
-                                      verify=True, scene=scene_json, seed=seed,
-                                      fields=None if fields is None else list(fields))
+                                      verify=True, seed=seed, fields=None if fields is None else list(fields), **by)
+                scene_key[0] = answer.scene_key
                 result = answer.results[0]
                 return {"found": result.found, "status": result.status, "configurations": result.configurations,
                         "timings_ms": answer.timings_ms.model_dump()}
