@@ -117,3 +117,11 @@ def test_collision_free_needs_a_scene_and_checks_both_tolerances():
     assert within.collision_free() == []
     with pytest.raises(ValueError, match="needs a scene"):
         PoseResult.model_validate({**base, "env_collision": None}).collision_free()
+    # a goals-only response (fields=[]): its valid goals, and clear errors for what it lacks
+    goals_only = PoseResult.model_validate({k: base[k] for k in ("configurations", "valid", "status", "requested",
+                                                                 "found")})
+    assert goals_only.valid_configurations() == [[0.0] * 7]
+    with pytest.raises(ValueError, match="valid_configurations"):
+        goals_only.collision_free()
+    with pytest.raises(ValueError, match="in fields"):
+        goals_only.predicted_free()

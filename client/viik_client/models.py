@@ -117,7 +117,9 @@ class PoseResult(BaseModel):
         free: that is an error here (``valid_configurations()`` gives the self-free, on-target
         ones, and ``predicted_free()`` adds the prediction from the images)."""
         if self.self_collision is None or self.position_error_m is None or self.angular_error_rad is None:
-            raise ValueError("collision_free() needs a response made with verify=true")
+            raise ValueError("collision_free() needs self_collision, position_error_m and angular_error_rad: a response "
+                             "made with verify=true (and, where the request named fields, with those among them); "
+                             "valid_configurations() needs only valid")
         if self.env_collision is None:
             raise ValueError("collision_free() needs a scene (scene or scene_id): without one the environment was "
                              "not checked; use valid_configurations() or predicted_free()")
