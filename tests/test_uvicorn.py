@@ -97,6 +97,10 @@ def test_client_sends_images_it_sent_before_by_their_key(server, rendered_views)
         assert transport.bodies[2]["image_key"] == "f" * 64 and "images" in transport.bodies[3]
         assert third.results[0].configurations == first.results[0].configurations
         assert client._image_keys[next(iter(client._image_keys))] == first.image_key
+        # a key the server cannot parse as one (as a server from before image_key answers: 422 on it)
+        client._image_keys[next(iter(client._image_keys))] = "not-a-key"
+        fourth = client.solve(views, pose, num_solutions=20, seed=4)
+        assert "images" in transport.bodies[-1] and fourth.results[0].configurations == first.results[0].configurations
     with Client(url, api_key="k3y", transport=transport) as client:   # the scene by its key
         scene = {"obstacles": [{"type": "box", "size": [0.2, 0.2, 0.2], "position": [0.5, 0.3, 0.2]}]}
         first = client.solve(views, pose, num_solutions=20, seed=4, refine=True, verify=True, scene=scene)

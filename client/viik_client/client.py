@@ -64,8 +64,11 @@ class _BaseClient:
         return result
 
     def _forgotten(self, digest: str, exc: ViikError) -> bool:
-        """Whether ``exc`` says the server no longer has the images (then they are sent again)."""
-        if exc.error != "image_key_unknown":
+        """Whether ``exc`` says the server no longer has the images (then they are sent again): a
+        409 ``image_key_unknown``, or a 422 naming ``image_key`` (a server from before the field,
+        now behind the same URL)."""
+        older = exc.status == 422 and any(str(d.get("field", "")).startswith("image_key") for d in exc.detail)
+        if exc.error != "image_key_unknown" and not older:
             return False
         self._image_keys.pop(digest, None)
         return True
