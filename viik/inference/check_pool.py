@@ -254,12 +254,13 @@ class SceneCache:
         prepared = PreparedScene.of(scene)
         if prepared is None:
             return None
-        weight = _weight(prepared.scene)
         with self._lock:
             hit = self._scenes.get(prepared.key)
             if hit is not None:
                 self._scenes.move_to_end(prepared.key)
                 return hit[0]
+        weight = _weight(prepared.scene)          # (a mesh's triangles: only for a scene not kept yet)
+        with self._lock:
             self._scenes[prepared.key] = (prepared, weight)
             while len(self._scenes) > 1 and (len(self._scenes) > self.entries or
                                              sum(w for _, w in self._scenes.values()) > self.weight):
