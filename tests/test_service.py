@@ -383,6 +383,32 @@ def test_collision_free_only_gives_up_at_once_on_an_unreachable_pose(engine, ima
     assert timings["refine"] == 0 and (result.position_error_m > 1.0).all()
 
 
+def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pose_at_once(engine, monkeypatch):
+    """Map mode with a need the probe alone meets (<= PROBE_SIZE) draws q7 directly, with no
+    sweep first; every goal is exact and free; an unreachable target still ends at once as
+    unreachable (the sweep behind the direct draws finds nothing), not after every round."""
+    import viik.analytic_ik as closed_form
+    from viik.inference.engine import PROBE_SIZE
+
+    scene = load_scene("env-1")
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    T = PANDA.tcp_transform(PANDA.ready[None])[0]
+    closed_form.clear_caches()
+    sweeps = []
+    sweep = closed_form._sweep
+    monkeypatch.setattr(closed_form, "_sweep", lambda *a: sweeps.append(1) or sweep(*a))
+    [result], _ = engine.solve(code, [T], 10, refine=True, verify=True, scene=scene, seed=3, collision_free_only=True)
+    assert result.status == "ok" and result.found == 10 and not sweeps
+    verdict = verify_configurations(result.configurations, T, scene)
+    assert (verdict.position_error_m < 1e-3).all() and not verdict.self_collision.any()
+    assert not verdict.env_collision.any()
+    far = pose_matrix([3.0, 0.0, 0.5], (1.0, 0.0, 0.0, 0.0))
+    [lost], _ = engine.solve(code, [far], PROBE_SIZE, refine=True, verify=True, scene=scene, seed=3,
+                             collision_free_only=True)
+    assert lost.status == "unreachable" and lost.found == 0 and len(lost.configurations) == 0
+    assert lost.drawn == 0 and len(sweeps) == 1           # one sweep, one round
+
+
 def test_target_score_is_the_hand_of_every_refined_solution(engine):
     """Link 7, the hand and the fingers are rigid with the TCP: for refined solutions their score is
     the target's, which the response states once."""

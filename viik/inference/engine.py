@@ -482,7 +482,7 @@ class Engine:
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
                plain: dict, posterior: dict, predicted: dict, distinct, expired=None,
-               screens: dict | None = None, scored: bool = True) -> list[int]:
+               screens: dict | None = None, scored: bool = True, small_direct: bool = False) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
@@ -497,12 +497,21 @@ class Engine:
         guided pool's self screen starts in one worker before the probe runs here (``screens``:
         target -> the started screen, for :meth:`_guided_cells`). Returns the targets whose
         sweep has no feasible point inside the joint-limit margin: nothing can be found for
-        them. ``expired()`` true stops before the next target's probe."""
+        them. ``expired()`` true stops before the next target's probe. With ``small_direct`` a
+        target whose need is at most PROBE_SIZE (and no joint-limit margin) draws its probe's q7
+        directly (``robot.uniform_solutions``, no cells, no sweep unless the draws find too
+        little): K = 10 in-process, 6 targets a scene, alternated, summed: random 21 -> 14,
+        29 -> 19, 23 -> 15 ms; hard 54 -> 50, 50 -> 33, 43 -> 34 ms; K = 64 random 38 -> 28,
+        57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there."""
+        direct = set()
         for i in probe:
+            if small_direct and n - have[i] <= PROBE_SIZE and margin <= 0:
+                direct.add(i)        # drawn directly: no cells (a later round sweeps if it needs them)
+                continue
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
             # that no worker repeats the sweep.
             plain[i] = self._uniform_cells(targets[i], margin)
-        empty = [i for i in probe if self.has_sweep and plain[i] is None]
+        empty = [i for i in probe if self.has_sweep and i not in direct and plain[i] is None]
         probe = [i for i in probe if i not in empty]
         for i in probe:
             if expired is not None and expired():
@@ -510,7 +519,7 @@ class Engine:
             # PROBE_SIZE draws run in this process (measured: on hard targets those 64 checks here
             # cost less than a round trip to the workers), ending early where a small need is met.
             need, size = n - have[i], PROBE_SIZE
-            if plain[i] is not None and need > PROBE_SIZE:
+            if plain.get(i) is not None and need > PROBE_SIZE:
                 t0 = time.perf_counter()
                 predicted[i] = self._field_free(code, targets[i], plain[i])
                 timings["score"] += time.perf_counter() - t0
@@ -521,8 +530,13 @@ class Engine:
                     t0 = time.perf_counter()
                     screens[i] = self._start_self_screen(_cell_centres(targets[i], plain[i]), one_worker=True)
                     timings["score"] += time.perf_counter() - t0
-            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain[i],
+            batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain.get(i),
                                              want=need, scored=scored), timings)
+            if i in direct:
+                plain.pop(i, None)   # later rounds take the sweep's cells
+                if batch.checked == 0:
+                    empty.append(i)  # not even the sweep behind the direct draws found a solution
+                    continue
             arm_checked[i][1] += batch.checked
             arm_free[i][1] += len(batch.q)
             probe_counts[i] = (len(batch.q), batch.checked)
@@ -615,7 +629,12 @@ class Engine:
             if margin <= 0:
                 return np.ones(len(q), bool)
             return ((q >= inner_lower) & (q <= inner_upper)).all(axis=1)
-        reach = [self.reachable(T) for T in targets]
+        map_small = collision_free_only and refine and exact_env and self.has_sweep and n <= PROBE_SIZE and \
+            margin <= 0 and SMALL_DIRECT
+        # A map-mode need the probe alone meets draws q7 directly (robot.uniform_solutions, which
+        # sweeps only where the draws find too little): no sweep first. Its reachability is then
+        # what the probe finds (status below).
+        reach = [None if map_small else self.reachable(T) for T in targets]
         kept: list[list[PoseSolution]] = [[] for _ in targets]
         have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
         stop = [collision_free_only and r is False for r in reach]
@@ -684,7 +703,7 @@ class Engine:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
                                      probe_counts, plain, posterior, predicted, distinct, expired, screens,
-                                     scores):
+                                     scores, map_small):
                     stop[i] = True   # no solution inside the joint-limit margin
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
@@ -963,6 +982,8 @@ def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
 #: Map mode's probe: uniform candidates checked first for each target, and the free rate among
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
+#: Map-mode needs of at most PROBE_SIZE draw their probe's q7 directly, with no sweep first.
+SMALL_DIRECT = True
 PROBE_ALL_FREE = 0.9
 #: The probe is the whole need (PROBE_SKIP_SLACK times it, drawn CHUNK_DRAW_SLACK times
 #: generously, over the workers) where more than PROBE_SIZE goals are needed and the image
