@@ -177,21 +177,18 @@ def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> Collis
     """This worker's checker for the scene ``key``, built from ``scene_json`` where it has none;
     None where it has none and was sent no JSON (a large scene's JSON crosses once: the caller
     sends it again, :meth:`CheckPool._scene_args`)."""
-    from viik.inference.verify import CHECKER_CACHE_WEIGHT, _weight
+    from viik.inference.verify import CHECKER_CACHE_WEIGHT, _weight, cache_get, cache_keep
 
     entry = (robot_name, key)
-    hit = _checkers.get(entry)
-    if hit is None and scene_json is None and key != "none":
+    hit = cache_get(_checkers, entry)
+    if hit is not None:
+        return hit
+    if scene_json is None and key != "none":
         return None
-    if hit is None:
-        scene = Scene.model_validate_json(scene_json) if scene_json else None
-        hit = _checkers[entry] = (CollisionChecker(scene, robot=robot_by_name(robot_name)), _weight(scene))
-        # Bounded by weight (obstacles + mesh faces) as the serving process's cache is.
-        while len(_checkers) > 1 and (len(_checkers) > _WORKER_CHECKERS or
-                                      sum(w for _, w in _checkers.values()) > CHECKER_CACHE_WEIGHT):
-            _checkers.popitem(last=False)
-    _checkers.move_to_end(entry)
-    return hit[0]
+    scene = Scene.model_validate_json(scene_json) if scene_json else None
+    # Bounded by weight (obstacles + mesh faces) as the serving process's cache is.
+    return cache_keep(_checkers, entry, CollisionChecker(scene, robot=robot_by_name(robot_name)), _weight(scene),
+                      _WORKER_CHECKERS, CHECKER_CACHE_WEIGHT)
 
 
 def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):
@@ -249,31 +246,23 @@ class SceneCache:
 
     def prepare(self, scene: Scene | PreparedScene | None) -> PreparedScene | None:
         """``scene`` prepared, and kept (the cached one where the same scene was prepared before)."""
-        from viik.inference.verify import _weight
+        from viik.inference.verify import _weight, cache_keep
 
         prepared = PreparedScene.of(scene)
         if prepared is None:
             return None
-        with self._lock:
-            hit = self._scenes.get(prepared.key)
-            if hit is not None:
-                self._scenes.move_to_end(prepared.key)
-                return hit[0]
+        hit = self.get(prepared.key)
+        if hit is not None:
+            return hit
         weight = _weight(prepared.scene)          # (a mesh's triangles: only for a scene not kept yet)
         with self._lock:
-            self._scenes[prepared.key] = (prepared, weight)
-            while len(self._scenes) > 1 and (len(self._scenes) > self.entries or
-                                             sum(w for _, w in self._scenes.values()) > self.weight):
-                self._scenes.popitem(last=False)
-        return prepared
+            return cache_keep(self._scenes, prepared.key, prepared, weight, self.entries, self.weight)
 
     def get(self, key: str) -> PreparedScene | None:
+        from viik.inference.verify import cache_get
+
         with self._lock:
-            hit = self._scenes.get(key)
-            if hit is None:
-                return None
-            self._scenes.move_to_end(key)
-            return hit[0]
+            return cache_get(self._scenes, key)
 
 
 def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:

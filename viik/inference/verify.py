@@ -44,26 +44,42 @@ def _weight(scene: Scene | None) -> int:
     return len(scene.obstacles) + sum(len(o.triangles()[1]) for o in scene.obstacles if isinstance(o, Mesh))
 
 
+def cache_get(cache: OrderedDict, key):
+    """The value a weighted LRU (an OrderedDict of ``key -> (value, weight)``, the caller's lock
+    held) keeps under ``key``, marked the most recent; None if none."""
+    hit = cache.get(key)
+    if hit is None:
+        return None
+    cache.move_to_end(key)
+    return hit[0]
+
+
+def cache_keep(cache: OrderedDict, key, value, weight: int, entries: int, max_weight: int):
+    """Keep ``value`` under ``key`` in a weighted LRU (:func:`cache_get`), or return the one
+    already there (another thread built it first); then drop the least recent while more than
+    ``entries`` or more than ``max_weight`` in all are kept (the newest always stays)."""
+    hit = cache.get(key)
+    if hit is not None:
+        return hit[0]
+    cache[key] = (value, weight)
+    while len(cache) > 1 and (len(cache) > entries or sum(w for _, w in cache.values()) > max_weight):
+        cache.popitem(last=False)
+    return value
+
+
 def checker_for(scene: Scene | None, robot: Robot = PANDA, scene_key: str | None = None) -> CollisionChecker:
     """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds).
     ``scene_key``: the scene's :func:`viik.scenes.scene_cache_key`, where the caller has it."""
     key = (scene_key or (scene_cache_key(scene) if scene is not None else "none"), id(robot))
     with _cache_guard:
-        hit = _cache.get(key)
-        if hit is not None:
-            _cache.move_to_end(key)
-            return hit[0]
+        hit = cache_get(_cache, key)
+    if hit is not None:
+        return hit
     checker = CollisionChecker(scene, robot=robot)
     checker.lock = threading.Lock()
     weight = _weight(scene)
     with _cache_guard:
-        if key in _cache:
-            return _cache[key][0]
-        _cache[key] = (checker, weight)
-        while len(_cache) > 1 and (len(_cache) > CHECKER_CACHE_ENTRIES or
-                                   sum(w for _, w in _cache.values()) > CHECKER_CACHE_WEIGHT):
-            _cache.popitem(last=False)
-    return checker
+        return cache_keep(_cache, key, checker, weight, CHECKER_CACHE_ENTRIES, CHECKER_CACHE_WEIGHT)
 
 
 def checker_lock(checker: CollisionChecker) -> threading.Lock:
