@@ -23,7 +23,7 @@ from starlette.requests import ClientDisconnect
 
 from viik.inference import Engine, ImageCode
 from viik.inference.check_pool import PreparedScene
-from viik.scenes import Scene, load_scene
+from viik.scenes import SCENE_CACHE_KEY_PREFIX, Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail
 from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
 from viik.service.schemas import SolveOptions, SolveRequest
@@ -35,9 +35,6 @@ __all__ = ["get_settings", "get_engine", "ready_engine", "get_metrics", "require
 #: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
 
-
-#: A scene's public key is its cache key (:func:`viik.scenes.scene_cache_key`) without this prefix.
-SCENE_KEY_PREFIX = "j"
 
 #: JSON bodies up to this size are parsed on the event loop (a millisecond at most).
 INLINE_PARSE_BYTES = 128 * 1024
@@ -279,7 +276,7 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
 
 def _cached_scene(engine: Engine, key: str) -> PreparedScene:
     """The prepared scene cached under ``key`` (a response's scene_key); 409 when this server has none."""
-    scene = engine.scenes.get(SCENE_KEY_PREFIX + key)
+    scene = engine.scenes.get(SCENE_CACHE_KEY_PREFIX + key)
     if scene is None:
         raise ServiceError(409, "scene_key_unknown", [("scene_key", (
             "this server has no scene under this key (evicted from its cache, or never sent to it); send the "

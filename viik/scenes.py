@@ -210,6 +210,11 @@ def scene_hash(scene: Scene) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+#: :func:`scene_cache_key`'s keys are this prefix and a sha256 hex digest (the service's
+#: ``scene_key`` is the digest alone).
+SCENE_CACHE_KEY_PREFIX = "j"
+
+
 def scene_cache_key(scene: Scene, dumped: str | None = None) -> str:
     """A key for caches within one process and version (the collision checkers): sha256 of the
     scene's JSON as pydantic writes it (fields in the model's order), a third of
@@ -221,7 +226,8 @@ def scene_cache_key(scene: Scene, dumped: str | None = None) -> str:
         >>> scene_cache_key(a) == scene_cache_key(load_scene("env-1")) != scene_cache_key(b)
         True
     """
-    return "j" + hashlib.sha256((scene.model_dump_json() if dumped is None else dumped).encode()).hexdigest()
+    return SCENE_CACHE_KEY_PREFIX + hashlib.sha256((scene.model_dump_json() if dumped is None else dumped).encode()
+                                                   ).hexdigest()
 
 
 # ---------------------------------------------------------------------------------------

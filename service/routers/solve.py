@@ -14,7 +14,8 @@ from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
 from viik.inference.engine import PROPOSALS
-from viik.service.deps import SCENE_KEY_PREFIX, SolveInput, solve_input
+from viik.scenes import SCENE_CACHE_KEY_PREFIX
+from viik.service.deps import SolveInput, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse
 
 router = APIRouter(tags=["solve"])
@@ -115,7 +116,7 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
     # The results are built, checked against the declared schema (extra fields forbidden) and
     # encoded: here for up to INLINE_RESPONSE_SOLUTIONS (1000 solutions: about 0.5 ms, less than
     # two thread switches), off the event loop beyond (a 64-pose response is megabytes).
-    scene_key = None if scene is None else scene.key.removeprefix(SCENE_KEY_PREFIX)
+    scene_key = None if scene is None else scene.key.removeprefix(SCENE_CACHE_KEY_PREFIX)
     if sum(len(s.configurations) for s in solutions) <= INLINE_RESPONSE_SOLUTIONS:
         encoded, timing = _respond(solutions, options, engine.model_id, timing, started, hit, inputs.key, scene_key)
     else:

@@ -618,10 +618,10 @@ class CheckPool:
             labels = self._here(scene if env else None, robot, lambda checker: checker.check(q, env=env))
             return _Pending(done=(labels.self_collision, labels.env_collision))
         key, scene_json = self._scene_args(scene)
-        chunks = np.array_split(q, self.processes)
-        parts = [(robot.name, key, scene_json, part, env) for part in chunks]
+        rests = [(part, env) for part in np.array_split(q, self.processes)]
+        parts = [(robot.name, key, scene_json, *rest) for rest in rests]
         return _Pending(parts=self._start_parts(_worker_check, parts), env=env,
-                        retry=self._resend(_worker_check, scene, [(robot.name, part, env) for part in chunks]))
+                        retry=self._resend(_worker_check, scene, robot.name, rests))
 
     def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA,
                     min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> _Pending:
@@ -639,11 +639,11 @@ class CheckPool:
             worker = self._pool()[index]
             return _Pending(parts=[(worker, worker.submit(_worker_free, (robot.name, key, scene_json, q, env)))],
                             combine=np.concatenate,
-                            retry=self._resend(_worker_free, scene, [(robot.name, q, env)], first=index))
-        chunks = np.array_split(q, self.processes)
-        parts = [(robot.name, key, scene_json, part, env) for part in chunks]
+                            retry=self._resend(_worker_free, scene, robot.name, [(q, env)], first=index))
+        rests = [(part, env) for part in np.array_split(q, self.processes)]
+        parts = [(robot.name, key, scene_json, *rest) for rest in rests]
         return _Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate,
-                        retry=self._resend(_worker_free, scene, [(robot.name, part, env) for part in chunks]))
+                        retry=self._resend(_worker_free, scene, robot.name, rests))
 
     def other_worker(self) -> int:
         """The index of a worker not pinned to this thread's CPU (the last one if none or unpinned)."""
@@ -713,13 +713,13 @@ class CheckPool:
                 self._scenes_sent.popitem(last=False)
         return prepared.key, prepared.json if sent < 2 * self.processes else None
 
-    def _resend(self, function, scene: Scene | PreparedScene | None, parts: list[tuple], first: int = 0):
-        """``retry(p)`` for :class:`_Pending`: part p (``(robot name, *rest)``) sent again to the
-        same worker with the scene's JSON."""
+    def _resend(self, function, scene: Scene | PreparedScene | None, robot_name: str, rests: list[tuple],
+                first: int = 0):
+        """``retry(p)`` for :class:`_Pending`: part p (the task's arguments after the scene's,
+        ``rests[p]``) sent again to the same worker with the scene's JSON."""
         def retry(p: int) -> tuple[_Worker, _Task]:
             worker = self._pool()[(first + p) % self.processes]
-            name, *rest = parts[p]
-            return worker, worker.submit(function, (name, *self._scene_args(scene, full=True), *rest))
+            return worker, worker.submit(function, (robot_name, *self._scene_args(scene, full=True), *rests[p]))
         return retry
 
     @staticmethod
