@@ -177,26 +177,29 @@ def _keep(W, i, j, k, n):
 
 
 @njit(cache=True, nogil=True)
+def _edge_dots(ab0, ab1, ab2, ac0, ac1, ac2, p):
+    """(-ab . p, -ac . p): where the origin lies along the two edges from a, seen from vertex p."""
+    return -(ab0 * p[0] + ab1 * p[1] + ab2 * p[2]), -(ac0 * p[0] + ac1 * p[1] + ac2 * p[2])
+
+
+@njit(cache=True, nogil=True)
 def _triangle(W, ia, ib, ic):
     """The point of triangle W[ia] W[ib] W[ic] nearest the origin (Ericson, Real-Time Collision
     Detection, 5.1.5): (x0, x1, x2, the rows kept, how many)."""
     a, b, c = W[ia], W[ib], W[ic]
     ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     ac0, ac1, ac2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
-    d1 = -(ab0 * a[0] + ab1 * a[1] + ab2 * a[2])
-    d2 = -(ac0 * a[0] + ac1 * a[1] + ac2 * a[2])
+    d1, d2 = _edge_dots(ab0, ab1, ab2, ac0, ac1, ac2, a)
     if d1 <= 0 and d2 <= 0:
         return a[0], a[1], a[2], ia, ia, ia, 1
-    d3 = -(ab0 * b[0] + ab1 * b[1] + ab2 * b[2])
-    d4 = -(ac0 * b[0] + ac1 * b[1] + ac2 * b[2])
+    d3, d4 = _edge_dots(ab0, ab1, ab2, ac0, ac1, ac2, b)
     if d3 >= 0 and d4 <= d3:
         return b[0], b[1], b[2], ib, ib, ib, 1
     vc = d1 * d4 - d3 * d2
     if vc <= 0 and d1 >= 0 and d3 <= 0:
         v = d1 / (d1 - d3)
         return a[0] + v * ab0, a[1] + v * ab1, a[2] + v * ab2, ia, ib, ib, 2
-    d5 = -(ab0 * c[0] + ab1 * c[1] + ab2 * c[2])
-    d6 = -(ac0 * c[0] + ac1 * c[1] + ac2 * c[2])
+    d5, d6 = _edge_dots(ab0, ab1, ab2, ac0, ac1, ac2, c)
     if d6 >= 0 and d5 <= d6:
         return c[0], c[1], c[2], ic, ic, ic, 1
     vb = d5 * d2 - d1 * d6
