@@ -161,13 +161,18 @@ def test_fields_leave_out_what_the_request_does_not_want_and_change_no_goal(engi
     scored_here = []
     one_pose = FieldScorer.scores_at_one_pose
     monkeypatch.setattr(FieldScorer, "scores_at_one_pose", lambda self, *a: scored_here.append(1) or one_pose(self, *a))
+    targets_scored = []
+    target_score = type(engine).target_score
+    monkeypatch.setattr(engine, "target_score", lambda *a: targets_scored.append(1) or target_score(engine, *a))
     monkeypatch.setattr(engine, "checks", CheckPool(processes=1))      # the closed-form pool in this process
     full = call(engine, "POST", "/solve", json=request).json()["results"][0]
     assert set(RESULT_FIELDS) - {"distance_to_seed"} <= set(full)
     assert {"uniform_q7", "guided_q7"} & set(full["proposal"]) and scored_here
+    assert targets_scored and full["target_env_score"] is not None
     scored_here.clear()
+    targets_scored.clear()
     lean = call(engine, "POST", "/solve", json={**request, "fields": []}).json()["results"][0]
-    assert set(lean) == set(ALWAYS_RETURNED) and not scored_here
+    assert set(lean) == set(ALWAYS_RETURNED) and not scored_here and not targets_scored
     assert lean["configurations"] == full["configurations"] and lean["valid"] == full["valid"] and lean["found"] == 40
     some = call(engine, "POST", "/solve", json={**request, "fields": ["proposal", "env_collision"]}).json()["results"][0]
     assert set(some) == set(ALWAYS_RETURNED) | {"proposal", "env_collision"}

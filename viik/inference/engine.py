@@ -557,7 +557,8 @@ class Engine:
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
               temperature: float | None = None, deadline: float | None = None,
               cancel: threading.Event | None = None, joint_limit_margin: float = 0.0,
-              seed_configuration: np.ndarray | None = None, scores: bool = True) -> tuple[list[PoseSolution], dict]:
+              seed_configuration: np.ndarray | None = None, scores: bool = True,
+              target_scores: bool = True) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / score / verify) n solutions for each target transform.
 
         All targets of a call are sampled, refined and scored together. Each returned
@@ -612,7 +613,9 @@ class Engine:
         closed-form candidates are not scored (a third of their workers' time on nearly free
         sets: the scores are only reported, never used to pick them); their ``env_score``,
         ``arm_env_score`` and ``env_probability`` are then placeholders. Flow samples are
-        scored as always (their scores order their checks).
+        scored as always (their scores order their checks). ``target_scores=False``: no
+        result's ``target_env_score`` (the field's score of the hand at the target, 0.3-0.45 ms
+        a target, only reported) is computed; it stays None.
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
@@ -954,7 +957,7 @@ class Engine:
                 result.status = "ok"
             else:
                 result.status = "deadline" if stopped_early and not stop[i] else "partial"
-            if code.grid is not None:
+            if code.grid is not None and target_scores:
                 result.target_env_score = self.target_score(code, T)
             if not (refine or verify):
                 result.position_error_m = result.angular_error_rad = None   # raw mode reports no errors
