@@ -4,9 +4,9 @@ import numpy as np
 import torch
 
 from tests.test_robot import reference_tcp
-from viik.analytic_ik import analytic_ik, nearest_analytic_solution
+from viik.analytic_ik import analytic_ik, feasible_q7, nearest_analytic_solution, sweep_cells
 from viik.refine import refine_configurations, refine_samples
-from viik.robot import JOINT_LOWER, JOINT_UPPER, panda, pose_errors, sample_configurations
+from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, panda, pose_errors, sample_configurations
 
 
 def _targets(q):
@@ -111,3 +111,37 @@ def test_refine_samples_uses_analytic_then_lm():
         T_out = panda(torch.float64).tcp_transform(result.q).numpy()
     pos, ang = pose_errors(T_out, T)
     assert (pos[result.converged] <= 1e-4 + 1e-9).all() and (ang[result.converged] <= np.radians(0.05) + 1e-9).all()
+
+
+def test_sweep_cells_tile_every_feasible_run_in_pieces_of_at_most_the_width():
+    """The compiled cell tiling against its definition, on random feasibility grids with runs of
+    every length (one point, exactly a cell, a cell and one, the whole range) and on a sweep."""
+    from viik.analytic_ik import Q7_SWEEP_STEP, _cell_runs
+
+    def by_definition(valid, per_cell):
+        cells = []
+        for b in range(valid.shape[1]):
+            k = 0
+            while k < len(valid):
+                if not valid[k, b]:
+                    k += 1
+                    continue
+                end = k
+                while end + 1 < len(valid) and valid[end + 1, b]:
+                    end += 1
+                cells += [(s, min(s + per_cell - 1, end), b) for s in range(k, end + 1, per_cell)]
+                k = end + 1
+        return cells
+    rng = np.random.default_rng(0)
+    grids = [rng.random((200, 8)) < p for p in (0.05, 0.5, 0.95)] + [np.ones((37, 2), bool), np.zeros((9, 8), bool)]
+    grids.append(np.repeat(rng.random((20, 8)) < 0.5, rng.integers(1, 26, 20), axis=0))
+    for valid in grids:
+        for per_cell in (1, 12, 13):
+            first, last, branch = _cell_runs(valid, per_cell)
+            assert list(zip(first.tolist(), last.tolist(), branch.tolist())) == by_definition(valid, per_cell)
+    T = PANDA.tcp_transform(PANDA.ready[None])[0]
+    _, _, valid = feasible_q7(T)
+    first, last, branch = sweep_cells(T)
+    assert valid[np.concatenate([np.arange(f, e + 1) for f, e in zip(first, last)]),
+                 np.repeat(branch, last - first + 1)].all()
+    assert ((last - first + 1) * Q7_SWEEP_STEP <= 0.05 + 1e-9).all() and (last - first + 1).sum() == valid.sum()

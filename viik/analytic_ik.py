@@ -271,24 +271,39 @@ def _cells(T_bytes: bytes, width: float, margin: float) -> tuple[np.ndarray, np.
     _, solutions, valid = feasible_q7(T_tcp)
     if margin > 0:
         valid = valid & ((solutions >= JOINT_LOWER + margin) & (solutions <= JOINT_UPPER - margin)).all(-1)
-    per_cell = max(1, int(width / Q7_SWEEP_STEP))
-    first, last, branches = [], [], []
-    for b in range(valid.shape[1]):
-        ks = np.flatnonzero(valid[:, b])
-        if not len(ks):
-            continue
-        run_start = np.maximum.accumulate(np.where(np.diff(ks, prepend=ks[0] - 2) > 1, ks, 0))
-        cell = np.concatenate([[True], (np.diff(ks) > 1) | (np.diff((ks - run_start) // per_cell) != 0)])
-        starts = np.flatnonzero(cell)
-        ends = np.append(starts[1:], len(ks)) - 1
-        first.append(ks[starts])
-        last.append(ks[ends])
-        branches.append(np.full(len(starts), b))
-    out = (np.concatenate(first), np.concatenate(last), np.concatenate(branches)) if first else \
-        (np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
+    out = _cell_runs(np.ascontiguousarray(valid), max(1, int(width / Q7_SWEEP_STEP)))
     for a in out:
         a.setflags(write=False)   # shared through the cache
     return out
+
+
+@njit(cache=True, nogil=True)
+def _cell_runs(valid: np.ndarray, per_cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(first, last, branch) of the cells of a (K, B) feasibility grid: each branch's runs of
+    feasible points cut into pieces of ``per_cell`` points from the run's start, branch by
+    branch, in q7 order. One compiled pass (the numpy form took 0.6-0.7 ms a target after
+    idle, every map-mode request)."""
+    n_q7, n_branches = valid.shape
+    first = np.empty(n_q7 * n_branches, np.int64)
+    last = np.empty(n_q7 * n_branches, np.int64)
+    branch = np.empty(n_q7 * n_branches, np.int64)
+    n = 0
+    for b in range(n_branches):
+        k = 0
+        while k < n_q7:
+            if not valid[k, b]:
+                k += 1
+                continue
+            cell_start = k
+            while k < n_q7 and valid[k, b]:
+                if k - cell_start == per_cell:
+                    first[n], last[n], branch[n] = cell_start, k - 1, b
+                    n += 1
+                    cell_start = k
+                k += 1
+            first[n], last[n], branch[n] = cell_start, k - 1, b
+            n += 1
+    return first[:n], last[:n], branch[:n]
 
 
 def clear_caches() -> None:
