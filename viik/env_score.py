@@ -156,6 +156,13 @@ class FieldScorer:
         any); one compiled pass (:func:`viik.sphere_kernels.max_penetrations`)."""
         return self._max_penetrations(transforms, self.env_links)
 
+    def arm_scores(self, transforms: np.ndarray) -> np.ndarray:
+        """The arm score of :meth:`scores` alone (N,): only the arm's spheres are read (64 of
+        the Panda's 92), for callers that judge the arm without the hand."""
+        if not self.arm_links:
+            return np.full(len(transforms), -np.inf)
+        return self._max_penetrations(transforms, tuple(self.arm_links))[0]
+
     def scores_at_one_pose(self, transforms: np.ndarray, rigid_links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`scores` of configurations that all put the TCP at one pose (exact solutions of
         one target): the ``rigid_links`` (rigid with the TCP: the Panda's link 7, hand and

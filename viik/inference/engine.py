@@ -435,7 +435,7 @@ class Engine:
         scorer = self.scorer(code)
         if scorer is None:
             return None
-        _, arm = scorer.scores(self.link_frames(_cell_centres(T, cells))[:, :self._n_links])
+        arm = scorer.arm_scores(self.link_frames(_cell_centres(T, cells))[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
     def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
