@@ -12,6 +12,8 @@ find among closed-form candidates. Scenes: random rotated primitives of every ki
 
 from __future__ import annotations
 
+import base64
+import io
 import math
 
 import fcl
@@ -67,6 +69,9 @@ class Oracle:
             geometry = fcl.Cylinder(o["radius"], o["length"])
         elif kind == "capsule":
             geometry = fcl.Capsule(o["radius"], o["length"])
+        elif "data" in o:     # a mesh file, read here by trimesh
+            mesh = trimesh.load(io.BytesIO(base64.b64decode(o["data"])), file_type=o["format"], force="mesh")
+            geometry = _bvh(mesh.vertices * o.get("scale", 1.0), mesh.faces)
         else:
             geometry = _bvh(np.asarray(o["vertices"], float) * o.get("scale", 1.0), o["faces"])
         R = _rotation(q.get("w", 1.0), q.get("x", 0.0), q.get("y", 0.0), q.get("z", 0.0))
@@ -97,10 +102,11 @@ def oracle() -> Oracle:
 
 
 def _random_scene(rng: np.random.Generator, near: np.ndarray) -> dict:
-    """A table and one rotated obstacle of every kind, each 10-30 cm from one of the points
+    """A table and one rotated obstacle of every kind (meshes inline and as a scaled STL file),
+    each 10-30 cm from one of the points
     ``near`` (where the solutions pass: many of them near contact)."""
     obstacles = [{"type": "box", "size": [1.6, 1.4, 0.05], "position": [0.2, 0.0, -0.026]}]
-    for kind in ("box", "sphere", "cylinder", "capsule", "mesh", str(rng.choice(["box", "cylinder"]))):
+    for kind in ("box", "sphere", "cylinder", "capsule", "mesh", "stl", str(rng.choice(["box", "cylinder"]))):
         offset = rng.normal(size=3)
         p = (near[rng.integers(len(near))] + rng.uniform(0.1, 0.3) * offset / np.linalg.norm(offset)).tolist()
         w, x, y, z = (lambda v: v / np.linalg.norm(v))(rng.normal(size=4)).tolist()
@@ -111,9 +117,13 @@ def _random_scene(rng: np.random.Generator, near: np.ndarray) -> dict:
             o["radius"] = float(rng.uniform(0.03, 0.1))
         elif kind in ("cylinder", "capsule"):
             o["radius"], o["length"] = float(rng.uniform(0.02, 0.06)), float(rng.uniform(0.1, 0.3))
-        else:
+        elif kind == "mesh":
             mesh = trimesh.creation.icosphere(1, float(rng.uniform(0.04, 0.1)))
             o["vertices"], o["faces"] = mesh.vertices.tolist(), mesh.faces.tolist()
+        else:   # a scaled STL file
+            mesh = trimesh.creation.box(rng.uniform(0.03, 0.1, 3))
+            o.update(type="mesh", data=base64.b64encode(mesh.export(file_type="stl")).decode(), format="stl",
+                     scale=float(rng.uniform(0.5, 2.0)))
         obstacles.append(o)
     return {"obstacles": obstacles}
 
