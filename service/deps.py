@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import re
 import secrets
 import time
 from collections.abc import AsyncIterator
@@ -159,15 +160,33 @@ def _reject_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
     return dict(pairs)
 
 
+#: An array of numbers with no array inside it. It holds no object key; a match holds no
+#: quote, so it never crosses a string's boundary (inside a string it only changes the text,
+#: and no field name of a request has brackets in it); and no bracket inside the class keeps
+#: the scan linear in the body's length whatever it holds.
+_NUMBER_ARRAY = re.compile(rb"\[[0-9eE.+\-\s,]*\]")
+#: Passes of it: a mesh's faces and vertices are arrays of arrays of numbers (two).
+_NUMBER_ARRAY_PASSES = 3
+
+
 def _check_duplicates(body: bytes | str, where: tuple = ()) -> None:
-    """422 on a JSON object with a repeated key (parsers would silently keep the last one)."""
+    """422 on a JSON object with a repeated key (parsers would silently keep the last one).
+    Arrays of numbers (innermost first, a few levels) are each read as one 0 first: they hold
+    no keys, and parsing them into Python lists was most of the cost (a 4.5 MB mesh scene:
+    122-186 ms, against about 10 ms for the substitutions and 0.2 ms for the rest)."""
+    if isinstance(body, str):
+        body = body.encode("utf-8", "surrogatepass")
+    for _ in range(_NUMBER_ARRAY_PASSES):
+        body, replaced = _NUMBER_ARRAY.subn(b"0", body)
+        if not replaced:
+            break
     try:
         json.loads(body, object_pairs_hook=_reject_duplicate_keys)
     except ServiceError as exc:
         exc.detail = [(".".join(where + (f,)), m) for f, m in exc.detail]
         raise
-    except ValueError:
-        pass   # not JSON at all: the model's parser says so, with its position
+    except (ValueError, RecursionError):
+        pass   # not JSON at all, or nested past the parser's depth: the model's parser says so
 
 
 def _budget(options: SolveOptions, settings: Settings) -> None:

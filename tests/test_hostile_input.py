@@ -65,6 +65,26 @@ def test_duplicate_keys_and_parts_are_rejected(engine, images):
     _assert_error(r, 422, "front")
 
 
+def test_duplicate_keys_are_found_past_a_mesh_and_deep_nesting_is_a_clear_error(engine, images):
+    """The duplicate-key check reads arrays of numbers as one value each (a mesh's vertices and
+    faces): a repeated key beside or after them is still found, brackets inside a string change
+    nothing, and a body nested past the parser's depth is a 400, not a 500."""
+    mesh = {"type": "mesh", "name": "[1, 2] [[3]]", "vertices": [[0.5, 0.0, 0.3], [0.6, 0.0, 0.3], [0.5, 0.1, 0.3]],
+            "faces": [[0, 1, 2]]}
+    ok = json.dumps(body(images, scene={"obstacles": [mesh]}))
+    assert call(engine, "POST", "/v1/solve", content=ok, headers={"content-type": "application/json"}).status_code == 200
+    twice = ok.replace('"faces": [[0, 1, 2]]', '"faces": [[0, 1, 2]], "faces": [[0, 2, 1]]')
+    _assert_error(call(engine, "POST", "/v1/solve", content=twice, headers={"content-type": "application/json"}),
+                  422, "faces")
+    later = ok.replace('"faces": [[0, 1, 2]]}', '"faces": [[0, 1, 2]], "type": "mesh"}')
+    _assert_error(call(engine, "POST", "/v1/solve", content=later, headers={"content-type": "application/json"}),
+                  422, "type")
+    for deep in ('{"a": ' * 50000 + '1' + '}' * 50000, '[' * 100000 + ']' * 100000,
+                 '{"poses": ' + '[' * 100000 + ']' * 100000 + '}'):
+        r = call(engine, "POST", "/v1/solve", content=deep, headers={"content-type": "application/json"})
+        assert 400 <= r.status_code < 500 and r.json()["error"] in ("invalid_json", "invalid_request"), r.text
+
+
 def test_huge_finite_numbers(engine, images):
     big = {"position": [0.45, 0.1, 0.35], "orientation": {"w": 0.0, "x": 1e200, "y": 1e200, "z": 0.0}}
     r = call(engine, "POST", "/v1/solve", json=body(images, poses=[big], refine=True, verify=True))
