@@ -6,6 +6,7 @@ import asyncio
 import base64
 import io
 import json
+import time
 
 import httpx
 import numpy as np
@@ -412,6 +413,10 @@ def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pos
                              collision_free_only=True)
     assert lost.status == "unreachable" and lost.found == 0 and len(lost.configurations) == 0
     assert lost.drawn == 0 and len(sweeps) == 1           # one sweep, one round
+    # A deadline that stops a reachable target before its probe leaves it "deadline", not unreachable.
+    [late], _ = engine.solve(code, [T], 10, refine=True, verify=True, scene=scene, seed=3, collision_free_only=True,
+                             deadline=time.monotonic() - 1.0)
+    assert late.status == "deadline" and late.found == 0
 
 
 def test_target_score_is_the_hand_of_every_refined_solution(engine):

@@ -708,6 +708,8 @@ class Engine:
                                      probe_counts, plain, posterior, predicted, distinct, expired, screens,
                                      scores, map_small):
                     stop[i] = True   # no solution inside the joint-limit margin
+                    if map_small:
+                        reach[i] = False   # drawn directly: not even the sweep behind the draws found one
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
                     break
@@ -950,7 +952,9 @@ class Engine:
             result = _concat(kept[i]) if kept[i] else _empty(self.robot.dof)
             result.requested, result.drawn = n, drawn[i]
             result.found = int(result.valid.sum())
-            if reach[i] is False or (reach[i] is None and refine and result.found == 0 and
+            # A small map-mode need's reachability is what its probe found (above): one that a
+            # deadline stopped before its probe is not thereby unreachable.
+            if reach[i] is False or (reach[i] is None and not map_small and refine and result.found == 0 and
                                      not (result.position_error_m <= SOLUTION_POSITION_TOLERANCE_M).any()):
                 result.status = "unreachable"
             elif result.found >= n:
