@@ -35,6 +35,8 @@ def test_scenes_render_writes_views_and_index(rendered_views):
     (["scenes", "render", "env-1", "--out", "d", "--config", "1 2 3"], "7 finite numbers"),
     (["scenes", "render", "env-1", "--out", "d", "--config", "0 0 0 0 0 0 0"], "outside the joint limits"),
     (["evaluate", "--model", "/nonexistent", "--out", "d"], "model.json"),
+    (["scenes", "render", "env-1", "--out", "/proc/viik-views"], "No such file or directory: /proc/viik-views"),
+    (["scenes", "show", "env-1", "--out", "/proc/viik.png"], "No such file or directory: /proc/viik.png"),
     (["field", "train", "--data", "/nonexistent", "--out", "d"], "no shard"),
     (["field", "condition", "--flow-checkpoint", "f.pt", "--field-checkpoint", "g.pt", "--data", "/nonexistent",
       "--out", "d"], "no shard"),

@@ -676,7 +676,13 @@ def _every_parser(parser: argparse.ArgumentParser):
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except OSError as exc:
+        # A path given that cannot be read or written (an --out in a folder that does not exist
+        # or may not be written): one line that names it, not a traceback.
+        where = f": {exc.filename}" if exc.filename else ""
+        raise SystemExit(f"error: {exc.strerror or exc}{where}") from None
 
 
 if __name__ == "__main__":
