@@ -36,6 +36,7 @@ def test_scenes_render_writes_views_and_index(rendered_views):
     (["scenes", "render", "env-1", "--out", "d", "--config", "0 0 0 0 0 0 0"], "outside the joint limits"),
     (["evaluate", "--model", "/nonexistent", "--out", "d"], "model.json"),
     (["scenes", "render", "env-1", "--out", "/proc/viik-views"], "No such file or directory: /proc/viik-views"),
+    (["calibrate", "--model", "/nonexistent"], "model.json"),
     (["scenes", "show", "env-1", "--out", "/proc/viik.png"], "No such file or directory: /proc/viik.png"),
     (["field", "train", "--data", "/nonexistent", "--out", "d"], "no shard"),
     (["field", "condition", "--flow-checkpoint", "f.pt", "--field-checkpoint", "g.pt", "--data", "/nonexistent",
@@ -129,8 +130,14 @@ def test_solve_against_a_running_server_prints_the_table(tiny_model_dir, rendere
     (["serve", "--threads", "0"], "VIIK_THREADS"),
     (["serve", "--model", "/nonexistent"], "model.json"),
     (["solve", "--images", "/nonexistent", "--pose", "0.4", "0", "0.4", "0", "1", "0", "0"], "not a folder"),
+    (["solve", "--images", "{bad_views}", "--pose", "0.4", "0", "0.4", "0", "1", "0", "0"], "views.json"),
+    (["solve", "--images", "/tmp", "--pose", "0.4", "0", "0.4", "0", "1", "0", "0", "--seed", "-1"], "outside 0"),
+    (["scenes", "render", "env-1", "--out", "d", "--seed", "-5"], "outside 0"),
 ])
-def test_serve_and_solve_refuse_bad_arguments_in_one_line(argv, message, capsys):
+def test_serve_and_solve_refuse_bad_arguments_in_one_line(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "views.json").write_text("{")
+    argv = [str(tmp_path) if a == "{bad_views}" else a for a in argv]
     with pytest.raises(SystemExit) as info:
         main(argv)
     text = str(info.value.code) + capsys.readouterr().err

@@ -241,9 +241,13 @@ def cmd_evaluate(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from viik.evaluate import calibrate_margin
+    from viik.inference.model_card import ModelCardError
 
-    result = calibrate_margin(Path(args.model), poses=args.poses, samples=args.samples, threads=args.threads,
-                              write_card=args.write_card)
+    try:
+        result = calibrate_margin(Path(args.model), poses=args.poses, samples=args.samples, threads=args.threads,
+                                  write_card=args.write_card)
+    except ModelCardError as exc:
+        raise SystemExit(f"error: {exc}") from None
     for row in result["sweep"]:
         mark = "  <- chosen" if row == result["chosen"] else ""
         print(f"margin {1000 * row['margin_m']:+5.0f} mm: {row['collision_predicted_free_pct']:5.1f} % colliding "
@@ -258,7 +262,11 @@ def _read_views(folder: Path) -> dict[str, bytes]:
         raise SystemExit(f"error: --images {folder}: not a folder")
     meta = folder / "views.json"
     if meta.exists():
-        files = {name: folder / f for name, f in json.loads(meta.read_text())["views"].items()}
+        try:
+            files = {name: folder / f for name, f in json.loads(meta.read_text())["views"].items()}
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise SystemExit(f"error: --images {meta}: not the views.json of `viik scenes render` "
+                             f"({type(exc).__name__}: {exc})") from None
     else:
         files = {f.stem: f for f in sorted(folder.iterdir()) if f.suffix.lower() in (".png", ".jpg", ".jpeg")}
     if not files:
@@ -365,6 +373,17 @@ def cmd_solve(args) -> int:
     return 0   # the service answered; per-pose status (partial, unreachable) is in the table
 
 
+def _seed(text: str) -> int:
+    """An argparse type: a seed, an integer 0 .. 2^63 - 1 (numpy's and the service's range)."""
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= seed <= 2**63 - 1:
+        raise argparse.ArgumentTypeError(f"{seed} is outside 0 .. 2^63 - 1")
+    return seed
+
+
 def _port(text: str) -> int:
     """An argparse type: a TCP port number, 0-65535."""
     try:
@@ -462,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenes = sub.add_parser("scenes", help="built-in scenes").add_subparsers(dest="action", required=True)
     p = scenes.add_parser("list", help="the built-in scenes with their measured collision rates")
     p.add_argument("--samples", type=int, default=5000, help="uniform configurations per scene")
-    p.add_argument("--seed", type=int, default=0, help="seed of those configurations")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of those configurations")
     p.add_argument("--measure", action="store_true",
                    help="measure the rates now instead of reading the stored ones (other --samples/--seed do too)")
     p.add_argument("--write", action="store_true", help="with a measurement: store it as the rates to show")
@@ -473,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = scenes.add_parser(name, help=help_text)
         p.add_argument("scene", help="built-in id (env-1 .. env-10) or a scene .json file")
         p.add_argument("--out", required=True, help="the PNG to write" if name == "show" else "folder for the views")
-        p.add_argument("--seed", type=int, default=0, help="seed of the lighting and colour jitter")
+        p.add_argument("--seed", type=_seed, default=0, help="seed of the lighting and colour jitter")
         p.add_argument("--config", help="robot configuration: 7 joint angles in radians (default: the ready pose, "
                                         "or the nearest collision-free state where it collides)")
         if name == "show":
@@ -488,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--configs", type=int, default=200_000, help="configurations per scene")
     p.add_argument("--images", type=int, default=16, help="image sets per scene")
     p.add_argument("--shard-size", type=int, default=100_000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--processes", type=int, default=2)
     p.set_defaults(func=cmd_data_generate)
 
@@ -499,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-steps", type=int, default=200_000, help="length of the cosine schedule")
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--validate-every", type=int, default=1000)
@@ -515,7 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-sets", type=int, default=2, help="image sets per workcell")
     p.add_argument("--points", type=int, default=6144, help="query points per image set")
     p.add_argument("--labels", type=int, default=4000, help="FCL-labelled configurations per scene")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--processes", type=int, default=2)
     p.set_defaults(func=cmd_field_data)
     p = field.add_parser("train", help="train the scene field (resumes from OUT/field-checkpoint.pt)")
@@ -526,7 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sets", type=int, default=4, help="image sets per step")
     p.add_argument("--points", type=int, default=2048, help="query points per image set and step")
     p.add_argument("--lr", type=float, default=1.5e-3)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--validate-every", type=int, default=1000)
@@ -544,7 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--free-weight", type=float, default=1.0,
                    help="draw collision-free configurations this many times as often (tilts the proposals)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.set_defaults(func=cmd_field_condition)
 
@@ -565,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="directory for evaluation.json and evaluation.md")
     p.add_argument("--poses", type=int, default=20, help="test poses per scene")
     p.add_argument("--samples", type=int, default=1000, help="samples per pose")
-    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--seed", type=_seed, default=12345)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--scenes", default=None, help="comma-separated built-in scene ids (default: all ten; '' for none)")
     p.add_argument("--unseen", type=int, default=24, help="held-out randomised workcells (every family, 0: none)")
@@ -626,7 +645,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-configuration", type=float, nargs=7, default=None, metavar="Q",
                    help="the robot's current joint state: results ordered valid first, then nearest to it")
     p.add_argument("--joint-limit-margin", type=float, default=None, help="radians kept from every joint limit")
-    p.add_argument("--seed", type=int, default=None, help="makes the sampling reproducible")
+    p.add_argument("--seed", type=_seed, default=None, help="makes the sampling reproducible")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the response")
     p.add_argument("--api-key", default=None, help="bearer key [default: $VIIK_API_KEY]")
     p.add_argument("--out", default=None, help="write the whole response here as JSON")
