@@ -43,3 +43,20 @@ def test_rig_json_round_trip_and_intrinsics():
     look = -T[:3, 2]
     to_target = np.subtract(DEFAULT_RIG.views[0].target, DEFAULT_RIG.views[0].position)
     np.testing.assert_allclose(look, to_target / np.linalg.norm(to_target), atol=1e-12)
+
+
+def test_flat_tiny_and_degenerate_meshes_render():
+    """Every mesh a scene may hold is drawn: a panel (flat: no volume), one triangle (three
+    vertices: MuJoCo wants four) and one with no area at all (nothing to draw) beside a box."""
+    from viik.scenes import Scene
+
+    panel = {"type": "mesh", "vertices": [[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0], [0.3, 0.3, 0]],
+             "faces": [[0, 1, 2], [1, 3, 2]], "position": [0.35, -0.15, 0.3], "color": [1, 0, 0]}
+    triangle = {"type": "mesh", "vertices": [[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0]], "faces": [[0, 1, 2]],
+                "position": [-0.5, 0.2, 0.4], "color": [0, 1, 0]}
+    point = {"type": "mesh", "vertices": [[0.1, 0.1, 0.1]] * 3, "faces": [[0, 1, 2]]}
+    empty = SceneRenderer(Scene(obstacles=[])).render(Q)
+    views = SceneRenderer(Scene(obstacles=[panel, triangle, point])).render(Q)
+    red = (views["top"][..., 0] > 150) & (views["top"][..., 1] < 80)
+    assert red.sum() > 50 and not ((empty["top"][..., 0] > 150) & (empty["top"][..., 1] < 80)).any()
+    assert any((views[k] != empty[k]).any() for k in views)

@@ -69,7 +69,17 @@ def _geom_xml(obstacle, index: int) -> tuple[str, str]:
         return "", f'<geom type="{kind}" size="{obstacle.radius:.6g} {obstacle.length / 2:.6g}" {common}/>'
     if isinstance(obstacle, Mesh):
         vertices, faces = obstacle.triangles()
-        asset = f'<mesh name="obstacle{index}" vertex="{_fmt(vertices.ravel())}" face="{_fmt(faces.ravel())}"/>'
+        corners = vertices[faces]
+        if np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1).sum() < 1e-12:
+            return "", ""     # no area: nothing to draw (MuJoCo refuses it; the checks take it as it is)
+        if len(vertices) < 4:
+            # MuJoCo takes no mesh of fewer than 4 vertices; an unused one (a copy of the first)
+            # changes nothing drawn.
+            vertices = np.concatenate([vertices, np.repeat(vertices[:1], 4 - len(vertices), axis=0)])
+        # Shell inertia: a flat mesh (a panel, one triangle) has no volume, and these bodies are
+        # drawn, never simulated.
+        asset = (f'<mesh name="obstacle{index}" inertia="shell" vertex="{_fmt(vertices.ravel())}" '
+                 f'face="{_fmt(faces.ravel())}"/>')
         return asset, f'<geom type="mesh" mesh="obstacle{index}" {common}/>'
     raise TypeError(f"unsupported obstacle type {type(obstacle).__name__}")
 
