@@ -695,3 +695,44 @@ def test_no_dependency_runs_in_the_thread_pool(engine, images, monkeypatch):
     r = call(engine, "POST", "/v1/solve", settings=settings, headers=auth,
              json={k: v for k, v in body(images, image_key=key).items() if k != "images"})
     assert r.status_code == 200 and hops == ["_solve"]
+
+
+def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
+    """A reachable target whose whole solution set collides (a box around the robot): once every
+    cell has been drawn BLOCKED_DRAWS_PER_RAD densely with nothing free, map mode stops
+    (partial, nothing found) instead of spending every round. A target with a sliver of free
+    solutions is not stopped by it: it still finds them."""
+    import viik.inference.engine as engine_module
+    from viik.scenes import Scene
+
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    T = PANDA.tcp_transform(PANDA.ready[None])[0]
+    boxed = Scene(obstacles=[{"type": "box", "size": [5.0, 5.0, 5.0]}])
+    [blocked], _ = engine.solve(code, [T], 1000, refine=True, verify=True, scene=boxed, seed=0, collision_free_only=True)
+    assert blocked.status == "partial" and blocked.found == 0
+    saved = engine_module.BLOCKED_DRAWS_PER_RAD
+    try:
+        engine_module.BLOCKED_DRAWS_PER_RAD = float("inf")       # the rule off: every round is spent
+        [spent], _ = engine.solve(code, [T], 1000, refine=True, verify=True, scene=boxed, seed=0,
+                                  collision_free_only=True)
+    finally:
+        engine_module.BLOCKED_DRAWS_PER_RAD = saved
+    assert spent.status == "partial" and spent.drawn > 2 * blocked.drawn
+    # About 6 % of this env-5 target's set is free, and 8000 goals take more than one round; with
+    # the density bar at 0 the rule is judged at every round, and it must not end a search that
+    # has found anything.
+    R = np.array([[-0.528739791676485, -0.39973266943000235, 0.7487643325428047],
+                  [0.5115538693882047, -0.8540179011878483, -0.09468929804713219],
+                  [0.6773085496373591, 0.33296729184871476, 0.6560380409298455]])
+    sparse_T = np.eye(4)
+    sparse_T[:3, :3], sparse_T[:3, 3] = R, [-0.1788026718672864, -0.20645779311129359, 0.2081001148171095]
+    env5 = load_scene("env-5")
+    engine_module.BLOCKED_DRAWS_PER_RAD = 0.0
+    try:
+        [some], _ = engine.solve(code, [sparse_T], 8000, refine=True, verify=True, scene=env5, seed=0,
+                                 collision_free_only=True)
+    finally:
+        engine_module.BLOCKED_DRAWS_PER_RAD = saved
+    assert some.status == "ok" and some.found == 8000
+    verdict = verify_configurations(some.configurations, sparse_T, env5)
+    assert not (verdict.env_collision | verdict.self_collision).any()

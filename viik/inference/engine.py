@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from viik.analytic_ik import feasible_q7, reflect_into, sweep_cells
+from viik.analytic_ik import Q7_SWEEP_STEP, feasible_q7, reflect_into, sweep_cells
 from viik.cell_posterior import CellPosterior
 from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
@@ -710,6 +710,13 @@ class Engine:
                     stop[i] = True   # no solution inside the joint-limit margin
                     if map_small:
                         reach[i] = False   # drawn directly: not even the sweep behind the draws found one
+                for i in todo:
+                    if round_index and accepted[i] == 0 and i in posterior and (posterior[i].checked >= (
+                            BLOCKED_DRAWS_PER_RAD * Q7_SWEEP_STEP * posterior[i].width)).all():
+                        # The whole solution set drawn this densely and not one draw free (flow or
+                        # closed form): it is blocked, and more rounds would only repeat it (a box
+                        # around the robot, 1000 goals asked: 110 344 draws and 2.0 s before).
+                        stop[i] = True
                 todo = [i for i in todo if have[i] < n and not stop[i]]
                 if not todo:
                     break
@@ -1003,6 +1010,10 @@ PROBE_ALL_FREE = 0.9
 PROBE_SKIP_PREDICTED = 0.98
 #: Below this predicted free share the guided pool's self screen starts before the probe.
 EARLY_SCREEN_BELOW = 0.8
+#: A target none of whose draws was ever free stops once every cell of its solution set has
+#: had this many draws per radian of q7 (map mode; 64 in a full 0.05 rad cell): a free band
+#: 0.005 rad wide then gets 6.4 draws on average and is missed with chance about e^-6.4 = 0.2 %.
+BLOCKED_DRAWS_PER_RAD = 1280.0
 PROBE_SKIP_SLACK = 1.05
 #: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
 #: checks stop once the need is met, so the slack costs only where the rate was lower than
