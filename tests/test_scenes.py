@@ -93,3 +93,26 @@ def test_unseen_scenes_are_not_training_scenes():
     assert len(train) == 30 and len(unseen) == 5
     assert not train & {scene_hash(s) for s in unseen}
     assert {s.family for s in unseen} == set(FAMILIES)
+
+
+def test_scene_json_is_pydantics_text_and_keys_do_not_change():
+    """scene_json (orjson over model_dump) writes exactly what model_dump_json writes, for every
+    kind of obstacle, names, colours, odd floats and meshes inline and as data: the cache keys
+    (scene_cache_key) of a scene are what they were."""
+    import hashlib
+
+    from viik.scenes import SCENE_CACHE_KEY_PREFIX, scene_cache_key, scene_json
+
+    box = trimesh.creation.box((0.1, 0.2, 0.3))
+    scene = Scene(obstacles=[
+        {"type": "box", "size": [1e-7, 0.5, 2.0], "position": [-0.0, 1e-12, 99.999999], "name": "ünïcode \"q\""},
+        {"type": "sphere", "radius": 0.1, "orientation": {"w": 0.3, "x": 0.1, "y": -0.2, "z": 0.9}, "color": [1, 0, 0, 0.5]},
+        {"type": "cylinder", "radius": 0.05, "length": 0.4},
+        {"type": "capsule", "radius": 0.04, "length": 0.3, "position": [1 / 3, 2 / 3, 0.1]},
+        {"type": "mesh", "vertices": box.vertices.tolist(), "faces": box.faces.tolist(), "scale": 1.5},
+        {"type": "mesh", "data": base64.b64encode(box.export(file_type="stl")).decode(), "format": "stl"},
+    ])
+    for s in (scene, load_scene("env-1"), Scene(obstacles=[])):
+        assert scene_json(s) == s.model_dump_json()
+        assert scene_cache_key(s) == SCENE_CACHE_KEY_PREFIX + hashlib.sha256(s.model_dump_json().encode()).hexdigest()
+        assert Scene.model_validate_json(scene_json(s)) == s

@@ -42,6 +42,7 @@ __all__ = [
     "builtin_scene_ids",
     "generate_scene",
     "scene_hash",
+    "scene_json",
     "scene_cache_key",
     "default_training_scenes",
     "unseen_test_scenes",
@@ -215,18 +216,36 @@ def scene_hash(scene: Scene) -> str:
 SCENE_CACHE_KEY_PREFIX = "j"
 
 
+def scene_json(scene: Scene) -> str:
+    """The scene's JSON as pydantic writes it (``scene.model_dump_json()``, the same text):
+    dumped to Python and written by orjson where it is installed (the service's extra), about
+    2.7x faster on a mesh (3 meshes of 82 000 faces: 231 -> 86 ms), since the mesh's numbers
+    are the bulk.
+
+    Example:
+        >>> scene = load_scene("env-1")
+        >>> scene_json(scene) == scene.model_dump_json()
+        True
+    """
+    try:
+        import orjson
+    except ImportError:
+        return scene.model_dump_json()
+    return orjson.dumps(scene.model_dump()).decode()
+
+
 def scene_cache_key(scene: Scene, dumped: str | None = None) -> str:
     """A key for caches within one process and version (the collision checkers): sha256 of the
     scene's JSON as pydantic writes it (fields in the model's order), a third of
     :func:`scene_hash`'s cost (about 0.1 ms for a workcell against 0.26 ms), which every map-mode
-    request pays. ``dumped``: ``scene.model_dump_json()`` where the caller has it.
+    request pays. ``dumped``: :func:`scene_json` where the caller has it.
 
     Example:
         >>> a, b = load_scene("env-1"), load_scene("env-2")
         >>> scene_cache_key(a) == scene_cache_key(load_scene("env-1")) != scene_cache_key(b)
         True
     """
-    return SCENE_CACHE_KEY_PREFIX + hashlib.sha256((scene.model_dump_json() if dumped is None else dumped).encode()
+    return SCENE_CACHE_KEY_PREFIX + hashlib.sha256((scene_json(scene) if dumped is None else dumped).encode()
                                                    ).hexdigest()
 
 

@@ -44,7 +44,7 @@ from viik.collision import CollisionChecker
 from viik.env_score import FieldScorer
 from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot, robot_by_name
-from viik.scenes import Scene, scene_cache_key
+from viik.scenes import Scene, scene_cache_key, scene_json
 
 __all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH",
            "MIN_POOL_UNIFORM"]
@@ -219,7 +219,7 @@ class PreparedScene:
     def of(scene: Scene | PreparedScene | None) -> PreparedScene | None:
         if scene is None or isinstance(scene, PreparedScene):
             return scene
-        dumped = scene.model_dump_json()
+        dumped = scene_json(scene)
         return PreparedScene(scene, scene_cache_key(scene, dumped), dumped)
 
 
