@@ -597,7 +597,8 @@ class Engine:
         the pool more often free so far (each pool once first), and a round ends when the
         better pool is used up, so the next draws more of it. A kept uniform candidate has no
         raw flow sample: its flow-flag fields hold -1, its exact label, and ``proposal`` says
-        which pool it came from.
+        which pool it came from. A target none of whose draws was ever free stops (``partial``)
+        once its whole solution set has been drawn BLOCKED_DRAWS_PER_RAD densely.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks): what
