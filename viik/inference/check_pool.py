@@ -687,12 +687,18 @@ class CheckPool:
         every task (about 0.6 ms a round trip of two tasks)."""
         if scorer is None or not scorer.token:
             return scorer
+        return scorer if self._sent_before(self._scorers_sent, scorer.token, 4 * _WORKER_SCORERS) < \
+            2 * self.processes else scorer.token
+
+    def _sent_before(self, table: OrderedDict, key: str, keep: int) -> int:
+        """How many tasks carried ``key``'s payload before this one, counted in ``table`` (the
+        ``keep`` most recent keys)."""
         with self._lock:
-            sent = self._scorers_sent.pop(scorer.token, 0)
-            self._scorers_sent[scorer.token] = sent + 1
-            while len(self._scorers_sent) > 4 * _WORKER_SCORERS:
-                self._scorers_sent.popitem(last=False)
-        return scorer if sent < 2 * self.processes else scorer.token
+            sent = table.pop(key, 0)
+            table[key] = sent + 1
+            while len(table) > keep:
+                table.popitem(last=False)
+        return sent
 
     def _scene_args(self, scene: Scene | PreparedScene | None, full: bool = False) -> tuple[str, str | None]:
         """(key, JSON) of a scene for a worker task. A large scene's JSON (over
@@ -706,11 +712,7 @@ class CheckPool:
             return "none", None
         if full or len(prepared.json) <= SCENE_JSON_ONCE_BYTES:
             return prepared.key, prepared.json
-        with self._lock:
-            sent = self._scenes_sent.pop(prepared.key, 0)
-            self._scenes_sent[prepared.key] = sent + 1
-            while len(self._scenes_sent) > 64:
-                self._scenes_sent.popitem(last=False)
+        sent = self._sent_before(self._scenes_sent, prepared.key, 64)
         return prepared.key, prepared.json if sent < 2 * self.processes else None
 
     def _resend(self, function, scene: Scene | PreparedScene | None, robot_name: str, rests: list[tuple],

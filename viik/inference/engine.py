@@ -1009,13 +1009,13 @@ PROBE_ALL_FREE = 0.9
 #: unseen workcells, shipped model, scratch study 2026-12-14) the field alone called 85 free:
 #: 82 of them >= 90 % free, none below 85 % (a wrong call costs checks, whose free goals are kept).
 PROBE_SKIP_PREDICTED = 0.98
+PROBE_SKIP_SLACK = 1.05
 #: Below this predicted free share the guided pool's self screen starts before the probe.
 EARLY_SCREEN_BELOW = 0.8
 #: A target none of whose draws was ever free stops once every cell of its solution set has
 #: had this many draws per radian of q7 (map mode; 64 in a full 0.05 rad cell): a free band
 #: 0.005 rad wide then gets 6.4 draws on average and is missed with chance about e^-6.4 = 0.2 %.
 BLOCKED_DRAWS_PER_RAD = 1280.0
-PROBE_SKIP_SLACK = 1.05
 #: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
 #: checks stop once the need is met, so the slack costs only where the rate was lower than
 #: measured, and then saves a round trip.
