@@ -330,3 +330,48 @@ def test_staged_checks_stop_at_the_need():
     assert want <= len(parts.q) and parts.checked < 800
     labels = checker.check(parts.q)
     assert not labels.self_collision.any() and not labels.env_collision.any()
+
+
+def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
+    """submit_uniform_many: several targets' closed-form pools (cells or none, a need or none),
+    dealt to the workers whole, come back in job order, each the batch this process draws and
+    checks with the same seed; and again from fresh workers that must be sent the scorer."""
+    from viik.analytic_ik import sweep_cells
+    from viik.collision import free_configurations
+    from viik.env_score import FieldScorer
+    from viik.field_data import FIELD_BOX
+    from viik.inference.check_pool import uniform_batch
+    from viik.scene_field import GridSpec, grid_points
+    from viik.sdf import scene_distance
+
+    scene = load_scene("env-1")
+    checker = CollisionChecker(scene)
+    spec = GridSpec.over_box(*FIELD_BOX, 0.05)
+    grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape).astype(np.float32)
+    scorer = FieldScorer(grid, spec, 0.02, PANDA.sphere_model(scoring=True), 0.15, PANDA.env_links, PANDA.arm_links,
+                         token="test:many")
+    targets = PANDA.tcp_transform(free_configurations(scene, 5, 9))
+    jobs = []
+    for j, T in enumerate(targets):
+        first, last, branch = sweep_cells(T)
+        cells = (first, last, branch, (last - first + 1).astype(float)) if j % 2 else None
+        jobs.append((T, 60 + 40 * j, 100 + j, cells, None if j == 2 else 50))
+    inline = [uniform_batch(checker, PANDA, T, m, seed, 0.0, scorer, cells, want) for T, m, seed, cells, want in jobs]
+    pool = CheckPool(processes=2)
+    try:
+        batches = pool.submit_uniform_many(jobs, scene, PANDA, scorer=scorer).result()
+        pool.submit_uniform_many(jobs, scene, PANDA, scorer=scorer).result()
+        assert pool._scorer_arg(scorer) == "test:many"      # from now on it travels as its token
+        pool.close()                                        # fresh workers: none keeps it
+        again = pool.submit_uniform_many(jobs, scene, PANDA, scorer=scorer).result()
+    finally:
+        pool.close()
+    for got in (batches, again):
+        assert len(got) == len(jobs)
+        for a, b in zip(got, inline):
+            np.testing.assert_array_equal(a.q, b.q)
+            np.testing.assert_array_equal(a.env_score, b.env_score)
+            assert a.checked == b.checked and a.drawn == b.drawn
+            if b.cell_checked is not None:
+                np.testing.assert_array_equal(a.cell_checked, b.cell_checked)
+    assert inline[2].checked == jobs[2][1] and 0 < sum(len(b.q) for b in inline)

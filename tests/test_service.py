@@ -736,3 +736,40 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     assert some.status == "ok" and some.found == 8000
     verdict = verify_configurations(some.configurations, sparse_T, env5)
     assert not (verdict.env_collision | verdict.self_collision).any()
+
+
+def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monkeypatch):
+    """A request of several poses with a small need each (PROBE_SIZE < n <= MANY_PROBES_NEED)
+    probes them all in one task per worker, each for its whole need: one call, every pose's
+    job in it, and every goal returned still exact, verified free by an independent check,
+    distinct, each pose ``ok``. The single-target path is left for one pose."""
+    import viik.inference.engine as engine_module
+    from viik.collision import free_configurations
+
+    engine = Engine(tiny_model_dir, threads=1, check_processes=2)
+    calls = []
+    original = engine.checks.submit_uniform_many
+
+    def spy(jobs, *args, **kwargs):
+        calls.append(len(jobs))
+        return original(jobs, *args, **kwargs)
+
+    monkeypatch.setattr(engine.checks, "submit_uniform_many", spy)
+    scene = load_scene("env-1")
+    targets = list(PANDA.tcp_transform(free_configurations(scene, 6, 17)))
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    n = 100
+    assert engine_module.PROBE_SIZE < n <= engine_module.MANY_PROBES_NEED
+    results, _ = engine.solve(code, targets, n, refine=True, verify=True, scene=scene, seed=3,
+                              collision_free_only=True)
+    assert calls == [6]
+    for T, r in zip(targets, results):
+        assert r.status == "ok" and r.found == n and r.valid.all()
+        verdict = verify_configurations(r.configurations, T, scene)
+        assert not (verdict.env_collision | verdict.self_collision).any()
+        assert verdict.position_error_m.max() <= 1e-3 and verdict.angular_error_rad.max() <= np.radians(0.5)
+        assert len(set(map(tuple, np.round(r.configurations, 9)))) == n
+    calls.clear()
+    [one], _ = engine.solve(code, targets[:1], n, refine=True, verify=True, scene=scene, seed=3,
+                            collision_free_only=True)
+    assert calls == [] and one.status == "ok"

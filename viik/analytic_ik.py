@@ -174,6 +174,11 @@ def reflect_into(q: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) 
 #: Spacing (rad) of the dense sweep over joint 7: a pose's feasible q7 set is a union of
 #: intervals, some only a few hundredths of a radian wide; this grid lands in each of them.
 Q7_SWEEP_STEP = 0.004
+#: Targets whose sweeps (0.65 MB each) and cells stay cached: every pose of one request (at most
+#: 64) and a few more. A request's stages visit each of its targets' sweeps several times (the
+#: reachability test, the cells, their centres); with fewer kept than it has targets, a
+#: 64-pose map-mode request swept each one three times (391 against 290 ms in-process, 64 x 100).
+SWEEP_CACHE_TARGETS = 80
 
 
 def feasible_q7(T_tcp: np.ndarray, step: float = Q7_SWEEP_STEP) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -194,7 +199,7 @@ def sweep_grid(step: float = Q7_SWEEP_STEP) -> np.ndarray:
     return np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=SWEEP_CACHE_TARGETS)
 def _sweep(T_bytes: bytes, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     T_tcp = np.frombuffer(T_bytes, dtype=float).reshape(4, 4)
     q7 = sweep_grid(step)
@@ -265,7 +270,7 @@ def sweep_cells(T_tcp: np.ndarray, width: float = 0.05, margin: float = 0.0) -> 
     return _cells(T.tobytes(), float(width), float(margin))
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=SWEEP_CACHE_TARGETS)
 def _cells(T_bytes: bytes, width: float, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     T_tcp = np.frombuffer(T_bytes, dtype=float).reshape(4, 4)
     _, solutions, valid = feasible_q7(T_tcp)

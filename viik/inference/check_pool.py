@@ -398,25 +398,44 @@ _scorers: OrderedDict = OrderedDict()
 _WORKER_SCORERS = 8
 
 
+def _worker_scorer(scorer: FieldScorer | str | None) -> FieldScorer | None | bool:
+    """The scorer a task names: itself (kept by its token), the one kept under its token, or
+    False where this worker has not kept it (the caller resends it)."""
+    if isinstance(scorer, str):
+        kept = _scorers.get(scorer)
+        if kept is None:
+            return False
+        _scorers.move_to_end(kept.token)
+        return kept
+    if scorer is not None and scorer.token:
+        _scorers[scorer.token] = scorer
+        while len(_scorers) > _WORKER_SCORERS:
+            _scorers.popitem(last=False)
+    return scorer
+
+
 def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
                     margin: float, scorer: FieldScorer | str | None, cells: tuple | None,
                     want: int | None = None) -> UniformBatch | None:
     """:func:`uniform_batch` in a worker. ``scorer`` is a FieldScorer (kept by its token) or the
     token of one sent before; None back when this worker has not kept it (the caller resends)."""
-    if isinstance(scorer, str):
-        scorer = _scorers.get(scorer)
-        if scorer is None:
-            return None
-        _scorers.move_to_end(scorer.token)
-    elif scorer is not None and scorer.token:
-        _scorers[scorer.token] = scorer
-        while len(_scorers) > _WORKER_SCORERS:
-            _scorers.popitem(last=False)
+    batches = _worker_uniform_many(robot_name, key, scene_json, [(T, m, seed, cells, want)], margin, scorer)
+    return None if batches is None else batches[0]
+
+
+def _worker_uniform_many(robot_name: str, key: str, scene_json: str | None, jobs: list[tuple], margin: float,
+                         scorer: FieldScorer | str | None) -> list[UniformBatch] | None:
+    """:func:`uniform_batch` for each job (T, m, seed, cells, want), in order, in a worker (several
+    targets' closed-form pools in one task); None back when this worker lacks the scorer or the
+    scene's JSON (the caller resends)."""
+    scorer = _worker_scorer(scorer)
+    if scorer is False:
+        return None
     robot = robot_by_name(robot_name)
     checker = _worker_checker(robot_name, key, scene_json)
     if checker is None:
         return None
-    return uniform_batch(checker, robot, T, m, seed, margin, scorer, cells, want)
+    return [uniform_batch(checker, robot, T, m, seed, margin, scorer, cells, want) for T, m, seed, cells, want in jobs]
 
 
 class _Task:
@@ -680,6 +699,43 @@ class CheckPool:
             return worker, worker.submit(_worker_uniform, args(p, full=True))
         return _Pending(parts=self._start_parts(_worker_uniform, [args(p) for p in range(len(sizes))]),
                         combine=UniformBatch.concat, retry=retry)
+
+    def submit_uniform_many(self, jobs: list[tuple], scene: Scene | PreparedScene, robot: Robot, margin: float = 0.0,
+                            scorer: FieldScorer | None = None) -> _Pending:
+        """Start :func:`uniform_batch` for several targets at once, jobs (T, m, seed, cells, want):
+        each job whole in one worker, the jobs dealt to the workers by their draws (the largest
+        first, each to the least loaded), one task per worker; ``.result()`` is their
+        :class:`UniformBatch` es in job order. A request's many small probes (64 poses x 100
+        goals: about 150 draws a target) would each cost a round trip, or run here one by one
+        while the workers idle."""
+        if self.processes <= 1 or len(jobs) < 2 or not _known(robot):
+            return _Pending(done=self._here(scene, robot, lambda checker: [uniform_batch(
+                checker, robot, T, m, seed, margin, scorer, cells, want) for T, m, seed, cells, want in jobs]))
+        load = [0] * self.processes
+        dealt: list[list[int]] = [[] for _ in range(self.processes)]
+        for j in sorted(range(len(jobs)), key=lambda j: -jobs[j][1]):
+            p = load.index(min(load))
+            dealt[p].append(j)
+            load[p] += jobs[j][1]
+        dealt = [sorted(d) for d in dealt if d]
+        key, scene_json = self._scene_args(scene)
+
+        def args(p: int, full: bool = False) -> tuple:
+            return (robot.name, *(self._scene_args(scene, full=True) if full else (key, scene_json)),
+                    [jobs[j] for j in dealt[p]], margin, scorer if full else self._scorer_arg(scorer))
+
+        def retry(p: int) -> tuple[_Worker, _Task]:
+            worker = self._pool()[p % self.processes]
+            return worker, worker.submit(_worker_uniform_many, args(p, full=True))
+
+        def combine(parts: list[list[UniformBatch]]) -> list[UniformBatch]:
+            out: list = [None] * len(jobs)
+            for d, batches in zip(dealt, parts):
+                for j, batch in zip(d, batches):
+                    out[j] = batch
+            return out
+        return _Pending(parts=self._start_parts(_worker_uniform_many, [args(p) for p in range(len(dealt))]),
+                        combine=combine, retry=retry)
 
     def _scorer_arg(self, scorer: FieldScorer | None) -> FieldScorer | str | None:
         """The scorer itself for its first few tasks (each worker keeps it by its token), its

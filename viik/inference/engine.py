@@ -502,7 +502,9 @@ class Engine:
         directly (``robot.uniform_solutions``, no cells, no sweep unless the draws find too
         little): K = 10 in-process, 6 targets a scene, alternated, summed: random 21 -> 14,
         29 -> 19, 23 -> 15 ms; hard 54 -> 50, 50 -> 33, 43 -> 34 ms; K = 64 random 38 -> 28,
-        57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there."""
+        57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there. Several
+        targets needing more than PROBE_SIZE and at most MANY_PROBES_NEED goals each are probed
+        for their whole need, all in one task per worker (no field prediction, no early screen)."""
         direct = set()
         for i in probe:
             if small_direct and n - have[i] <= PROBE_SIZE and margin <= 0:
@@ -513,13 +515,25 @@ class Engine:
             plain[i] = self._uniform_cells(targets[i], margin)
         empty = [i for i in probe if self.has_sweep and i not in direct and plain[i] is None]
         probe = [i for i in probe if i not in empty]
+        # Several targets with a small need each: every probe is sized first, then all go to the
+        # workers in one task each (:meth:`CheckPool.submit_uniform_many`): one round trip, both
+        # cores checking, where each probe would run here in turn (see MANY_PROBES). No early
+        # self screen then: queued in a worker ahead of that task, it would hold the task back
+        # until the guided pool reads it.
+        many = len(probe) >= MANY_PROBES and PROBE_SIZE < n <= MANY_PROBES_NEED and self.checks.processes > 1
+        jobs: list[tuple] = []
         for i in probe:
             if expired is not None and expired():
                 break
             # PROBE_SIZE draws run in this process (measured: on hard targets those 64 checks here
             # cost less than a round trip to the workers), ending early where a small need is met.
             need, size = n - have[i], PROBE_SIZE
-            if plain.get(i) is not None and need > PROBE_SIZE:
+            if many and plain.get(i) is not None and need > PROBE_SIZE:
+                # With many probes in the workers' tasks, a probe of the whole need costs no round
+                # trip of its own, and a set all but free is then done in one: no field needed to
+                # decide that (0.5 ms a target: the field at ~80 cell centres each).
+                size = int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16))
+            elif plain.get(i) is not None and need > PROBE_SIZE:
                 t0 = time.perf_counter()
                 predicted[i] = self._field_free(code, targets[i], plain[i])
                 timings["score"] += time.perf_counter() - t0
@@ -530,28 +544,46 @@ class Engine:
                     t0 = time.perf_counter()
                     screens[i] = self._start_self_screen(_cell_centres(targets[i], plain[i]), one_worker=True)
                     timings["score"] += time.perf_counter() - t0
+            if many:
+                jobs.append((i, (targets[i], size, int(rng.integers(2**62)), plain.get(i), need)))
+                continue
             batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain.get(i),
                                              want=need, scored=scored), timings)
-            if i in direct:
-                plain.pop(i, None)   # later rounds take the sweep's cells
-                if batch.checked == 0:
-                    empty.append(i)  # not even the sweep behind the direct draws found a solution
-                    continue
-            arm_checked[i][1] += batch.checked
-            arm_free[i][1] += len(batch.q)
-            probe_counts[i] = (len(batch.q), batch.checked)
-            if ADAPTIVE_CELLS and batch.cell_checked is not None and len(batch.q) < PROBE_ALL_FREE * batch.checked:
-                # Not where the set is (nearly) all free: nothing to learn, and small chunks would cost round trips.
-                posterior[i] = CellPosterior(*plain[i][:3], prior=(len(batch.q) + 1) / (batch.checked + 2))
-                posterior[i].update(batch.cell_checked, batch.cell_free)
-            drawn[i] += batch.checked
-            accepted[i] += len(batch.q)
-            batch = distinct(i, batch)
-            keep = min(len(batch.q), n - have[i])
-            if keep:
-                kept[i].append(_select(self._uniform_part(batch), np.arange(keep)))
-                have[i] += keep
+            self._probed(i, batch, n, direct, empty, arm_checked, arm_free, kept, have, drawn, accepted,
+                         probe_counts, plain, posterior, distinct)
+        if jobs:
+            t0 = time.perf_counter()
+            pending = self.checks.submit_uniform_many([job for _, job in jobs], scene, self.robot, margin,
+                                                      self.scorer(code) if scored else None)
+            timings["verify"] += time.perf_counter() - t0
+            for (i, _), batch in zip(jobs, self._wait(pending, timings)):
+                self._probed(i, batch, n, direct, empty, arm_checked, arm_free, kept, have, drawn, accepted,
+                             probe_counts, plain, posterior, distinct)
         return empty
+
+    def _probed(self, i: int, batch: UniformBatch, n: int, direct: set, empty: list, arm_checked: np.ndarray,
+                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
+                plain: dict, posterior: dict, distinct) -> None:
+        """What target ``i``'s probe (``batch``) found, taken into the solve's state (:meth:`_probe`)."""
+        if i in direct:
+            plain.pop(i, None)   # later rounds take the sweep's cells
+            if batch.checked == 0:
+                empty.append(i)  # not even the sweep behind the direct draws found a solution
+                return
+        arm_checked[i][1] += batch.checked
+        arm_free[i][1] += len(batch.q)
+        probe_counts[i] = (len(batch.q), batch.checked)
+        if ADAPTIVE_CELLS and batch.cell_checked is not None and len(batch.q) < PROBE_ALL_FREE * batch.checked:
+            # Not where the set is (nearly) all free: nothing to learn, and small chunks would cost round trips.
+            posterior[i] = CellPosterior(*plain[i][:3], prior=(len(batch.q) + 1) / (batch.checked + 2))
+            posterior[i].update(batch.cell_checked, batch.cell_free)
+        drawn[i] += batch.checked
+        accepted[i] += len(batch.q)
+        batch = distinct(i, batch)
+        keep = min(len(batch.q), n - have[i])
+        if keep:
+            kept[i].append(_select(self._uniform_part(batch), np.arange(keep)))
+            have[i] += keep
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray], n: int, refine: bool, verify: bool,
               scene: Scene | None, seed: int | None, collision_free_only: bool = False,
@@ -994,6 +1026,16 @@ def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
     return solutions[(first + last) // 2, branch]
 
 
+#: Map-mode requests with at least MANY_PROBES targets to probe, and more than PROBE_SIZE but
+#: at most MANY_PROBES_NEED goals asked for each, probe each target for its whole need at once,
+#: all the probes in one task per worker (:meth:`CheckPool.submit_uniform_many`), instead of
+#: one after another here with the field's prediction sizing each. In-process, env-1 / env-5 / an unseen workcell,
+#: medians of 4, alternated: 64 poses x 100 goals 290 -> 178, 369 -> 224, 259 -> 151 ms; 16 x 100
+#: 61 -> 49, 82 -> 39, 61 -> 44 ms. Larger needs keep the single-target path (4 x 1000: 57 /
+#: 78 / 67 ms against 62 / 63 / 64 with it: there the field's sizing and early screens pay;
+#: 64 x 10, whose probes are drawn directly here, 97 / 102 / 87 against 110 / 112 / 80 ms).
+MANY_PROBES = 2
+MANY_PROBES_NEED = 256
 #: Map mode's probe: uniform candidates checked first for each target, and the free rate among
 #: them at which the flow is not run (the solution set is nearly all free: nothing to save).
 PROBE_SIZE = 64
