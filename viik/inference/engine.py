@@ -482,7 +482,8 @@ class Engine:
                scene: Scene | PreparedScene, rng, timings: dict, margin: float, arm_checked: np.ndarray,
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
                plain: dict, posterior: dict, predicted: dict, distinct, expired=None,
-               screens: dict | None = None, scored: bool = True, small_direct: bool = False) -> list[int]:
+               screens: dict | None = None, scored: bool = True, small_direct: bool = False,
+               many: bool = False) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
@@ -502,12 +503,13 @@ class Engine:
         directly (``robot.uniform_solutions``, no cells, no sweep unless the draws find too
         little): K = 10 in-process, 6 targets a scene, alternated, summed: random 21 -> 14,
         29 -> 19, 23 -> 15 ms; hard 54 -> 50, 50 -> 33, 43 -> 34 ms; K = 64 random 38 -> 28,
-        57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there. Several
-        targets needing more than PROBE_SIZE and at most MANY_PROBES_NEED goals each are probed
-        for their whole need, all in one task per worker (no field prediction, no early screen)."""
+        57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there. With
+        ``many`` (several targets needing more than PROBE_SIZE and at most MANY_PROBES_NEED goals
+        each) every target is probed for its whole need, drawn directly, all in one task per
+        worker (no sweep, field prediction or early screen here)."""
         direct = set()
         for i in probe:
-            if small_direct and n - have[i] <= PROBE_SIZE and margin <= 0:
+            if small_direct and n - have[i] <= (MANY_PROBES_NEED if many else PROBE_SIZE) and margin <= 0:
                 direct.add(i)        # drawn directly: no cells (a later round sweeps if it needs them)
                 continue
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
@@ -520,7 +522,6 @@ class Engine:
         # cores checking, where each probe would run here in turn (see MANY_PROBES). No early
         # self screen then: queued in a worker ahead of that task, it would hold the task back
         # until the guided pool reads it.
-        many = len(probe) >= MANY_PROBES and PROBE_SIZE < n <= MANY_PROBES_NEED and self.checks.processes > 1
         jobs: list[tuple] = []
         for i in probe:
             if expired is not None and expired():
@@ -528,7 +529,7 @@ class Engine:
             # PROBE_SIZE draws run in this process (measured: on hard targets those 64 checks here
             # cost less than a round trip to the workers), ending early where a small need is met.
             need, size = n - have[i], PROBE_SIZE
-            if many and plain.get(i) is not None and need > PROBE_SIZE:
+            if many and need > PROBE_SIZE:
                 # With many probes in the workers' tasks, a probe of the whole need costs no round
                 # trip of its own, and a set all but free is then done in one: no field needed to
                 # decide that (0.5 ms a target: the field at ~80 cell centres each).
@@ -667,10 +668,15 @@ class Engine:
             return ((q >= inner_lower) & (q <= inner_upper)).all(axis=1)
         map_small = collision_free_only and refine and exact_env and self.has_sweep and n <= PROBE_SIZE and \
             margin <= 0 and SMALL_DIRECT
-        # A map-mode need the probe alone meets draws q7 directly (robot.uniform_solutions, which
-        # sweeps only where the draws find too little): no sweep first. Its reachability is then
-        # what the probe finds (status below).
-        reach = [None if map_small else self.reachable(T) for T in targets]
+        # Several targets with a small need each: probed all at once in the workers (MANY_PROBES).
+        map_many = collision_free_only and refine and exact_env and self.has_sweep and margin <= 0 and \
+            SMALL_DIRECT and len(targets) >= MANY_PROBES and PROBE_SIZE < n <= MANY_PROBES_NEED and \
+            self.checks.processes > 1
+        # A map-mode need the probe alone meets (or is likely to, several targets' small needs)
+        # draws q7 directly (robot.uniform_solutions, which sweeps only where the draws find too
+        # little): no sweep first. Its reachability is then what the probe finds (status below).
+        map_direct = map_small or map_many
+        reach = [None if map_direct else self.reachable(T) for T in targets]
         kept: list[list[PoseSolution]] = [[] for _ in targets]
         have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
         stop = [collision_free_only and r is False for r in reach]
@@ -739,9 +745,9 @@ class Engine:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
                                      probe_counts, plain, posterior, predicted, distinct, expired, screens,
-                                     scores, map_small):
+                                     scores, map_direct, map_many):
                     stop[i] = True   # no solution inside the joint-limit margin
-                    if map_small:
+                    if map_direct:
                         reach[i] = False   # drawn directly: not even the sweep behind the draws found one
                 for i in todo:
                     if round_index and accepted[i] == 0 and i in posterior and (posterior[i].checked >= (
@@ -822,6 +828,33 @@ class Engine:
                     if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
                         prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings,
                                                     pool_cells(i), scored=scores), m)
+                        uniform_sizes[j] -= m
+            if map_many:
+                # Several targets with small needs: each one's first closed-form chunk of the round
+                # (sized as the chunks below are), all in one task per worker, where the targets
+                # would each wait for their own chunk in turn.
+                jobs = []
+                for j, i in enumerate(todo):
+                    if sizes[j] > 0 or i in prefetch:
+                        continue
+                    need = n - have[i]
+                    rate = arm_free[i][1] / arm_checked[i][1] if arm_checked[i][1] else 0.95
+                    if i in posterior:
+                        rate = posterior[i].expected_rate()
+                    m = min(uniform_sizes[j], UNIFORM_CHUNK, int(CHUNK_DRAW_SLACK * max(64, int(1.05 * need /
+                                                                                            max(rate, 0.05)))))
+                    if guided.get(i) is not None and i in posterior:
+                        m = posterior[i].chunk(m)
+                    if m > 0:
+                        jobs.append((j, i, m, need))
+                if len(jobs) >= MANY_PROBES:
+                    t0 = time.perf_counter()
+                    batched = self.checks.submit_uniform_many(
+                        [(targets[i], m, int(rng.integers(2**62)), pool_cells(i), need) for _, i, m, need in jobs],
+                        scene, self.robot, margin, self.scorer(code) if scores else None)
+                    timings["verify"] += time.perf_counter() - t0
+                    for index, (j, i, m, _) in enumerate(jobs):
+                        prefetch[i] = (_Picked(batched, index), m)
                         uniform_sizes[j] -= m
             owner = np.repeat(np.arange(len(todo)), sizes)
             T_rows = np.stack([targets[i] for i in todo])[owner]
@@ -994,7 +1027,7 @@ class Engine:
             result.found = int(result.valid.sum())
             # A small map-mode need's reachability is what its probe found (above): one that a
             # deadline stopped before its probe is not thereby unreachable.
-            if reach[i] is False or (reach[i] is None and not map_small and refine and result.found == 0 and
+            if reach[i] is False or (reach[i] is None and not map_direct and refine and result.found == 0 and
                                      not (result.position_error_m <= SOLUTION_POSITION_TOLERANCE_M).any()):
                 result.status = "unreachable"
             elif result.found >= n:
@@ -1009,6 +1042,16 @@ class Engine:
                 result = _order_by_seed(result, np.asarray(seed_configuration, float))
             out.append(result)
         return out, {k: v * 1000 for k, v in timings.items()}
+
+
+class _Picked:
+    """One job's batch of a :meth:`CheckPool.submit_uniform_many` task, as a pending of its own."""
+
+    def __init__(self, pending, index: int) -> None:
+        self.pending, self.index = pending, index
+
+    def result(self) -> UniformBatch:
+        return self.pending.result()[self.index]
 
 
 def _collect(screen: tuple | None) -> None:
