@@ -740,9 +740,11 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
 
 def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monkeypatch):
     """A request of several poses with a small need each (PROBE_SIZE < n <= MANY_PROBES_NEED)
-    probes them all in one task per worker, each for its whole need: one call, every pose's
-    job in it, and every goal returned still exact, verified free by an independent check,
-    distinct, each pose ``ok``. The single-target path is left for one pose."""
+    probes them all in one task per worker, each for its whole need drawn directly: one call,
+    every pose's job in it, and every goal returned still exact, verified free by an
+    independent check, distinct, each pose ``ok``; an unreachable pose among them is still
+    ``unreachable`` (no sweep first: its probe finds nothing). The single-target path is left
+    for one pose."""
     import viik.inference.engine as engine_module
     from viik.collision import free_configurations
 
@@ -757,12 +759,15 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     monkeypatch.setattr(engine.checks, "submit_uniform_many", spy)
     scene = load_scene("env-1")
     targets = list(PANDA.tcp_transform(free_configurations(scene, 6, 17)))
+    far = np.eye(4)
+    far[:3, 3] = [3.0, 0.0, 0.5]                               # 3 m away: out of reach
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     n = 100
     assert engine_module.PROBE_SIZE < n <= engine_module.MANY_PROBES_NEED
-    results, _ = engine.solve(code, targets, n, refine=True, verify=True, scene=scene, seed=3,
+    results, _ = engine.solve(code, targets + [far], n, refine=True, verify=True, scene=scene, seed=3,
                               collision_free_only=True)
-    assert calls == [6]
+    assert calls[:1] == [7], "the seven probes in one call (later rounds' chunks may make more)"
+    assert results[-1].status == "unreachable" and results[-1].found == 0
     for T, r in zip(targets, results):
         assert r.status == "ok" and r.found == n and r.valid.all()
         verdict = verify_configurations(r.configurations, T, scene)
