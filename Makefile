@@ -50,6 +50,7 @@ bench: install
 	$(BIN)/python -m bench.service --json docs/bench/service.json
 	$(BIN)/python -m bench.map_mode --json docs/benchmarks.json --figure docs/map-mode.png
 	$(BIN)/python -m bench.map_mode --hard --json docs/benchmarks-hard.json --figure docs/map-mode-hard.png
+	$(BIN)/python -m bench.map_mode_poses --json docs/bench/map_mode_poses.json
 	$(BIN)/python -m bench.prior_free_rate --json docs/bench/prior_free_rate.json
 	$(BIN)/python -m bench.adaptive_cells --json docs/bench/adaptive_cells.json
 	$(BIN)/python -m bench.idle_latency --json docs/bench/idle_latency.json
