@@ -335,12 +335,13 @@ def test_staged_checks_stop_at_the_need():
 def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
     """submit_uniform_many: several targets' closed-form pools (cells or none, a need or none),
     dealt to the workers whole, come back in job order, each the batch this process draws and
-    checks with the same seed; and again from fresh workers that must be sent the scorer."""
+    checks with the same seed alone; so do they with every stage of all the jobs checked in one
+    call (uniform_batches), and again from fresh workers that must be sent the scorer."""
     from viik.analytic_ik import sweep_cells
     from viik.collision import free_configurations
     from viik.env_score import FieldScorer
     from viik.field_data import FIELD_BOX
-    from viik.inference.check_pool import uniform_batch
+    from viik.inference.check_pool import uniform_batch, uniform_batches
     from viik.scene_field import GridSpec, grid_points
     from viik.sdf import scene_distance
 
@@ -357,6 +358,8 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
         cells = (first, last, branch, (last - first + 1).astype(float)) if j % 2 else None
         jobs.append((T, 60 + 40 * j, 100 + j, cells, None if j == 2 else 50))
     inline = [uniform_batch(checker, PANDA, T, m, seed, 0.0, scorer, cells, want) for T, m, seed, cells, want in jobs]
+    # The jobs' stages checked together (one FK and one check call per stage for all of them).
+    together = uniform_batches(CollisionChecker(scene), PANDA, jobs, 0.0, scorer)
     pool = CheckPool(processes=2)
     try:
         batches = pool.submit_uniform_many(jobs, scene, PANDA, scorer=scorer).result()
@@ -366,7 +369,7 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
         again = pool.submit_uniform_many(jobs, scene, PANDA, scorer=scorer).result()
     finally:
         pool.close()
-    for got in (batches, again):
+    for got in (together, batches, again):
         assert len(got) == len(jobs)
         for a, b in zip(got, inline):
             np.testing.assert_array_equal(a.q, b.q)

@@ -739,8 +739,8 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
 
 
 def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monkeypatch):
-    """A request of several poses with a small need each (PROBE_SIZE < n <= MANY_PROBES_NEED)
-    probes them all in one task per worker, each for its whole need drawn directly: one call,
+    """A request of several poses with a small need each (n <= MANY_PROBES_NEED) probes them
+    all in one task per worker, each for its whole need drawn directly: one call,
     every pose's job in it, and every goal returned still exact, verified free by an
     independent check, distinct, each pose ``ok``; an unreachable pose among them is still
     ``unreachable`` (no sweep first: its probe finds nothing). The single-target path is left
@@ -763,7 +763,7 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     far[:3, 3] = [3.0, 0.0, 0.5]                               # 3 m away: out of reach
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     n = 100
-    assert engine_module.PROBE_SIZE < n <= engine_module.MANY_PROBES_NEED
+    assert n <= engine_module.MANY_PROBES_NEED
     results, _ = engine.solve(code, targets + [far], n, refine=True, verify=True, scene=scene, seed=3,
                               collision_free_only=True)
     assert calls[:1] == [7], "the seven probes in one call (later rounds' chunks may make more)"
@@ -775,6 +775,29 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
         assert verdict.position_error_m.max() <= 1e-3 and verdict.angular_error_rad.max() <= np.radians(0.5)
         assert len(set(map(tuple, np.round(r.configurations, 9)))) == n
     calls.clear()
+    small, _ = engine.solve(code, targets[:3], 10, refine=True, verify=True, scene=scene, seed=4,
+                            collision_free_only=True)
+    assert calls[:1] == [3] and all(r.status == "ok" and r.found == 10 for r in small)
+    calls.clear()
     [one], _ = engine.solve(code, targets[:1], n, refine=True, verify=True, scene=scene, seed=3,
                             collision_free_only=True)
     assert calls == [] and one.status == "ok"
+
+
+def test_guiding_several_targets_at_once_weighs_their_cells_as_one_by_one(engine):
+    """_guided_cells_many (one field evaluation and one self screen for every target's cell
+    centres) gives each target the cells and weights _guided_cells gives it alone."""
+    from viik.collision import free_configurations
+
+    scene = load_scene("env-5")
+    targets = list(PANDA.tcp_transform(free_configurations(scene, 4, 23)))
+    code = engine.encode_images(np.full((4, 3, 128, 128), 90, np.uint8))
+    assert engine.scorer(code) is not None
+    together = engine._guided_cells_many(code, targets, {"score": 0.0}, 0.0, [None] * len(targets))
+    for T, cells in zip(targets, together):
+        alone = engine._guided_cells(code, T, {"score": 0.0})
+        assert cells is not None and len(cells) == len(alone) == 4
+        for a, b in zip(cells, alone):
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+    weights = np.concatenate([c[3] for c in together])
+    assert weights.min() < 0.5 * weights.max(), "the field and the screen weigh the cells unevenly"

@@ -46,8 +46,8 @@ from viik.geometry import pose_errors
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene, scene_cache_key, scene_json
 
-__all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "shared_pool", "MIN_POOL_BATCH",
-           "MIN_POOL_UNIFORM"]
+__all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "uniform_batches", "shared_pool",
+           "MIN_POOL_BATCH", "MIN_POOL_UNIFORM"]
 
 #: A scene's JSON longer than this goes to each worker once (:meth:`CheckPool._scene_args`).
 SCENE_JSON_ONCE_BYTES = 64 * 1024
@@ -332,66 +332,113 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
         >>> bool(50 <= len(batch.q) <= batch.checked < 400)
         True
     """
-    rng = np.random.default_rng(seed)
-    sampler = robot.uniform_solutions()
-    n_links = len(robot.link_names)
+    return uniform_batches(checker, robot, [(T, m, seed, cells, want)], margin, scorer)[0]
 
-    def draw(k: int) -> tuple[np.ndarray, np.ndarray | None]:
+
+def uniform_batches(checker: CollisionChecker, robot: Robot, jobs: list[tuple], margin: float,
+                    scorer: FieldScorer | None) -> list[UniformBatch]:
+    """:func:`uniform_batch` for each job (T, m, seed, cells, want), the same batches, with each
+    stage's FK and checks of all the jobs in one call: several targets' small stages (a probe
+    of 10 goals: about 20 draws) cost the checks' fixed part once, not once per target."""
+    draws = [_Draws(robot, T, m, seed, margin, cells, want) for T, m, seed, cells, want in jobs]
+    n_links = len(robot.link_names)
+    while True:
+        stage = [(d, *d.next_stage()) for d in draws if not d.done]
+        stage = [(d, q, cell) for d, q, cell in stage if q is not None]
+        if not stage:
+            break
+        q = np.concatenate([q for _, q, _ in stage])
+        frames = robot.frames(q) if len(q) else np.zeros((0, n_links + 1, 4, 4))
+        free = checker.free(q, transforms=frames[:, :n_links]) if len(q) else np.zeros(0, bool)
+        start = 0
+        for d, q_d, cell in stage:
+            rows = slice(start, start + len(q_d))
+            d.checked_stage(q_d, cell, frames[rows], free[rows])
+            start += len(q_d)
+    return [d.batch(scorer) for d in draws]
+
+
+class _Draws:
+    """One job of :func:`uniform_batches`: its draws in stages (:func:`uniform_batch`'s), each
+    stage's candidates handed out by :meth:`next_stage` and their verdicts taken back by
+    :meth:`checked_stage`."""
+
+    def __init__(self, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float, cells: tuple | None,
+                 want: int | None) -> None:
+        self.robot, self.T, self.m, self.margin, self.cells, self.want = robot, T, m, margin, cells, want
+        self.rng = np.random.default_rng(seed)
+        self.sampler = robot.uniform_solutions()
+        self.free_q, self.free_frames, self.drawn_cells, self.drawn_free = [], [], [], []
+        self.drawn = self.checked = self.have = 0
+        self.size = m if want is None else int(1.1 * want) + 8
+        self.done = m <= 0
+
+    def _draw(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         # k more candidates (fewer outside the margin), drawn only when a stage checks them.
         cell = None
-        if cells is not None:
+        if self.cells is not None:
             from viik.analytic_ik import cell_solutions
 
-            q, cell = cell_solutions(T, k, rng, *cells, return_cells=True)
-        elif sampler is not None:
-            q = sampler(T, k, rng)
+            q, cell = cell_solutions(self.T, k, self.rng, *self.cells, return_cells=True)
+        elif self.sampler is not None:
+            q = self.sampler(self.T, k, self.rng)
         else:
-            seeds = rng.uniform(robot.lower, robot.upper, (k, robot.dof))
-            q, found = robot.closed_form()(T, seeds)
+            seeds = self.rng.uniform(self.robot.lower, self.robot.upper, (k, self.robot.dof))
+            q, found = self.robot.closed_form()(self.T, seeds)
             q = q[found]
-        if margin > 0:
-            inside = ((q >= robot.lower + margin) & (q <= robot.upper - margin)).all(axis=1)
+        if self.margin > 0:
+            inside = ((q >= self.robot.lower + self.margin) & (q <= self.robot.upper - self.margin)).all(axis=1)
             q, cell = q[inside], None if cell is None else cell[inside]
         return q, cell
 
-    free_q, free_frames, drawn_cells, drawn_free = [], [], [], []
-    drawn = checked = have = 0
-    size = m if want is None else int(1.1 * want) + 8
-    while drawn < m:
-        k = min(max(size, 1), m - drawn)
-        q, cell = draw(k)
-        drawn += k
-        if len(q):
-            frames = robot.frames(q)      # once: for the checks, the pose errors and the scores
-            free = checker.free(q, transforms=frames[:, :n_links])
-            free_q.append(q[free])
-            free_frames.append(frames[free])
-            checked += len(q)
-            have += int(free.sum())
-            if cell is not None:
-                drawn_cells.append(cell)
-                drawn_free.append(free)
-        if want is None:
-            continue      # one stage of all m
-        if have >= want:
-            break
-        size = int(1.1 * (want - have) / max(have / max(checked, 1), 0.05)) + 8
-    q = np.concatenate(free_q) if free_q else np.zeros((0, robot.dof))
-    frames = np.concatenate(free_frames) if free_frames else np.zeros((0, n_links + 1, 4, 4))
-    cell_checked = cell_free = None
-    if cells is not None:
-        n_cells = len(cells[0])
-        cell = np.concatenate(drawn_cells) if drawn_cells else np.zeros(0, int)
-        free = np.concatenate(drawn_free) if drawn_free else np.zeros(0, bool)
-        cell_checked = np.bincount(cell, minlength=n_cells)
-        cell_free = np.bincount(cell[free], minlength=n_cells)
-    pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(T, (len(q), 4, 4)))
-    env = arm = None
-    if scorer is not None:
-        # All are solutions of T: the links rigid with the TCP are scored once.
-        env, arm = scorer.scores_at_one_pose(frames[:, :n_links], robot.tcp_rigid_links) if len(q) else \
-            (np.zeros(0), np.zeros(0))
-    return UniformBatch(q, env, arm, pos, ang, checked, cell_checked, cell_free, drawn)
+    def next_stage(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The next stage's candidates (q, cell), or (None, None) where a stage drew none (its
+        verdicts are then already taken); ``done`` once the draws are over."""
+        k = min(max(self.size, 1), self.m - self.drawn)
+        q, cell = self._draw(k)
+        self.drawn += k
+        if not len(q):
+            self._after_stage()
+            return None, None
+        return q, cell
+
+    def checked_stage(self, q: np.ndarray, cell: np.ndarray | None, frames: np.ndarray, free: np.ndarray) -> None:
+        self.free_q.append(q[free])
+        self.free_frames.append(frames[free])
+        self.checked += len(q)
+        self.have += int(free.sum())
+        if cell is not None:
+            self.drawn_cells.append(cell)
+            self.drawn_free.append(free)
+        self._after_stage()
+
+    def _after_stage(self) -> None:
+        if self.drawn >= self.m:
+            self.done = True
+        elif self.want is not None:
+            if self.have >= self.want:
+                self.done = True
+            else:
+                self.size = int(1.1 * (self.want - self.have) / max(self.have / max(self.checked, 1), 0.05)) + 8
+
+    def batch(self, scorer: FieldScorer | None) -> UniformBatch:
+        robot, n_links = self.robot, len(self.robot.link_names)
+        q = np.concatenate(self.free_q) if self.free_q else np.zeros((0, robot.dof))
+        frames = np.concatenate(self.free_frames) if self.free_frames else np.zeros((0, n_links + 1, 4, 4))
+        cell_checked = cell_free = None
+        if self.cells is not None:
+            n_cells = len(self.cells[0])
+            cell = np.concatenate(self.drawn_cells) if self.drawn_cells else np.zeros(0, int)
+            free = np.concatenate(self.drawn_free) if self.drawn_free else np.zeros(0, bool)
+            cell_checked = np.bincount(cell, minlength=n_cells)
+            cell_free = np.bincount(cell[free], minlength=n_cells)
+        pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(self.T, (len(q), 4, 4)))
+        env = arm = None
+        if scorer is not None:
+            # All are solutions of T: the links rigid with the TCP are scored once.
+            env, arm = scorer.scores_at_one_pose(frames[:, :n_links], robot.tcp_rigid_links) if len(q) else \
+                (np.zeros(0), np.zeros(0))
+        return UniformBatch(q, env, arm, pos, ang, self.checked, cell_checked, cell_free, self.drawn)
 
 
 _scorers: OrderedDict = OrderedDict()
@@ -435,7 +482,7 @@ def _worker_uniform_many(robot_name: str, key: str, scene_json: str | None, jobs
     checker = _worker_checker(robot_name, key, scene_json)
     if checker is None:
         return None
-    return [uniform_batch(checker, robot, T, m, seed, margin, scorer, cells, want) for T, m, seed, cells, want in jobs]
+    return uniform_batches(checker, robot, jobs, margin, scorer)
 
 
 class _Task:
@@ -709,8 +756,8 @@ class CheckPool:
         goals: about 150 draws a target) would each cost a round trip, or run here one by one
         while the workers idle."""
         if self.processes <= 1 or len(jobs) < 2 or not _known(robot):
-            return _Pending(done=self._here(scene, robot, lambda checker: [uniform_batch(
-                checker, robot, T, m, seed, margin, scorer, cells, want) for T, m, seed, cells, want in jobs]))
+            return _Pending(done=self._here(scene, robot, lambda checker: uniform_batches(
+                checker, robot, jobs, margin, scorer)))
         load = [0] * self.processes
         dealt: list[list[int]] = [[] for _ in range(self.processes)]
         for j in sorted(range(len(jobs)), key=lambda j: -jobs[j][1]):

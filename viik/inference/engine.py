@@ -415,6 +415,37 @@ class Engine:
         timings["score"] += time.perf_counter() - t0
         return first, last, branch, weight
 
+    def _guided_cells_many(self, code: ImageCode, targets: list[np.ndarray], timings: dict, margin: float,
+                           field_frees: list[np.ndarray | None]) -> list[tuple | None]:
+        """:meth:`_guided_cells` (field and self screen, nothing started early) of several targets,
+        the same weights, with the field evaluated and the self screen checked once for the cell
+        centres of all of them (each on its own: about 4 ms a target, mostly fixed costs)."""
+        t0 = time.perf_counter()
+        cells = [self._uniform_cells(T, margin) for T in targets]
+        live = [j for j, c in enumerate(cells) if c is not None]
+        centres = [_cell_centres(targets[j], cells[j]) for j in live]
+        out: list[tuple | None] = [None] * len(targets)
+        if not live:
+            return out
+        everything = np.concatenate(centres)
+        splits = np.cumsum([len(c) for c in centres])[:-1]
+        fields = [field_frees[j] for j in live]
+        scorer = self.scorer(code)
+        if scorer is not None and any(f is None for f in fields):
+            arm = scorer.arm_scores(self.link_frames(everything)[:, :self._n_links])
+            computed = np.split(1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50))), splits)
+            fields = [f if f is not None else c for f, c in zip(fields, computed)]
+        self_free, doubt, pending = self._start_self_screen(everything)
+        if pending is not None:
+            self_free[doubt] = pending.result()
+        for j, predicted_free, free in zip(live, fields, np.split(self_free, splits)):
+            first, last, branch, weight = cells[j]
+            if predicted_free is not None:
+                weight = weight * (predicted_free + GUIDE_FLOOR)
+            out[j] = (first, last, branch, weight * np.where(free, 1.0, GUIDE_SELF_FLOOR))
+        timings["score"] += time.perf_counter() - t0
+        return out
+
     def _start_self_screen(self, centre: np.ndarray, one_worker: bool = False) -> tuple:
         """The guided pool's exact self screen of the cell centres, started: (proven, doubt,
         pending). The centres the checks' cheap exact stages prove self-free (about 2 us each,
@@ -504,9 +535,9 @@ class Engine:
         little): K = 10 in-process, 6 targets a scene, alternated, summed: random 21 -> 14,
         29 -> 19, 23 -> 15 ms; hard 54 -> 50, 50 -> 33, 43 -> 34 ms; K = 64 random 38 -> 28,
         57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there. With
-        ``many`` (several targets needing more than PROBE_SIZE and at most MANY_PROBES_NEED goals
-        each) every target is probed for its whole need, drawn directly, all in one task per
-        worker (no sweep, field prediction or early screen here)."""
+        ``many`` (several targets needing at most MANY_PROBES_NEED goals each) every target is
+        probed for its whole need, drawn directly, all in one task per worker (no sweep, field
+        prediction or early screen here)."""
         direct = set()
         for i in probe:
             if small_direct and n - have[i] <= (MANY_PROBES_NEED if many else PROBE_SIZE) and margin <= 0:
@@ -519,9 +550,7 @@ class Engine:
         probe = [i for i in probe if i not in empty]
         # Several targets with a small need each: every probe is sized first, then all go to the
         # workers in one task each (:meth:`CheckPool.submit_uniform_many`): one round trip, both
-        # cores checking, where each probe would run here in turn (see MANY_PROBES). No early
-        # self screen then: queued in a worker ahead of that task, it would hold the task back
-        # until the guided pool reads it.
+        # cores checking, where each probe would run here in turn (see MANY_PROBES).
         jobs: list[tuple] = []
         for i in probe:
             if expired is not None and expired():
@@ -529,11 +558,12 @@ class Engine:
             # PROBE_SIZE draws run in this process (measured: on hard targets those 64 checks here
             # cost less than a round trip to the workers), ending early where a small need is met.
             need, size = n - have[i], PROBE_SIZE
-            if many and need > PROBE_SIZE:
+            if many:
                 # With many probes in the workers' tasks, a probe of the whole need costs no round
                 # trip of its own, and a set all but free is then done in one: no field needed to
-                # decide that (0.5 ms a target: the field at ~80 cell centres each).
-                size = int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16))
+                # decide that (0.5 ms a target: the field at ~80 cell centres each). Checked only
+                # until the need is met, so the slack costs nothing where the set is free.
+                size = max(PROBE_SIZE, int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16)))
             elif plain.get(i) is not None and need > PROBE_SIZE:
                 t0 = time.perf_counter()
                 predicted[i] = self._field_free(code, targets[i], plain[i])
@@ -670,8 +700,7 @@ class Engine:
             margin <= 0 and SMALL_DIRECT
         # Several targets with a small need each: probed all at once in the workers (MANY_PROBES).
         map_many = collision_free_only and refine and exact_env and self.has_sweep and margin <= 0 and \
-            SMALL_DIRECT and len(targets) >= MANY_PROBES and PROBE_SIZE < n <= MANY_PROBES_NEED and \
-            self.checks.processes > 1
+            SMALL_DIRECT and len(targets) >= MANY_PROBES and n <= MANY_PROBES_NEED and self.checks.processes > 1
         # A map-mode need the probe alone meets (or is likely to, several targets' small needs)
         # draws q7 directly (robot.uniform_solutions, which sweeps only where the draws find too
         # little): no sweep first. Its reachability is then what the probe finds (status below).
@@ -733,6 +762,14 @@ class Engine:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
 
         screens: dict = {}    # target -> its guided self screen, started with its probe
+        to_guide: list[int] = []
+
+        def guide(i: int, cells: tuple | None) -> None:
+            guided[i] = cells
+            if cells is not None:
+                arm_checked[i][1] = arm_free[i][1] = 0
+                if i in posterior:
+                    posterior[i].set_prior(cells[3] / posterior[i].width)
         stopped_early = False
         for round_index in range(self.max_rounds if collision_free_only else 1):
             todo = [i for i in range(len(targets)) if not stop[i] and have[i] < n]
@@ -770,17 +807,20 @@ class Engine:
                         continue     # guided already, or its probe stopped by the deadline
                     if expired():
                         break
-                    if probe_rate(i) < PROBE_ALL_FREE:
+                    if probe_rate(i) < PROBE_ALL_FREE and map_many:
+                        to_guide.append(i)    # below, all of them at once
+                    elif probe_rate(i) < PROBE_ALL_FREE:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
-                        guided[i] = self._guided_cells(code, targets[i], timings, margin=margin,
-                                                       field_free=predicted.get(i), started_screen=screens.pop(i, None))
-                        if guided[i] is not None:
-                            arm_checked[i][1] = arm_free[i][1] = 0
-                            if i in posterior:
-                                posterior[i].set_prior(guided[i][3] / posterior[i].width)
+                        guide(i, self._guided_cells(code, targets[i], timings, margin=margin,
+                                                    field_free=predicted.get(i), started_screen=screens.pop(i, None)))
                     else:
                         guided[i] = None
                         _collect(screens.pop(i, None))   # unused: read, so that its worker takes the next task at once
+                if to_guide:
+                    for i, cells in zip(to_guide, self._guided_cells_many(code, [targets[i] for i in to_guide], timings,
+                                                                          margin, [predicted.get(i) for i in to_guide])):
+                        guide(i, cells)
+                    to_guide.clear()
             sizes, uniform_sizes = [], []
             for i in todo:
                 shortfall = n - have[i]
@@ -1069,14 +1109,17 @@ def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
     return solutions[(first + last) // 2, branch]
 
 
-#: Map-mode requests with at least MANY_PROBES targets to probe, and more than PROBE_SIZE but
-#: at most MANY_PROBES_NEED goals asked for each, probe each target for its whole need at once,
-#: all the probes in one task per worker (:meth:`CheckPool.submit_uniform_many`), instead of
-#: one after another here with the field's prediction sizing each. In-process, env-1 / env-5 / an unseen workcell,
-#: medians of 4, alternated: 64 poses x 100 goals 290 -> 178, 369 -> 224, 259 -> 151 ms; 16 x 100
-#: 61 -> 49, 82 -> 39, 61 -> 44 ms. Larger needs keep the single-target path (4 x 1000: 57 /
-#: 78 / 67 ms against 62 / 63 / 64 with it: there the field's sizing and early screens pay;
-#: 64 x 10, whose probes are drawn directly here, 97 / 102 / 87 against 110 / 112 / 80 ms).
+#: Map-mode requests with at least MANY_PROBES targets and at most MANY_PROBES_NEED goals asked
+#: for each draw every target's probe directly for its whole need (no sweep first), all the
+#: probes in one task per worker (:meth:`CheckPool.submit_uniform_many`), each stage's FK and
+#: checks for all of a worker's targets in one call (:func:`uniform_batches`), and guide the
+#: targets that need it with one field evaluation and one self screen for all of them
+#: (:meth:`_guided_cells_many`), instead of one target after another here. In-process,
+#: env-1 / env-5 / an unseen workcell, medians of 4, alternated, before -> after: 64 poses x
+#: 100 goals 277 / 380 / 247 -> 124 / 151 / 97 ms; 16 x 100 65 / 88 / 56 -> 33 / 29 / 21 ms;
+#: 64 x 10 97 / 83 / 72 -> 55 / 53 / 46 ms; 8 x 256 54 / 66 / 55 -> 42 / 27 / 26 ms. Larger needs
+#: keep the single-target path (4 x 1000 with the first version of this: 57 / 78 / 67 ms against
+#: 62 / 63 / 64; there the field's sizing of each probe and its early screen pay).
 MANY_PROBES = 2
 MANY_PROBES_NEED = 256
 #: Map mode's probe: uniform candidates checked first for each target, and the free rate among
