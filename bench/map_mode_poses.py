@@ -34,7 +34,7 @@ from viik.geometry import matrix_to_quaternion
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.server_process import ServerProcess
 
-SHAPES = ((16, 100), (64, 100), (8, 256))
+SHAPES = ((16, 100), (64, 100), (8, 256), (64, 10))
 ROOT = Path(__file__).resolve().parent.parent
 
 
