@@ -22,6 +22,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
+from viik.geometry import pose_matrices
 from viik.inference import Engine, ImageCode
 from viik.inference.check_pool import PreparedScene
 from viik.scenes import SCENE_CACHE_KEY_PREFIX, Scene, load_scene
@@ -289,7 +290,7 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
         scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else
                                                                  None)
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
-    return SolveInput(options, images, key, seconds, scene, [p.matrix() for p in options.poses],
+    return SolveInput(options, images, key, seconds, scene, list(pose_matrices(options.poses)),
                       request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine), code)
 
 

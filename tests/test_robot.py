@@ -108,3 +108,17 @@ def test_joint_normalisation_round_trip_and_range():
     np.testing.assert_allclose(denormalize_joints(u), q, atol=1e-12)
     np.testing.assert_allclose(normalize_joints(JOINT_LOWER), -1)
     np.testing.assert_allclose(normalize_joints(torch.tensor(JOINT_UPPER)).numpy(), 1)
+
+
+def test_pose_matrices_of_many_poses_equal_each_pose_alone():
+    """The request's targets, converted in one vectorised call, are bit for bit each pose's own
+    matrix, for quaternions of every scale (normalised either way)."""
+    from viik.geometry import Orientation, Pose, pose_matrices
+
+    rng = np.random.default_rng(0)
+    poses = [Pose(position=tuple(rng.uniform(-1, 1, 3)),
+                  orientation=Orientation(**dict(zip("wxyz", rng.normal(size=4) * 10 ** rng.uniform(-3, 3)))))
+             for _ in range(300)]
+    batched = pose_matrices(poses)
+    assert batched.shape == (300, 4, 4) and np.array_equal(batched, np.stack([p.matrix() for p in poses]))
+    assert pose_matrices([]).shape == (0, 4, 4)

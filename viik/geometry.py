@@ -27,6 +27,7 @@ __all__ = [
     "quaternion_to_matrix",
     "matrix_to_quaternion",
     "pose_matrix",
+    "pose_matrices",
     "pose7",
     "pose_errors",
 ]
@@ -93,6 +94,26 @@ def pose_matrix(position, wxyz) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = quaternion_to_matrix(np.asarray(wxyz, float)[None])[0]
     out[:3, 3] = position
+    return out
+
+
+def pose_matrices(poses) -> np.ndarray:
+    """(N, 4, 4) transforms of N :class:`Pose` s, the rotations from one vectorised
+    :func:`quaternion_to_matrix` (the same numbers as :meth:`Pose.matrix` one by one; 64 poses
+    one by one cost a request's parse about 2 ms).
+
+    Example:
+        >>> a = Pose(position=(0.1, 0.2, 0.3), orientation=Orientation(w=0.0, x=1.0, y=0.0, z=0.0))
+        >>> b = Pose(position=(0.0, 0.0, 0.5), orientation=Orientation(w=1.0, x=0.0, y=0.0, z=0.2))
+        >>> bool(np.array_equal(pose_matrices([a, b]), np.stack([a.matrix(), b.matrix()])))
+        True
+    """
+    out = np.zeros((len(poses), 4, 4))
+    if not len(poses):
+        return out
+    out[:, :3, :3] = quaternion_to_matrix(np.array([p.orientation.as_wxyz() for p in poses], float))
+    out[:, :3, 3] = [p.position for p in poses]
+    out[:, 3, 3] = 1.0
     return out
 
 
