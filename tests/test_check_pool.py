@@ -1,6 +1,7 @@
 """Exact checks over worker processes give the verdicts of the checks in this process."""
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -378,3 +379,6 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
             if b.cell_checked is not None:
                 np.testing.assert_array_equal(a.cell_checked, b.cell_checked)
     assert inline[2].checked == jobs[2][1] and 0 < sum(len(b.q) for b in inline)
+    # A deadline already past: no job starts, each is None (not an empty batch: that would read
+    # as a target with no solution at all).
+    assert uniform_batches(checker, PANDA, jobs, 0.0, scorer, deadline=time.monotonic() - 1) == [None] * len(jobs)

@@ -782,6 +782,13 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     [one], _ = engine.solve(code, targets[:1], n, refine=True, verify=True, scene=scene, seed=3,
                             collision_free_only=True)
     assert calls == [] and one.status == "ok"
+    # A deadline that comes while the workers probe: the probes it leaves unstarted are not
+    # taken for targets without solutions; every pose is ok or deadline, every goal valid.
+    many = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 48, 5)))
+    cut, _ = engine.solve(code, many, 256, refine=True, verify=True, scene=load_scene("env-5"), seed=5,
+                          collision_free_only=True, deadline=time.monotonic() + 0.01)
+    assert {r.status for r in cut} <= {"ok", "deadline"} and "deadline" in {r.status for r in cut}
+    assert all(r.valid.all() for r in cut if len(r.configurations))
 
 
 def test_guiding_several_targets_at_once_weighs_their_cells_as_one_by_one(engine):

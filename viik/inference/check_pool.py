@@ -58,6 +58,9 @@ MIN_POOL_BATCH = 256
 #: are drawn, checked and scored here: a worker round trip costs a few milliseconds.
 MIN_POOL_UNIFORM = 256
 _WORKER_CHECKERS = 8
+#: :func:`uniform_batches` checks about this many candidates of several jobs in one call, the
+#: deadline looked at between calls (near contact a candidate costs 35-40 us: about 40 ms).
+STAGE_ROWS = 1024
 
 _checkers: OrderedDict = OrderedDict()
 
@@ -336,26 +339,47 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
 
 
 def uniform_batches(checker: CollisionChecker, robot: Robot, jobs: list[tuple], margin: float,
-                    scorer: FieldScorer | None) -> list[UniformBatch]:
+                    scorer: FieldScorer | None, deadline: float | None = None) -> list[UniformBatch | None]:
     """:func:`uniform_batch` for each job (T, m, seed, cells, want), the same batches, with each
-    stage's FK and checks of all the jobs in one call: several targets' small stages (a probe
-    of 10 goals: about 20 draws) cost the checks' fixed part once, not once per target."""
+    stage's FK and checks of several jobs in one call (about STAGE_ROWS candidates): several
+    targets' small stages (a probe of 10 goals: about 20 draws) cost the checks' fixed part
+    once, not once per target. ``deadline`` (a ``time.monotonic()`` instant, one clock for
+    every process): no call starts after it; a job stopped between its stages keeps what it
+    found, one that never started is None."""
     draws = [_Draws(robot, T, m, seed, margin, cells, want) for T, m, seed, cells, want in jobs]
     n_links = len(robot.link_names)
+    started = [False] * len(draws)
     while True:
-        stage = [(d, *d.next_stage()) for d in draws if not d.done]
-        stage = [(d, q, cell) for d, q, cell in stage if q is not None]
-        if not stage:
+        active = [j for j, d in enumerate(draws) if not d.done]
+        if not active:
             break
-        q = np.concatenate([q for _, q, _ in stage])
-        frames = robot.frames(q) if len(q) else np.zeros((0, n_links + 1, 4, 4))
-        free = checker.free(q, transforms=frames[:, :n_links]) if len(q) else np.zeros(0, bool)
-        start = 0
-        for d, q_d, cell in stage:
-            rows = slice(start, start + len(q_d))
-            d.checked_stage(q_d, cell, frames[rows], free[rows])
-            start += len(q_d)
+        pending, rows = [], 0
+        for j in active:
+            if rows >= STAGE_ROWS:
+                _check_stage(checker, robot, pending, n_links)
+                pending, rows = [], 0
+            if rows == 0 and deadline is not None and time.monotonic() >= deadline:
+                return [d.batch(scorer) if started[k] else None for k, d in enumerate(draws)]
+            q, cell = draws[j].next_stage()
+            started[j] = True
+            if q is not None:
+                pending.append((draws[j], q, cell))
+                rows += len(q)
+        if pending:
+            _check_stage(checker, robot, pending, n_links)
     return [d.batch(scorer) for d in draws]
+
+
+def _check_stage(checker: CollisionChecker, robot: Robot, pending: list, n_links: int) -> None:
+    """FK and the exact checks of several jobs' stage candidates in one call, the verdicts back to each job."""
+    q = np.concatenate([q for _, q, _ in pending])
+    frames = robot.frames(q)
+    free = checker.free(q, transforms=frames[:, :n_links])
+    start = 0
+    for d, q_d, cell in pending:
+        rows = slice(start, start + len(q_d))
+        d.checked_stage(q_d, cell, frames[rows], free[rows])
+        start += len(q_d)
 
 
 class _Draws:
@@ -471,7 +495,7 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
 
 
 def _worker_uniform_many(robot_name: str, key: str, scene_json: str | None, jobs: list[tuple], margin: float,
-                         scorer: FieldScorer | str | None) -> list[UniformBatch] | None:
+                         scorer: FieldScorer | str | None, deadline: float | None = None) -> list | None:
     """:func:`uniform_batch` for each job (T, m, seed, cells, want), in order, in a worker (several
     targets' closed-form pools in one task); None back when this worker lacks the scorer or the
     scene's JSON (the caller resends)."""
@@ -482,7 +506,7 @@ def _worker_uniform_many(robot_name: str, key: str, scene_json: str | None, jobs
     checker = _worker_checker(robot_name, key, scene_json)
     if checker is None:
         return None
-    return uniform_batches(checker, robot, jobs, margin, scorer)
+    return uniform_batches(checker, robot, jobs, margin, scorer, deadline)
 
 
 class _Task:
@@ -748,16 +772,17 @@ class CheckPool:
                         combine=UniformBatch.concat, retry=retry)
 
     def submit_uniform_many(self, jobs: list[tuple], scene: Scene | PreparedScene, robot: Robot, margin: float = 0.0,
-                            scorer: FieldScorer | None = None) -> _Pending:
+                            scorer: FieldScorer | None = None, deadline: float | None = None) -> _Pending:
         """Start :func:`uniform_batch` for several targets at once, jobs (T, m, seed, cells, want):
         each job whole in one worker, the jobs dealt to the workers by their draws (the largest
         first, each to the least loaded), one task per worker; ``.result()`` is their
-        :class:`UniformBatch` es in job order. A request's many small probes (64 poses x 100
-        goals: about 150 draws a target) would each cost a round trip, or run here one by one
-        while the workers idle."""
+        :class:`UniformBatch` es in job order (None for a job the ``deadline`` left unstarted,
+        :func:`uniform_batches`). A request's many small probes (64 poses x 100 goals: about 150
+        draws a target) would each cost a round trip, or run here one by one while the workers
+        idle."""
         if self.processes <= 1 or len(jobs) < 2 or not _known(robot):
             return _Pending(done=self._here(scene, robot, lambda checker: uniform_batches(
-                checker, robot, jobs, margin, scorer)))
+                checker, robot, jobs, margin, scorer, deadline)))
         load = [0] * self.processes
         dealt: list[list[int]] = [[] for _ in range(self.processes)]
         for j in sorted(range(len(jobs)), key=lambda j: -jobs[j][1]):
@@ -769,7 +794,7 @@ class CheckPool:
 
         def args(p: int, full: bool = False) -> tuple:
             return (robot.name, *(self._scene_args(scene, full=True) if full else (key, scene_json)),
-                    [jobs[j] for j in dealt[p]], margin, scorer if full else self._scorer_arg(scorer))
+                    [jobs[j] for j in dealt[p]], margin, scorer if full else self._scorer_arg(scorer), deadline)
 
         def retry(p: int) -> tuple[_Worker, _Task]:
             worker = self._pool()[p % self.processes]

@@ -514,7 +514,7 @@ class Engine:
                arm_free: np.ndarray, kept: list, have: list, drawn: list, accepted: list, probe_counts: dict,
                plain: dict, posterior: dict, predicted: dict, distinct, expired=None,
                screens: dict | None = None, scored: bool = True, small_direct: bool = False,
-               many: bool = False) -> list[int]:
+               many: bool = False, deadline: float | None = None) -> list[int]:
         """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
@@ -585,11 +585,12 @@ class Engine:
         if jobs:
             t0 = time.perf_counter()
             pending = self.checks.submit_uniform_many([job for _, job in jobs], scene, self.robot, margin,
-                                                      self.scorer(code) if scored else None)
+                                                      self.scorer(code) if scored else None, deadline)
             timings["verify"] += time.perf_counter() - t0
             for (i, _), batch in zip(jobs, self._wait(pending, timings)):
-                self._probed(i, batch, n, direct, empty, arm_checked, arm_free, kept, have, drawn, accepted,
-                             probe_counts, plain, posterior, distinct)
+                if batch is not None:       # None: the deadline came before its probe (not probed)
+                    self._probed(i, batch, n, direct, empty, arm_checked, arm_free, kept, have, drawn, accepted,
+                                 probe_counts, plain, posterior, distinct)
         return empty
 
     def _probed(self, i: int, batch: UniformBatch, n: int, direct: set, empty: list, arm_checked: np.ndarray,
@@ -782,7 +783,7 @@ class Engine:
                 for i in self._probe(code, targets, [i for i in todo if not arm_checked[i].any()], n, scene, rng,
                                      timings, margin, arm_checked, arm_free, kept, have, drawn, accepted,
                                      probe_counts, plain, posterior, predicted, distinct, expired, screens,
-                                     scores, map_direct, map_many):
+                                     scores, map_direct, map_many, deadline):
                     stop[i] = True   # no solution inside the joint-limit margin
                     if map_direct:
                         reach[i] = False   # drawn directly: not even the sweep behind the draws found one
@@ -891,7 +892,7 @@ class Engine:
                     t0 = time.perf_counter()
                     batched = self.checks.submit_uniform_many(
                         [(targets[i], m, int(rng.integers(2**62)), pool_cells(i), need) for _, i, m, need in jobs],
-                        scene, self.robot, margin, self.scorer(code) if scores else None)
+                        scene, self.robot, margin, self.scorer(code) if scores else None, deadline)
                     timings["verify"] += time.perf_counter() - t0
                     for index, (j, i, m, _) in enumerate(jobs):
                         prefetch[i] = (_Picked(batched, index), m)
@@ -960,9 +961,8 @@ class Engine:
                     flow_free: list[int] = []
                     uniform_kept: list[UniformBatch] = []
                     used, checked, n_uniform, uniform_drawn = 0, 0, 0, 0
-                    if i in prefetch:
-                        pending, m = prefetch.pop(i)
-                        batch = self._wait(pending, timings)
+                    batch = self._wait(prefetch.pop(i)[0], timings) if i in prefetch else None
+                    if batch is not None:    # None: a batched chunk the deadline left unstarted
                         learn(i, batch)
                         arm_free[i][1] += len(batch.q)
                         batch = distinct(i, batch)
