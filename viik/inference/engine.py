@@ -430,10 +430,8 @@ class Engine:
         everything = np.concatenate(centres)
         splits = np.cumsum([len(c) for c in centres])[:-1]
         fields = [field_frees[j] for j in live]
-        scorer = self.scorer(code)
-        if scorer is not None and any(f is None for f in fields):
-            arm = scorer.arm_scores(self.link_frames(everything)[:, :self._n_links])
-            computed = np.split(1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50))), splits)
+        if self.scorer(code) is not None and any(f is None for f in fields):
+            computed = np.split(self._field_free_at(code, everything), splits)
             fields = [f if f is not None else c for f, c in zip(fields, computed)]
         self_free, doubt, pending = self._start_self_screen(everything)
         if pending is not None:
@@ -463,10 +461,13 @@ class Engine:
         its centre configuration is free of the environment, sigmoid(-arm_score /
         GUIDE_TEMPERATURE_M) (links 1-6: the hand is the same in every solution); None without
         a field."""
-        scorer = self.scorer(code)
-        if scorer is None:
+        if self.scorer(code) is None:
             return None
-        arm = scorer.arm_scores(self.link_frames(_cell_centres(T, cells))[:, :self._n_links])
+        return self._field_free_at(code, _cell_centres(T, cells))
+
+    def _field_free_at(self, code: ImageCode, q: np.ndarray) -> np.ndarray:
+        # sigmoid(-arm_score / GUIDE_TEMPERATURE_M) of configurations q (links 1-6), a scorer given.
+        arm = self.scorer(code).arm_scores(self.link_frames(q)[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
 
     def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
@@ -762,6 +763,20 @@ class Engine:
         def expired() -> bool:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
 
+        def chunk_size(i: int, k: int, need: int) -> int:
+            """Candidates of pool k (0 flow, 1 closed form) the next chunk of target i checks for ``need``."""
+            rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
+            if k == 1 and i in posterior:
+                rate = posterior[i].expected_rate()   # what the re-weighted draws should give
+            return max(64, int(1.05 * need / max(rate, 0.05)))
+
+        def uniform_draws(i: int, size: int, budget: int) -> int:
+            """Closed-form draws of target i's next chunk of ``size`` checks, within ``budget``."""
+            m = min(budget, UNIFORM_CHUNK, int(CHUNK_DRAW_SLACK * size))
+            if guided.get(i) is not None and i in posterior:
+                m = posterior[i].chunk(m)   # small first chunks: the re-weighting starts sooner
+            return m
+
         screens: dict = {}    # target -> its guided self screen, started with its probe
         to_guide: list[int] = []
 
@@ -879,13 +894,7 @@ class Engine:
                     if sizes[j] > 0 or i in prefetch:
                         continue
                     need = n - have[i]
-                    rate = arm_free[i][1] / arm_checked[i][1] if arm_checked[i][1] else 0.95
-                    if i in posterior:
-                        rate = posterior[i].expected_rate()
-                    m = min(uniform_sizes[j], UNIFORM_CHUNK, int(CHUNK_DRAW_SLACK * max(64, int(1.05 * need /
-                                                                                            max(rate, 0.05)))))
-                    if guided.get(i) is not None and i in posterior:
-                        m = posterior[i].chunk(m)
+                    m = uniform_draws(i, chunk_size(i, 1, need), uniform_sizes[j])
                     if m > 0:
                         jobs.append((j, i, m, need))
                 if len(jobs) >= MANY_PROBES:
@@ -997,10 +1006,7 @@ class Engine:
                         # Best predicted first: most of the first chunk is free, so ask for little more
                         # than the shortfall; later chunks grow with what the first ones showed.
                         need = shortfall - len(flow_free) - n_uniform
-                        rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
-                        if k == 1 and i in posterior:
-                            rate = posterior[i].expected_rate()   # what the re-weighted draws should give
-                        size = max(64, int(1.05 * need / max(rate, 0.05)))
+                        size = chunk_size(i, k, need)
                         if k == 0:
                             chunk = order[used:used + min(ROW_CHUNK, size)]   # a bounded batch
                             used += len(chunk)
@@ -1015,9 +1021,7 @@ class Engine:
                             # Drawn generously (CHUNK_DRAW_SLACK) and checked only until the need is
                             # met (staged checks in the workers): a rate a little lower than the one
                             # measured so far costs no further round trip.
-                            m = min(budget, UNIFORM_CHUNK, int(CHUNK_DRAW_SLACK * size))
-                            if guided.get(i) is not None and i in posterior:
-                                m = posterior[i].chunk(m)   # small first chunks: the re-weighting starts sooner
+                            m = uniform_draws(i, size, budget)
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
                                                              pool_cells(i), want=need, scored=scores), timings)
                             budget -= max(batch.drawn, 1)
