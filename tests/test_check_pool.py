@@ -382,3 +382,42 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
     # A deadline already past: no job starts, each is None (not an empty batch: that would read
     # as a target with no solution at all).
     assert uniform_batches(checker, PANDA, jobs, 0.0, scorer, deadline=time.monotonic() - 1) == [None] * len(jobs)
+
+
+def test_a_closed_form_task_stops_at_its_deadline_here_and_in_the_workers():
+    """uniform_batch and submit_uniform with a deadline: no stage starts after it and none is
+    planned to run far past it (STAGE_ROW_S), so a task of 20 000 draws given 30 ms stops
+    early, keeping what it found (every one exact and free); given a deadline already past it
+    comes back empty (drawn 0), from this process and from each worker's part."""
+    from viik.collision import free_configurations
+    from viik.inference.check_pool import STAGE_ROWS, uniform_batch
+
+    scene = load_scene("env-5")
+    checker = CollisionChecker(scene)
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
+    m = 20_000
+    uniform_batch(checker, PANDA, T, 64, 0, 0.0, None)     # warm
+    t0 = time.monotonic()
+    partial = uniform_batch(checker, PANDA, T, m, 1, 0.0, None, deadline=t0 + 0.03)
+    assert 0 < partial.drawn < m and time.monotonic() - t0 < 0.03 + 0.5
+    gone = uniform_batch(checker, PANDA, T, m, 1, 0.0, None, deadline=t0 - 1)
+    assert gone.drawn == gone.checked == len(gone.q) == 0
+    pool = CheckPool(processes=2)
+    try:
+        pool.submit_uniform(T, 600, scene, PANDA, seed=2).result()      # warm: the workers' checkers
+        t0 = time.monotonic()
+        parts = pool.submit_uniform(T, m, scene, PANDA, seed=2, deadline=t0 + 0.03).result()
+        late = pool.submit_uniform(T, m, scene, PANDA, seed=2, deadline=time.monotonic() - 1).result()
+    finally:
+        pool.close()
+    assert 0 < parts.drawn < m and late.drawn == late.checked == 0 and len(late.q) == 0
+    for batch in (partial, parts):
+        labels = checker.check(batch.q)
+        assert len(batch.q) and not labels.self_collision.any() and not labels.env_collision.any()
+        assert np.abs(PANDA.tcp_transform(batch.q) - T).max() < 1e-6
+    # Without a deadline a stage is still at most STAGE_ROWS draws (where a deadline is looked at).
+    from viik.inference.check_pool import _Draws
+
+    draws = _Draws(PANDA, T, m, 0, 0.0, None, None)
+    q, _ = draws.next_stage()
+    assert len(q) <= STAGE_ROWS < m and draws.drawn == STAGE_ROWS

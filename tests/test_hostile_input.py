@@ -299,6 +299,32 @@ def test_map_mode_deadline_bounds_a_request_of_many_poses(engine, images):
     assert all(r.valid.all() for r in results if len(r.configurations))
 
 
+def test_map_mode_deadline_reaches_every_closed_form_task_of_one_pose(engine, images, monkeypatch):
+    """One pose, map mode: every closed-form task (the probe here, the chunks in the workers)
+    is given the request's deadline, so none runs on past it (each stops between its stages:
+    tests/test_check_pool.py); a slab through the robot's base blocks every solution, and the
+    request ends ``deadline`` or ``partial``, with nothing returned as valid."""
+    from viik.robot import PANDA
+    from viik.scenes import Scene
+
+    code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
+    slab = Scene(obstacles=[{"type": "box", "size": [2.0, 2.0, 0.06], "position": [0.0, 0.0, 0.33]}])
+    T = PANDA.tcp_transform(PANDA.ready[None])[0]
+    T[0, 3] += 1e-9                     # a target new to the engine's caches
+    seen = []
+    submit = engine.checks.submit_uniform
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("deadline", args[9] if len(args) > 9 else None))
+        return submit(*args, **kwargs)
+
+    monkeypatch.setattr(engine.checks, "submit_uniform", spy)
+    deadline = time.monotonic() + 0.05
+    [res], _ = engine.solve(code, [T], 2000, True, True, slab, 0, collision_free_only=True, deadline=deadline)
+    assert len(seen) >= 2 and all(d == deadline for d in seen), seen
+    assert res.status in ("deadline", "partial") and res.found == 0 and not res.valid.any()
+
+
 def test_map_mode_stops_at_once_where_no_solution_is_inside_the_margin(engine, images):
     """A target whose whole solution set lies within 0.4 rad of some joint limit: map mode with
     that margin draws nothing for it (the sweep's cells inside the margin are empty) instead of

@@ -58,9 +58,14 @@ MIN_POOL_BATCH = 256
 #: are drawn, checked and scored here: a worker round trip costs a few milliseconds.
 MIN_POOL_UNIFORM = 256
 _WORKER_CHECKERS = 8
-#: :func:`uniform_batches` checks about this many candidates of several jobs in one call, the
-#: deadline looked at between calls (near contact a candidate costs 35-40 us: about 40 ms).
+#: :func:`uniform_batches` checks about this many candidates of several jobs in one call, and
+#: no job's stage is larger: the deadline is looked at between calls (near contact a candidate
+#: costs 35-40 us: about 40 ms).
 STAGE_ROWS = 1024
+#: With a deadline, a call is cut to what fits before it at this many seconds a candidate (a
+#: hard target's near-contact checks, the slow end), and to no fewer than STAGE_MIN_ROWS.
+STAGE_ROW_S = 50e-6
+STAGE_MIN_ROWS = 32
 
 _checkers: OrderedDict = OrderedDict()
 
@@ -312,7 +317,8 @@ class UniformBatch:
 
 
 def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
-                  scorer: FieldScorer | None, cells: tuple | None = None, want: int | None = None) -> UniformBatch:
+                  scorer: FieldScorer | None, cells: tuple | None = None, want: int | None = None,
+                  deadline: float | None = None) -> UniformBatch:
     """m exact solutions of T drawn uniformly over its solution set (the robot's
     ``uniform_solutions``, else uniform seeds projected by its closed form) or, with
     ``cells`` (first, last, branch, weight; :func:`viik.analytic_ik.sweep_cells`), from those
@@ -325,7 +331,9 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
     and pays only for the draws and checks it needs, with no second round trip where the free
     rate is a little lower than it guessed). Drawn and checked in stages: about 1.1 ``want``
     first, then each next stage sized to the shortfall at the rate seen so far,
-    ``1.1 (want - free) / rate + 8``.
+    ``1.1 (want - free) / rate + 8``; no stage larger than STAGE_ROWS. ``deadline`` (a
+    ``time.monotonic()`` instant): no stage starts after it; a batch stopped there keeps what
+    it found, and one stopped before its first stage is empty (``drawn`` 0).
 
     Example:
         >>> from viik.collision import CollisionChecker
@@ -335,7 +343,8 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
         >>> bool(50 <= len(batch.q) <= batch.checked < 400)
         True
     """
-    return uniform_batches(checker, robot, [(T, m, seed, cells, want)], margin, scorer)[0]
+    batch = uniform_batches(checker, robot, [(T, m, seed, cells, want)], margin, scorer, deadline)[0]
+    return batch if batch is not None else _Draws(robot, T, 0, seed, margin, cells, want).batch(scorer)
 
 
 def uniform_batches(checker: CollisionChecker, robot: Robot, jobs: list[tuple], margin: float,
@@ -345,22 +354,27 @@ def uniform_batches(checker: CollisionChecker, robot: Robot, jobs: list[tuple], 
     targets' small stages (a probe of 10 goals: about 20 draws) cost the checks' fixed part
     once, not once per target. ``deadline`` (a ``time.monotonic()`` instant, one clock for
     every process): no call starts after it; a job stopped between its stages keeps what it
-    found, one that never started is None."""
+    found, one that never started is None. A call is also cut to what fits before the deadline
+    at STAGE_ROW_S a candidate (at least STAGE_MIN_ROWS), so that none runs far past it."""
     draws = [_Draws(robot, T, m, seed, margin, cells, want) for T, m, seed, cells, want in jobs]
     n_links = len(robot.link_names)
     started = [False] * len(draws)
+    cap = STAGE_ROWS
     while True:
         active = [j for j, d in enumerate(draws) if not d.done]
         if not active:
             break
         pending, rows = [], 0
         for j in active:
-            if rows >= STAGE_ROWS:
+            if rows >= cap:
                 _check_stage(checker, robot, pending, n_links)
                 pending, rows = [], 0
-            if rows == 0 and deadline is not None and time.monotonic() >= deadline:
-                return [d.batch(scorer) if started[k] else None for k, d in enumerate(draws)]
-            q, cell = draws[j].next_stage()
+            if rows == 0 and deadline is not None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return [d.batch(scorer) if started[k] else None for k, d in enumerate(draws)]
+                cap = max(STAGE_MIN_ROWS, min(STAGE_ROWS, int(left / STAGE_ROW_S)))
+            q, cell = draws[j].next_stage(cap - rows)
             started[j] = True
             if q is not None:
                 pending.append((draws[j], q, cell))
@@ -415,10 +429,13 @@ class _Draws:
             q, cell = q[inside], None if cell is None else cell[inside]
         return q, cell
 
-    def next_stage(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The next stage's candidates (q, cell), or (None, None) where a stage drew none (its
-        verdicts are then already taken); ``done`` once the draws are over."""
-        k = min(max(self.size, 1), self.m - self.drawn)
+    def next_stage(self, limit: int = STAGE_ROWS) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The next stage's candidates (q, cell), at most ``limit`` (at least one), or (None,
+        None) where a stage drew none (its verdicts are then already taken); ``done`` once the
+        draws are over."""
+        # Bounded: a stage is where a deadline is looked at (near contact a check costs
+        # 35-60 us; a 5000-goal chunk's first stage was 5500 rows, 0.2-0.3 s).
+        k = min(max(self.size, 1), self.m - self.drawn, max(limit, 1))
         q, cell = self._draw(k)
         self.drawn += k
         if not len(q):
@@ -487,11 +504,17 @@ def _worker_scorer(scorer: FieldScorer | str | None) -> FieldScorer | None | boo
 
 def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
                     margin: float, scorer: FieldScorer | str | None, cells: tuple | None,
-                    want: int | None = None) -> UniformBatch | None:
+                    want: int | None = None, deadline: float | None = None) -> UniformBatch | None:
     """:func:`uniform_batch` in a worker. ``scorer`` is a FieldScorer (kept by its token) or the
-    token of one sent before; None back when this worker has not kept it (the caller resends)."""
-    batches = _worker_uniform_many(robot_name, key, scene_json, [(T, m, seed, cells, want)], margin, scorer)
-    return None if batches is None else batches[0]
+    token of one sent before; None back when this worker has not kept it (the caller resends).
+    A batch the deadline stopped before its first stage comes back empty, not None."""
+    batches = _worker_uniform_many(robot_name, key, scene_json, [(T, m, seed, cells, want)], margin, scorer,
+                                   deadline)
+    if batches is None:
+        return None
+    if batches[0] is None:
+        return _Draws(robot_by_name(robot_name), T, 0, seed, margin, cells, want).batch(_worker_scorer(scorer))
+    return batches[0]
 
 
 def _worker_uniform_many(robot_name: str, key: str, scene_json: str | None, jobs: list[tuple], margin: float,
@@ -747,14 +770,15 @@ class CheckPool:
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,
                        scorer: FieldScorer | None = None, cells: tuple | None = None,
-                       want: int | None = None) -> _Pending:
+                       want: int | None = None, deadline: float | None = None) -> _Pending:
         """Start :func:`uniform_batch` for m draws (split over the workers from
         :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``, with its share of
-        ``want``); ``.result()`` is the :class:`UniformBatch` of them all."""
+        ``want``, each stopping at ``deadline`` between its stages); ``.result()`` is the
+        :class:`UniformBatch` of them all."""
         T = np.asarray(T, float)
         if self.processes <= 1 or m < MIN_POOL_UNIFORM or not _known(robot):
             return _Pending(done=self._here(scene, robot, lambda checker: uniform_batch(
-                checker, robot, T, m, seed, margin, scorer, cells, want)))
+                checker, robot, T, m, seed, margin, scorer, cells, want, deadline)))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
 
@@ -763,7 +787,7 @@ class CheckPool:
 
         def args(p: int, full: bool = False) -> tuple:
             return (robot.name, *(self._scene_args(scene, full=True) if full else (key, scene_json)), T, sizes[p],
-                    seed + p, margin, scorer if full else self._scorer_arg(scorer), cells, share(want, p))
+                    seed + p, margin, scorer if full else self._scorer_arg(scorer), cells, share(want, p), deadline)
 
         def retry(p: int) -> tuple[_Worker, _Task]:
             worker = self._pool()[p % self.processes]

@@ -360,14 +360,17 @@ class Engine:
         return part
 
     def _uniform(self, code: ImageCode, T: np.ndarray, m: int, scene: Scene | PreparedScene, rng, margin: float,
-                 timings: dict, cells: tuple | None = None, want: int | None = None, scored: bool = True):
+                 timings: dict, cells: tuple | None = None, want: int | None = None, scored: bool = True,
+                 deadline: float | None = None):
         """Start one closed-form pool task (drawn, checked and, with ``scored``, the free ones
         scored in the workers): uniform, or from :meth:`_guided_cells` when given; checked until
-        ``want`` are free (:func:`viik.inference.check_pool.uniform_batch`)."""
+        ``want`` are free, no stage started after ``deadline``
+        (:func:`viik.inference.check_pool.uniform_batch`: a task stopped before its first stage
+        is empty, ``drawn`` 0)."""
         seed = int(rng.integers(2**62))
         t0 = time.perf_counter()
         pending = self.checks.submit_uniform(T, m, scene, self.robot, seed, margin,
-                                             self.scorer(code) if scored else None, cells, want)
+                                             self.scorer(code) if scored else None, cells, want, deadline)
         timings["verify"] += time.perf_counter() - t0
         return pending
 
@@ -580,7 +583,9 @@ class Engine:
                 jobs.append((i, (targets[i], size, int(rng.integers(2**62)), plain.get(i), need)))
                 continue
             batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain.get(i),
-                                             want=need, scored=scored), timings)
+                                             want=need, scored=scored, deadline=deadline), timings)
+            if batch.drawn == 0 and size > 0:
+                continue    # the deadline came before its probe started: not probed (nor unreachable)
             self._probed(i, batch, n, direct, empty, arm_checked, arm_free, kept, have, drawn, accepted,
                          probe_counts, plain, posterior, distinct)
         if jobs:
@@ -666,8 +671,13 @@ class Engine:
         once its whole solution set has been drawn BLOCKED_DRAWS_PER_RAD densely.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
-        gone) stop the search at the next batch boundary (a round, a chunk of checks): what
-        was found is returned, and the targets left short get ``status = "deadline"``.
+        gone) stop the search at the next batch boundary (a round, a chunk of checks, and in
+        map mode a stage of a closed-form chunk's checks, each cut to what fits before the
+        deadline: :func:`viik.inference.check_pool.uniform_batches`): what was found is
+        returned, and the targets left short get ``status = "deadline"``. (Measured, one hard
+        pose, 1000 and 5000 goals, env-5 and an unseen workcell: deadlines of 20 / 50 / 100 ms
+        answered in 21-62 / 36-151 / 39-357 ms before the chunks' stages looked at the
+        deadline, 22-32 / 50-76 / 39-112 ms after.)
 
         ``joint_limit_margin`` (radians) makes a configuration valid only when every joint is
         at least that far inside its limits (with ``collision_free_only`` the others are never
@@ -883,7 +893,7 @@ class Engine:
                     # Not where the flow has already shown itself the better pool: the chunk would be wasted.
                     if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
                         prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                    pool_cells(i), scored=scores), m)
+                                                    pool_cells(i), scored=scores, deadline=deadline), m)
                         uniform_sizes[j] -= m
             if map_many:
                 # Several targets with small needs: each one's first closed-form chunk of the round
@@ -1023,7 +1033,8 @@ class Engine:
                             # measured so far costs no further round trip.
                             m = uniform_draws(i, size, budget)
                             batch = self._wait(self._uniform(code, targets[i], m, scene, rng, margin, timings,
-                                                             pool_cells(i), want=need, scored=scores), timings)
+                                                             pool_cells(i), want=need, scored=scores,
+                                                             deadline=deadline), timings)
                             budget -= max(batch.drawn, 1)
                             learn(i, batch)
                             n_checked, n_free = batch.checked, len(batch.q)
@@ -1184,7 +1195,7 @@ PROPOSALS = ("flow", "uniform_q7", "guided_q7")
 ADAPTIVE_CELLS = True
 
 #: The largest chunk of closed-form draws (map mode): about 0.1 s of checks for hard targets,
-#: the granularity at which a deadline is noticed.
+#: checked in stages that stop at the request's deadline.
 UNIFORM_CHUNK = 8192
 
 #: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
