@@ -604,6 +604,34 @@ def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, 
     assert "proposal" not in plain, "only map mode has two kinds of candidates"
 
 
+def test_map_mode_returns_no_configuration_twice_even_where_flow_samples_project_alike(engine, images,
+                                                                                         monkeypatch):
+    """Two flow samples projected onto a narrow band can become the same configuration (the
+    band's grid point, where every jitter leaves it); map mode keeps the first only, as it does
+    for closed-form draws. Forced here: the flow always tried, and every refined sample's odd
+    row made a copy of the row before it."""
+    import viik.inference.engine as engine_module
+
+    monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
+    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 1.01)
+    monkeypatch.setattr(engine_module, "FLOW_TRY_AFTER", 32)
+    monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
+    monkeypatch.setattr(engine_module, "UNIFORM_CHUNK", 64)
+    cheap = engine._cheap_stage
+
+    def paired(*args, **kwargs):
+        part = cheap(*args, **kwargs)
+        part.configurations[1::2] = part.configurations[0:len(part.configurations) - 1:2]
+        return part
+
+    monkeypatch.setattr(engine, "_cheap_stage", paired)
+    r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
+                                                    verify=True, scene_id="env-8", seed=4)).json()["results"][0]
+    q = np.asarray(r["configurations"])
+    assert "flow" in r["proposal"] and r["found"] == len(q) > 0
+    assert len({row.tobytes() for row in q}) == len(q), "a configuration returned twice"
+
+
 def test_map_mode_runs_no_flow_where_the_probe_finds_the_set_all_free(engine, images):
     empty = {"name": "empty", "obstacles": []}
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=300, collision_free_only=True, refine=True,

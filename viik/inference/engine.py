@@ -745,27 +745,33 @@ class Engine:
             if i in posterior and batch.cell_checked is not None:
                 posterior[i].update(batch.cell_checked, batch.cell_free)
 
-        # Per target: the closed-form solutions found free so far. Two draws can give the same
-        # configuration (a narrow band's grid point, where every jitter leaves the band): the
+        # Per target: the solutions found free so far (closed-form draws and refined flow
+        # samples). Two draws, or two flow samples projected onto a narrow band, can give the
+        # same configuration (the band's grid point, where every jitter leaves the band): the
         # second is dropped, so that no goal is returned twice.
         found_free: dict[int, set[bytes]] = {}
 
-        def distinct(i: int, batch: UniformBatch) -> UniformBatch:
+        def fresh_rows(i: int, q: np.ndarray) -> np.ndarray | None:
+            """Rows of q (k, dof) not found before for target i (now marked found); None: all of them."""
             seen = found_free.setdefault(i, set())
-            q = np.ascontiguousarray(batch.q)
+            q = np.ascontiguousarray(q)
             # Each row's bytes as one bytes object (a void view's tolist), the common case (no
             # repeat at all) decided by set operations.
             keys = q.view(np.dtype((np.void, q.dtype.itemsize * q.shape[1]))).ravel().tolist() if q.size else []
             fresh = set(keys)
             if len(fresh) == len(keys) and seen.isdisjoint(fresh):
                 seen |= fresh
-                return batch
+                return None
             rows = []
             for r, key in enumerate(keys):
                 if key not in seen:
                     seen.add(key)
                     rows.append(r)
-            return batch.select(np.array(rows, int))
+            return np.array(rows, int)
+
+        def distinct(i: int, batch: UniformBatch) -> UniformBatch:
+            rows = fresh_rows(i, batch.q)
+            return batch if rows is None else batch.select(rows)
         # A flow candidate costs about nine times a closed-form one: the flow is the better pool
         # only when its candidates are this many times as often free.
         cost = np.array([FLOW_COST_RATIO, 1.0])
@@ -1022,7 +1028,9 @@ class Engine:
                             used += len(chunk)
                             pending = self.checks.submit_free(sub.configurations[chunk], scene, exact_env, self.robot)
                             free = self._wait(pending, timings)
-                            flow_free += list(chunk[free])
+                            kept_free = chunk[free]
+                            new = fresh_rows(i, sub.configurations[kept_free])
+                            flow_free += list(kept_free if new is None else kept_free[new])
                             n_checked, n_free = len(chunk), int(free.sum())
                         else:
                             # Closed-form draws: bounded by UNIFORM_CHUNK, not ROW_CHUNK (no flow rows),
