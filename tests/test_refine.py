@@ -49,6 +49,25 @@ def test_nearest_solution_keeps_q7_where_it_can():
     np.testing.assert_allclose(out[own, 6], noisy[own, 6])
 
 
+def test_samples_sharing_q7_to_the_bit_stay_distinct():
+    """The flow's samples are float32: two can share q7 exactly, and the closed form at the
+    same q7 and branch would make them one configuration. Projected, they stay distinct (q7
+    moved within its float32 rounding interval), and still exact; samples whose q7 has no
+    solution, projected onto the sweep, stay distinct too."""
+    q = sample_configurations(40, 2)
+    T = _targets(q[:1])[0]
+    rng = np.random.default_rng(4)
+    seeds = np.repeat(q[:1], 200, axis=0) + rng.normal(0, 0.2, (200, 7))
+    seeds[:, 6] = np.float32(q[0, 6] + 0.01)           # one q7, bit for bit, for all of them
+    seeds[100:, 6] = np.float32(JOINT_UPPER[6] - 1e-3)  # and another, likely outside the pose's band
+    out, found = nearest_analytic_solution(T, seeds)
+    assert found.all()
+    assert len({row.tobytes() for row in out}) == len(out), "two samples became one configuration"
+    pos, ang = pose_errors(np.stack([reference_tcp(s) for s in out]), np.broadcast_to(T, (200, 4, 4)))
+    assert pos.max() < 1e-6 and ang.max() < 1e-6
+    assert np.abs(out[:100, 6] - seeds[:100, 6]).max() < 2.5e-7, "q7 kept within float32's rounding"
+
+
 def _hard_reachable_configurations(n: int, seed: int) -> np.ndarray:
     """Uniform configurations plus stretched arms (workspace boundary), poses behind and above."""
     rng = np.random.default_rng(seed)

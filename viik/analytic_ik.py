@@ -413,7 +413,7 @@ def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.
     frac = np.mod((seeds[:, 6] - JOINT_LOWER[6]) / step, 1.0) - 0.5        # in [-0.5, 0.5)
     pending = np.ones(m, bool)
     # At a band's edge half the cell is infeasible: try the offset mirrored, then smaller.
-    for scale in (1.0, -1.0, 0.25, -0.25):
+    for scale in (1.0, -1.0, 0.25, -0.25, 0.05, -0.05, 0.01, -0.01):
         idx = np.flatnonzero(pending)
         if len(idx) == 0:
             break
@@ -424,6 +424,14 @@ def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.
         out[idx[same]] = moved[np.arange(len(idx)), branch][same]
         pending[idx[same]] = False
     return out, np.ones(m, bool)
+
+
+def _float32_dither(q: np.ndarray) -> np.ndarray:
+    """Per row of q (N, 7), a q7 shift within [-1/2, 1/2) of float32's spacing at q7, drawn
+    from the row's other joints (the same row always gets the same shift)."""
+    mix = q[:, :6] @ np.array([12.9898, 78.233, 37.719, 4.1414, 93.989, 24.681])
+    frac = np.mod(np.sin(mix) * 43758.5453, 1.0) - 0.5
+    return frac * np.spacing(np.abs(q[:, 6]).astype(np.float32)).astype(float)
 
 
 def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -441,6 +449,12 @@ def nearest_analytic_solution(T_tcp: np.ndarray, q_seed: np.ndarray) -> tuple[np
     if T.ndim == 2:
         T = np.broadcast_to(T, (len(q_seed), 4, 4))
     out = q_seed.copy()
+    # The flow's samples come as float32: two of them can share q7 to the bit (about one target
+    # in fifty among 500 samples), and then the same branch gives the same configuration. Each
+    # q7 is moved within its own float32 rounding interval by an amount drawn from the sample's
+    # other joints, so that distinct samples stay distinct (the shift is below 2.4e-7 rad).
+    q_seed = q_seed.copy()
+    q_seed[:, 6] += _float32_dither(q_seed)
     solutions, valid = analytic_ik(T, q_seed[:, 6])
     dist = np.where(valid, np.abs(solutions - q_seed[:, None]).sum(-1), np.inf)
     best = dist.argmin(1)
