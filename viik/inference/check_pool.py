@@ -344,7 +344,13 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
         True
     """
     batch = uniform_batches(checker, robot, [(T, m, seed, cells, want)], margin, scorer, deadline)[0]
-    return batch if batch is not None else _Draws(robot, T, 0, seed, margin, cells, want).batch(scorer)
+    return batch if batch is not None else _unstarted(robot, T, cells, scorer)
+
+
+def _unstarted(robot: Robot, T: np.ndarray, cells: tuple | None, scorer: FieldScorer | None) -> UniformBatch:
+    """The empty batch of a job the deadline stopped before its first stage (drawn 0; per-cell
+    counts, and scores where scored, of the same layout as a batch that ran)."""
+    return _Draws(robot, T, 0, 0, 0.0, cells, None).batch(scorer)
 
 
 def uniform_batches(checker: CollisionChecker, robot: Robot, jobs: list[tuple], margin: float,
@@ -513,7 +519,7 @@ def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.nda
     if batches is None:
         return None
     if batches[0] is None:
-        return _Draws(robot_by_name(robot_name), T, 0, seed, margin, cells, want).batch(_worker_scorer(scorer))
+        return _unstarted(robot_by_name(robot_name), T, cells, _worker_scorer(scorer))
     return batches[0]
 
 

@@ -405,18 +405,16 @@ class Engine:
         centre = _cell_centres(T, cells)
         if field and field_free is None:
             field_free = self._field_free(code, T, cells)
-        if field and field_free is not None:
-            weight *= field_free + GUIDE_FLOOR
+        self_free = None
         if self_screen:
             self_free, doubt, pending = started_screen if started_screen is not None else \
                 self._start_self_screen(centre)
             if pending is not None:
                 self_free[doubt] = pending.result()
-            weight *= np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
         else:
             _collect(started_screen)
         timings["score"] += time.perf_counter() - t0
-        return first, last, branch, weight
+        return first, last, branch, _guide_weight(weight, field_free if field else None, self_free)
 
     def _guided_cells_many(self, code: ImageCode, targets: list[np.ndarray], timings: dict, margin: float,
                            field_frees: list[np.ndarray | None]) -> list[tuple | None]:
@@ -441,9 +439,7 @@ class Engine:
             self_free[doubt] = pending.result()
         for j, predicted_free, free in zip(live, fields, np.split(self_free, splits)):
             first, last, branch, weight = cells[j]
-            if predicted_free is not None:
-                weight = weight * (predicted_free + GUIDE_FLOOR)
-            out[j] = (first, last, branch, weight * np.where(free, 1.0, GUIDE_SELF_FLOOR))
+            out[j] = (first, last, branch, _guide_weight(weight, predicted_free, free))
         timings["score"] += time.perf_counter() - t0
         return out
 
@@ -584,7 +580,7 @@ class Engine:
                 continue
             batch = self._wait(self._uniform(code, targets[i], size, scene, rng, margin, timings, plain.get(i),
                                              want=need, scored=scored, deadline=deadline), timings)
-            if batch.drawn == 0 and size > 0:
+            if batch.drawn == 0:
                 continue    # the deadline came before its probe started: not probed (nor unreachable)
             self._probed(i, batch, n, direct, empty, arm_checked, arm_free, kept, have, drawn, accepted,
                          probe_counts, plain, posterior, distinct)
@@ -1122,6 +1118,17 @@ def _collect(screen: tuple | None) -> None:
     worker's next task is sent when its last one is read."""
     if screen is not None and screen[2] is not None:
         screen[2].result()
+
+
+def _guide_weight(width: np.ndarray, field_free: np.ndarray | None, self_free: np.ndarray | None) -> np.ndarray:
+    """The guided pool's cell weights (:meth:`Engine._guided_cells`): width x (field_free +
+    GUIDE_FLOOR) x (1 if self-free else GUIDE_SELF_FLOOR), each factor left out where None."""
+    weight = width
+    if field_free is not None:
+        weight = weight * (field_free + GUIDE_FLOOR)
+    if self_free is not None:
+        weight = weight * np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
+    return weight
 
 
 def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
