@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train condition calibrate wheel load soak demo promote
+	field-data field-train field-data-2000 field-train-2000 condition calibrate wheel load soak demo promote
 
 # The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
 # only by `make promote`. NEW_MODEL is where `make export` puts the new one.
@@ -17,6 +17,8 @@ NEW_MODEL ?= runs/model
 # The flow `make condition` starts from: the shipped base flow, or after `make train`, yours:
 #   make condition BASE_FLOW=runs/default/checkpoint.pt
 BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
+# The scene field `make export` puts in the encoder and `make promote` ships: the second stage's.
+FIELD ?= runs/field-2000/field-checkpoint.pt
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -80,6 +82,17 @@ field-data: install
 field-train: install
 	$(BIN)/viik field train --data data/field --out runs/field --minutes 60 --total-steps 11000
 
+# The field's second stage (twelfth session): 2000 workcells (shards 0-49, workcells 0-999, are
+# field-data's to the byte), resumed from the first stage's checkpoint on a longer cosine at a
+# lower peak. The shipped field is this stage's; the flow stays the one conditioned on the first.
+field-data-2000: install
+	$(BIN)/viik field data --out data/field-2000 --scenes 2000 --builtin-image-sets 8 --image-sets 2 --labels 4000
+
+field-train-2000: install
+	mkdir -p runs/field-2000
+	[ -f runs/field-2000/field-checkpoint.pt ] || cp runs/field/field-checkpoint.pt runs/field-2000/
+	$(BIN)/viik field train --data data/field-2000 --out runs/field-2000 --minutes 75 --total-steps 25000 --lr 6e-4
+
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
 	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
@@ -96,10 +109,13 @@ condition: install
 
 # A new model folder (NEW_MODEL), never the shipped one; then calibrate and evaluate it there.
 export: install
-	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --out $(NEW_MODEL) --model-id viik-panda-default --temperature 0.6
+	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --field-checkpoint $(FIELD) --out $(NEW_MODEL) \
+	  --model-id viik-panda-default --temperature 0.6
 
+# The shipped operating point stays +25 mm (map mode's guide was tuned at it); the sweep and
+# what the rule alone would pick go into the card (README, "The default model").
 calibrate: install
-	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card
+	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card --keep-margin 0.025
 
 # Evaluates NEW_MODEL into NEW_MODEL/evaluation; the README's tables: make evaluate MODEL=$(SHIPPED) EVAL_OUT=docs/evaluation
 MODEL ?= $(NEW_MODEL)
@@ -113,7 +129,7 @@ promote:
 	@test -f $(NEW_MODEL)/model.json || { echo "no model in $(NEW_MODEL): run make export (and calibrate, evaluate) first"; exit 1; }
 	cp $(NEW_MODEL)/model.json $(NEW_MODEL)/encoder.onnx $(NEW_MODEL)/sampler.onnx $(SHIPPED)/
 	cp runs/conditioned/checkpoint.pt $(SHIPPED)/train-checkpoint.pt
-	cp runs/field/field-checkpoint.pt $(SHIPPED)/field-checkpoint.pt
+	cp $(FIELD) $(SHIPPED)/field-checkpoint.pt
 	[ "$(BASE_FLOW)" = "$(SHIPPED)/base-flow-checkpoint.pt" ] || cp $(BASE_FLOW) $(SHIPPED)/base-flow-checkpoint.pt
 	@echo "models/viik-panda-default replaced; run make test and commit it"
 

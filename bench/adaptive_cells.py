@@ -44,6 +44,7 @@ SETTINGS = {"fixed prior": (False, True, True), "re-weighted by the checks": (Tr
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--model", default=str(DEFAULT_MODEL_DIR), help="model folder (default: the shipped one)")
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--sharpness", type=float, default=None,
                         help="viik.cell_posterior.SHARPNESS for this run (the draw weights' power of r)")
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         cell_posterior.SHARPNESS = args.sharpness
     if args.first_chunk is not None:
         cell_posterior.FIRST_CHUNK = args.first_chunk
-    engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=2)
+    engine = Engine(args.model, threads=2, check_processes=2)
     engine.warm_up()
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))

@@ -38,10 +38,11 @@ COLUMNS = ("uniform_q7", "self_screened", "guided", "field_only", "flow", "flow_
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default=str(DEFAULT_MODEL_DIR), help="model folder (default: the shipped one)")
     parser.add_argument("--json", default=None, help="also write the rates to this file")
     args = parser.parse_args(argv)
     table = []
-    engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=1)
+    engine = Engine(args.model, threads=2, check_processes=1)
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))
     print(f"{'scene':16} {'target':>6} {'uniform q7':>11} {'self-screened':>14} {'guided':>7} {'field only':>11} "

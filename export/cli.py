@@ -33,6 +33,10 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
     training = {"steps": fckpt["step"], "wall_minutes": round(fckpt["wall_seconds"] / 60, 1),
                 "dataset": fckpt.get("train_config", {}).get("data"), "last_validation": history[-1] if history else None,
                 "hardware": "2-core CPU (no GPU)"}
+    if "trained_workcells" in fckpt:
+        from viik.train_field import seed_ranges
+
+        training["trained_workcells"] = seed_ranges(fckpt["trained_workcells"])
     return field, spec, field_card_section(field, spec, training, env_margin)
 
 

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from viik.evaluate import diversity, evaluate_model, held_out_workcells
 from viik.metrics import free_set_figures, roc_auc
@@ -54,3 +55,32 @@ def test_evaluate_writes_json_and_markdown(tiny_model_dir, tmp_path):
     assert stored["protocol"]["samples"] == 40 and len(stored["unseen"]) == 1
     text = (tmp_path / "evaluation.md").read_text()
     assert "| env-8 |" in text and "**Ablation**" in text
+
+
+def test_calibration_refuses_workcells_the_field_learnt_from(tmp_path):
+    """A margin chosen on scenes the field was trained on would be optimistic (the twelfth
+    session's second stage trained on the first stage's calibration workcells 960-971)."""
+    from tests.conftest import SHIPPED_MODEL
+    from viik.evaluate import CALIBRATION_SEEDS, EvaluationError, calibrate_margin
+
+    card = json.loads((SHIPPED_MODEL / "model.json").read_text())
+    card["scene_field"]["training"]["trained_workcells"] = [[0, CALIBRATION_SEEDS[3] + 1]]
+    (tmp_path / "model.json").write_text(json.dumps(card))
+    with pytest.raises(EvaluationError, match=f"calibration workcells {CALIBRATION_SEEDS[0]}..{CALIBRATION_SEEDS[3]}"):
+        calibrate_margin(tmp_path)
+    card["scene_field"]["training"]["trained_workcells"] = [[0, CALIBRATION_SEEDS[0]]]
+    (tmp_path / "model.json").write_text(json.dumps(card))
+    with pytest.raises(EvaluationError, match="0.0123 m is not on the sweep's grid"):
+        calibrate_margin(tmp_path, keep_margin=0.0123)
+
+
+def test_the_shipped_margin_was_chosen_on_workcells_its_field_never_saw():
+    from tests.conftest import SHIPPED_MODEL
+    from viik.scenes import WORKCELL_TEST_SEEDS
+
+    card = json.loads((SHIPPED_MODEL / "model.json").read_text())
+    trained = card["scene_field"]["training"]["trained_workcells"]
+    calibration = [int(name.removeprefix("workcell-")) for name in card["scene_field"]["score"]["calibration"]["scenes"]]
+    assert len(calibration) >= 12
+    for seed in calibration + [WORKCELL_TEST_SEEDS[0]]:
+        assert not any(a <= seed < b for a, b in trained), seed

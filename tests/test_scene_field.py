@@ -82,8 +82,13 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     assert summary["step"] == 60 and len(ckpt["history"]) == 2
     assert ckpt["history"][1]["val_l1_mm"] < ckpt["history"][0]["val_l1_mm"] + 1e-9 or \
         ckpt["history"][1]["train_loss_mm"] < ckpt["history"][0]["train_loss_mm"]
+    assert ckpt["trained_workcells"] == [0, 1]      # workcell 2 validates
+    # a resumed stage keeps what the earlier stages learnt from (the calibration's guard)
+    ckpt["trained_workcells"] = [7]
+    torch.save(ckpt, tmp_path / "run" / "field-checkpoint.pt")
     cfg.total_steps = 70
     assert train_field(cfg, log=lambda *_: None)["step"] == 70
+    assert load_field_checkpoint(tmp_path / "run" / "field-checkpoint.pt")[1]["trained_workcells"] == [0, 1, 7]
 
 
 def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):

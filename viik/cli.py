@@ -240,16 +240,17 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from viik.evaluate import calibrate_margin
+    from viik.evaluate import EvaluationError, calibrate_margin
     from viik.inference.model_card import ModelCardError
 
     try:
         result = calibrate_margin(Path(args.model), poses=args.poses, samples=args.samples, threads=args.threads,
-                                  write_card=args.write_card)
-    except ModelCardError as exc:
+                                  write_card=args.write_card, keep_margin=args.keep_margin)
+    except (ModelCardError, EvaluationError) as exc:
         raise SystemExit(f"error: {exc}") from None
     for row in result["sweep"]:
-        mark = "  <- chosen" if row == result["chosen"] else ""
+        mark = ("  <- chosen" if row == result["chosen"] else "") + \
+            ("  <- the rule's pick" if result["kept_by_request"] and row == result["rule_pick"] else "")
         print(f"margin {1000 * row['margin_m']:+5.0f} mm: {row['collision_predicted_free_pct']:5.1f} % colliding "
               f"among predicted-free, {row['kept_free_pct']:5.1f} % of the free kept{mark}")
     return 0
@@ -597,6 +598,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=500, help="solutions per target")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--write-card", action="store_true", help="store the chosen margin in the model's model.json")
+    p.add_argument("--keep-margin", type=float, default=None,
+                   help="keep this margin (metres, a multiple of 0.005) instead of the rule's pick; the sweep and "
+                        "the pick are still recorded")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("serve", help="serve a model over HTTP (POST /v1/solve)", formatter_class=_Help,

@@ -30,7 +30,7 @@ from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
 from viik.schedule import warmup_cosine
 from viik.train import save_checkpoint
 
-__all__ = ["FieldTrainConfig", "train_field", "load_field_checkpoint", "GRID_STEP"]
+__all__ = ["FieldTrainConfig", "train_field", "load_field_checkpoint", "workcell_seeds", "seed_ranges", "GRID_STEP"]
 
 #: Grid spacing of the service's distance grid (metres).
 GRID_STEP = 0.05
@@ -74,6 +74,28 @@ def _jitter(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     gain = 1 + 0.15 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
     offset = 12 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
     return (images.float() * gain + offset).clamp(0, 255)
+
+
+def workcell_seeds(data: FieldData, sets: np.ndarray) -> list[int]:
+    """The generator seeds (``generate_workcell(seed)``) of the randomised workcells that these
+    image sets show, sorted; built-in scenes have none."""
+    names = {json.loads(data.scenes[int(s)])["name"] for s in np.unique(data.image_scene[sets])}
+    return sorted(int(n.removeprefix("workcell-")) for n in names if n.startswith("workcell-"))
+
+
+def seed_ranges(seeds) -> list[list[int]]:
+    """Sorted integers as half-open ``[start, stop)`` runs, the model card's compact form.
+
+    >>> seed_ranges([0, 1, 2, 5, 7, 8])
+    [[0, 3], [5, 6], [7, 9]]
+    """
+    runs: list[list[int]] = []
+    for seed in sorted(set(seeds)):
+        if runs and runs[-1][1] == seed:
+            runs[-1][1] += 1
+        else:
+            runs.append([seed, seed + 1])
+    return runs
 
 
 def _split(data: FieldData, val_scenes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -142,13 +164,16 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
         optimiser.load_state_dict(ckpt["optimiser"])
         rng.bit_generator.state = ckpt["rng"]["numpy"]
         gen.set_state(ckpt["rng"]["torch"])
+    # Which workcells the field has learnt from, over every stage that recorded it: what the
+    # margin's calibration (viik.evaluate.CALIBRATION_SEEDS) must stay clear of.
+    trained = sorted(set(ckpt.get("trained_workcells", []) if ckpt else []) | set(workcell_seeds(data, train_sets)))
     n_params = sum(p.numel() for p in model.parameters())
     log(f"scene field: {n_params / 1e6:.3f} M parameters")
 
     def checkpoint() -> None:
         payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
                    "wall_seconds": wall, "model_config": model.config.to_dict(), "rig": model.rig_json,
-                   "train_config": asdict(cfg), "history": history,
+                   "train_config": asdict(cfg), "history": history, "trained_workcells": trained,
                    "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
         save_checkpoint(ckpt_path, payload)
 
