@@ -1,6 +1,8 @@
 """The scene field: projection into the rig, data generation, training, conditioning the flow."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -89,6 +91,17 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     cfg.total_steps = 70
     assert train_field(cfg, log=lambda *_: None)["step"] == 70
     assert load_field_checkpoint(tmp_path / "run" / "field-checkpoint.pt")[1]["trained_workcells"] == [0, 1, 7]
+    # `viik field validate` reports what train_field.validate computes on the validation workcells
+    from viik.train_field import _split, validate
+
+    path = tmp_path / "run" / "field-checkpoint.pt"
+    r = subprocess.run([sys.executable, "-m", "viik.cli", "field", "validate", "--checkpoint", str(path), "--data",
+                        str(out), "--val-scenes", "1", "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    reported = json.loads(r.stdout)
+    model, _ = load_field_checkpoint(path)
+    direct = validate(model, load_field_data(out), _split(load_field_data(out), 1)[1], max_grids=40)
+    assert reported["step"] == 70 and reported["val_l1_mm"] == pytest.approx(direct["val_l1_mm"], rel=1e-4)
 
 
 def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):

@@ -199,6 +199,26 @@ def cmd_field_train(args) -> int:
     return 0
 
 
+def cmd_field_validate(args) -> int:
+    import torch
+
+    from viik.field_data import load_field_data
+    from viik.train_field import _split, load_field_checkpoint, validate
+
+    torch.set_num_threads(args.threads)
+    try:
+        data = load_field_data(Path(args.data))
+        model, ckpt = load_field_checkpoint(Path(args.checkpoint))
+    except FileNotFoundError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    _, val_sets = _split(data, args.val_scenes)
+    if not len(val_sets):
+        raise SystemExit(f"error: {args.data}: no validation workcells (--val-scenes {args.val_scenes})")
+    print(json.dumps({"checkpoint": args.checkpoint, "step": ckpt["step"], "data": args.data,
+                      **validate(model, data, val_sets, max_grids=args.grids)}))
+    return 0
+
+
 def cmd_field_condition(args) -> int:
     from viik.finetune import FinetuneConfig, condition_on_field
     from viik.train import CheckpointError
@@ -552,6 +572,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--validate-every", type=int, default=1000)
     p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"width": 32}\'')
     p.set_defaults(func=cmd_field_train)
+    p = field.add_parser("validate", help="a field checkpoint's L1, IoU and sphere-score AUC on a dataset's "
+                                          "validation workcells (its last --val-scenes)")
+    p.add_argument("--checkpoint", required=True, help="a scene field checkpoint (field-checkpoint.pt)")
+    p.add_argument("--data", required=True, help="the scene-field dataset")
+    p.add_argument("--val-scenes", type=int, default=40, help="the dataset's last N workcells validate")
+    p.add_argument("--grids", type=int, default=40, help="workcells whose grid scores their labels (AUC)")
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_field_validate)
 
     p = field.add_parser("condition", help="condition a trained flow on the scene field (warm start, resumable)")
     p.add_argument("--flow-checkpoint", required=True, help="the flow to start from (viik train's checkpoint)")
