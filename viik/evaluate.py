@@ -359,8 +359,11 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     from viik.inference.engine import Engine
     from viik.inference.model_card import MODEL_CARD
 
-    trained = json.loads((Path(model_dir) / MODEL_CARD).read_text()).get("scene_field", {}).get(
-        "training", {}).get("trained_workcells", [])
+    try:
+        trained = json.loads((Path(model_dir) / MODEL_CARD).read_text()).get("scene_field", {}).get(
+            "training", {}).get("trained_workcells", [])
+    except (OSError, ValueError, AttributeError):
+        trained = []        # no readable card: the engine below names what is wrong with it
     seen = [i for i in CALIBRATION_SEEDS if any(a <= i < b for a, b in trained)]
     if seen:
         raise EvaluationError(f"{model_dir}: its scene field was trained on calibration workcells "
