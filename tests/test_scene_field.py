@@ -135,6 +135,16 @@ def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):
     assert model.config.pathway == "field" and ckpt["step"] == 8
     assert model.encoder.project.weight.abs().max() > 0   # the scene code now reads the grid
     assert json.loads(json.dumps(ckpt["history"]))[0]["base_steps"] == 5
+    # A flow already conditioned on a field continues from its weights as they are (the
+    # second-stage field's fine-tune), on a schedule of its own: step 0 is exactly that flow.
+    cont, _ = _warm_start(tmp_path / "ft" / "checkpoint.pt")
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(cont.state_dict()[name], value)
+    again = FinetuneConfig(**{**cfg.__dict__, "flow_checkpoint": str(tmp_path / "ft" / "checkpoint.pt"),
+                              "out": str(tmp_path / "ft2"), "total_steps": 4})
+    assert condition_on_field(again, log=lambda *_: None)["step"] == 4
+    history = load_checkpoint(tmp_path / "ft2" / "checkpoint.pt")[1]["history"]
+    assert history[0]["base_steps"] == 8 and history[0]["base_pathway"] == "field"
 
 
 def test_grid_covers_the_box():

@@ -14,6 +14,10 @@ free space, so its raw proposals avoid the obstacles the images show (with unifo
 configurations only the flags could depend on the scene: q's distribution is the same in
 every workcell).
 
+A flow that is already conditioned on a field (pathway "field") continues from its weights
+as they are, on this run's field and a schedule of its own: how the shipped flow moved to
+the scene field's second stage.
+
 Grids are computed once for every image set of the dataset and stored beside the
 checkpoint (``grids.npy``, float16), so a resumed run does not recompute them.
 Validation: held-out workcells' NLL with their own grid and with a blank (table-only)
@@ -98,6 +102,10 @@ def _lr(step: int, cfg: FinetuneConfig) -> float:
 def _warm_start(flow_ckpt: Path) -> tuple[VisionFlow, dict]:
     old, ckpt = load_checkpoint(flow_ckpt)
     c = old.config
+    if c.pathway == "field":
+        # Already conditioned on a field (an earlier `condition` run): continue from its
+        # weights as they are, on this run's field and a schedule of its own.
+        return old, ckpt
     with torch.no_grad():
         h0 = old.image_feature(torch.zeros(1, c.views, 3, c.image_size, c.image_size, dtype=torch.uint8))[0]
     spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
@@ -157,7 +165,8 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     else:
         model, base = _warm_start(Path(cfg.flow_checkpoint))
         ckpt, step, wall = None, 0, 0.0
-        history = [{"warm_start_from": str(cfg.flow_checkpoint), "base_steps": base.get("step")}]
+        history = [{"warm_start_from": str(cfg.flow_checkpoint), "base_steps": base.get("step"),
+                    "base_pathway": base.get("model_config", {}).get("pathway")}]
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-5)
     rng = np.random.default_rng([cfg.seed, step])
     gen = torch.Generator().manual_seed(cfg.seed * 31 + step)
