@@ -83,7 +83,7 @@ field-train: install
 	$(BIN)/viik field train --data data/field --out runs/field --minutes 60 --total-steps 11000
 
 # The field's second stage (twelfth session): 2000 workcells (shards 0-49, workcells 0-999, are
-# field-data's to the byte), resumed from the first stage's checkpoint on a longer cosine at a
+# drawn from field-data's seeds, shard for shard), resumed from the first stage's checkpoint on a longer cosine at a
 # lower peak. The shipped field is this stage's; the flow stays the one conditioned on the first.
 field-data-2000: install
 	$(BIN)/viik field data --out data/field-2000 --scenes 2000 --builtin-image-sets 8 --image-sets 2 --labels 4000
