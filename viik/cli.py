@@ -207,8 +207,8 @@ def cmd_field_validate(args) -> int:
 
     torch.set_num_threads(args.threads)
     try:
+        model, ckpt = load_field_checkpoint(Path(args.checkpoint))    # first: the dataset is the large read
         data = load_field_data(Path(args.data))
-        model, ckpt = load_field_checkpoint(Path(args.checkpoint))
     except FileNotFoundError as exc:
         raise SystemExit(f"error: {exc}") from None
     _, val_sets = _split(data, args.val_scenes)

@@ -370,7 +370,8 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
                               f"{seen[0]}..{seen[-1]} (card: scene_field.training.trained_workcells {trained}); "
                               "a margin chosen on them would be optimistic")
     margins = np.round(np.arange(-0.04, 0.0401, 0.005), 4)
-    if keep_margin is not None and not np.isclose(margins, keep_margin, rtol=0, atol=1e-6).any():
+    kept = None if keep_margin is None else np.flatnonzero(np.isclose(margins, keep_margin, rtol=0, atol=1e-6))
+    if kept is not None and not len(kept):
         raise EvaluationError(f"keep_margin {keep_margin} m is not on the sweep's grid "
                               f"({margins[0]} to {margins[-1]} m in 0.005 m steps)")
     engine = Engine(Path(model_dir), threads=threads, cache_size=0)
@@ -397,9 +398,7 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
             and r["kept_free_pct"] >= 100 * min_kept]
     keeping = [r for r in sweep if r["kept_free_pct"] >= 100 * min_kept]
     rule_pick = good[0] if good else (keeping[-1] if keeping else sweep[0])
-    chosen = rule_pick
-    if keep_margin is not None:
-        chosen = next(r for r in sweep if abs(r["margin_m"] - keep_margin) < 1e-6)
+    chosen = rule_pick if kept is None else sweep[int(kept[0])]
     result = {"chosen": chosen, "rule_pick": rule_pick, "kept_by_request": keep_margin is not None,
               "sweep": sweep, "scenes": [f"workcell-{i}" for i in CALIBRATION_SEEDS],
               "poses": poses, "samples": samples, "target_collision_pct": 100 * limit,
