@@ -113,3 +113,37 @@ def test_compose_structure():
     assert command[command.index("--url") + 1] == "http://viik:8000"
     for flag in ("--out", "--picture"):
         assert command[command.index(flag) + 1].startswith("/out/")
+
+
+def _image_check():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("image_check", REPO / ".ci" / "image_check.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_image_check_carries_out_every_instruction_of_the_dockerfile():
+    """.ci/image_check.py builds the stages without an engine from the Dockerfile's own
+    instructions: it must know every one the file uses, and the stages compose builds."""
+    check = _image_check()
+    args, stages = check.parse_dockerfile(_dockerfile())
+    handled = {"ENV", "WORKDIR", "USER", "RUN", "COPY", "CMD", "ENTRYPOINT", "HEALTHCHECK", "EXPOSE", "VOLUME"}
+    used = {op for stage in stages.values() for op, _ in stage["steps"]}
+    assert used <= handled, used - handled
+    assert args["PYTHON_IMAGE"].startswith("python:3.11")
+    for service in _compose()["services"].values():
+        assert service["build"]["target"] in stages
+    # Every stage's base is another stage or the one Python image the check stands in for.
+    assert {s["from"] for s in stages.values()} <= set(stages) | {args["PYTHON_IMAGE"]}
+
+
+def test_the_image_check_applies_dockerignore():
+    check = _image_check()
+    patterns = [p.strip() for p in (REPO / ".dockerignore").read_text().splitlines() if p.strip()]
+    for excluded in (".venv/bin/python", "client/build/lib/viik_client/client.py", "viik/__pycache__/x.pyc",
+                     "client/viik_client.egg-info/PKG-INFO", "models/viik-panda-default/field-checkpoint.pt"):
+        assert check.dockerignored(excluded, patterns), excluded
+    for kept in ("viik/robot.py", "models/viik-panda-default/encoder.onnx", "client/viik_client/client.py"):
+        assert not check.dockerignored(kept, patterns), kept

@@ -68,6 +68,41 @@ def test_samples_sharing_q7_to_the_bit_stay_distinct():
     assert np.abs(out[:100, 6] - seeds[:100, 6]).max() < 2.5e-7, "q7 kept within float32's rounding"
 
 
+def test_seeds_outside_the_band_go_to_their_nearest_sweep_solution_not_its_edge():
+    """A seed whose q7 has no solution goes to the L1-nearest solution of the whole sweep (then
+    within its grid cell): seeds do not pile up at the band's edge. Against a brute-force
+    search; the edge-only search (the feasible q7 nearest to the seed's, per branch) misses
+    the nearest by far for most of these seeds."""
+    rng = np.random.default_rng(11)
+    gaps, edge_gaps = [], []
+    for T in _targets(sample_configurations(12, 12)):
+        q7, solutions, valid = feasible_q7(T)
+        seeds = sample_configurations(400, rng)
+        _, own = analytic_ik(np.broadcast_to(T, (len(seeds), 4, 4)), seeds[:, 6])
+        seeds = seeds[~own.any(1)]                         # only seeds whose own q7 has no solution
+        if len(seeds) < 10:
+            continue
+        out, found = nearest_analytic_solution(T, seeds)
+        assert found.all()
+        k, b = np.nonzero(valid)
+        dist = np.abs(seeds[:, None] - solutions[k, b][None]).sum(-1)        # (M, C)
+        gaps.append(np.abs(out - seeds).sum(1) - dist.min(1))
+        # The edge-only candidates: per branch, the feasible q7 on either side of the seed's.
+        edge = np.full(len(seeds), np.inf)
+        for branch in np.unique(b):
+            ks = k[b == branch]
+            pos = np.searchsorted(q7[ks], seeds[:, 6])
+            for side in (pos - 1, pos):
+                kk = ks[np.clip(side, 0, len(ks) - 1)]
+                edge = np.minimum(edge, np.abs(solutions[kk, branch] - seeds).sum(1))
+        edge_gaps.append(edge - dist.min(1))
+    gaps, edge_gaps = np.concatenate(gaps), np.concatenate(edge_gaps)
+    assert len(gaps) > 200
+    # Within its grid cell of the nearest (the sub-cell move keeps distinct seeds distinct).
+    assert np.quantile(gaps, 0.99) < 0.05, np.quantile(gaps, [0.5, 0.99])
+    assert (edge_gaps > 0.1).mean() > 0.3, "the case is not one where the edge-only search differs"
+
+
 def _hard_reachable_configurations(n: int, seed: int) -> np.ndarray:
     """Uniform configurations plus stretched arms (workspace boundary), poses behind and above."""
     rng = np.random.default_rng(seed)

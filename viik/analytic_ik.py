@@ -382,32 +382,45 @@ def reachable(T_tcp: np.ndarray) -> bool:
     return bool(feasible_q7(T_tcp)[2].any())
 
 
-def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Seeds (M, 7) whose own q7 has no solution for one target T: per branch, the feasible
-    q7 of the dense sweep nearest to the seed's q7 (on either side), then the nearest of
-    those (L1 in joint space), moved within its grid cell by the seed's own sub-cell offset
-    so that distinct seeds stay distinct (the cell's q7 if that leaves the band).
+@njit(cache=True, nogil=True)
+def _nearest_rows(seeds: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """(M,) index of each seed's L1-nearest row of ``candidates`` (C, D), by exhaustive search:
+    each candidate's distance is summed joint by joint and dropped once it reaches the best
+    so far, so most of the C candidates cost one or two joints."""
+    m, c, dof = seeds.shape[0], candidates.shape[0], seeds.shape[1]
+    out = np.zeros(m, np.int64)
+    for i in range(m):
+        best = np.inf
+        for j in range(c):
+            d = 0.0
+            for k in range(dof):
+                d += abs(seeds[i, k] - candidates[j, k])
+                if d >= best:
+                    break
+            if d < best:
+                best = d
+                out[i] = j
+    return out
 
-    Looking only at the nearest feasible q7 of each branch keeps this O(M x 16): a search
-    over every feasible (q7, branch) pair would cost O(M x thousands) for narrow bands."""
+
+def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Seeds (M, 7) whose own q7 has no solution for one target T: the solution of the dense
+    sweep nearest to the seed (L1 in joint space, over every feasible (q7, branch) pair), then
+    moved within its grid cell by the seed's own sub-cell offset so that distinct seeds stay
+    distinct (the cell's q7 if that leaves the band).
+
+    Nearest over the whole sweep, not only the feasible q7 nearest to the seed's on each branch:
+    a seed whose q7 lies outside the band keeps the rest of its joints' information, and seeds
+    do not pile up at the band's edge (the refined samples' distinct share at 0.01 rad, builtin
+    scenes: 60.1 % with the edge-only search, 62.7 % with this). Exhaustive search with an early
+    exit (:func:`_nearest_rows`): about 0.8 ms for 250 seeds against 1700 sweep solutions."""
     q7, solutions, valid = feasible_q7(T)
     if not valid.any():
         return seeds.copy(), np.zeros(len(seeds), bool)
     m = len(seeds)
-    cand_k, cand_b = [], []
-    for b in range(valid.shape[1]):
-        ks = np.flatnonzero(valid[:, b])
-        if len(ks) == 0:
-            continue
-        pos = np.searchsorted(q7[ks], seeds[:, 6])
-        for side in (pos - 1, pos):
-            cand_k.append(ks[np.clip(side, 0, len(ks) - 1)])
-            cand_b.append(np.full(m, b))
-    cand_k, cand_b = np.stack(cand_k, 1), np.stack(cand_b, 1)              # (M, C) with C <= 16
-    candidates = solutions[cand_k, cand_b]                                  # (M, C, 7)
-    best = np.abs(candidates - seeds[:, None]).sum(-1).argmin(1)
-    rows = np.arange(m)
-    k_best, b_best = cand_k[rows, best], cand_b[rows, best]
+    k_idx, b_idx = np.nonzero(valid)
+    best = _nearest_rows(np.ascontiguousarray(seeds, dtype=float), np.ascontiguousarray(solutions[k_idx, b_idx]))
+    k_best, b_best = k_idx[best], b_idx[best]
     out = solutions[k_best, b_best].copy()
     step = q7[1] - q7[0]
     frac = np.mod((seeds[:, 6] - JOINT_LOWER[6]) / step, 1.0) - 0.5        # in [-0.5, 0.5)

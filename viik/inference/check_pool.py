@@ -115,7 +115,7 @@ def warm_paths() -> None:
     FCL's first narrow phase of a shape pair): measured, the first map-mode request on a new
     target took up to 2-3x its later ones; after this a server's first requests do not."""
     from viik import convex_separation, sphere_kernels
-    from viik.analytic_ik import sweep_cells
+    from viik.analytic_ik import nearest_analytic_solution, sweep_cells
 
     sphere_kernels.warm_up()
     convex_separation.warm_up()
@@ -127,6 +127,10 @@ def warm_paths() -> None:
     T = PANDA.tcp_transform(PANDA.ready[None])[0]
     first, last, branch = sweep_cells(T)
     uniform_batch(checker, PANDA, T, 64, 0, 0.0, None, (first, last, branch, (last - first + 1.0)))
+    # A seed whose q7 has no solution for this target: the projection onto its sweep (its kernel).
+    outside = PANDA.ready.copy()
+    outside[6] = PANDA.upper[6] + 1.0
+    nearest_analytic_solution(T, outside[None])
 
 
 def _worker_main(conn, cpu: int | None) -> None:
