@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train field-data-2000 field-train-2000 condition calibrate wheel load soak demo promote
+	field-data field-train field-data-2000 field-train-2000 condition calibrate wheel load soak demo promote image-check
 
 # The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
 # only by `make promote`. NEW_MODEL is where `make export` puts the new one.
@@ -136,6 +136,12 @@ promote:
 # The service and the planner end to end: plans in env-5, writes scratch/demo/path-env-5.{json,png}.
 demo: install
 	$(BIN)/python -m examples.planner.demo --scene env-5 --out scratch/demo
+
+# The Dockerfile's stages built and docker-compose.yml's flow run in chroots, for a machine with
+# no Docker engine (root, debootstrap and the package registries; not part of make test).
+image-check: install
+	command -v debootstrap >/dev/null || apt-get install -y debootstrap
+	$(BIN)/python .ci/image_check.py --planner
 
 docs: install
 	$(BIN)/python -m bench.scene_pictures
