@@ -103,6 +103,27 @@ def test_seeds_outside_the_band_go_to_their_nearest_sweep_solution_not_its_edge(
     assert (edge_gaps > 0.1).mean() > 0.3, "the case is not one where the edge-only search differs"
 
 
+def test_seeds_projected_onto_joint_7s_limit_stay_distinct():
+    """Seeds nearest the sweep's end at joint 7's limit: their sub-cell offsets are mirrored
+    back inside the range, not clipped onto the limit (where every seed whose offset points
+    outward became the same configuration: 1121 repeats in 360 hard poses x 500 samples)."""
+    rng = np.random.default_rng(5)
+    tried = 0
+    for T in _targets(sample_configurations(40, 21)):
+        q7, solutions, valid = feasible_q7(T)
+        for end, sign in ((len(q7) - 1, 1.0), (0, -1.0)):
+            for b in np.flatnonzero(valid[end]):
+                seeds = np.repeat(solutions[end, b][None], 200, 0)
+                seeds[:, :6] += rng.normal(0, 0.002, (200, 6))
+                seeds[:, 6] = q7[end] + sign * rng.uniform(1e-4, 0.02, 200)   # beyond the limit: no solution
+                out, found = nearest_analytic_solution(T, seeds)
+                assert found.all()
+                assert len({row.tobytes() for row in out}) == len(out), "two seeds became one configuration"
+                assert (out[:, 6] >= JOINT_LOWER[6]).all() and (out[:, 6] <= JOINT_UPPER[6]).all()
+                tried += 1
+    assert tried >= 5
+
+
 def _hard_reachable_configurations(n: int, seed: int) -> np.ndarray:
     """Uniform configurations plus stretched arms (workspace boundary), poses behind and above."""
     rng = np.random.default_rng(seed)

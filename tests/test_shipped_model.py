@@ -209,3 +209,25 @@ def test_shipped_field_skips_the_probe_only_where_the_set_is_nearly_free(shipped
     hard = _partly_free_targets(env1, checker, 300)
     assert max(predicted("env-1", T) for T in hard) < PROBE_SKIP_PREDICTED
     assert max(predicted("blank", T) for T in hard) >= PROBE_SKIP_PREDICTED
+
+
+def test_refined_samples_of_hard_poses_are_exact_and_never_repeat():
+    """The shipped flow's samples, refined on poses at the workspace boundary, behind and above
+    the robot (where many samples' q7 has no solution and is projected onto the sweep): every
+    one within 1 mm / 0.5 deg and no configuration twice. A projection that clipped its
+    sub-cell offsets at joint 7's limit returned 1121 repeats over 360 such poses."""
+    from tests.test_refine import _hard_reachable_configurations
+    from viik.inference.engine import Engine
+    from viik.robot import PANDA
+
+    engine = Engine(SHIPPED_MODEL, threads=2, cache_size=0)
+    code = engine.encode_images(np.zeros((len(engine.rig.views), 3, engine.rig.height, engine.rig.width), np.uint8))
+    targets = list(PANDA.tcp_transform(_hard_reachable_configurations(120, 102)))
+    projected = 0
+    for k in range(0, len(targets), 8):
+        results, _ = engine.solve(code, targets[k:k + 8], 500, refine=True, verify=False, scene=None, seed=k)
+        for r in results:
+            assert ((r.position_error_m <= 1e-3) & (r.angular_error_rad <= np.radians(0.5))).all()
+            assert len({row.tobytes() for row in r.configurations}) == len(r.configurations), "a repeat"
+            projected += int((np.abs(np.abs(r.configurations[:, 6]) - PANDA.upper[6]) < 0.004).sum())
+    assert projected > 100, "too few samples near joint 7's limit to test the projection there"

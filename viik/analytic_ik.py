@@ -407,7 +407,7 @@ def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.
     """Seeds (M, 7) whose own q7 has no solution for one target T: the solution of the dense
     sweep nearest to the seed (L1 in joint space, over every feasible (q7, branch) pair), then
     moved within its grid cell by the seed's own sub-cell offset so that distinct seeds stay
-    distinct (the cell's q7 if that leaves the band).
+    distinct (mirrored at joint 7's limits; the cell's q7 if that leaves the band).
 
     Nearest over the whole sweep, not only the feasible q7 nearest to the seed's on each branch:
     a seed whose q7 lies outside the band keeps the rest of its joints' information, and seeds
@@ -430,7 +430,9 @@ def _project_by_sweep(T: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.
         idx = np.flatnonzero(pending)
         if len(idx) == 0:
             break
-        shifted = np.clip(q7[k_best[idx]] + scale * frac[idx] * step, JOINT_LOWER[6], JOINT_UPPER[6])
+        # Reflected at joint 7's limits, not clipped: a clip would put every seed whose offset
+        # points outward onto the limit itself, the same configuration for all of them.
+        shifted = reflect_into(q7[k_best[idx]] + scale * frac[idx] * step, JOINT_LOWER[6], JOINT_UPPER[6])
         moved, ok = analytic_ik(np.broadcast_to(T, (len(idx), 4, 4)), shifted)
         branch = b_best[idx]
         same = ok[np.arange(len(idx)), branch]
