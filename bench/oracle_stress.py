@@ -16,7 +16,10 @@ own checks), on up to 40 goals a result:
   only where the closed form finds no solution at 400 random q7, ``partial`` with none found
   only where the oracle finds every one of up to 100 closed-form candidates in collision.
 
-Run: ``python -m bench.oracle_stress [--seconds 240] [--seed 7] [--many]`` (not in ``make
+``--verify-every-sample``: refine + verify without ``collision_free_only`` (every sample returned,
+each one's ``valid`` and collision flags judged by the oracle, no configuration twice).
+
+Run: ``python -m bench.oracle_stress [--seconds 240] [--seed 7] [--many] [--verify-every-sample]`` (not in ``make
 bench``: it measures no time). Any disagreement raises, naming what was wrong.
 """
 
@@ -45,11 +48,39 @@ def _judge(oracle, T: np.ndarray, q: np.ndarray, scene: dict, margin: float) -> 
         raise AssertionError(f"the oracle disagrees on {int(bad.sum())} of {len(q)} goals (margin {margin})")
 
 
+def _judge_every_sample(oracle, T: np.ndarray, res, scene: dict, margin: float, k: int, rng, where: str) -> int:
+    """Without ``collision_free_only`` every sample comes back: up to 40 of them judged, each
+    one's ``valid``, ``self_collision`` and ``env_collision`` against the oracle's; ``found``
+    the valid count, ``ok`` exactly when all k are valid, no configuration twice. The judged count."""
+    from viik.robot import PANDA
+
+    q = res.configurations
+    assert res.found == int(res.valid.sum()) and len(q) <= k, where
+    assert (res.status == "ok") == (res.found == k), where
+    if res.status == "unreachable":
+        return 0
+    assert len(q) == k, where
+    assert len({row.tobytes() for row in q}) == len(q), f"{where}: a configuration twice"
+    rows = np.arange(len(q)) if len(q) <= 40 else rng.choice(len(q), 40, replace=False)
+    tcp, self_flags, env_flags = oracle.judge(q[rows], scene)
+    position = np.linalg.norm(tcp[:, :3, 3] - T[:3, 3], axis=1)
+    angle = np.arccos(np.clip((np.einsum("kij,ij->k", tcp[:, :3, :3], T[:3, :3]) - 1) / 2, -1, 1))
+    inside = ((q[rows] >= PANDA.lower + margin - 1e-9) & (q[rows] <= PANDA.upper - margin + 1e-9)).all(axis=1)
+    expected = (position <= 1e-3 + 1e-7) & (angle <= np.radians(0.5) + 1e-7) & ~self_flags & ~env_flags & inside
+    for name, ours, theirs in (("valid", res.valid[rows], expected), ("self_collision", res.self_collision[rows],
+                               self_flags), ("env_collision", res.env_collision[rows], env_flags)):
+        if not np.array_equal(np.asarray(ours, bool), theirs):
+            raise AssertionError(f"{where}: the oracle disagrees on {name} of {int((ours != theirs).sum())} samples")
+    return len(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=240.0)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--many", action="store_true", help="2-7 poses a request (the batched path)")
+    parser.add_argument("--verify-every-sample", action="store_true",
+                        help="refine + verify without collision_free_only: every sample returned, each flag judged")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from tests.test_independent_oracle import Oracle, _random_scene, _target
@@ -80,9 +111,17 @@ def main(argv: list[str] | None = None) -> int:
         k = int(rng.choice([1, 7, 64, 200 if args.many else 300]))
         margin = 0.0 if args.many else float(rng.choice([0.0, 0.0, 0.1]))
         deadline = None if rng.random() < 0.6 else time.monotonic() + float(rng.choice([0.005, 0.015, 0.04, 0.08]))
+        cfo = not args.verify_every_sample
         results, _ = engine.solve(code, targets, k, True, True, Scene.model_validate(scene), int(rng.integers(1000)),
-                                  True, deadline=deadline, joint_limit_margin=margin, scores=bool(rng.random() < 0.5))
+                                  cfo, deadline=deadline if cfo else None, joint_limit_margin=margin,
+                                  scores=bool(rng.random() < 0.5) if cfo else True)
         requests += 1
+        if not cfo:
+            for target, res in zip(targets, results):
+                statuses[res.status] += 1
+                judged += _judge_every_sample(oracle, target, res, scene, margin, k, rng,
+                                              f"request {requests}, {res.status}, {res.found} of {k}")
+            continue
         for target, res in zip(targets, results):
             statuses[res.status] += 1
             q = res.configurations
