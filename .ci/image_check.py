@@ -264,6 +264,37 @@ def exec_form(value: str) -> list[str]:
     return json.loads(value) if value.startswith("[") else ["/bin/sh", "-c", value]
 
 
+def check_flow(builder: Builder, runtime_root: Path, runtime: dict, compose: dict, server: subprocess.Popen,
+               netns: str, work: Path, t0: float, planner_too: bool) -> None:
+    """The service healthy by the image's own HEALTHCHECK, one solve, then (``planner_too``) the
+    planner stage's entry point with compose's command against it."""
+    # The image's HEALTHCHECK command, in the image, until it passes (start period 60 s, 3 retries).
+    health = exec_form(runtime["healthcheck"].split(" CMD ", 1)[1])
+    deadline = time.time() + 120
+    while True:
+        probe = subprocess.run(builder.command(runtime_root, runtime, health, netns=netns), capture_output=True)
+        if probe.returncode == 0:
+            break
+        if server.poll() is not None or time.time() > deadline:
+            print((work / "service.log").read_text()[-4000:])
+            raise SystemExit("the service did not become healthy")
+        time.sleep(2)
+    print(f"healthy after {time.time() - t0:.0f} s", flush=True)
+    # One map-mode solve from the host's SDK (the views rendered on the host), in the
+    # service's network namespace: every returned goal valid.
+    run(["ip", "netns", "exec", netns, sys.executable, "-c", SOLVE], env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if planner_too:
+        planner_root, planner = builder.build(compose["services"]["planner"]["build"]["target"])
+        with open(planner_root / "etc/hosts", "a") as hosts:
+            hosts.write("127.0.0.1 viik\n")
+        argv_planner = exec_form(planner["entrypoint"]) + compose["services"]["planner"]["command"]
+        with Mounts(planner_root):
+            run(builder.command(planner_root, planner, argv_planner, netns=netns, env={"VIIK_API_KEY": API_KEY}))
+        path = json.loads((planner_root / "out/path.json").read_text())
+        assert path["solved"] and path["goal_status"] == "ok", path
+        print("planner path:", {k: (v if not isinstance(v, list) else f"{len(v)} items") for k, v in path.items()})
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", default=str(ROOT / "build" / "image-check"))
@@ -288,47 +319,22 @@ def main(argv: list[str] | None = None) -> int:
     subprocess.run(["ip", "netns", "del", netns], check=False, stderr=subprocess.DEVNULL)
     run(["ip", "netns", "add", netns])
     run(["ip", "netns", "exec", netns, "ip", "link", "set", "lo", "up"])
-    server = None
     try:
         with Mounts(runtime_root):
             cmd = builder.command(runtime_root, runtime, exec_form(runtime["cmd"]), env=service_env, netns=netns)
             print("+", " ".join(cmd), flush=True)
             log = open(work / "service.log", "w")
             server = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-            # The image's HEALTHCHECK command, in the image, until it passes (start period 60 s, 3 retries).
-            health = exec_form(runtime["healthcheck"].split(" CMD ", 1)[1])
-            deadline = time.time() + 120
-            while True:
-                probe = subprocess.run(builder.command(runtime_root, runtime, health, netns=netns),
-                                       capture_output=True)
-                if probe.returncode == 0:
-                    break
-                if server.poll() is not None or time.time() > deadline:
-                    print((work / "service.log").read_text()[-4000:])
-                    raise SystemExit("the service did not become healthy")
-                time.sleep(2)
-            print(f"healthy after {time.time() - t0:.0f} s", flush=True)
-            # One map-mode solve from the host's SDK (the views rendered on the host), in the
-            # service's network namespace: every returned goal valid.
-            run(["ip", "netns", "exec", netns, sys.executable, "-c", SOLVE], env={**os.environ, "PYTHONPATH": str(ROOT)})
-            if args.planner:
-                planner_root, planner = builder.build(compose["services"]["planner"]["build"]["target"])
-                with open(planner_root / "etc/hosts", "a") as hosts:
-                    hosts.write("127.0.0.1 viik\n")
-                argv_planner = exec_form(planner["entrypoint"]) + compose["services"]["planner"]["command"]
-                with Mounts(planner_root):
-                    run(builder.command(planner_root, planner, argv_planner, netns=netns,
-                                        env={"VIIK_API_KEY": API_KEY}))
-                path = json.loads((planner_root / "out/path.json").read_text())
-                print("planner path:", {k: (v if not isinstance(v, list) else f"{len(v)} items")
-                                        for k, v in path.items()})
-    finally:
-        if server is not None:
-            server.terminate()
             try:
-                server.wait(30)
-            except subprocess.TimeoutExpired:
-                server.kill()
+                check_flow(builder, runtime_root, runtime, compose, server, netns, work, t0, args.planner)
+            finally:
+                # Stopped before its root's mounts go: a live process keeps them busy.
+                server.terminate()
+                try:
+                    server.wait(30)
+                except subprocess.TimeoutExpired:
+                    server.kill()
+    finally:
         subprocess.run(["ip", "netns", "del", netns], check=False)
     print(f"image check passed in {time.time() - t0:.0f} s")
     return 0
