@@ -230,3 +230,31 @@ def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
         expected[i] = pa.min() > pb.max() or pb.min() > pa.max()
     assert expected.any() and (~expected).any()
     np.testing.assert_array_equal(apart, expected)
+
+
+def test_distance_bound_grid_is_the_clipped_exact_distance_at_every_node():
+    """Every node of the distance bound, against a brute force over every node and obstacle with
+    viik.sdf.obstacle_distance (the bound is built from the compiled distances, one block per
+    obstacle's clipped box): rotated primitives of every kind, and env-5's 37 obstacles."""
+    from viik.collision import DISTANCE_BOUND_CLIP_M
+    from viik.scenes import Scene
+    from viik.sdf import obstacle_distance
+
+    rotated = {"orientation": {"w": 0.8, "x": 0.2, "y": -0.4, "z": 0.4}}
+    mixed = Scene(obstacles=[{"type": "box", "size": [0.3, 0.1, 0.2], "position": [0.4, 0.1, 0.3], **rotated},
+                             {"type": "sphere", "radius": 0.12, "position": [0.2, -0.3, 0.5], **rotated},
+                             {"type": "cylinder", "radius": 0.05, "length": 0.4, "position": [-0.2, 0.3, 0.2],
+                              **rotated},
+                             {"type": "capsule", "radius": 0.04, "length": 0.3, "position": [0.1, 0.5, 0.6],
+                              **rotated}])
+    for scene in (mixed, load_scene("env-5")):
+        checker = CollisionChecker(scene)
+        checker._configurations_checked = 10**9          # past DISTANCE_BOUND_AFTER
+        grid = checker._distance_bound()
+        lo, step = DISTANCE_BOUND_BOX[0], DISTANCE_BOUND_STEP_M
+        axes = [lo[d] + (np.arange(grid.shape[d]) + 0.5) * step for d in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        exact = np.min([obstacle_distance(o, nodes) for o in scene.obstacles], axis=0)
+        want = np.minimum(exact, DISTANCE_BOUND_CLIP_M).astype(np.float32).reshape(grid.shape)
+        np.testing.assert_allclose(grid, want, atol=1e-6)
+        assert (grid < DISTANCE_BOUND_CLIP_M).mean() > 0.01
