@@ -128,6 +128,10 @@ def copy_tree(src: Path, dest: Path) -> None:
 
 
 class Builder:
+    """Builds the Dockerfile's stages as root folders under ``work``, each once per run: a
+    stage starts as a copy of its FROM (the debootstrap base or an earlier stage's folder) and
+    carries out its instructions in order."""
+
     def __init__(self, work: Path, stages: dict[str, dict]) -> None:
         self.work, self.stages, self.built = work, stages, {}
         ignore = ROOT / ".dockerignore"
