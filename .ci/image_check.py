@@ -12,7 +12,8 @@ host's network (pip and apt reach their registries as on the host).
 
 Then docker-compose.yml's flow: the runtime stage's ``CMD`` (as its ``USER``, with compose's
 environment for the service) in a private network namespace, its ``HEALTHCHECK`` command
-polled until it passes, one ``POST /v1/solve`` through the host's SDK in that namespace, and
+polled until it passes, no torch, MuJoCo or checkpoint in the runtime stage, one ``POST
+/v1/solve`` through the host's SDK in that namespace, and
 with ``--planner`` the planner stage's ``ENTRYPOINT`` + compose's ``command`` against the
 service under the name ``viik``, its path JSON read back from ``/out``.
 
@@ -284,6 +285,11 @@ def check_flow(builder: Builder, runtime_root: Path, runtime: dict, compose: dic
             raise SystemExit("the service did not become healthy")
         time.sleep(2)
     print(f"healthy after {time.time() - t0:.0f} s", flush=True)
+    # What the serving image must not carry: torch, MuJoCo, training checkpoints.
+    lean = ("import importlib.util, pathlib, sys; heavy = [m for m in ('torch', 'mujoco') if importlib.util.find_spec(m)];"
+            "pts = [str(p) for p in pathlib.Path('/opt/venv').rglob('*.pt')]; print('heavy', heavy, 'checkpoints', pts);"
+            "sys.exit(1 if heavy or pts else 0)")
+    run(builder.command(runtime_root, runtime, ["python", "-c", lean], netns=netns))
     # One map-mode solve from the host's SDK (the views rendered on the host), in the
     # service's network namespace: every returned goal valid.
     run(["ip", "netns", "exec", netns, sys.executable, "-c", SOLVE], env={**os.environ, "PYTHONPATH": str(ROOT)})
