@@ -111,12 +111,15 @@ def release(root: Path) -> None:
     if not root.exists():
         return
     prefix = str(root.resolve()) + "/"
+
+    def mounted() -> list[str]:
+        points = [line.split()[1] for line in Path("/proc/mounts").read_text().splitlines()]
+        return sorted((p for p in points if p.startswith(prefix)), key=len, reverse=True)   # deepest first
+
     for _ in range(2):
-        points = [line.split()[1] for line in Path("/proc/mounts").read_text().splitlines()
-                  if line.split()[1].startswith(prefix)]
-        for point in sorted(points, key=len, reverse=True):
+        for point in mounted():
             subprocess.run(["umount", "-l", point], check=False)
-    if any(line.split()[1].startswith(prefix) for line in Path("/proc/mounts").read_text().splitlines()):
+    if mounted():
         raise SystemExit(f"{root}: still has mounts under it; not removing it")
     shutil.rmtree(root)
 

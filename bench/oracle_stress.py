@@ -36,14 +36,22 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _judge(oracle, T: np.ndarray, q: np.ndarray, scene: dict, margin: float) -> None:
+def _oracle_valid(oracle, T: np.ndarray, q: np.ndarray, scene: dict,
+                  margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The oracle's (valid, self_collision, env_collision) of q (N, 7): valid is within 1 mm /
+    0.5 deg of T, inside the joint-limit margin and free of both."""
     from viik.robot import PANDA
 
     tcp, self_flags, env_flags = oracle.judge(q, scene)
     position = np.linalg.norm(tcp[:, :3, 3] - T[:3, 3], axis=1)
     angle = np.arccos(np.clip((np.einsum("kij,ij->k", tcp[:, :3, :3], T[:3, :3]) - 1) / 2, -1, 1))
     inside = ((q >= PANDA.lower + margin - 1e-9) & (q <= PANDA.upper - margin + 1e-9)).all(axis=1)
-    bad = ~((position <= 1e-3 + 1e-7) & (angle <= np.radians(0.5) + 1e-7) & ~self_flags & ~env_flags & inside)
+    valid = (position <= 1e-3 + 1e-7) & (angle <= np.radians(0.5) + 1e-7) & ~self_flags & ~env_flags & inside
+    return valid, self_flags, env_flags
+
+
+def _judge(oracle, T: np.ndarray, q: np.ndarray, scene: dict, margin: float) -> None:
+    bad = ~_oracle_valid(oracle, T, q, scene, margin)[0]
     if bad.any():
         raise AssertionError(f"the oracle disagrees on {int(bad.sum())} of {len(q)} goals (margin {margin})")
 
@@ -52,8 +60,6 @@ def _judge_every_sample(oracle, T: np.ndarray, res, scene: dict, margin: float, 
     """Without ``collision_free_only`` every sample comes back: up to 40 of them judged, each
     one's ``valid``, ``self_collision`` and ``env_collision`` against the oracle's; ``found``
     the valid count, ``ok`` exactly when all k are valid, no configuration twice. The judged count."""
-    from viik.robot import PANDA
-
     q = res.configurations
     assert res.found == int(res.valid.sum()) and len(q) <= k, where
     assert (res.status == "ok") == (res.found == k), where
@@ -62,11 +68,7 @@ def _judge_every_sample(oracle, T: np.ndarray, res, scene: dict, margin: float, 
     assert len(q) == k, where
     assert len({row.tobytes() for row in q}) == len(q), f"{where}: a configuration twice"
     rows = np.arange(len(q)) if len(q) <= 40 else rng.choice(len(q), 40, replace=False)
-    tcp, self_flags, env_flags = oracle.judge(q[rows], scene)
-    position = np.linalg.norm(tcp[:, :3, 3] - T[:3, 3], axis=1)
-    angle = np.arccos(np.clip((np.einsum("kij,ij->k", tcp[:, :3, :3], T[:3, :3]) - 1) / 2, -1, 1))
-    inside = ((q[rows] >= PANDA.lower + margin - 1e-9) & (q[rows] <= PANDA.upper - margin + 1e-9)).all(axis=1)
-    expected = (position <= 1e-3 + 1e-7) & (angle <= np.radians(0.5) + 1e-7) & ~self_flags & ~env_flags & inside
+    expected, self_flags, env_flags = _oracle_valid(oracle, T, q[rows], scene, margin)
     for name, ours, theirs in (("valid", res.valid[rows], expected), ("self_collision", res.self_collision[rows],
                                self_flags), ("env_collision", res.env_collision[rows], env_flags)):
         if not np.array_equal(np.asarray(ours, bool), theirs):

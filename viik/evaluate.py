@@ -357,13 +357,11 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     the card records the sweep and what the rule would have picked (``rule_pick``).
     """
     from viik.inference.engine import Engine
-    from viik.inference.model_card import MODEL_CARD
+    from viik.inference.model_card import MODEL_CARD, load_model_card
 
-    try:
-        trained = json.loads((Path(model_dir) / MODEL_CARD).read_text()).get("scene_field", {}).get(
-            "training", {}).get("trained_workcells", [])
-    except (OSError, ValueError, AttributeError):
-        trained = []        # no readable card: the engine below names what is wrong with it
+    # The card alone (its files' hashes are the engine's to check): a bad one is a ModelCardError.
+    field = load_model_card(Path(model_dir), verify_hashes=False).scene_field
+    trained = (getattr(field, "training", None) or {}).get("trained_workcells", [])
     seen = [i for i in CALIBRATION_SEEDS if any(a <= i < b for a, b in trained)]
     if seen:
         raise EvaluationError(f"{model_dir}: its scene field was trained on calibration workcells "
