@@ -289,6 +289,10 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
     else:
         scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else
                                                                  None)
+    if options.env_margin_m is not None and not engine.has_scene_field:
+        raise ServiceError(422, "invalid_request", [("env_margin_m", (
+            f"model {engine.model_id} has no scene field: its environment scores are the flow's flag outputs, "
+            "which have no margin to set"))])
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
     return SolveInput(options, images, key, seconds, scene, list(pose_matrices(options.poses)),
                       request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine), code)

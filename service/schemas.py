@@ -58,6 +58,16 @@ class SolveOptions(BaseModel):
     joint_limit_margin: float = Field(0.0, ge=0, le=0.5, allow_inf_nan=False,
                                       description="radians: a configuration is valid only when every joint is at "
                                                   "least this far inside its limits")
+    env_margin_m: float | None = Field(
+        None, ge=-0.05, le=0.2, allow_inf_nan=False, strict=True,
+        description="metres: the clearance the image prediction demands of every link sphere (default: the model "
+                    "card's calibrated margin, GET /v1/model's scene_field.score.margin_m; its calibration.sweep "
+                    "lists, per margin, the share of predicted-free goals that collide and of free ones kept). Every "
+                    "predicted environment score shifts one for one with it. Lower keeps, with collision_free_only "
+                    "and no scene, the goals of a target in a tight space (inside a shelf) that the default margin "
+                    "predicts all colliding, at a higher share of predicted-free collisions (README: image-only "
+                    "margin); with a scene and verify the exact checks decide either way. 422 for a model without "
+                    "a scene field")
     fields: list[ResultField] | None = Field(
         None, max_length=len(RESULT_FIELDS),
         description="the per-result fields to return besides configurations, valid, status, requested and found "

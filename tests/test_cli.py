@@ -118,6 +118,11 @@ def test_solve_against_a_running_server_prints_the_table(tiny_model_dir, rendere
                               str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0", "-n", "0"],
                              capture_output=True, text=True, timeout=60)
         assert bad.returncode == 1 and "num_solutions" in bad.stderr and "Traceback" not in bad.stderr
+        # --env-margin-m reaches the service (which bounds it at 0.2 m)
+        far = subprocess.run([sys.executable, "-m", "viik.cli", "solve", "--url", server.url, "--images",
+                              str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0",
+                              "--env-margin-m", "0.5"], capture_output=True, text=True, timeout=60)
+        assert far.returncode == 1 and "env_margin_m" in far.stderr and "Traceback" not in far.stderr
     gone = subprocess.run([sys.executable, "-m", "viik.cli", "solve", "--url", server.url, "--images",
                            str(rendered_views), "--pose", "0.45", "0.1", "0.35", "0", "1", "0", "0"],
                           capture_output=True, text=True, timeout=60)

@@ -92,7 +92,7 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     assert train_field(cfg, log=lambda *_: None)["step"] == 70
     assert load_field_checkpoint(tmp_path / "run" / "field-checkpoint.pt")[1]["trained_workcells"] == [0, 1, 7]
     # `viik field validate` reports what train_field.validate computes on the validation workcells
-    from viik.train_field import _split, validate
+    from viik.train_field import split_image_sets, validate
 
     path = tmp_path / "run" / "field-checkpoint.pt"
     r = subprocess.run([sys.executable, "-m", "viik.cli", "field", "validate", "--checkpoint", str(path), "--data",
@@ -100,7 +100,7 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     assert r.returncode == 0, r.stderr
     reported = json.loads(r.stdout)
     model, _ = load_field_checkpoint(path)
-    direct = validate(model, load_field_data(out), _split(load_field_data(out), 1)[1], max_grids=40)
+    direct = validate(model, load_field_data(out), split_image_sets(load_field_data(out), 1)[1], max_grids=40)
     assert reported["step"] == 70 and reported["val_l1_mm"] == pytest.approx(direct["val_l1_mm"], rel=1e-4)
 
 

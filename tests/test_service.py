@@ -546,6 +546,55 @@ def test_joint_limit_margin_keeps_valid_solutions_inside_the_margin(engine, imag
     assert call(engine, "POST", "/v1/solve", json=body(images, joint_limit_margin=-0.1)).status_code == 422
 
 
+def test_env_margin_shifts_every_predicted_score_one_for_one(engine, images):
+    """The request's env_margin_m replaces the card's margin in every predicted score (and so in
+    the probabilities and the hand's target score); the configurations are the same."""
+    card = call(engine, "GET", "/v1/model").json()["scene_field"]["score"]
+    over = {"num_solutions": 60, "refine": True, "seed": 3, "verify": True, "scene_id": "env-1"}
+    base = call(engine, "POST", "/v1/solve", json=body(images, **over)).json()["results"][0]
+    lower = card["margin_m"] - 0.03
+    r = call(engine, "POST", "/v1/solve", json=body(images, env_margin_m=lower, **over))
+    assert r.status_code == 200, r.text
+    low = r.json()["results"][0]
+    assert low["configurations"] == base["configurations"] and low["env_collision"] == base["env_collision"]
+    shift = np.asarray(low["env_collision_score"]) - np.asarray(base["env_collision_score"])
+    np.testing.assert_allclose(shift, -0.03, atol=3e-6)
+    assert low["target_env_score"] == pytest.approx(base["target_env_score"] - 0.03, abs=3e-6)
+    probability = 1 / (1 + np.exp(-np.asarray(low["env_collision_score"]) / card["probability_scale_m"]))
+    np.testing.assert_allclose(low["env_collision_probability"], probability, atol=2e-6)
+    for bad in (-0.2, 0.5, "0.01", float("nan")):
+        r = call(engine, "POST", "/v1/solve", content=json.dumps(body(images, env_margin_m=bad)),
+                 headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and r.json()["detail"][0]["field"] == "env_margin_m", (bad, r.text)
+
+
+def test_env_margin_needs_a_model_with_a_scene_field(tmp_path, images):
+    """A model whose environment scores are the flow's flags (no scene field) has no margin to
+    set: 422 naming env_margin_m, and the same request without it is answered."""
+    import warnings
+
+    from tests.conftest import tiny_model
+    from viik.export import export_model, parity_check, write_model_card
+    from viik.render import DEFAULT_RIG
+
+    model = tiny_model(pathway="mbconv")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        files = export_model(model, tmp_path)
+    write_model_card(tmp_path, "tiny-flag-model", files, model.config.to_dict(), DEFAULT_RIG.to_json(), {"steps": 0},
+                     None, parity_check(model, tmp_path))
+    flags = Engine(tmp_path, threads=1, cache_size=2)
+    flags.warm_up()
+    assert not flags.has_scene_field
+    r = call(flags, "POST", "/v1/solve", json=body(images, env_margin_m=0.0))
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["field"] == "env_margin_m" and "no scene field" in r.json()["detail"][0]["message"]
+    assert call(flags, "POST", "/v1/solve", json=body(images)).status_code == 200
+    with pytest.raises(ValueError, match="env_margin"):
+        T = pose_matrix([0.45, 0.1, 0.35], (0.0, 1.0, 0.0, 0.0))
+        flags.solve(np.zeros((1, model.config.feature_dim), np.float32), [T], 5, False, False, None, 0, env_margin=0.0)
+
+
 def test_large_responses_are_gzipped_for_remote_clients_that_accept_it(engine, images):
     import gzip
 

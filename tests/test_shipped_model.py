@@ -231,3 +231,36 @@ def test_refined_samples_of_hard_poses_are_exact_and_never_repeat():
             assert len({row.tobytes() for row in r.configurations}) == len(r.configurations), "a repeat"
             projected += int((np.abs(np.abs(r.configurations[:, 6]) - PANDA.upper[6]) < 0.004).sum())
     assert projected > 100, "too few samples near joint 7's limit to test the projection there"
+
+
+def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
+    """env-2 is a shelf: a goal inside it puts the wrist within the card's 25 mm of a board in
+    every solution, so collision_free_only without a scene returns none for it. A lower
+    ``env_margin`` returns goals for some of those targets, and they are exactly free (FCL):
+    the field still sees the boards at the lower margin, it only demands less clearance."""
+    from viik.collision import CollisionChecker, free_configurations
+    from viik.render import render_views, stack_views
+    from viik.robot import PANDA
+    from viik.scenes import load_scene
+
+    scene = load_scene("env-2")
+    code = shipped.encode_images(stack_views(render_views(scene, np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]),
+                                                          shipped.rig, seed=7), shipped.rig))
+    checker = CollisionChecker(scene)
+    targets = PANDA.tcp_transform(free_configurations(scene, 28, 5))
+    assert shipped.env_margin >= 0.02
+
+    def solve(T, k, margin):
+        (r,), _ = shipped.solve(code, [T], 100, refine=True, verify=False, scene=None, seed=k,
+                                collision_free_only=True, env_margin=margin)
+        return r
+
+    results = [solve(T, k, None) for k, T in enumerate(targets)]
+    rejected = [k for k, r in enumerate(results) if len(r.configurations) == 0]
+    assert 2 <= len(rejected) <= 14, rejected
+    # Given up once PREDICTED_GIVE_UP_DRAWS samples kept nothing, not after all eight rounds.
+    assert all(results[k].status == "partial" and results[k].drawn < 30000 for k in rejected)
+    kept = [solve(targets[k], k, 0.0).configurations for k in rejected]
+    assert sum(len(q) > 0 for q in kept) >= 2, [len(q) for q in kept]
+    q = np.concatenate([q for q in kept if len(q)])
+    assert checker.check(q).env_collision.mean() <= 0.02

@@ -203,7 +203,7 @@ def cmd_field_validate(args) -> int:
     import torch
 
     from viik.field_data import load_field_data
-    from viik.train_field import _split, load_field_checkpoint, validate
+    from viik.train_field import load_field_checkpoint, split_image_sets, validate
 
     torch.set_num_threads(args.threads)
     try:
@@ -211,7 +211,7 @@ def cmd_field_validate(args) -> int:
         data = load_field_data(Path(args.data))
     except FileNotFoundError as exc:
         raise SystemExit(f"error: {exc}") from None
-    _, val_sets = _split(data, args.val_scenes)
+    _, val_sets = split_image_sets(data, args.val_scenes)
     if not len(val_sets):
         raise SystemExit(f"error: {args.data}: no validation workcells (--val-scenes {args.val_scenes})")
     print(json.dumps({"checkpoint": args.checkpoint, "step": ckpt["step"], "data": args.data,
@@ -316,7 +316,7 @@ def _solve_body(args) -> dict:
         else:
             body["scene_id"] = args.scene
     optional = {"seed": args.seed, "seed_configuration": args.seed_configuration,
-                "joint_limit_margin": args.joint_limit_margin}
+                "joint_limit_margin": args.joint_limit_margin, "env_margin_m": args.env_margin_m}
     body.update({k: v for k, v in optional.items() if v is not None})
     return body
 
@@ -677,6 +677,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-configuration", type=float, nargs=7, default=None, metavar="Q",
                    help="the robot's current joint state: results ordered valid first, then nearest to it")
     p.add_argument("--joint-limit-margin", type=float, default=None, help="radians kept from every joint limit")
+    p.add_argument("--env-margin-m", type=float, default=None,
+                   help="metres of clearance the image prediction demands (default: the model card's)")
     p.add_argument("--seed", type=_seed, default=None, help="makes the sampling reproducible")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the response")
     p.add_argument("--api-key", default=None, help="bearer key [default: $VIIK_API_KEY]")

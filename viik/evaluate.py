@@ -409,3 +409,39 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
         card["scene_field"]["score"]["calibration"] = result
         atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
     return result
+
+
+def image_only_margins(engine, scene: Scene, margins: list[float | None], poses: int = 20, samples: int = 1000,
+                       seed: int = 12345) -> list[dict]:
+    """``collision_free_only`` without a scene at several request margins (``env_margin``; None:
+    the card's), on the targets and the image set :func:`evaluate_model` draws for ``scene``
+    with this ``seed``: per margin, how many targets get nothing, how many get 100 or more of
+    ``samples``, the mean returned, and the exact (FCL) environment-collision share among all
+    returned goals. Every target is a collision-free configuration's TCP, so each has free
+    solutions; a target that gets nothing is one whose every solution the field predicts
+    within the margin of an obstacle (the inside of a shelf at the card's 25 mm)."""
+    rng = np.random.default_rng(seed)
+    targets_q = _free_targets(scene, poses + 1, rng)
+    robot_q, targets_q = targets_q[0], targets_q[1:]
+    code = engine.encode_images(_image_set(scene, engine.rig, rng, robot_q))   # the evaluation's "own" set
+    targets = engine.robot.tcp_transform(targets_q)
+    checker = CollisionChecker(scene)
+    rows = []
+    for margin in margins:
+        counts, env, seconds = [], [], []
+        for k, T in enumerate(targets):
+            t0 = time.perf_counter()
+            (s,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
+                                   collision_free_only=True, env_margin=margin)
+            seconds.append(time.perf_counter() - t0)
+            counts.append(len(s.configurations))
+            if len(s.configurations):
+                env.append(checker.check(s.configurations).env_collision)
+        rows.append({"scene": scene.name, "margin_m": engine.env_margin if margin is None else float(margin),
+                     "card_margin": margin is None, "targets": len(targets),
+                     "none_returned": int(sum(c == 0 for c in counts)),
+                     "at_least_100": int(sum(c >= 100 for c in counts)),
+                     "mean_returned": float(np.mean(counts)), "returned": int(sum(counts)),
+                     "env_collisions": int(np.concatenate(env).sum()) if env else 0,
+                     "median_s": float(np.median(seconds))})
+    return rows

@@ -40,7 +40,7 @@ from viik.model import ModelConfig, VisionFlow
 from viik.scene_field import GridSpec, grid_points
 from viik.schedule import warmup_cosine
 from viik.train import load_checkpoint, save_checkpoint
-from viik.train_field import GRID_STEP, _split, load_field_checkpoint
+from viik.train_field import GRID_STEP, load_field_checkpoint, split_image_sets
 
 __all__ = ["FinetuneConfig", "condition_on_field", "blank_grid"]
 
@@ -146,7 +146,7 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     data = load_field_data(Path(cfg.data))
-    train_sets, val_sets = _split(data, cfg.val_scenes)
+    train_sets, val_sets = split_image_sets(data, cfg.val_scenes)
     if cfg.sets_per_scene:
         # The flow learns from the scene, not from one view of it: a few image sets per
         # scene are enough, and each grid costs a field evaluation.

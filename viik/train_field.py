@@ -98,8 +98,10 @@ def seed_ranges(seeds) -> list[list[int]]:
     return runs
 
 
-def _split(data: FieldData, val_scenes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Image-set indices for training and validation: validation holds the last randomised workcells."""
+def split_image_sets(data: FieldData, val_scenes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(training, validation) image-set indices of ``data``: validation holds every image set of
+    the last ``val_scenes`` randomised workcells (none with 0), so that training, ``viik field
+    validate`` and fine-tuning hold out the same scenes."""
     workcells = [i for i, s in enumerate(data.scenes) if '"name":"workcell-' in s]
     val = set(workcells[-val_scenes:]) if val_scenes else set()
     is_val = np.array([s in val for s in data.image_scene])
@@ -146,7 +148,7 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "field-checkpoint.pt"
     data = load_field_data(Path(cfg.data))
-    train_sets, val_sets = _split(data, cfg.val_scenes)
+    train_sets, val_sets = split_image_sets(data, cfg.val_scenes)
     log(f"{len(data.images)} image sets ({len(train_sets)} train, {len(val_sets)} validation), "
         f"{len(data.scenes)} scenes")
     if ckpt_path.exists():

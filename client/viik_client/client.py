@@ -89,7 +89,8 @@ class _BaseClient:
                     refine: bool, verify: bool, scene: dict | None, scene_id: str | None, seed: int | None,
                     temperature: float | None, deadline_ms: int | None,
                     seed_configuration: Sequence[float] | None = None, joint_limit_margin: float | None = None,
-                    fields: Sequence[str] | None = None, scene_key: str | None = None) -> dict:
+                    fields: Sequence[str] | None = None, scene_key: str | None = None,
+                    env_margin_m: float | None = None) -> dict:
         for i, p in enumerate(poses):
             if not isinstance(p, Pose):
                 raise TypeError(f"poses[{i}] is {type(p).__name__}; pass viik_client.Pose objects")
@@ -99,7 +100,7 @@ class _BaseClient:
                     "deadline_ms": deadline_ms, "joint_limit_margin": joint_limit_margin,
                     "seed_configuration": None if seed_configuration is None else [float(v) for v in seed_configuration],
                     "fields": None if fields is None else list(fields),
-                    "scene_key": scene_key}
+                    "scene_key": scene_key, "env_margin_m": env_margin_m}
         body.update({k: v for k, v in optional.items() if v is not None})
         if images is not None:
             body["images"] = encode_images(images)
@@ -158,7 +159,7 @@ class Client(_BaseClient):
               temperature: float | None = None, deadline_ms: int | None = None,
               seed_configuration: Sequence[float] | None = None,
               joint_limit_margin: float | None = None, fields: Sequence[str] | None = None,
-              scene_key: str | None = None) -> SolveResult:
+              scene_key: str | None = None, env_margin_m: float | None = None) -> SolveResult:
         """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
         request (503) is retried after its Retry-After, ``retries`` times.
 
@@ -168,13 +169,15 @@ class Client(_BaseClient):
         the per-result fields wanted besides configurations, valid, status, requested and found
         (default all; ``[]`` for the goals alone: a smaller, faster response). ``scene_key``:
         a previous result's ``scene_key`` in place of ``scene`` (the server keeps recent scenes;
-        a large mesh then is neither sent nor parsed again).
+        a large mesh then is neither sent nor parsed again). ``env_margin_m``: the clearance (m)
+        the image prediction demands of every link sphere (default the model card's); lower it
+        for goals in tight spaces without a scene, at more predicted-free collisions.
 
         Images this client sent before go by the ``image_key`` their response gave (unless
         ``reuse_images=False``); where the server no longer has them, they are sent again."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin, fields, scene_key)
+                                                joint_limit_margin, fields, scene_key, env_margin_m)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, self._request(
@@ -239,11 +242,11 @@ class AsyncClient(_BaseClient):
                     temperature: float | None = None, deadline_ms: int | None = None,
                     seed_configuration: Sequence[float] | None = None,
                     joint_limit_margin: float | None = None, fields: Sequence[str] | None = None,
-                    scene_key: str | None = None) -> SolveResult:
+                    scene_key: str | None = None, env_margin_m: float | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin, fields, scene_key)
+                                                joint_limit_margin, fields, scene_key, env_margin_m)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, await self._request(

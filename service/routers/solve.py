@@ -134,7 +134,7 @@ def _solve(engine: Engine, code, inputs: SolveInput, cancel: threading.Event):
         code, inputs.targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
         options.collision_free_only, options.temperature, inputs.deadline, cancel, options.joint_limit_margin,
         inputs.seed_configuration, options.wants("env_collision_score") or options.wants("env_collision_probability"),
-        options.wants("target_env_score"))
+        options.wants("target_env_score"), options.env_margin_m)
 
 
 def _respond(solutions, options, model_id: str, timing: dict, started: float, hit: bool,

@@ -34,7 +34,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +116,9 @@ class ImageCode:
     feature: np.ndarray
     grid: np.ndarray | None = None
     serial: int = field(default_factory=lambda: next(_CODE_SERIALS), compare=False)
+    #: The clearance (m) the predicted scores demand of every link sphere, where one request
+    #: asks for its own (``Engine.solve(env_margin=...)``); None: the model card's margin.
+    env_margin: float | None = None
 
 
 _CODE_SERIALS = itertools.count()
@@ -250,7 +253,7 @@ class Engine:
         if code.grid is None:
             return None
         frames = self.link_frames(q) if frames is None else frames
-        return environment_scores(code.grid, self.field_spec, q, self.env_margin if margin is None else margin,
+        return environment_scores(code.grid, self.field_spec, q, self.margin_of(code) if margin is None else margin,
                                   self.spheres, self.field_truncation, transforms=frames[:, :self._n_links],
                                   links=self.robot.env_links if links is None else links, robot=self.robot)
 
@@ -314,12 +317,18 @@ class Engine:
         self._score(code, part, T_rows, s_env, timings)
         return part
 
+    def margin_of(self, code: ImageCode) -> float:
+        """The clearance (m) ``code``'s scores demand: its request's own, else the model card's."""
+        return self.env_margin if code.env_margin is None else code.env_margin
+
     def scorer(self, code: ImageCode) -> FieldScorer | None:
         """The image set's field scorer (None for a model without a scene field)."""
         if code.grid is None:
             return None
-        return FieldScorer(code.grid, self.field_spec, self.env_margin, self.spheres, self.field_truncation,
-                           self.robot.env_links, self.robot.arm_links, token=f"{os.getpid()}:{code.serial}")
+        margin = self.margin_of(code)
+        # The workers keep scorers by token: one per image code and margin.
+        return FieldScorer(code.grid, self.field_spec, margin, self.spheres, self.field_truncation,
+                           self.robot.env_links, self.robot.arm_links, token=f"{os.getpid()}:{code.serial}:{margin!r}")
 
     def _score(self, code: ImageCode, part: PoseSolution, T_rows: np.ndarray, fallback_env: np.ndarray,
                timings: dict) -> None:
@@ -624,7 +633,7 @@ class Engine:
               temperature: float | None = None, deadline: float | None = None,
               cancel: threading.Event | None = None, joint_limit_margin: float = 0.0,
               seed_configuration: np.ndarray | None = None, scores: bool = True,
-              target_scores: bool = True) -> tuple[list[PoseSolution], dict]:
+              target_scores: bool = True, env_margin: float | None = None) -> tuple[list[PoseSolution], dict]:
         """Sample (and refine / score / verify) n solutions for each target transform.
 
         All targets of a call are sampled, refined and scored together. Each returned
@@ -664,7 +673,9 @@ class Engine:
         better pool is used up, so the next draws more of it. A kept uniform candidate has no
         raw flow sample: its flow-flag fields hold -1, its exact label, and ``proposal`` says
         which pool it came from. A target none of whose draws was ever free stops (``partial``)
-        once its whole solution set has been drawn BLOCKED_DRAWS_PER_RAD densely.
+        once its whole solution set has been drawn BLOCKED_DRAWS_PER_RAD densely; judged by the
+        predictions instead (no scene or no verify), once PREDICTED_GIVE_UP_DRAWS samples gave
+        not one keepable goal.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks, and in
@@ -688,9 +699,22 @@ class Engine:
         scored as always (their scores order their checks). ``target_scores=False``: no
         result's ``target_env_score`` (the field's score of the hand at the target, 0.3-0.45 ms
         a target, only reported) is computed; it stays None.
+
+        ``env_margin`` (metres; None: the model card's calibrated margin) is the clearance the
+        image field's predicted scores demand of every link sphere: each predicted score is
+        ``max_s r_s + env_margin - D(c_s)``, so a lower margin shifts every score down one for
+        one and, without a scene, ``collision_free_only`` keeps the solutions of a target in a
+        tight space (a shelf) that the card's margin predicts all colliding, at a higher share
+        of predicted-free collisions (docs/evaluation: the calibration table). With a scene the
+        exact checks decide either way; the margin moves only the scores and the guidance.
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
+        if env_margin is not None:
+            if code.grid is None:
+                raise ValueError("env_margin: this model has no scene field, so its environment scores (the flow's "
+                                 "flag outputs) have no margin to set")
+            code = replace(code, env_margin=float(env_margin))
         rng = np.random.default_rng(seed)
         timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
         exact_env = verify and scene is not None
@@ -800,6 +824,14 @@ class Engine:
                     posterior[i].set_prior(cells[3] / posterior[i].width)
         stopped_early = False
         for round_index in range(self.max_rounds if collision_free_only else 1):
+            if collision_free_only and not exact_env:
+                for i in range(len(targets)):
+                    if accepted[i] == 0 and drawn[i] >= PREDICTED_GIVE_UP_DRAWS:
+                        # Judged by the predictions: after this many samples none of them was
+                        # predicted free (and self-free), so the flow's further rounds, drawn from
+                        # the same distribution, would only repeat it (1000 goals inside a shelf:
+                        # 71 250 draws and 1.5 s before, 21 250 and about 0.45 s now).
+                        stop[i] = True
             todo = [i for i in range(len(targets)) if not stop[i] and have[i] < n]
             if not todo:
                 break
@@ -1174,6 +1206,11 @@ EARLY_SCREEN_BELOW = 0.8
 #: had this many draws per radian of q7 (map mode; 64 in a full 0.05 rad cell): a free band
 #: 0.005 rad wide then gets 6.4 draws on average and is missed with chance about e^-6.4 = 0.2 %.
 BLOCKED_DRAWS_PER_RAD = 1280.0
+#: ``collision_free_only`` judged by the predictions (no scene, or no verify): a target none
+#: of whose samples has been kept after this many draws stops (``partial``). A target whose
+#: predicted-free share under the flow is 1 in 4000 is stopped with chance e^-5 = 0.7 %, and
+#: would have got about 18 goals from the 71 250 draws of the eight rounds.
+PREDICTED_GIVE_UP_DRAWS = 20000
 #: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
 #: checks stop once the need is met, so the slack costs only where the rate was lower than
 #: measured, and then saves a round trip.
