@@ -57,6 +57,7 @@ bench: install
 	$(BIN)/python -m bench.adaptive_cells --json docs/bench/adaptive_cells.json
 	$(BIN)/python -m bench.idle_latency --json docs/bench/idle_latency.json
 	$(BIN)/python -m bench.request_forms --json docs/bench/request_forms.json
+	$(BIN)/python -m bench.image_only_margin --json docs/bench/image-only-margin.json
 
 # Load on loopback: 1, 4, 16, 64 clients and an open-loop overload at twice capacity (about 1 minute).
 load: install

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -80,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"({time.time() - started:.0f} s)", flush=True)
     print(markdown(rows))
     if args.json:
-        Path(args.json).write_text(json.dumps({"command": "python -m bench.image_only_margin " + " ".join(argv or []),
+        command = " ".join(["python -m bench.image_only_margin", *(sys.argv[1:] if argv is None else argv)])
+        Path(args.json).write_text(json.dumps({"command": command,
                                                "rows": rows, "summary": summary(rows)}, indent=1) + "\n")
     return 0
 

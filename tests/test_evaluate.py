@@ -55,6 +55,24 @@ def test_evaluate_writes_json_and_markdown(tiny_model_dir, tmp_path):
     assert stored["protocol"]["samples"] == 40 and len(stored["unseen"]) == 1
     text = (tmp_path / "evaluation.md").read_text()
     assert "| env-8 |" in text and "**Ablation**" in text
+    # bench.image_only_margin's sweep draws the evaluation's own targets and images: at the
+    # card's margin it returns what the evaluation's "cfo no scene" column counted.
+    from bench.image_only_margin import main as margin_bench
+    from viik.evaluate import image_only_margins
+    from viik.inference.engine import Engine
+    from viik.scenes import load_scene
+
+    engine = Engine(tiny_model_dir, threads=1, cache_size=0)
+    card, low = image_only_margins(engine, load_scene("env-8"), [None, -0.05], poses=2, samples=40, seed=12345)
+    assert card["card_margin"] and card["margin_m"] == engine.env_margin and low["margin_m"] == -0.05
+    assert card["mean_returned"] == row["cfo_mean_returned"] and card["targets"] == 2
+    out = tmp_path / "margins.json"
+    assert margin_bench(["--model", str(tiny_model_dir), "--scenes", "env-8", "--unseen", "0", "--poses", "2",
+                         "--samples", "40", "--margins", "-0.05", "--threads", "1", "--json", str(out)]) == 0
+    stored = json.loads(out.read_text())
+    assert [r["margin_m"] for r in stored["rows"]] == [engine.env_margin, -0.05]
+    assert stored["rows"][0]["returned"] == card["returned"] and "--json" in stored["command"]
+    assert sum(r["targets"] for r in stored["summary"]) == 4
 
 
 def test_calibration_refuses_workcells_the_field_learnt_from(tmp_path):
