@@ -568,6 +568,24 @@ def test_env_margin_shifts_every_predicted_score_one_for_one(engine, images):
         assert r.status_code == 422 and r.json()["detail"][0]["field"] == "env_margin_m", (bad, r.text)
 
 
+def test_map_mode_scores_its_closed_form_goals_at_the_request_margin(tiny_model_dir, images):
+    """Map mode's closed-form goals are scored in the check workers, which keep each scorer by
+    its token (after a scorer's first tasks only the token crosses): a request at another
+    margin after many at the card's must not be scored by the kept one."""
+    engine = Engine(tiny_model_dir, threads=1, cache_size=4, check_processes=2)
+    engine.warm_up()
+    over = {"num_solutions": 400, "refine": True, "verify": True, "collision_free_only": True, "scene_id": "env-8",
+            "seed": 4}
+    for margin in (None,) * 6 + (-0.03, None):
+        extra = {} if margin is None else {"env_margin_m": margin}
+        data = call(engine, "POST", "/v1/solve", json=body(images, **over, **extra)).json()
+        res = data["results"][0]
+        assert res["status"] == "ok" and {"uniform_q7", "guided_q7"} & set(res["proposal"]), res["proposal"]
+        expected = engine.env_scores(engine.cached_code(data["image_key"]), np.asarray(res["configurations"]),
+                                     margin=engine.env_margin if margin is None else margin)
+        np.testing.assert_allclose(res["env_collision_score"], expected, atol=1e-5)
+
+
 def test_env_margin_needs_a_model_with_a_scene_field(tmp_path, images):
     """A model whose environment scores are the flow's flags (no scene field) has no margin to
     set: 422 naming env_margin_m, and the same request without it is answered."""
