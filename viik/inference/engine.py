@@ -705,8 +705,9 @@ class Engine:
         ``max_s r_s + env_margin - D(c_s)``, so a lower margin shifts every score down one for
         one and, without a scene, ``collision_free_only`` keeps the solutions of a target in a
         tight space (a shelf) that the card's margin predicts all colliding, at a higher share
-        of predicted-free collisions (docs/evaluation: the calibration table). With a scene the
-        exact checks decide either way; the margin moves only the scores and the guidance.
+        of predicted-free collisions (the card's calibration sweep; README, "image-only goals in
+        tight spaces"). With a scene the exact checks decide either way; the margin moves only
+        the scores and the guidance.
         """
         if not isinstance(code, ImageCode):
             code = ImageCode(np.asarray(code))
