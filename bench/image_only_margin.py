@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from viik.evaluate import held_out_workcells, image_only_margins
+from viik.evaluate import evaluation_seed, held_out_workcells, image_only_margins
 from viik.inference import Engine
 from viik.scenes import builtin_scene_ids, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             # viik evaluate's seed for this scene (by its place in the evaluation's list): the same
             # targets and images as docs/evaluation.
             place = builtin_scene_ids().index(scene.name) if group == "builtin" else i
-            seed = 12345 + 1000 * place + (0 if group == "builtin" else 500_000)
+            seed = evaluation_seed(group, place)
             for row in image_only_margins(engine, scene, margins, args.poses, args.samples, seed):
                 rows.append({"group": group, **row})
                 print(f"{group} {scene.name} {1000 * row['margin_m']:+.0f} mm: none {row['none_returned']}, "

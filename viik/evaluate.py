@@ -88,6 +88,35 @@ def _free_targets(scene: Scene, n: int, rng: np.random.Generator) -> np.ndarray:
     return free_configurations(scene, n, rng)
 
 
+def evaluation_seed(group: str, index: int, seed: int = 12345) -> int:
+    """The seed :func:`evaluate_model` (default ``seed``) gives the ``index``-th scene of a group
+    ("builtin" or "unseen"): it fixes that scene's targets and image sets."""
+    return seed + 1000 * index + (0 if group == "builtin" else 500_000)
+
+
+def _draw_targets(scene: Scene, poses: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(the robot's configuration in the images, ``poses`` target configurations): free ones, the first drawn first."""
+    q = _free_targets(scene, poses + 1, rng)
+    return q[0], q[1:]
+
+
+def _image_only_goals(engine, code, targets: np.ndarray, samples: int, seed: int, checker: CollisionChecker,
+                      margin: float | None = None) -> tuple[list[int], list[np.ndarray], list[float]]:
+    """``collision_free_only`` with refine and no scene (predicted-free, exactly self-free) for
+    each target at the request margin ``margin``: (returned counts, the exact environment flags
+    of each non-empty return, seconds per target)."""
+    counts, env, seconds = [], [], []
+    for k, T in enumerate(targets):
+        t0 = time.perf_counter()
+        (s,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
+                               collision_free_only=True, env_margin=margin)
+        seconds.append(time.perf_counter() - t0)
+        counts.append(len(s.configurations))
+        if len(s.configurations):
+            env.append(checker.check(s.configurations).env_collision)
+    return counts, env, seconds
+
+
 def _image_set(scene: Scene, rig, rng: np.random.Generator, robot_q: np.ndarray | None = None) -> np.ndarray:
     if robot_q is None:
         robot_q = _free_targets(scene, 1, rng)[0]
@@ -166,8 +195,7 @@ def _figures(v: dict, mask: list[bool] | None = None) -> dict:
 def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     rig = engine.rig
-    targets_q = _free_targets(scene, poses + 1, rng)
-    robot_q, targets_q = targets_q[0], targets_q[1:]
+    robot_q, targets_q = _draw_targets(scene, poses, rng)
     images = {"own": _image_set(scene, rig, rng, robot_q), "other": _image_set(other, rig, rng),
               "blank": _image_set(_blank_scene(scene), rig, rng, robot_q)}
     t0 = time.perf_counter()
@@ -175,20 +203,14 @@ def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int
     encode_ms = 1000 * (time.perf_counter() - t0)
     codes["other"], codes["blank"] = engine.encode_images(images["other"]), engine.encode_images(images["blank"])
     targets = engine.robot.tcp_transform(targets_q)
-    base = CollisionChecker(scene).check(sample_configurations(5000, rng))
+    checker = CollisionChecker(scene)
+    base = checker.check(sample_configurations(5000, rng))
     variants = {name: _variant(engine, code, scene, targets, samples, seed) for name, code in codes.items()}
     own = variants["own"]
     hard = [0.1 <= f <= 0.9 for f in own["free_share"]]
 
     # collision_free_only without a scene: predicted-free and exactly self-free.
-    checker = CollisionChecker(scene)
-    cfo_counts, cfo_env = [], []
-    for k, T in enumerate(targets):
-        (s,), _ = engine.solve(codes["own"], [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
-                               collision_free_only=True)
-        cfo_counts.append(len(s.configurations))
-        if len(s.configurations):
-            cfo_env.append(checker.check(s.configurations).env_collision)
+    cfo_counts, cfo_env, _ = _image_only_goals(engine, codes["own"], targets, samples, seed, checker)
 
     # The cost of the scores alone, beyond the FK the engine does anyway.
     q = sample_configurations(1000, rng)
@@ -320,8 +342,7 @@ def evaluate_model(model_dir: Path, out: Path, poses: int = 20, samples: int = 1
         for i, scene in enumerate(group_scenes):
             pool = group_scenes if len(group_scenes) > 1 else builtin + workcells
             other = pool[(pool.index(scene) + 1) % len(pool)] if len(pool) > 1 else _blank_scene(scene)
-            row = _evaluate_scene(engine, scene, other, poses, samples, seed + 1000 * i + (0 if group == "builtin"
-                                                                                        else 500_000))
+            row = _evaluate_scene(engine, scene, other, poses, samples, evaluation_seed(group, i, seed))
             result[group].append(row)
             log(f"{group} {scene.name}: AUC {row['auc_mean']:.3f}, pred-free coll. {row['env_pred_free_pct']:.1f} % "
                 f"(other {row['other_env_pred_free_pct']:.1f} %, blank {row['blank_env_pred_free_pct']:.1f} %), kept "
@@ -377,9 +398,9 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     scores, colliding = [], []
     for i in CALIBRATION_SEEDS:
         scene = generate_workcell(i)
-        targets_q = _free_targets(scene, poses + 1, rng)
-        code = engine.encode_images(_image_set(scene, engine.rig, rng, targets_q[0]))
-        targets = PANDA.tcp_transform(targets_q[1:])
+        robot_q, targets_q = _draw_targets(scene, poses, rng)
+        code = engine.encode_images(_image_set(scene, engine.rig, rng, robot_q))
+        targets = PANDA.tcp_transform(targets_q)
         for k, T in enumerate(targets):
             (sol,), _ = engine.solve(code, [T], samples, refine=True, verify=True, scene=scene, seed=seed + k)
             scores.append(engine.env_scores(code, sol.configurations, margin=0.0))
@@ -421,22 +442,13 @@ def image_only_margins(engine, scene: Scene, margins: list[float | None], poses:
     solutions; a target that gets nothing is one whose every solution the field predicts
     within the margin of an obstacle (the inside of a shelf at the card's 25 mm)."""
     rng = np.random.default_rng(seed)
-    targets_q = _free_targets(scene, poses + 1, rng)
-    robot_q, targets_q = targets_q[0], targets_q[1:]
+    robot_q, targets_q = _draw_targets(scene, poses, rng)
     code = engine.encode_images(_image_set(scene, engine.rig, rng, robot_q))   # the evaluation's "own" set
     targets = engine.robot.tcp_transform(targets_q)
     checker = CollisionChecker(scene)
     rows = []
     for margin in margins:
-        counts, env, seconds = [], [], []
-        for k, T in enumerate(targets):
-            t0 = time.perf_counter()
-            (s,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
-                                   collision_free_only=True, env_margin=margin)
-            seconds.append(time.perf_counter() - t0)
-            counts.append(len(s.configurations))
-            if len(s.configurations):
-                env.append(checker.check(s.configurations).env_collision)
+        counts, env, seconds = _image_only_goals(engine, code, targets, samples, seed, checker, margin)
         rows.append({"scene": scene.name, "margin_m": engine.env_margin if margin is None else float(margin),
                      "card_margin": margin is None, "targets": len(targets),
                      "none_returned": int(sum(c == 0 for c in counts)),
