@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train field-data-2000 field-train-2000 refine-data refine-train condition calibrate wheel load soak demo promote image-check
+	field-data field-train field-data-2000 field-train-2000 condition calibrate wheel load soak demo promote image-check
 
 # The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
 # only by `make promote`. NEW_MODEL is where `make export` puts the new one.
@@ -19,8 +19,6 @@ NEW_MODEL ?= runs/model
 BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
 # The scene field `make export` puts in the encoder and `make promote` ships: the second stage's.
 FIELD ?= runs/field-2000/field-checkpoint.pt
-# The grid refiner over that field's grid (fifteenth session): the scores read its output.
-REFINER ?= runs/refiner/refiner-checkpoint.pt
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -96,14 +94,6 @@ field-train-2000: install
 	[ -f runs/field-2000/field-checkpoint.pt ] || cp runs/field/field-checkpoint.pt runs/field-2000/
 	$(BIN)/viik field train --data data/field-2000 --out runs/field-2000 --minutes 75 --total-steps 25000 --lr 6e-4
 
-# The grid refiner (fifteenth session): the frozen field's grid of every image set of
-# data/field-2000 and the exact grids, then a 3D U-Net trained on them (same held-out workcells).
-refine-data: install
-	$(BIN)/viik field refine-data --data data/field-2000 --field-checkpoint $(FIELD) --out data/grids-2000
-
-refine-train: install
-	$(BIN)/viik field refine-train --data data/grids-2000 --out runs/refiner --minutes 46 --total-steps 8000
-
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
 	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
@@ -121,7 +111,7 @@ condition: install
 # A new model folder (NEW_MODEL), never the shipped one; then calibrate and evaluate it there.
 export: install
 	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --field-checkpoint $(FIELD) --out $(NEW_MODEL) \
-	  --refiner-checkpoint $(REFINER) --model-id viik-panda-default --temperature 0.6
+	  --model-id viik-panda-default --temperature 0.6
 
 # The shipped operating point stays +25 mm (map mode's guide was tuned at it); the sweep and
 # what the rule alone would pick go into the card (README, "The default model").
@@ -141,7 +131,6 @@ promote:
 	cp $(NEW_MODEL)/model.json $(NEW_MODEL)/encoder.onnx $(NEW_MODEL)/sampler.onnx $(SHIPPED)/
 	cp runs/conditioned/checkpoint.pt $(SHIPPED)/train-checkpoint.pt
 	cp $(FIELD) $(SHIPPED)/field-checkpoint.pt
-	cp $(REFINER) $(SHIPPED)/refiner-checkpoint.pt
 	[ "$(BASE_FLOW)" = "$(SHIPPED)/base-flow-checkpoint.pt" ] || cp $(BASE_FLOW) $(SHIPPED)/base-flow-checkpoint.pt
 	@echo "models/viik-panda-default replaced; run make test and commit it"
 

@@ -57,37 +57,14 @@ def field_card_section(field, spec, training: dict, env_margin: float) -> dict:
     }
 
 
-def _grid_refiner(path: Path | None, field_section: dict | None):
-    """(refiner, the card's ``refiner`` entry) from a refiner checkpoint; (None, None) without one."""
-    if path is None:
-        return None, None
-    if field_section is None:
-        raise CheckpointError(f"{path}: a grid refiner needs a model with a scene field")
-    from viik.grid_refine import load_refiner_checkpoint
-
-    refiner, rckpt = load_refiner_checkpoint(Path(path))
-    history = rckpt.get("history", [])
-    return refiner, {"architecture": refiner.config.to_dict(), "parameters": sum(p.numel() for p in refiner.parameters()),
-                     "definition": "d_ref = clip(d + 0.05 m * U([d / T, x, y, z]), -T, T), a 3D U-Net over the field's grid; "
-                                   "the scores read d_ref, the flow's scene code the field's own grid",
-                     "training": {"steps": rckpt["step"], "wall_minutes": round(rckpt["wall_seconds"] / 60, 1),
-                                  "dataset": rckpt.get("train_config", {}).get("data"),
-                                  "last_validation": history[-1] if history else None,
-                                  "hardware": "2-core CPU (no GPU)"}}
-
-
 def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
                       evaluation: str | None = None, temperature: float = 1.0,
-                      field_checkpoint: Path | None = None, env_margin: float = 0.0,
-                      refiner_checkpoint: Path | None = None) -> dict:
+                      field_checkpoint: Path | None = None, env_margin: float = 0.0) -> dict:
     """Export, check parity (max abs diff <= 1e-4, else raise) and write model.json."""
     model, ckpt = load_checkpoint(checkpoint)
     field, spec, field_section = _scene_field(model, ckpt, field_checkpoint, env_margin)
-    refiner, refiner_section = _grid_refiner(refiner_checkpoint, field_section)
-    if refiner_section is not None:
-        field_section["refiner"] = refiner_section
-    files = export_model(model, out, field, spec, refiner)
-    parity = parity_check(model, out, field=field, spec=spec, refiner=refiner)
+    files = export_model(model, out, field, spec)
+    parity = parity_check(model, out, field=field, spec=spec)
     worst = max(parity.values())
     if worst > PARITY_TOLERANCE:
         raise RuntimeError(f"ONNX parity check failed: max abs diff {worst:.2e} > {PARITY_TOLERANCE}")

@@ -2,10 +2,8 @@
 
 * ``encoder.onnx``: images (S, V, 3, H, W) uint8 -> image_feature (S, F) and, for the
   "field" pathway, distance_grid (S, X, Y, Z): the scene field evaluated on its grid
-  (:mod:`viik.scene_field`) and the flow's scene code computed from it. With a grid
-  refiner (:mod:`viik.grid_refine`) the distance grid is the refined one, while the flow's
-  code is still computed from the field's own grid, the one it was conditioned on. Runs
-  once per image set; the service caches both by a hash of the image bytes.
+  (:mod:`viik.scene_field`) and the flow's scene code computed from it. Runs once per
+  image set; the service caches both by a hash of the image bytes.
 * ``sampler.onnx``: image_feature (1, F), pose (B, 7) [x, y, z, qw, qx, qy, qz],
   z (B, 10), eps (B, L) -> configurations (B, 7) radians, self_collision_score (B,),
   env_collision_score (B,). The noise comes in as inputs so that the service owns the
@@ -46,26 +44,22 @@ class SamplerGraph(nn.Module):
 
 
 class FieldEncoderGraph(nn.Module):
-    """Images -> (image_feature, distance_grid): the scene field on its grid, the scene code
-    from it, and the grid the scores read (refined where there is a ``refiner``)."""
+    """Images -> (image_feature, distance_grid): the scene field on its grid, then the scene code."""
 
-    def __init__(self, field, model: VisionFlow, spec, refiner=None) -> None:
+    def __init__(self, field, model: VisionFlow, spec) -> None:
         super().__init__()
-        self.field, self.model, self.spec, self.refiner = field, model, spec, refiner
+        self.field, self.model, self.spec = field, model, spec
 
     def forward(self, images):
         grid = self.field.grid(images, self.spec)
-        return self.model.image_feature(grid), grid if self.refiner is None else self.refiner(grid)
+        return self.model.image_feature(grid), grid
 
 
-def _encoder_graph(model: VisionFlow, field, spec, refiner=None):
+def _encoder_graph(model: VisionFlow, field, spec):
     if model.config.pathway == "field":
         if field is None or spec is None:
             raise ValueError("a 'field' model exports with its scene field and grid spec")
-        refiner = None if refiner is None else refiner.eval().cpu()
-        return FieldEncoderGraph(field.eval().cpu(), model, spec, refiner), ["image_feature", "distance_grid"]
-    if refiner is not None:
-        raise ValueError("a grid refiner needs a 'field' model")
+        return FieldEncoderGraph(field.eval().cpu(), model, spec), ["image_feature", "distance_grid"]
     return model.encoder, ["image_feature"]
 
 
@@ -78,17 +72,16 @@ def _example_inputs(model: VisionFlow, batch: int = 3):
     return images, pose, z, eps
 
 
-def export_model(model: VisionFlow, out_dir: Path, field=None, spec=None, refiner=None) -> dict[str, Path]:
+def export_model(model: VisionFlow, out_dir: Path, field=None, spec=None) -> dict[str, Path]:
     """Write encoder.onnx and sampler.onnx (opset 17, dynamic batch) into ``out_dir``.
 
-    A "field" model needs its scene field and grid spec: they become part of encoder.onnx,
-    as does the grid ``refiner`` where there is one.
+    A "field" model needs its scene field and grid spec: they become part of encoder.onnx.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = model.eval().cpu()
     images, pose, z, eps = _example_inputs(model)
-    encoder, outputs = _encoder_graph(model, field, spec, refiner)
+    encoder, outputs = _encoder_graph(model, field, spec)
     with torch.no_grad():
         h = encoder(images)
         h = h[0] if isinstance(h, tuple) else h
@@ -106,7 +99,7 @@ def export_model(model: VisionFlow, out_dir: Path, field=None, spec=None, refine
 
 
 def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 0, field=None,
-                 spec=None, refiner=None) -> dict[str, float]:
+                 spec=None) -> dict[str, float]:
     """Max |torch - onnxruntime| of both graphs on the same random images, poses and noise."""
     import onnxruntime as ort
 
@@ -124,7 +117,7 @@ def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 
     options.intra_op_num_threads = 1
     enc = ort.InferenceSession(str(Path(out_dir) / ENCODER_FILE), options, providers=["CPUExecutionProvider"])
     smp = ort.InferenceSession(str(Path(out_dir) / SAMPLER_FILE), options, providers=["CPUExecutionProvider"])
-    encoder, _ = _encoder_graph(model, field, spec, refiner)
+    encoder, _ = _encoder_graph(model, field, spec)
     with torch.no_grad():
         enc_torch = encoder(torch.from_numpy(images))
         enc_torch = [t.numpy() for t in (enc_torch if isinstance(enc_torch, tuple) else (enc_torch,))]

@@ -62,18 +62,6 @@ def tiny_model_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def field_data(tmp_path_factory):
-    """A three-workcell scene-field dataset in two shards (rendered, exact distances, labels)."""
-    from viik.field_data import FieldDataSpec, generate_field_data
-
-    out = tmp_path_factory.mktemp("field-data")
-    spec = FieldDataSpec(scenes=3, builtin_image_sets=0, image_sets=2, points=512, n_labels=300, scenes_per_shard=2,
-                         processes=1)
-    generate_field_data(out, spec, log=lambda *_: None)
-    return out, spec
-
-
-@pytest.fixture(scope="session")
 def rendered_views(tmp_path_factory) -> Path:
     """env-3 rendered by the CLI, exactly as a user would send it."""
     from viik.cli import main

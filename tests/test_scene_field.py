@@ -43,6 +43,15 @@ def test_query_points_mix_where_the_service_asks():
     assert near.mean() > 0.3   # a uniform draw in the box gives far fewer
 
 
+@pytest.fixture(scope="module")
+def field_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("field-data")
+    spec = FieldDataSpec(scenes=3, builtin_image_sets=0, image_sets=2, points=512, n_labels=300, scenes_per_shard=2,
+                         processes=1)
+    generate_field_data(out, spec, log=lambda *_: None)
+    return out, spec
+
+
 def test_field_data_is_deterministic_and_resumes(field_data, tmp_path):
     out, spec = field_data
     data = load_field_data(out)

@@ -219,34 +219,6 @@ def cmd_field_validate(args) -> int:
     return 0
 
 
-def cmd_field_refine_data(args) -> int:
-    from viik.field_data import FIELD_BOX
-    from viik.grid import GridSpec
-    from viik.grid_refine import build_refine_data
-    from viik.train_field import GRID_STEP
-
-    try:
-        build_refine_data(Path(args.data), Path(args.field_checkpoint), Path(args.out),
-                          GridSpec.over_box(*FIELD_BOX, GRID_STEP), threads=args.threads)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"error: {exc}") from None
-    return 0
-
-
-def cmd_field_refine_train(args) -> int:
-    from viik.grid_refine import RefineTrainConfig, train_grid_refiner
-
-    cfg = RefineTrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
-                            batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads,
-                            validate_every=args.validate_every, val_scenes=args.val_scenes,
-                            model=json.loads(args.model) if args.model else {})
-    try:
-        train_grid_refiner(cfg)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"error: {exc}") from None
-    return 0
-
-
 def cmd_field_condition(args) -> int:
     from viik.finetune import FinetuneConfig, condition_on_field
     from viik.train import CheckpointError
@@ -268,7 +240,7 @@ def cmd_export(args) -> int:
     try:
         card = export_checkpoint(Path(args.checkpoint), Path(args.out), args.model_id, args.evaluation,
                                  args.temperature, Path(args.field_checkpoint) if args.field_checkpoint else None,
-                                 args.env_margin, Path(args.refiner_checkpoint) if args.refiner_checkpoint else None)
+                                 args.env_margin)
     except CheckpointError as exc:
         raise SystemExit(f"error: {exc}") from None
     print(json.dumps({"model_id": card["model_id"], "parity": card["parity"], "files": card["files"]}, indent=1))
@@ -609,27 +581,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.set_defaults(func=cmd_field_validate)
 
-    p = field.add_parser("refine-data", help="the field's grid of every image set and the exact grids, for the "
-                                             "grid refiner (resumable)")
-    p.add_argument("--data", required=True, help="the scene-field dataset")
-    p.add_argument("--field-checkpoint", required=True, help="the trained scene field (kept frozen)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--threads", type=int, default=2)
-    p.set_defaults(func=cmd_field_refine_data)
-    p = field.add_parser("refine-train", help="train the grid refiner (resumes from OUT/refiner-checkpoint.pt)")
-    p.add_argument("--data", required=True, help="viik field refine-data's output")
-    p.add_argument("--out", required=True)
-    p.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of this run")
-    p.add_argument("--total-steps", type=int, default=12_000, help="length of the cosine schedule")
-    p.add_argument("--batch", type=int, default=4, help="grid crops per step")
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=_seed, default=0)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--validate-every", type=int, default=1000)
-    p.add_argument("--val-scenes", type=int, default=40, help="the dataset's last N workcells validate (the field's)")
-    p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"width": 16}\'')
-    p.set_defaults(func=cmd_field_refine_train)
-
     p = field.add_parser("condition", help="condition a trained flow on the scene field (warm start, resumable)")
     p.add_argument("--flow-checkpoint", required=True, help="the flow to start from (viik train's checkpoint)")
     p.add_argument("--field-checkpoint", required=True, help="the trained scene field")
@@ -655,8 +606,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene field checkpoint (default: the one the flow was conditioned on)")
     p.add_argument("--env-margin", type=float, default=0.0,
                    help="safety margin (m) of the environment score: larger keeps fewer, safer configurations")
-    p.add_argument("--refiner-checkpoint", default=None,
-                   help="grid refiner checkpoint (viik field refine-train): the scores read its refined grid")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("evaluate", help="paper-style evaluation of an exported model")
