@@ -23,7 +23,7 @@ TargetPose = Pose
 #: The per-result fields a request may leave out (``fields``); the others always come back.
 RESULT_FIELDS = ("self_collision_score", "env_collision_score", "env_collision_probability",
                  "flow_env_collision_score", "position_error_m", "angular_error_rad", "self_collision",
-                 "env_collision", "target_env_score", "distance_to_seed", "proposal")
+                 "env_collision", "target_env_score", "best_env_score", "distance_to_seed", "proposal")
 ALWAYS_RETURNED = ("configurations", "valid", "status", "requested", "found")
 ResultField = Literal[RESULT_FIELDS]
 
@@ -141,6 +141,13 @@ class PoseResult(BaseModel):
         None, description="predicted environment collision of link 7, the hand and the fingers at the target pose (metres, "
                           "< 0 predicted free): the same for every solution of the target, so collision_free_only "
                           "without a scene judges the arm per solution and leaves the hand to this number")
+    best_env_score: float | None = Field(
+        None, description="collision_free_only judged from the images (no scene, or no verify): the lowest predicted "
+                          "environment score (metres, at the request's margin) among all the on-target candidates "
+                          "drawn for this target, kept or not; the arm's when refined (the hand's is "
+                          "target_env_score). On a short result a positive value is how much lower env_margin_m "
+                          "would have to be for the best candidate to be predicted free (its exact self-collision "
+                          "still decides). null in the other modes")
     valid: list[bool] = Field(
         description="per configuration: within 1 mm / 0.5 deg of the target, exactly free of self-collision and, "
                     "where checked (a scene and verify), of the environment")

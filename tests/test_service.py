@@ -568,6 +568,35 @@ def test_env_margin_shifts_every_predicted_score_one_for_one(engine, images):
         assert r.status_code == 422 and r.json()["detail"][0]["field"] == "env_margin_m", (bad, r.text)
 
 
+def test_best_env_score_is_how_much_lower_the_margin_must_be(engine, images):
+    """collision_free_only judged by the images, with nothing predicted free: best_env_score is
+    the lowest candidate score, so a margin lower by just more than it keeps goals and one lower
+    by just less keeps none (the same seed draws the same candidates until one is kept)."""
+    over = {"num_solutions": 20, "refine": True, "seed": 5, "collision_free_only": True}
+    data = call(engine, "POST", "/v1/solve", json=body(images, env_margin_m=0.2, **over)).json()
+    empty = data["results"][0]
+    assert empty["found"] == 0 and empty["status"] == "partial" and empty["best_env_score"] > 0
+    code, T = engine.cached_code(data["image_key"]), pose_matrix(POSE["position"], [0.0, 1.0, 0.0, 0.0])
+
+    def solve(margin):
+        (r,), _ = engine.solve(code, [T], 20, refine=True, verify=False, scene=None, seed=5,
+                               collision_free_only=True, env_margin=margin)
+        return r
+
+    best = solve(0.2).best_env_score
+    assert best == pytest.approx(empty["best_env_score"], abs=1e-6)
+    below, above = solve(0.2 - best - 1e-4), solve(0.2 - best + 1e-4)
+    # (``below`` stops once it has its goals: its best may be a near-tie found earlier)
+    assert below.found > 0 and -1e-4 - 1e-7 <= below.best_env_score < 0
+    assert above.found == 0 and above.best_env_score == pytest.approx(1e-4, abs=1e-7)
+    assert (below.env_score[below.valid] < 0).all()
+    # Map mode's verdict is FCL's: no such number; and ``fields`` leaves it out like the others.
+    mapped = call(engine, "POST", "/v1/solve", json=body(images, verify=True, scene_id="env-1", **over)).json()
+    assert mapped["results"][0]["best_env_score"] is None
+    lean = call(engine, "POST", "/v1/solve", json=body(images, env_margin_m=0.2, fields=["target_env_score"], **over))
+    assert "best_env_score" not in lean.json()["results"][0]
+
+
 def test_map_mode_scores_its_closed_form_goals_at_the_request_margin(tiny_model_dir, images):
     """Map mode's closed-form goals are scored in the check workers, which keep each scorer by
     its token (after a scorer's first tasks only the token crosses): a request at another

@@ -262,5 +262,10 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
     assert all(results[k].status == "partial" and results[k].drawn < 30000 for k in rejected)
     kept = [solve(targets[k], k, 0.0).configurations for k in rejected]
     assert sum(len(q) > 0 for q in kept) >= 2, [len(q) for q in kept]
+    # Each empty result says how far its best candidate fell short; where that is more than the
+    # 25 mm a 0 mm margin gives back, the lower margin keeps none either.
+    best = [results[k].best_env_score for k in rejected]
+    assert all(b > 0 for b in best), best
+    assert all(len(q) == 0 for q, b in zip(kept, best) if b > shipped.env_margin + 1e-6), list(zip(best, map(len, kept)))
     q = np.concatenate([q for q in kept if len(q)])
     assert checker.check(q).env_collision.mean() <= 0.02

@@ -86,6 +86,8 @@ class PoseResult(BaseModel):
     self_collision: list[bool] | None = None
     env_collision: list[bool] | None = None
     target_env_score: float | None = None
+    #: collision_free_only judged from the images: the best candidate's predicted score (see the server's schema).
+    best_env_score: float | None = None
     valid: list[bool] = Field(default_factory=list)
     status: str = "ok"
     requested: int

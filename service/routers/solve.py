@@ -74,6 +74,8 @@ def _result(s, options) -> dict:
         item["self_collision"] = flags(s.self_collision)
     if wants("target_env_score"):
         item["target_env_score"] = None if s.target_env_score is None else round(float(s.target_env_score), 6)
+    if wants("best_env_score"):
+        item["best_env_score"] = None if s.best_env_score is None else round(float(s.best_env_score), 6)
     if s.position_error_m is not None:
         if wants("position_error_m"):
             item["position_error_m"] = rounded(s.position_error_m, 9)

@@ -141,6 +141,7 @@ class PoseSolution:
     proposal: np.ndarray | None = None         # (n,) map mode: PROPOSALS index (flow, uniform_q7, guided_q7)
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
+    best_env_score: float | None = None        # collision_free_only by prediction: the best candidate's score
     drawn: int = 0                             # samples drawn over all rounds
     found: int = 0                             # valid configurations
     status: str = "partial"                    # "ok", "partial" or "unreachable"
@@ -700,6 +701,14 @@ class Engine:
         result's ``target_env_score`` (the field's score of the hand at the target, 0.3-0.45 ms
         a target, only reported) is computed; it stays None.
 
+        ``best_env_score`` (``collision_free_only`` judged by the predictions: no scene or no
+        verify) is the lowest predicted score among every on-target candidate the search drew
+        for the target, kept or not: the arm's where refined (the hand's is
+        ``target_env_score``), the whole robot's otherwise, at the request's margin. On a short
+        result a positive value says by how much ``env_margin`` would have to drop for that
+        candidate to be called free (its exact self-collision then still decides). None in
+        the other modes.
+
         ``env_margin`` (metres; None: the model card's calibrated margin) is the clearance the
         image field's predicted scores demand of every link sphere: each predicted score is
         ``max_s r_s + env_margin - D(c_s)``, so a lower margin shifts every score down one for
@@ -741,6 +750,7 @@ class Engine:
         reach = [None if map_direct else self.reachable(T) for T in targets]
         kept: list[list[PoseSolution]] = [[] for _ in targets]
         have, drawn, accepted = [0] * len(targets), [0] * len(targets), [0] * len(targets)
+        best_score = [np.inf] * len(targets)    # collision_free_only by prediction: its lowest candidate score
         stop = [collision_free_only and r is False for r in reach]
         # Map mode: candidates from the flow (best predicted first) and from the closed form at
         # uniform q7 (cheap: no sampling, refinement or scores until kept); the exact checks
@@ -1005,9 +1015,12 @@ class Engine:
                         possible, score = sub.arm_env_score < 0, sub.arm_env_score
                     else:
                         possible, score = sub.env_score < 0, sub.env_score
+                    eligible = inside_margin(sub.configurations)
                     if on_target_needed:
-                        possible &= on_target
-                    possible &= inside_margin(sub.configurations)
+                        eligible &= on_target
+                    possible &= eligible
+                    if not exact_env and eligible.any():
+                        best_score[i] = min(best_score[i], float(score[eligible].min()))
                     order = np.flatnonzero(possible)[np.argsort(score[possible], kind="stable")]
                     # Two pools in map mode: the flow's candidates (indices into sub, best predicted
                     # first) and uniform ones, drawn, checked and scored in the workers as asked for.
@@ -1128,6 +1141,8 @@ class Engine:
                 result.status = "deadline" if stopped_early and not stop[i] else "partial"
             if code.grid is not None and target_scores:
                 result.target_env_score = self.target_score(code, T)
+            if collision_free_only and not exact_env and np.isfinite(best_score[i]):
+                result.best_env_score = best_score[i]
             if not (refine or verify):
                 result.position_error_m = result.angular_error_rad = None   # raw mode reports no errors
             if seed_configuration is not None:
@@ -1264,7 +1279,7 @@ def _order_by_seed(p: PoseSolution, seed: np.ndarray) -> PoseSolution:
     distance = np.linalg.norm(p.configurations - seed, axis=1)
     order = np.lexsort((distance, ~p.valid))
     out = _select(p, order)
-    for name in ("requested", "target_env_score", "drawn", "found", "status"):
+    for name in ("requested", "target_env_score", "best_env_score", "drawn", "found", "status"):
         setattr(out, name, getattr(p, name))
     out.distance_to_seed = distance[order]
     return out
