@@ -358,6 +358,12 @@ def solve_summary(response: dict) -> str:
         pose  status       valid/requested  returned  self-free  env-free (FCL)  median pos err  median ang err
         0     ok                     2/2           2          2               -          15.0 um       0.0029 deg
         model m, server total 41.5 ms
+
+    A short image-only result names its best candidate's shortfall (``best_env_score``):
+
+        >>> r["results"][0].update(status="partial", found=0, requested=5, best_env_score=0.006)
+        >>> print(solve_summary(r).splitlines()[-2])
+        pose 0: best candidate predicted 6.0 mm short of the clearance asked (lower --env-margin-m by more)
     """
     head = (f"{'pose':5} {'status':12} {'valid/requested':>16} {'returned':>9} {'self-free':>10} {'env-free (FCL)':>15} "
             f"{'median pos err':>15} {'median ang err':>15}")
@@ -372,6 +378,11 @@ def solve_summary(response: dict) -> str:
         ang_text = "-" if not ang else f"{np.degrees(float(np.median(ang))):.4f} deg"
         rows.append(f"{i:<5} {r['status']:12} {str(r['found']) + '/' + str(r['requested']):>16} {n:>9} "
                     f"{self_free:>10} {env_free:>15} {pos_text:>15} {ang_text:>15}")
+    for i, r in enumerate(response["results"]):
+        best = r.get("best_env_score")
+        if best is not None and best > 0 and r["found"] < r["requested"]:
+            rows.append(f"pose {i}: best candidate predicted {1000 * best:.1f} mm short of the clearance asked "
+                        "(lower --env-margin-m by more)")
     rows.append(f"model {response['model']}, server total {response['timings_ms']['total']:.1f} ms")
     return "\n".join(rows)
 
