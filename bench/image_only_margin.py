@@ -4,7 +4,8 @@ The service's image-only mode keeps a goal when the field predicts every link sp
 ``env_margin_m`` clear of the workcell (default: the model card's calibrated 25 mm). Per margin,
 over the evaluation's own targets and image sets (``viik evaluate``'s seeds: the same targets
 as docs/evaluation), built-in scenes and unseen workcells: the share of targets that get no
-goal, that get 100 or more of 1000, and the exact (FCL) collision share of what is returned.
+goal (and by how much their best candidate fell short: their ``best_env_score``), that get
+100 or more of 1000, and the exact (FCL) collision share of what is returned.
 In-process, shipped model, 2 threads.
 
 Run: ``python -m bench.image_only_margin [--json docs/bench/image-only-margin.json]``.
@@ -17,6 +18,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from viik.evaluate import evaluation_seed, held_out_workcells, image_only_margins
 from viik.inference import Engine
@@ -36,18 +39,27 @@ def summary(rows: list[dict]) -> list[dict]:
                     "none_returned_pct": 100 * sum(r["none_returned"] for r in group) / targets,
                     "at_least_100_pct": 100 * sum(r["at_least_100"] for r in group) / targets,
                     "mean_returned": returned / targets,
-                    "env_collision_pct": 100 * sum(r["env_collisions"] for r in group) / max(returned, 1)})
+                    "env_collision_pct": 100 * sum(r["env_collisions"] for r in group) / max(returned, 1),
+                    "none_shortfall_mm": _quartiles([1000 * b for r in group for b in r["none_shortfall_m"]])})
     return out
 
 
+def _quartiles(values: list[float]) -> list[float] | None:
+    """[min, 25 %, median, 75 %, max] of the values, or None when there are none."""
+    return [float(v) for v in np.percentile(values, [0, 25, 50, 75, 100])] if values else None
+
+
 def markdown(rows: list[dict]) -> str:
-    lines = ["| group | env_margin_m | targets with no goal | targets with >= 100 | mean returned | "
-             "env collisions among returned |", "|---|---:|---:|---:|---:|---:|"]
+    lines = ["| group | env_margin_m | targets with no goal | their shortfall (best_env_score): min / median / max | "
+             "targets with >= 100 | mean returned | env collisions among returned |",
+             "|---|---:|---:|---|---:|---:|---:|"]
     for r in summary(rows):
         margin = f"{1000 * r['margin_m']:+.0f} mm" + (" (card)" if r["card_margin"] else "")
+        q = r["none_shortfall_mm"]
+        shortfall = "-" if q is None else f"{q[0]:+.1f} / {q[2]:+.1f} / {q[4]:+.1f} mm"
         lines.append(f"| {r['group']} ({r['scenes']} scenes, {r['targets']} targets) | {margin} | "
-                     f"{r['none_returned_pct']:.1f} % | {r['at_least_100_pct']:.1f} % | {r['mean_returned']:.0f} | "
-                     f"{r['env_collision_pct']:.2f} % |")
+                     f"{r['none_returned_pct']:.1f} % | {shortfall} | {r['at_least_100_pct']:.1f} % | "
+                     f"{r['mean_returned']:.0f} | {r['env_collision_pct']:.2f} % |")
     return "\n".join(lines) + "\n"
 
 

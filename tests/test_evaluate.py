@@ -66,6 +66,8 @@ def test_evaluate_writes_json_and_markdown(tiny_model_dir, tmp_path):
     card, low = image_only_margins(engine, load_scene("env-8"), [None, -0.05], poses=2, samples=40, seed=12345)
     assert card["card_margin"] and card["margin_m"] == engine.env_margin and low["margin_m"] == -0.05
     assert card["mean_returned"] == row["cfo_mean_returned"] and card["targets"] == 2
+    # every target is reachable, so each empty result says what its best candidate scored
+    assert all(len(r["none_shortfall_m"]) == r["none_returned"] for r in (card, low))
     out = tmp_path / "margins.json"
     assert margin_bench(["--model", str(tiny_model_dir), "--scenes", "env-8", "--unseen", "0", "--poses", "2",
                          "--samples", "40", "--margins", "-0.05", "--threads", "1", "--json", str(out)]) == 0

@@ -101,20 +101,21 @@ def _draw_targets(scene: Scene, poses: int, rng: np.random.Generator) -> tuple[n
 
 
 def _image_only_goals(engine, code, targets: np.ndarray, samples: int, seed: int, checker: CollisionChecker,
-                      margin: float | None = None) -> tuple[list[int], list[np.ndarray], list[float]]:
+                      margin: float | None = None) -> tuple[list[int], list[np.ndarray], list[float], list]:
     """``collision_free_only`` with refine and no scene (predicted-free, exactly self-free) for
     each target at the request margin ``margin``: (returned counts, the exact environment flags
-    of each non-empty return, seconds per target)."""
-    counts, env, seconds = [], [], []
+    of each non-empty return, seconds per target, each result's ``best_env_score``)."""
+    counts, env, seconds, best = [], [], [], []
     for k, T in enumerate(targets):
         t0 = time.perf_counter()
         (s,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
                                collision_free_only=True, env_margin=margin)
         seconds.append(time.perf_counter() - t0)
         counts.append(len(s.configurations))
+        best.append(s.best_env_score)
         if len(s.configurations):
             env.append(checker.check(s.configurations).env_collision)
-    return counts, env, seconds
+    return counts, env, seconds, best
 
 
 def _image_set(scene: Scene, rig, rng: np.random.Generator, robot_q: np.ndarray | None = None) -> np.ndarray:
@@ -210,7 +211,7 @@ def _evaluate_scene(engine, scene: Scene, other: Scene, poses: int, samples: int
     hard = [0.1 <= f <= 0.9 for f in own["free_share"]]
 
     # collision_free_only without a scene: predicted-free and exactly self-free.
-    cfo_counts, cfo_env, _ = _image_only_goals(engine, codes["own"], targets, samples, seed, checker)
+    cfo_counts, cfo_env, _, _ = _image_only_goals(engine, codes["own"], targets, samples, seed, checker)
 
     # The cost of the scores alone, beyond the FK the engine does anyway.
     q = sample_configurations(1000, rng)
@@ -438,9 +439,10 @@ def image_only_margins(engine, scene: Scene, margins: list[float | None], poses:
     the card's), on the targets and the image set :func:`evaluate_model` draws for ``scene``
     with this ``seed``: per margin, how many targets get nothing, how many get 100 or more of
     ``samples``, the mean returned, and the exact (FCL) environment-collision share among all
-    returned goals. Every target is a collision-free configuration's TCP, so each has free
-    solutions; a target that gets nothing is one whose every solution the field predicts
-    within the margin of an obstacle (the inside of a shelf at the card's 25 mm)."""
+    returned goals, and the ``best_env_score`` of each target that got nothing (by how much
+    its best candidate fell short). Every target is a collision-free configuration's TCP, so
+    each has free solutions; a target that gets nothing is one whose every solution the field
+    predicts within the margin of an obstacle (the inside of a shelf at the card's 25 mm)."""
     rng = np.random.default_rng(seed)
     robot_q, targets_q = _draw_targets(scene, poses, rng)
     code = engine.encode_images(_image_set(scene, engine.rig, rng, robot_q))   # the evaluation's "own" set
@@ -448,12 +450,14 @@ def image_only_margins(engine, scene: Scene, margins: list[float | None], poses:
     checker = CollisionChecker(scene)
     rows = []
     for margin in margins:
-        counts, env, seconds = _image_only_goals(engine, code, targets, samples, seed, checker, margin)
+        counts, env, seconds, best = _image_only_goals(engine, code, targets, samples, seed, checker, margin)
         rows.append({"scene": scene.name, "margin_m": engine.env_margin if margin is None else float(margin),
                      "card_margin": margin is None, "targets": len(targets),
                      "none_returned": int(sum(c == 0 for c in counts)),
                      "at_least_100": int(sum(c >= 100 for c in counts)),
                      "mean_returned": float(np.mean(counts)), "returned": int(sum(counts)),
                      "env_collisions": int(np.concatenate(env).sum()) if env else 0,
-                     "median_s": float(np.median(seconds))})
+                     "median_s": float(np.median(seconds)),
+                     # what each empty result's best_env_score said it fell short by (metres)
+                     "none_shortfall_m": [float(b) for c, b in zip(counts, best) if c == 0 and b is not None]})
     return rows
