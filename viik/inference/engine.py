@@ -1141,7 +1141,7 @@ class Engine:
                 result.status = "deadline" if stopped_early and not stop[i] else "partial"
             if code.grid is not None and target_scores:
                 result.target_env_score = self.target_score(code, T)
-            if collision_free_only and not exact_env and np.isfinite(best_score[i]):
+            if np.isfinite(best_score[i]):     # set only where collision_free_only judged by the predictions
                 result.best_env_score = best_score[i]
             if not (refine or verify):
                 result.position_error_m = result.angular_error_rad = None   # raw mode reports no errors
