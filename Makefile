@@ -94,6 +94,17 @@ field-train-2000: install
 	[ -f runs/field-2000/field-checkpoint.pt ] || cp runs/field/field-checkpoint.pt runs/field-2000/
 	$(BIN)/viik field train --data data/field-2000 --out runs/field-2000 --minutes 75 --total-steps 25000 --lr 6e-4
 
+# The field's third stage (sixteenth session): 4000 workcells (the first 98 shards are field-data-2000's),
+# resumed from the shipped field on a cosine to 43 000 steps; the calibration workcells 1960-1999 stay
+# held out (they are its validation workcells, viik.train_field.split_image_sets).
+field-data-4000: install
+	$(BIN)/viik field data --out data/field-4000 --scenes 4000 --builtin-image-sets 8 --image-sets 2 --labels 4000
+
+field-train-4000: install
+	mkdir -p runs/field-4000
+	[ -f runs/field-4000/field-checkpoint.pt ] || cp $(SHIPPED)/field-checkpoint.pt runs/field-4000/
+	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 95 --total-steps 43000 --lr 6e-4 --validate-every 2000
+
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
 	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \

@@ -104,3 +104,25 @@ def test_the_shipped_margin_was_chosen_on_workcells_its_field_never_saw():
     assert len(calibration) >= 12
     for seed in calibration + [WORKCELL_TEST_SEEDS[0]]:
         assert not any(a <= seed < b for a, b in trained), seed
+
+
+def test_field_error_bench_reads_the_exact_grid_and_the_model_on_the_same_configurations(tiny_model_dir, tmp_path):
+    """bench.field_error: the exact distance sampled on the service's grid is within a few mm
+    of the exact distance near obstacles (a misaligned grid or spec would be centimetres off),
+    every source is judged on the same FCL-labelled configurations, and the JSON says how."""
+    import doctest
+
+    import bench.field_error as field_error
+
+    assert doctest.testmod(field_error).failed == 0
+    out = tmp_path / "field-error.json"
+    assert field_error.main(["--model", str(tiny_model_dir), "--scenes", "env-5", "--unseen", "0", "--poses", "3",
+                             "--per-target", "60", "--threads", "1", "--json", str(out)]) == 0
+    stored = json.loads(out.read_text())
+    g = stored["summary"]["builtin"]
+    assert set(g["sources"]) == {"exact", "exact_grid", tiny_model_dir.name} and g["configurations"] > 100
+    assert 0 < g["env_collision_pct"] < 100       # env-5's closed-form solutions: some collide
+    assert g["sources"]["exact_grid"]["near_error"]["mae_mm"] < 10 < g["sources"][tiny_model_dir.name]["near_error"]["mae_mm"]
+    for source in g["sources"].values():
+        assert all(0 <= v <= 100 for v in source["free_kept_pct_at_collision_rate"].values())
+    assert "--per-target 60" in stored["command"]

@@ -104,6 +104,30 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     assert reported["step"] == 70 and reported["val_l1_mm"] == pytest.approx(direct["val_l1_mm"], rel=1e-4)
 
 
+def test_validation_holds_out_the_calibration_workcells_in_a_larger_dataset():
+    """A later stage's dataset beyond the calibration range still validates on (and never
+    trains on) the calibration workcells; a dataset without them holds out its last ones."""
+    from types import SimpleNamespace
+
+    from viik.field_data import CALIBRATION_SEEDS
+    from viik.train_field import split_image_sets, workcell_seeds
+
+    def dataset(seeds):
+        scenes = [json.dumps({"name": f"workcell-{s}"}, separators=(",", ":")) for s in seeds]
+        scenes.append(json.dumps({"name": "env-1"}, separators=(",", ":")))
+        return SimpleNamespace(scenes=np.array(scenes), image_scene=np.repeat(np.arange(len(scenes)), 2))
+
+    big = dataset([*range(1950, 2010)])                  # calibration 1960-1999 in the middle
+    train, val = split_image_sets(big, 40)
+    assert workcell_seeds(big, val) == list(CALIBRATION_SEEDS)
+    assert not set(workcell_seeds(big, train)) & set(CALIBRATION_SEEDS)
+    assert len(train) + len(val) == len(big.image_scene) and 2 * 21 == len(train)   # 20 workcells + env-1
+    small = dataset(range(10))
+    train, val = split_image_sets(small, 3)
+    assert workcell_seeds(small, val) == [7, 8, 9]
+    assert split_image_sets(big, 0)[1].size == 0
+
+
 def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):
     """Warm start: the scene code is initialised to the old constant feature, so every grid
     gives the old model's likelihood before training; training then moves it."""

@@ -9,9 +9,10 @@ Each step draws ``sets`` image sets and ``points`` of each one's query points
 photometric jitter of every view (gain, offset) so that the lighting of a real cell does
 not have to match the renderer's. AdamW with warm-up and cosine decay over
 ``total_steps``; a checkpoint every few minutes and at the end, so a killed run resumes
-where it stopped. Validation (held-out workcells, the last ``val_scenes`` of the dataset's
-randomised ones) reports the L1 error, occupancy IoU and, on the grid the service would
-compute, the ROC-AUC of the sphere score for the scenes' FCL-labelled configurations.
+where it stopped. Validation (held-out workcells: the margin's calibration workcells where
+the dataset has them, else the last ``val_scenes`` of its randomised ones) reports the L1
+error, occupancy IoU and, on the grid the service would compute, the ROC-AUC of the sphere
+score for the scenes' FCL-labelled configurations.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from viik.field_data import FIELD_BOX, FieldData, load_field_data
+from viik.field_data import CALIBRATION_SEEDS, FIELD_BOX, FieldData, load_field_data
 from viik.rig import DEFAULT_RIG, CameraRig
 from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
 from viik.schedule import warmup_cosine
@@ -100,10 +101,21 @@ def seed_ranges(seeds) -> list[list[int]]:
 
 def split_image_sets(data: FieldData, val_scenes: int) -> tuple[np.ndarray, np.ndarray]:
     """(training, validation) image-set indices of ``data``: validation holds every image set of
-    the last ``val_scenes`` randomised workcells (none with 0), so that training, ``viik field
-    validate`` and fine-tuning hold out the same scenes."""
+    the calibration workcells (:data:`viik.field_data.CALIBRATION_SEEDS`) where the dataset has
+    them, else of its last ``val_scenes`` randomised workcells; none with ``val_scenes=0``.
+    Training, ``viik field validate`` and fine-tuning hold out the same scenes, and a dataset
+    larger than the calibration range (a later training stage) still never trains on it.
+
+    In ``data/field-2000`` (workcells 0-1999) both rules hold out 1960-1999.
+    """
     workcells = [i for i, s in enumerate(data.scenes) if '"name":"workcell-' in s]
-    val = set(workcells[-val_scenes:]) if val_scenes else set()
+    if not val_scenes:
+        val: set[int] = set()
+    else:
+        calibration = {f"workcell-{seed}" for seed in CALIBRATION_SEEDS}
+        val = {i for i in workcells if json.loads(data.scenes[i])["name"] in calibration}
+        if not val:
+            val = set(workcells[-val_scenes:])
     is_val = np.array([s in val for s in data.image_scene])
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
