@@ -19,6 +19,8 @@ NEW_MODEL ?= runs/model
 BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
 # The scene field `make export` puts in the encoder and `make promote` ships: the second stage's.
 FIELD ?= runs/field-2000/field-checkpoint.pt
+# The conditioned flow `make export` puts in the sampler and `make promote` ships: make condition's.
+FLOW ?= runs/conditioned/checkpoint.pt
 
 $(SYSTEM_STAMP):
 	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
@@ -94,16 +96,16 @@ field-train-2000: install
 	[ -f runs/field-2000/field-checkpoint.pt ] || cp runs/field/field-checkpoint.pt runs/field-2000/
 	$(BIN)/viik field train --data data/field-2000 --out runs/field-2000 --minutes 75 --total-steps 25000 --lr 6e-4
 
-# The field's third stage (sixteenth session): 4000 workcells (the first 98 shards are field-data-2000's),
-# resumed from the shipped field on a cosine to 43 000 steps; the calibration workcells 1960-1999 stay
+# The field's third stage (sixteenth session): 4000 workcells (0-1999 drawn from field-data-2000's seeds, shard for shard),
+# resumed from the second stage's (runs/field-2000, make field-train-2000) on a cosine to 40 000 steps; the calibration workcells 1960-1999 stay
 # held out (they are its validation workcells, viik.train_field.split_image_sets).
 field-data-4000: install
 	$(BIN)/viik field data --out data/field-4000 --scenes 4000 --builtin-image-sets 8 --image-sets 2 --labels 4000
 
 field-train-4000: install
 	mkdir -p runs/field-4000
-	[ -f runs/field-4000/field-checkpoint.pt ] || cp $(SHIPPED)/field-checkpoint.pt runs/field-4000/
-	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 95 --total-steps 43000 --lr 6e-4 --validate-every 2000
+	[ -f runs/field-4000/field-checkpoint.pt ] || cp runs/field-2000/field-checkpoint.pt runs/field-4000/
+	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 92 --total-steps 40000 --lr 6e-4 --validate-every 2000
 
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
@@ -121,7 +123,7 @@ condition: install
 
 # A new model folder (NEW_MODEL), never the shipped one; then calibrate and evaluate it there.
 export: install
-	$(BIN)/viik export --checkpoint runs/conditioned/checkpoint.pt --field-checkpoint $(FIELD) --out $(NEW_MODEL) \
+	$(BIN)/viik export --checkpoint $(FLOW) --field-checkpoint $(FIELD) --out $(NEW_MODEL) \
 	  --model-id viik-panda-default --temperature 0.6
 
 # The shipped operating point stays +25 mm (map mode's guide was tuned at it); the sweep and
@@ -140,7 +142,7 @@ evaluate: install
 promote:
 	@test -f $(NEW_MODEL)/model.json || { echo "no model in $(NEW_MODEL): run make export (and calibrate, evaluate) first"; exit 1; }
 	cp $(NEW_MODEL)/model.json $(NEW_MODEL)/encoder.onnx $(NEW_MODEL)/sampler.onnx $(SHIPPED)/
-	cp runs/conditioned/checkpoint.pt $(SHIPPED)/train-checkpoint.pt
+	[ "$(FLOW)" = "$(SHIPPED)/train-checkpoint.pt" ] || cp $(FLOW) $(SHIPPED)/train-checkpoint.pt
 	cp $(FIELD) $(SHIPPED)/field-checkpoint.pt
 	[ "$(BASE_FLOW)" = "$(SHIPPED)/base-flow-checkpoint.pt" ] || cp $(BASE_FLOW) $(SHIPPED)/base-flow-checkpoint.pt
 	@echo "models/viik-panda-default replaced; run make test and commit it"

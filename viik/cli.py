@@ -587,7 +587,8 @@ def build_parser() -> argparse.ArgumentParser:
                                           "validation workcells (its last --val-scenes)")
     p.add_argument("--checkpoint", required=True, help="a scene field checkpoint (field-checkpoint.pt)")
     p.add_argument("--data", required=True, help="the scene-field dataset")
-    p.add_argument("--val-scenes", type=int, default=40, help="the dataset's last N workcells validate")
+    p.add_argument("--val-scenes", type=int, default=40,
+                   help="validation workcells: the calibration ones where the dataset has them, else its last N")
     p.add_argument("--grids", type=int, default=40, help="workcells whose grid scores their labels (AUC)")
     p.add_argument("--threads", type=int, default=2)
     p.set_defaults(func=cmd_field_validate)
