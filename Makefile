@@ -17,8 +17,8 @@ NEW_MODEL ?= runs/model
 # The flow `make condition` starts from: the shipped base flow, or after `make train`, yours:
 #   make condition BASE_FLOW=runs/default/checkpoint.pt
 BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
-# The scene field `make export` puts in the encoder and `make promote` ships: the second stage's.
-FIELD ?= runs/field-2000/field-checkpoint.pt
+# The scene field `make export` puts in the encoder and `make promote` ships: the third stage's.
+FIELD ?= runs/field-4000/field-checkpoint.pt
 # The conditioned flow `make export` puts in the sampler and `make promote` ships: make condition's.
 FLOW ?= runs/conditioned/checkpoint.pt
 
@@ -60,6 +60,7 @@ bench: install
 	$(BIN)/python -m bench.idle_latency --json docs/bench/idle_latency.json
 	$(BIN)/python -m bench.request_forms --json docs/bench/request_forms.json
 	$(BIN)/python -m bench.image_only_margin --json docs/bench/image-only-margin.json
+	$(BIN)/python -m bench.field_error --json docs/bench/field-error.json
 
 # Load on loopback: 1, 4, 16, 64 clients and an open-loop overload at twice capacity (about 1 minute).
 load: install
@@ -97,7 +98,7 @@ field-train-2000: install
 	$(BIN)/viik field train --data data/field-2000 --out runs/field-2000 --minutes 75 --total-steps 25000 --lr 6e-4
 
 # The field's third stage (sixteenth session): 4000 workcells (0-1999 drawn from field-data-2000's seeds, shard for shard),
-# resumed from the second stage's (runs/field-2000, make field-train-2000) on a cosine to 40 000 steps; the calibration workcells 1960-1999 stay
+# resumed from the second stage's (runs/field-2000, make field-train-2000) on a cosine to 37 000 steps; the calibration workcells 1960-1999 stay
 # held out (they are its validation workcells, viik.train_field.split_image_sets).
 field-data-4000: install
 	$(BIN)/viik field data --out data/field-4000 --scenes 4000 --builtin-image-sets 8 --image-sets 2 --labels 4000
@@ -105,7 +106,7 @@ field-data-4000: install
 field-train-4000: install
 	mkdir -p runs/field-4000
 	[ -f runs/field-4000/field-checkpoint.pt ] || cp runs/field-2000/field-checkpoint.pt runs/field-4000/
-	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 92 --total-steps 40000 --lr 6e-4 --validate-every 2000
+	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 75 --total-steps 37000 --lr 6e-4 --validate-every 2000
 
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones

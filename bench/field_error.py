@@ -21,7 +21,8 @@ Figures per model and group (built-in scenes, unseen workcells):
 - the error ``D - exact`` at arm sphere centres within ``--near`` (6 cm) of an obstacle:
   mean absolute, p10, median, p90 (mm);
 - the free configurations kept when the margin m is set so that a given share of the kept
-  ones collide (0.5, 1, 2 %; the margin sweep interpolated), and at the card's margin.
+  ones collide (0.5, 1, 2 %; the margin sweep interpolated), and at the card's margin;
+- per scene, the error and the free kept at 1 % (``per_scene`` in the JSON).
 
 Several ``--model`` directories are judged on identical configurations and images; ``exact``
 and ``exact_grid`` do not depend on the model. In-process, 2 threads.
@@ -148,6 +149,12 @@ def summarise(rows: list[dict], names: list[str]) -> dict:
                 entry["near_error"] = _error_figures(np.concatenate([r["d"][source] for r in rs]) - exact)
             g["sources"][source] = entry
         out[group] = g
+    out["per_scene"] = [{"scene": r["scene"], "group": r["group"], "configurations": r["configurations"],
+                         "env_collision_pct": r["env_collision_pct"],
+                         "near_mae_mm": {s: 1000 * float(np.abs(r["d"][s] - r["close_exact"]).mean())
+                                         if len(r["close_exact"]) else None for s in ["exact_grid", *names]},
+                         "free_kept_pct_at_1pct": {s: kept_at_rates(r["score"][s], r["env"], (0.01,))["0.01"]
+                                                   for s in ["exact", "exact_grid", *names]}} for r in rows]
     return out
 
 
@@ -155,6 +162,8 @@ def markdown(summary: dict) -> str:
     lines = ["| group | distance from | error near obstacles: MAE / p10 / p90 | free kept at 0.5 / 1 / 2 % collisions | "
              "at the card's margin: free kept, collisions |", "|---|---|---:|---:|---:|"]
     for group, g in summary.items():
+        if group == "per_scene":
+            continue
         for source, e in g["sources"].items():
             err = e.get("near_error")
             err_s = "-" if err is None else f"{err['mae_mm']:.1f} / {err['p10_mm']:+.1f} / {err['p90_mm']:+.1f} mm"

@@ -120,6 +120,7 @@ def test_field_error_bench_reads_the_exact_grid_and_the_model_on_the_same_config
                              "--per-target", "60", "--threads", "1", "--json", str(out)]) == 0
     stored = json.loads(out.read_text())
     g = stored["summary"]["builtin"]
+    assert [r["scene"] for r in stored["summary"]["per_scene"]] == ["env-5"]
     assert set(g["sources"]) == {"exact", "exact_grid", tiny_model_dir.name} and g["configurations"] > 100
     assert 0 < g["env_collision_pct"] < 100       # env-5's closed-form solutions: some collide
     assert g["sources"]["exact_grid"]["near_error"]["mae_mm"] < 10 < g["sources"][tiny_model_dir.name]["near_error"]["mae_mm"]

@@ -32,20 +32,25 @@ def test_make_train_is_the_shipped_base_flows_recipe():
     assert float(flags["minutes"]) == config["minutes"] and float(flags["lr"]) == config["lr"]
 
 
-def test_make_field_train_2000_is_the_shipped_fields_recipe():
+def test_make_field_train_4000_is_the_shipped_fields_recipe():
     ckpt = torch.load(REPO / SHIPPED / "field-checkpoint.pt", map_location="cpu", weights_only=False)
     config = ckpt["train_config"]
-    lines = _dry_run("field-train-2000").splitlines()
-    # resumed from the first stage, whose own recipe is `make field-train`
-    assert any("cp runs/field/field-checkpoint.pt runs/field-2000/" in x for x in lines)
+    lines = _dry_run("field-train-4000").splitlines()
+    # resumed from the second stage, whose own recipe is `make field-train-2000` (itself resumed from `make field-train`)
+    assert any("cp runs/field-2000/field-checkpoint.pt runs/field-4000/" in x for x in lines)
     flags = _flags(next(x for x in lines if " field train " in x))
     for name in ("data", "out", "total_steps"):
         assert flags[name] == str(config[name]), (name, flags[name], config[name])
     assert float(flags["minutes"]) == config["minutes"] and float(flags["lr"]) == config["lr"]
     assert ckpt["step"] == config["total_steps"], "the shipped field ended its schedule"
-    first = _flags(next(x for x in _dry_run("field-train").splitlines() if " field train " in x))
-    assert any(h["step"] == int(first["total_steps"]) for h in ckpt["history"]), "no first stage in its history"
+    for stage in ("field-train", "field-train-2000"):
+        earlier = _flags(next(x for x in _dry_run(stage).splitlines() if " field train " in x))
+        assert any(h["step"] == int(earlier["total_steps"]) for h in ckpt["history"]), f"no {stage} stage in its history"
     assert f"--field-checkpoint {config['out']}/field-checkpoint.pt" in _dry_run("export")
+    # the margin's calibration workcells stayed out of every stage
+    from viik.field_data import CALIBRATION_SEEDS
+
+    assert not set(ckpt["trained_workcells"]) & set(CALIBRATION_SEEDS)
 
 
 @pytest.mark.parametrize("target", ["train", "condition", "export", "calibrate", "evaluate"])
