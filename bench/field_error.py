@@ -5,8 +5,8 @@ The image-only score of a configuration is ``max_s (r_s + m - D(c_s))`` over its
 (:mod:`viik.env_score`), D the distance the service reads at sphere centre c_s. Three sources
 of D, on the same configurations:
 
-- ``field``: the model's field on its grid (what the service reads: the encoder's output,
-  trilinear between nodes);
+- each ``--model``'s field on its grid, named by the model's folder (what the service reads:
+  the encoder's output, trilinear between nodes);
 - ``exact_grid``: the exact signed distance (:func:`viik.sdf.scene_distance`) on the same
   grid, clipped to the same truncation (what a perfect field would give at this grid);
 - ``exact``: the exact distance at the centre itself.
@@ -21,7 +21,8 @@ Figures per model and group (built-in scenes, unseen workcells):
 - the error ``D - exact`` at arm sphere centres within ``--near`` (6 cm) of an obstacle:
   mean absolute, p10, median, p90 (mm);
 - the free configurations kept when the margin m is set so that a given share of the kept
-  ones collide (0.5, 1, 2 %; the margin sweep interpolated), and at the card's margin;
+  ones collide (0.5, 1, 2 %; the margin that keeps the most at that rate, found exactly from
+  the sorted scores), and at the card's margin;
 - per scene, the error and the free kept at 1 % (``per_scene`` in the JSON).
 
 Several ``--model`` directories are judged on identical configurations and images; ``exact``
@@ -42,7 +43,7 @@ import numpy as np
 
 from viik.analytic_ik import uniform_solutions
 from viik.collision import CollisionChecker
-from viik.env_score import FieldScorer
+from viik.env_score import FieldScorer, interpolate_grid
 from viik.evaluate import _draw_targets, _image_set, evaluation_seed, held_out_workcells
 from viik.grid import grid_points
 from viik.inference import Engine
@@ -108,8 +109,6 @@ def scene_rows(engines: dict[str, Engine], scene, group: str, index: int, poses:
 
     def read(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         scorer = FieldScorer(grid, spec, 0.0, spheres, T, base.env_links, base.arm_links)
-        from viik.env_score import interpolate_grid
-
         d = interpolate_grid(grid, spec, centres, T)
         return d, scorer.scores(frames)[0]
 
