@@ -44,7 +44,7 @@ import numpy as np
 from viik.analytic_ik import uniform_solutions
 from viik.collision import CollisionChecker
 from viik.env_score import FieldScorer, interpolate_grid
-from viik.evaluate import _draw_targets, _image_set, evaluation_seed, held_out_workcells
+from viik.evaluate import evaluation_inputs, evaluation_seed, held_out_workcells
 from viik.grid import grid_points
 from viik.inference import Engine
 from viik.scenes import builtin_scene_ids, load_scene
@@ -87,9 +87,7 @@ def scene_rows(engines: dict[str, Engine], scene, group: str, index: int, poses:
                near: float) -> dict:
     """One scene: the exact and field distances at the arm's sphere centres, the FCL labels."""
     any_engine = next(iter(engines.values()))
-    rng = np.random.default_rng(evaluation_seed(group, index))
-    robot_q, targets_q = _draw_targets(scene, poses, rng)
-    images = _image_set(scene, any_engine.rig, rng, robot_q)
+    targets_q, images = evaluation_inputs(scene, any_engine.rig, poses, evaluation_seed(group, index))
     targets = any_engine.robot.tcp_transform(targets_q)
     q = np.concatenate([uniform_solutions(T, per_target, np.random.default_rng([index, k, 7]))
                         for k, T in enumerate(targets)])
@@ -98,17 +96,16 @@ def scene_rows(engines: dict[str, Engine], scene, group: str, index: int, poses:
     frames = any_engine.link_frames(q)
     spec, T = any_engine.field_spec, any_engine.field_truncation
     exact_grid = np.clip(scene_distance(scene, grid_points(spec)), -T, T).reshape(spec.shape).astype(np.float32)
-    code0 = any_engine.encode_images(images)
-    base = any_engine.scorer(code0)
-    spheres, arm = base.spheres, np.isin(base.spheres.link, base.arm_links)
+    # the scoring spheres and links every engine's scorer uses (Engine.scorer)
+    spheres, env_links, arm_links = any_engine.spheres, any_engine.robot.env_links, any_engine.robot.arm_links
+    arm, scored = np.isin(spheres.link, arm_links), spheres.subset(env_links)
     centres = spheres.world_centres_from_transforms(frames)                       # (N, S, 3)
     exact = scene_distance(scene, centres.reshape(-1, 3)).reshape(centres.shape[:2])
-    score_exact = (spheres.radii[None, spheres.subset(base.env_links)] -
-                   np.clip(exact[:, spheres.subset(base.env_links)], -T, T)).max(1)
+    score_exact = (spheres.radii[None, scored] - np.clip(exact[:, scored], -T, T)).max(1)
     close = (np.abs(exact) < near) & arm[None]
 
     def read(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        scorer = FieldScorer(grid, spec, 0.0, spheres, T, base.env_links, base.arm_links)
+        scorer = FieldScorer(grid, spec, 0.0, spheres, T, env_links, arm_links)
         d = interpolate_grid(grid, spec, centres, T)
         return d, scorer.scores(frames)[0]
 

@@ -40,7 +40,7 @@ from viik.render import SceneRenderer, stack_views
 from viik.robot import PANDA, sample_configurations
 from viik.scenes import Scene, builtin_scene_ids, generate_workcell, load_scene
 
-__all__ = ["evaluate_model", "EvaluationError", "diversity", "held_out_workcells", "markdown_tables",
+__all__ = ["evaluate_model", "EvaluationError", "diversity", "held_out_workcells", "markdown_tables", "evaluation_inputs",
            "calibrate_margin", "CALIBRATION_SEEDS"]
 
 
@@ -94,6 +94,15 @@ def _draw_targets(scene: Scene, poses: int, rng: np.random.Generator) -> tuple[n
     """(the robot's configuration in the images, ``poses`` target configurations): free ones, the first drawn first."""
     q = _free_targets(scene, poses + 1, rng)
     return q[0], q[1:]
+
+
+def evaluation_inputs(scene: Scene, rig, poses: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(``poses`` target configurations, the "own" image set) that :func:`evaluate_model` draws
+    for ``scene`` with this per-scene ``seed`` (:func:`evaluation_seed`): the same draws in the
+    same order, so that a benchmark judges the evaluation's own targets and images."""
+    rng = np.random.default_rng(seed)
+    robot_q, targets_q = _draw_targets(scene, poses, rng)
+    return targets_q, _image_set(scene, rig, rng, robot_q)
 
 
 def _image_only_goals(engine, code, targets: np.ndarray, samples: int, seed: int, checker: CollisionChecker,
@@ -439,9 +448,8 @@ def image_only_margins(engine, scene: Scene, margins: list[float | None], poses:
     its best candidate fell short). Every target is a collision-free configuration's TCP, so
     each has free solutions; a target that gets nothing is one whose every solution the field
     predicts within the margin of an obstacle (the inside of a shelf at the card's 25 mm)."""
-    rng = np.random.default_rng(seed)
-    robot_q, targets_q = _draw_targets(scene, poses, rng)
-    code = engine.encode_images(_image_set(scene, engine.rig, rng, robot_q))   # the evaluation's "own" set
+    targets_q, images = evaluation_inputs(scene, engine.rig, poses, seed)
+    code = engine.encode_images(images)   # the evaluation's "own" set
     targets = engine.robot.tcp_transform(targets_q)
     checker = CollisionChecker(scene)
     rows = []
