@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train field-data-2000 field-train-2000 condition calibrate wheel load soak demo promote image-check
+	field-data field-train field-data-2000 field-train-2000 field-data-4000 field-train-4000 field-data-8000 field-train-8000 condition calibrate wheel load soak demo promote image-check
 
 # The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
 # only by `make promote`. NEW_MODEL is where `make export` puts the new one.
@@ -107,6 +107,17 @@ field-train-4000: install
 	mkdir -p runs/field-4000
 	[ -f runs/field-4000/field-checkpoint.pt ] || cp runs/field-2000/field-checkpoint.pt runs/field-4000/
 	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 75 --total-steps 37000 --lr 6e-4 --validate-every 2000
+
+# The field's fourth stage (seventeenth session): 8000 workcells (0-3999 are field-data-4000's, shard for shard: the
+# session hard-linked those 200 shards and made the other 201), resumed from the third stage's (runs/field-4000, make
+# field-train-4000) at 2.0e-4 (a peak of 1.2e-3 on that schedule) on a cosine to 49 000 steps; the calibration workcells 1960-1999 stay held out.
+field-data-8000: install
+	$(BIN)/viik field data --out data/field-8000 --scenes 8000 --builtin-image-sets 8 --image-sets 2 --labels 4000
+
+field-train-8000: install
+	mkdir -p runs/field-8000
+	[ -f runs/field-8000/field-checkpoint.pt ] || cp runs/field-4000/field-checkpoint.pt runs/field-8000/
+	$(BIN)/viik field train --data data/field-8000 --out runs/field-8000 --minutes 85 --total-steps 49000 --lr 1.2e-3 --validate-every 2000
 
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
