@@ -17,8 +17,8 @@ NEW_MODEL ?= runs/model
 # The flow `make condition` starts from: the shipped base flow, or after `make train`, yours:
 #   make condition BASE_FLOW=runs/default/checkpoint.pt
 BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
-# The scene field `make export` puts in the encoder and `make promote` ships: the third stage's.
-FIELD ?= runs/field-4000/field-checkpoint.pt
+# The scene field `make export` puts in the encoder and `make promote` ships: the fourth stage's.
+FIELD ?= runs/field-8000/field-checkpoint.pt
 # The conditioned flow `make export` puts in the sampler and `make promote` ships: make condition's.
 FLOW ?= runs/conditioned/checkpoint.pt
 
