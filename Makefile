@@ -138,10 +138,11 @@ export: install
 	$(BIN)/viik export --checkpoint $(FLOW) --field-checkpoint $(FIELD) --out $(NEW_MODEL) \
 	  --model-id viik-panda-default --temperature 0.6
 
-# The shipped operating point stays +25 mm (map mode's guide was tuned at it); the sweep and
-# what the rule alone would pick go into the card (README, "The default model").
+# The shipped operating point is +20 mm since the fourth-stage field (+25 mm before, where map mode's guide was
+# tuned): the fourth stage's collisions among predicted-free there are at or below the third stage's at +25 mm
+# (README, "The fourth-stage field"); the sweep and what the rule alone would pick go into the card.
 calibrate: install
-	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card --keep-margin 0.025
+	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card --keep-margin 0.020
 
 # Evaluates NEW_MODEL into NEW_MODEL/evaluation; the README's tables: make evaluate MODEL=$(SHIPPED) EVAL_OUT=docs/evaluation
 MODEL ?= $(NEW_MODEL)
