@@ -234,7 +234,7 @@ def test_refined_samples_of_hard_poses_are_exact_and_never_repeat():
 
 
 def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
-    """env-2 is a shelf: a goal inside it puts the wrist within the card's 25 mm of a board in
+    """env-2 is a shelf: a goal inside it puts the wrist within the card's margin (20 mm) of a board in
     every solution, so collision_free_only without a scene returns none for it. A lower
     ``env_margin`` returns goals for some of those targets, and they are exactly free (FCL):
     the field still sees the boards at the lower margin, it only demands less clearance."""
@@ -263,7 +263,7 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
     kept = [solve(targets[k], k, 0.0).configurations for k in rejected]
     assert sum(len(q) > 0 for q in kept) >= 2, [len(q) for q in kept]
     # Each empty result says how far its best candidate fell short; where that is more than the
-    # 25 mm a 0 mm margin gives back, the lower margin keeps none either.
+    # card's margin a 0 mm margin gives back, the lower margin keeps none either.
     best = [results[k].best_env_score for k in rejected]
     assert all(b > 0 for b in best), best
     assert all(len(q) == 0 for q, b in zip(kept, best) if b > shipped.env_margin + 1e-6), list(zip(best, map(len, kept)))
