@@ -1,7 +1,7 @@
 """``collision_free_only`` without a scene (images only) at several request margins.
 
 The service's image-only mode keeps a goal when the field predicts every link sphere at least
-``env_margin_m`` clear of the workcell (default: the model card's calibrated 25 mm). Per margin,
+``env_margin_m`` clear of the workcell (default: the model card's calibrated margin, +20 mm). Per margin,
 over the evaluation's own targets and image sets (``viik evaluate``'s seeds: the same targets
 as docs/evaluation), built-in scenes and unseen workcells: the share of targets that get no
 goal (and by how much their best candidate fell short: their ``best_env_score``), that get

@@ -447,7 +447,7 @@ def image_only_margins(engine, scene: Scene, margins: list[float | None], poses:
     returned goals, and the ``best_env_score`` of each target that got nothing (by how much
     its best candidate fell short). Every target is a collision-free configuration's TCP, so
     each has free solutions; a target that gets nothing is one whose every solution the field
-    predicts within the margin of an obstacle (the inside of a shelf at the card's 25 mm)."""
+    predicts within the margin of an obstacle (the inside of a shelf at the card's margin)."""
     targets_q, images = evaluation_inputs(scene, engine.rig, poses, seed)
     code = engine.encode_images(images)   # the evaluation's "own" set
     targets = engine.robot.tcp_transform(targets_q)
