@@ -8,7 +8,7 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train field-data-2000 field-train-2000 field-data-4000 field-train-4000 field-data-8000 field-train-8000 condition calibrate wheel load soak demo promote image-check
+	field-data field-train field-data-2000 field-train-2000 field-data-4000 field-train-4000 field-data-8000 field-train-8000 field-data-8000-9999 field-train-q25 condition calibrate wheel load soak demo promote image-check
 
 # The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
 # only by `make promote`. NEW_MODEL is where `make export` puts the new one.
@@ -118,6 +118,19 @@ field-train-8000: install
 	mkdir -p runs/field-8000
 	[ -f runs/field-8000/field-checkpoint.pt ] || cp runs/field-4000/field-checkpoint.pt runs/field-8000/
 	$(BIN)/viik field train --data data/field-8000 --out runs/field-8000 --minutes 85 --total-steps 49000 --lr 1.2e-3 --validate-every 2000
+
+# Tried in the eighteenth session and NOT shipped (docs/benchmarks.md, "Eighteenth session"): the fourth stage's field
+# (runs/field-8000) resumed at 2.0e-4 on a cosine to 52 000 steps with the pinball loss at tau = 0.25 (viik.train_field:
+# a lower quantile of the distance, conservative where the images leave an obstacle's place uncertain) on 2000
+# workcells no stage saw (8000-9999, shard for shard those of a 10 000-workcell dataset) and the built-ins; its
+# validation workcells are the last 40 (9960-9999). It moved errors between workcells rather than removing them.
+field-data-8000-9999: install
+	$(BIN)/viik field data --out data/field-8000-9999 --scenes 10000 --first-scene 8000 --builtin-image-sets 8 --image-sets 2 --labels 4000
+
+field-train-q25: install
+	mkdir -p runs/field-q25
+	[ -f runs/field-q25/field-checkpoint.pt ] || cp runs/field-8000/field-checkpoint.pt runs/field-q25/
+	$(BIN)/viik field train --data data/field-8000-9999 --out runs/field-q25 --minutes 30 --total-steps 52000 --lr 2e-2 --validate-every 1000 --quantile 0.25
 
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones

@@ -72,6 +72,45 @@ def test_field_data_is_deterministic_and_resumes(field_data, tmp_path):
         generate_field_data(again, FieldDataSpec(scenes=4, builtin_image_sets=0), log=lambda *_: None)
 
 
+def test_a_dataset_from_a_later_workcell_has_the_whole_datasets_shards(field_data, tmp_path):
+    """`--first-scene`: the shards from that workcell on, byte for byte those of the whole
+    dataset (a later stage learns from workcells the earlier ones never saw), and only them."""
+    out, spec = field_data
+    tail = tmp_path / "tail"
+    manifest = generate_field_data(tail, spec, log=lambda *_: None, first_scene=2)
+    assert sorted(p.name for p in tail.glob("shard-*.npz")) == ["shard-0001.npz"] and manifest["shards"] == 1
+    with np.load(out / "shard-0001.npz") as a, np.load(tail / "shard-0001.npz") as b:
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert json.loads((tail / "manifest.json").read_text())["spec"]["first_scene"] == 2
+    for bad in (1, 3, -2):
+        with pytest.raises(ValueError, match="first_scene"):
+            generate_field_data(tmp_path / f"bad{bad}", spec, log=lambda *_: None, first_scene=bad)
+
+
+def test_a_lower_quantile_predicts_nearer_obstacles(field_data, tmp_path):
+    """The pinball loss at tau = 0.2 against the median's (tau = 0.5) from the same start and
+    draws predicts lower distances (the median's loss is the weighted L1: pinball's doctest)."""
+    from viik.train_field import FieldTrainConfig, load_field_checkpoint, train_field
+
+    out, _ = field_data
+    data = load_field_data(out)
+    points = torch.from_numpy(data.points[:2].astype(np.float32))
+    means = {}
+    for tau in (0.5, 0.2):
+        cfg = FieldTrainConfig(data=str(out), out=str(tmp_path / f"q{tau}"), total_steps=40, sets=2, points=256,
+                               threads=1, validate_every=1000, val_scenes=1, warmup_steps=5, lr=3e-3, quantile=tau,
+                               model={"width": 8, "view_features": 8, "hidden": 32, "frequencies": 2})
+        train_field(cfg, log=lambda *_: None)
+        model, _ = load_field_checkpoint(tmp_path / f"q{tau}" / "field-checkpoint.pt")
+        with torch.no_grad():
+            means[tau] = float(model(torch.from_numpy(data.images[:2]), points).mean())
+    assert means[0.2] < means[0.5] - 0.005, means
+    with pytest.raises(ValueError, match="quantile"):
+        train_field(FieldTrainConfig(data=str(out), out=str(tmp_path / "bad"), total_steps=1, quantile=1.0),
+                    log=lambda *_: None)
+
+
 def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     from viik.train_field import FieldTrainConfig, load_field_checkpoint, train_field
 

@@ -178,7 +178,7 @@ def cmd_field_data(args) -> int:
     spec = FieldDataSpec(scenes=args.scenes, builtin_image_sets=args.builtin_image_sets, image_sets=args.image_sets,
                          points=args.points, n_labels=args.labels, seed=args.seed, processes=args.processes)
     try:
-        manifest = generate_field_data(Path(args.out), spec)
+        manifest = generate_field_data(Path(args.out), spec, first_scene=args.first_scene)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
     print(json.dumps(manifest))
@@ -190,7 +190,7 @@ def cmd_field_train(args) -> int:
 
     cfg = FieldTrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
                            sets=args.sets, points=args.points, lr=args.lr, seed=args.seed, threads=args.threads,
-                           device=args.device, validate_every=args.validate_every,
+                           device=args.device, validate_every=args.validate_every, quantile=args.quantile,
                            model=json.loads(args.model) if args.model else {})
     try:
         train_field(cfg)
@@ -405,6 +405,17 @@ def cmd_solve(args) -> int:
     return 0   # the service answered; per-pose status (partial, unreachable) is in the table
 
 
+def _quantile(text: str) -> float:
+    """An argparse type: a quantile strictly between 0 and 1."""
+    try:
+        tau = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < tau < 1.0:
+        raise argparse.ArgumentTypeError(f"{tau} is outside (0, 1)")
+    return tau
+
+
 def _seed(text: str) -> int:
     """An argparse type: a seed, an integer 0 .. 2^63 - 1 (numpy's and the service's range)."""
     try:
@@ -568,6 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--labels", type=int, default=4000, help="FCL-labelled configurations per scene")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--processes", type=int, default=2)
+    p.add_argument("--first-scene", type=int, default=0,
+                   help="leave out the workcells before this one (a multiple of 20): shards identical to the "
+                        "whole dataset's, for a stage on workcells the earlier stages never saw")
     p.set_defaults(func=cmd_field_data)
     p = field.add_parser("train", help="train the scene field (resumes from OUT/field-checkpoint.pt)")
     p.add_argument("--data", required=True)
@@ -582,6 +596,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--validate-every", type=int, default=1000)
     p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"width": 32}\'')
+    p.add_argument("--quantile", type=_quantile, default=0.5,
+                   help="tau of the pinball loss: 0.5 the median distance (weighted L1); lower predicts a lower "
+                        "quantile, conservative where the images leave an obstacle's place uncertain")
     p.set_defaults(func=cmd_field_train)
     p = field.add_parser("validate", help="a field checkpoint's L1, IoU and sphere-score AUC on a dataset's "
                                           "validation workcells (its last --val-scenes)")

@@ -168,20 +168,31 @@ def _make_shard(args: tuple[dict, int, str]) -> str:
     return path.name
 
 
-def generate_field_data(out: Path, spec: FieldDataSpec, log=print) -> dict:
-    """Generate (or resume) the scene-field dataset into ``out``; returns the manifest."""
+def generate_field_data(out: Path, spec: FieldDataSpec, log=print, first_scene: int = 0) -> dict:
+    """Generate (or resume) the scene-field dataset into ``out``; returns the manifest.
+
+    ``first_scene`` (a multiple of ``spec.scenes_per_shard``) leaves out the shards before it:
+    a dataset of workcells ``first_scene .. spec.scenes - 1`` (and the built-ins), each shard
+    identical to the same shard of the whole dataset, for a stage that learns from workcells
+    the earlier stages never saw."""
+    if first_scene % spec.scenes_per_shard or not 0 <= first_scene < spec.scenes:
+        raise ValueError(f"first_scene {first_scene}: must be a multiple of {spec.scenes_per_shard} "
+                         f"in [0, {spec.scenes})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     header = asdict(spec)
     header.pop("processes")
+    if first_scene:
+        header["first_scene"] = first_scene
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         if old["spec"] != header:
             raise ValueError(f"{manifest_path}: exists with other settings; use a new directory to change them")
     manifest_path.write_text(json.dumps({"spec": header, "complete": False}, indent=1))
     n_shards = -(-_n_scenes(spec) // spec.scenes_per_shard)
-    todo = [k for k in range(n_shards) if not (out / f"shard-{k:04d}.npz").exists()]
+    first_shard = first_scene // spec.scenes_per_shard
+    todo = [k for k in range(first_shard, n_shards) if not (out / f"shard-{k:04d}.npz").exists()]
     started = time.time()
     log(f"{n_shards} shards, {len(todo)} to make, {spec.processes} processes")
     jobs = [(asdict(spec), k, str(out)) for k in todo]
@@ -192,7 +203,8 @@ def generate_field_data(out: Path, spec: FieldDataSpec, log=print) -> dict:
     else:
         for i, job in enumerate(jobs):
             log(f"{_make_shard(job)} ({i + 1}/{len(todo)}, {time.time() - started:.0f} s)")
-    manifest = {"spec": header, "complete": True, "shards": n_shards, "seconds_last_run": round(time.time() - started, 1)}
+    manifest = {"spec": header, "complete": True, "shards": n_shards - first_shard,
+                "seconds_last_run": round(time.time() - started, 1)}
     manifest_path.write_text(json.dumps(manifest, indent=1))
     return manifest
 

@@ -1,11 +1,18 @@
 """Training of the scene field by direct supervision, resumable and time-boxed.
 
 Each step draws ``sets`` image sets and ``points`` of each one's query points
-(:mod:`viik.field_data`) and minimises a weighted L1 error of the truncated distance,
+(:mod:`viik.field_data`) and minimises a weighted quantile (pinball) error of the truncated
+distance (Koenker & Bassett 1978),
 
-    L = mean_i w_i | d_hat(X_i) - clip(d(X_i), -T, T) |,   w_i = 1 + 3 [ |d(X_i)| < 0.1 m ]
+    L = mean_i w_i 2 rho_tau( clip(d(X_i), -T, T) - d_hat(X_i) ),   rho_tau(r) = r (tau - [r < 0]),
+    w_i = 1 + 3 [ |d(X_i)| < 0.1 m ]
 
-(the band where a link sphere's radius plus margin decides collision counts more), with
+(the band where a link sphere's radius plus margin decides collision counts more). At the
+default tau = 0.5 this is the weighted L1 error, and the field predicts the median distance
+given the images; at tau < 0.5 it predicts a lower quantile, so that where the images leave
+an obstacle's place uncertain (seen by one view only, or against a background of its own
+colour) the field says "near" rather than the median's "probably not here", while where they
+determine it the quantile and the median agree. With
 photometric jitter of every view (gain, offset) so that the lighting of a real cell does
 not have to match the renderer's. AdamW with warm-up and cosine decay over
 ``total_steps``; a checkpoint every few minutes and at the end, so a killed run resumes
@@ -31,7 +38,7 @@ from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
 from viik.schedule import warmup_cosine
 from viik.train import save_checkpoint
 
-__all__ = ["FieldTrainConfig", "train_field", "load_field_checkpoint", "workcell_seeds", "seed_ranges", "GRID_STEP"]
+__all__ = ["FieldTrainConfig", "train_field", "pinball", "load_field_checkpoint", "workcell_seeds", "seed_ranges", "GRID_STEP"]
 
 #: Grid spacing of the service's distance grid (metres).
 GRID_STEP = 0.05
@@ -56,6 +63,23 @@ class FieldTrainConfig:
     val_scenes: int = 40
     checkpoint_minutes: float = 3.0
     model: dict = field(default_factory=dict)
+    #: tau of the pinball loss (module docstring): 0.5 the median (weighted L1), lower is conservative.
+    quantile: float = 0.5
+
+
+def pinball(residual: torch.Tensor, tau: float) -> torch.Tensor:
+    """2 rho_tau(r) = 2 r (tau - [r < 0]) of residuals r = target - prediction (the module
+    docstring's loss, before weighting); |r| at tau = 0.5.
+
+    Example:
+        >>> [round(x, 6) for x in pinball(torch.tensor([0.02, -0.02]), 0.25).tolist()]
+        [0.01, 0.03]
+        >>> bool(torch.equal(pinball(torch.tensor([0.3, -0.1]), 0.5), torch.tensor([0.3, 0.1])))
+        True
+    """
+    if not 0.0 < tau < 1.0:
+        raise ValueError(f"quantile {tau}: must be in (0, 1)")
+    return 2 * residual * (tau - (residual < 0).to(residual.dtype))
 
 
 def _lr(step: int, cfg: FieldTrainConfig) -> float:
@@ -155,6 +179,8 @@ def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: in
 
 def train_field(cfg: FieldTrainConfig, log=print) -> dict:
     """Train (or resume) the scene field into ``cfg.out``; returns the final summary."""
+    if not 0.0 < cfg.quantile < 1.0:
+        raise ValueError(f"quantile {cfg.quantile}: must be in (0, 1)")
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -206,7 +232,7 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
         pred = model(images.to(cfg.device), pts.to(cfg.device))
         d = d.to(cfg.device)
         weight = 1 + 3 * (d.abs() < 0.1).float()
-        loss = (weight * (pred - d.clamp(-T, T)).abs()).mean()
+        loss = (weight * pinball(d.clamp(-T, T) - pred, cfg.quantile)).mean()
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
