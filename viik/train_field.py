@@ -66,6 +66,15 @@ class FieldTrainConfig:
     #: tau of the pinball loss (module docstring): 0.5 the median (weighted L1), lower is conservative.
     quantile: float = 0.5
 
+    def __post_init__(self) -> None:
+        # refused here, before a run loads its dataset, rather than at its first step
+        _check_quantile(self.quantile)
+
+
+def _check_quantile(tau: float) -> None:
+    if not 0.0 < tau < 1.0:
+        raise ValueError(f"quantile {tau}: must be in (0, 1)")
+
 
 def pinball(residual: torch.Tensor, tau: float) -> torch.Tensor:
     """2 rho_tau(r) = 2 r (tau - [r < 0]) of residuals r = target - prediction (the module
@@ -77,8 +86,7 @@ def pinball(residual: torch.Tensor, tau: float) -> torch.Tensor:
         >>> bool(torch.equal(pinball(torch.tensor([0.3, -0.1]), 0.5), torch.tensor([0.3, 0.1])))
         True
     """
-    if not 0.0 < tau < 1.0:
-        raise ValueError(f"quantile {tau}: must be in (0, 1)")
+    _check_quantile(tau)
     return 2 * residual * (tau - (residual < 0).to(residual.dtype))
 
 
@@ -179,8 +187,6 @@ def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: in
 
 def train_field(cfg: FieldTrainConfig, log=print) -> dict:
     """Train (or resume) the scene field into ``cfg.out``; returns the final summary."""
-    if not 0.0 < cfg.quantile < 1.0:
-        raise ValueError(f"quantile {cfg.quantile}: must be in (0, 1)")
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
