@@ -1,9 +1,12 @@
 """Export the two halves of VisionFlow to ONNX.
 
-* ``encoder.onnx``: images (S, V, 3, H, W) uint8 -> image_feature (S, F) and, for the
-  "field" pathway, distance_grid (S, X, Y, Z): the scene field evaluated on its grid
-  (:mod:`viik.scene_field`) and the flow's scene code computed from it. Runs once per
-  image set; the service caches both by a hash of the image bytes.
+* ``encoder.onnx``: for the "field" pathway, images (S, V, 3, H, W) uint8 at the field's
+  working resolution, intrinsics (S, V, 3, 3) at that resolution and T_camera_base
+  (S, V, 4, 4) (OpenGL axes, :mod:`viik.rig`), any number of views V -> image_feature
+  (S, F), distance_grid (S, X, Y, Z) (the scene field on its grid, :mod:`viik.scene_field`)
+  and view_count (S, X, Y, Z) (how many views see each node); the flow's scene code is
+  computed from the grid. Runs once per image set; the service caches the outputs by a hash
+  of the image bytes and the rig.
 * ``sampler.onnx``: image_feature (1, F), pose (B, 7) [x, y, z, qw, qx, qy, qz],
   z (B, 10), eps (B, L) -> configurations (B, 7) radians, self_collision_score (B,),
   env_collision_score (B,). The noise comes in as inputs so that the service owns the
@@ -50,17 +53,29 @@ class FieldEncoderGraph(nn.Module):
         super().__init__()
         self.field, self.model, self.spec = field, model, spec
 
-    def forward(self, images):
-        grid = self.field.grid(images, self.spec)
-        return self.model.image_feature(grid), grid
+    def forward(self, images, intrinsics, T_camera_base):
+        grid, count = self.field.grid(images, intrinsics, T_camera_base, self.spec)
+        return self.model.image_feature(grid), grid, count
 
 
 def _encoder_graph(model: VisionFlow, field, spec):
     if model.config.pathway == "field":
         if field is None or spec is None:
             raise ValueError("a 'field' model exports with its scene field and grid spec")
-        return FieldEncoderGraph(field.eval().cpu(), model, spec), ["image_feature", "distance_grid"]
+        return FieldEncoderGraph(field.eval().cpu(), model, spec), ["image_feature", "distance_grid", "view_count"]
     return model.encoder, ["image_feature"]
+
+
+def _encoder_inputs(model: VisionFlow, field, images: np.ndarray) -> tuple[torch.Tensor, ...]:
+    """The encoder's inputs for (S, V, 3, H, W) images: with a field, the default rig's calibration too."""
+    if field is None:
+        return (torch.from_numpy(images),)
+    from viik.rig import DEFAULT_RIG
+
+    K, T = DEFAULT_RIG.resampled(images.shape[-1], images.shape[-2]).arrays()
+    s = images.shape[0]
+    return (torch.from_numpy(images), torch.from_numpy(np.repeat(K[None], s, 0)),
+            torch.from_numpy(np.repeat(T[None], s, 0)))
 
 
 def _example_inputs(model: VisionFlow, batch: int = 3):
@@ -82,11 +97,15 @@ def export_model(model: VisionFlow, out_dir: Path, field=None, spec=None) -> dic
     model = model.eval().cpu()
     images, pose, z, eps = _example_inputs(model)
     encoder, outputs = _encoder_graph(model, field, spec)
+    inputs = _encoder_inputs(model, field, images.numpy())
+    names = ["images", "intrinsics", "T_camera_base"][:len(inputs)]
+    axes = {"images": {0: "sets", 1: "views"}, "intrinsics": {0: "sets", 1: "views"},
+            "T_camera_base": {0: "sets", 1: "views"}} if field is not None else {"images": {0: "sets"}}
     with torch.no_grad():
-        h = encoder(images)
+        h = encoder(*inputs)
         h = h[0] if isinstance(h, tuple) else h
-        torch.onnx.export(encoder, (images,), out_dir / ENCODER_FILE, input_names=["images"],
-                          output_names=outputs, dynamic_axes={"images": {0: "sets"}, **{o: {0: "sets"} for o in outputs}},
+        torch.onnx.export(encoder, inputs, out_dir / ENCODER_FILE, input_names=names, output_names=outputs,
+                          dynamic_axes={**{n: axes[n] for n in names}, **{o: {0: "sets"} for o in outputs}},
                           opset_version=OPSET, dynamo=False)
         torch.onnx.export(SamplerGraph(model), (h, pose, z, eps), out_dir / SAMPLER_FILE,
                           input_names=["image_feature", "pose", "z", "eps"],
@@ -118,13 +137,14 @@ def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 
     enc = ort.InferenceSession(str(Path(out_dir) / ENCODER_FILE), options, providers=["CPUExecutionProvider"])
     smp = ort.InferenceSession(str(Path(out_dir) / SAMPLER_FILE), options, providers=["CPUExecutionProvider"])
     encoder, _ = _encoder_graph(model, field, spec)
+    inputs = _encoder_inputs(model, field, images)
     with torch.no_grad():
-        enc_torch = encoder(torch.from_numpy(images))
+        enc_torch = encoder(*inputs)
         enc_torch = [t.numpy() for t in (enc_torch if isinstance(enc_torch, tuple) else (enc_torch,))]
         h_torch = enc_torch[0]
         ref = SamplerGraph(model)(torch.from_numpy(h_torch[:1]), torch.from_numpy(pose), torch.from_numpy(z),
                                   torch.from_numpy(eps))
-    enc_onnx = enc.run(None, {"images": images})
+    enc_onnx = enc.run(None, dict(zip(["images", "intrinsics", "T_camera_base"], (t.numpy() for t in inputs))))
     out = smp.run(None, {"image_feature": h_torch[:1], "pose": pose, "z": z, "eps": eps})
     return {
         "encoder_max_abs_diff": float(max(np.abs(o - t).max() for o, t in zip(enc_onnx, enc_torch))),

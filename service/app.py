@@ -177,6 +177,8 @@ async def _load_engine(app: FastAPI, settings: Settings) -> None:
             engine = await run_in_threadpool(
                 Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
                 settings.check_processes, settings.cache_bytes, settings.pin_check_workers)
+        if settings.rig is not None:
+            engine.use_default_rig(settings.rig)
         if not engine.ready:
             await run_in_threadpool(engine.warm_up)
         # Everything loaded so far (the model, onnxruntime, numba's compiled kernels, the

@@ -25,6 +25,7 @@ from starlette.requests import ClientDisconnect
 from viik.geometry import pose_matrices
 from viik.inference import Engine, ImageCode
 from viik.inference.check_pool import PreparedScene
+from viik.rig import CameraRig, RigError
 from viik.scenes import SCENE_CACHE_KEY_PREFIX, Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail
 from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
@@ -150,6 +151,8 @@ class SolveInput:
     seed_configuration: np.ndarray | None = None
     #: The image code itself, taken from the cache when the request named its images by image_key.
     code: ImageCode | None = None
+    #: The cameras of the images: the request's rig, else the server's default.
+    rig: CameraRig | None = None
 
 
 def _reject_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
@@ -227,16 +230,26 @@ async def _read_body(request: Request, limit: int, timeout_s: float) -> bytes:
     return body
 
 
-async def _decode(engine: Engine, decoder, payload) -> tuple[object, str, float]:
+def request_rig(options: SolveOptions, engine: Engine) -> CameraRig:
+    """The request's rig, checked (422 ``invalid_rig`` naming the field), else the engine's default."""
+    if options.rig is None:
+        return engine.rig
+    try:
+        return engine.accept_rig(options.rig)
+    except RigError as exc:
+        raise ServiceError(422, "invalid_rig", [(exc.field, exc.message)]) from None
+
+
+async def _decode(engine: Engine, decoder, payload, rig: CameraRig) -> tuple[object, str, float]:
     """(images or a thunk, cache key, seconds). On a cache hit the pixels are not decoded:
     the same bytes were decoded and validated when the feature was cached."""
     t0 = time.perf_counter()
     try:
-        key = cache_key(payload, engine.rig, base64_encoded=decoder is decode_base64_views)
+        key = cache_key(payload, rig, base64_encoded=decoder is decode_base64_views)
         if engine.has_feature(key):
             # Decoded only if the entry is evicted before the encoder looks it up.
-            return (lambda: decoder(payload, engine.rig)), key, time.perf_counter() - t0
-        images = await run_in_threadpool(decoder, payload, engine.rig)
+            return (lambda: decoder(payload, rig)), key, time.perf_counter() - t0
+        images = await run_in_threadpool(decoder, payload, rig)
     except ImageError as exc:
         raise ServiceError(422, "invalid_image", [(exc.field, exc.message)]) from None
     return images, key, time.perf_counter() - t0
@@ -264,7 +277,7 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
     if content_type.startswith("multipart/form-data"):
         await _read_body(request, limit, settings.body_timeout_s)  # the size limit on chunked uploads too
         async with gate.parsing():
-            options, images, key, seconds = await _parse_multipart(request, engine, settings)
+            options, images, key, seconds, rig = await _parse_multipart(request, engine, settings)
     else:
         if content_type and not content_type.startswith("application/json"):
             raise ServiceError(415, "unsupported_media_type",
@@ -279,8 +292,9 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
             else:
                 options = await run_in_threadpool(_parse_json_request, body)
             _budget(options, settings)
+            rig = request_rig(options, engine)
             if options.image_key is None:
-                images, key, seconds = await _decode(engine, decode_base64_views, options.images)
+                images, key, seconds = await _decode(engine, decode_base64_views, options.images, rig)
     code = None
     if options.image_key is not None:
         images, key, seconds, code = None, options.image_key, 0.0, _cached_code(engine, options.image_key)
@@ -295,7 +309,8 @@ async def _solve_input(request: Request, engine: Engine, settings: Settings, gat
             "which have no margin to set"))])
     deadline_ms = options.deadline_ms or settings.default_deadline_ms
     return SolveInput(options, images, key, seconds, scene, list(pose_matrices(options.poses)),
-                      request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine), code)
+                      request.state.started_monotonic + deadline_ms / 1000, _seed_configuration(options, engine), code,
+                      rig)
 
 
 def _cached_scene(engine: Engine, key: str) -> PreparedScene:
@@ -356,6 +371,7 @@ async def _parse_multipart(request: Request, engine: Engine, settings: Settings)
     except ValidationError as exc:
         raise ServiceError(422, "invalid_request", validation_detail(exc, ("request",))) from None
     _budget(options, settings)
+    rig = request_rig(options, engine)
     files = {}
     for name, value in form.multi_items():
         if name == "request":
@@ -365,9 +381,9 @@ async def _parse_multipart(request: Request, engine: Engine, settings: Settings)
         if files:
             raise ServiceError(422, "invalid_request", [("image_key", (
                 f"give either image parts or image_key, not both (parts: {', '.join(sorted(files))[:200]})"))])
-        return options, None, options.image_key, 0.0
-    images, key, seconds = await _decode(engine, decode_views, files)
-    return options, images, key, seconds
+        return options, None, options.image_key, 0.0, rig
+    images, key, seconds = await _decode(engine, decode_views, files, rig)
+    return options, images, key, seconds, rig
 
 
 def _parse_json_request(body: bytes) -> SolveRequest:

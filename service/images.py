@@ -1,9 +1,10 @@
 """Decoding and validation of the request's camera images.
 
-Images must be PNG or JPEG at exactly the rig's resolution: they are rejected, not
-resized, because the model was trained on the rig's pixels and a silently rescaled view
-would shift every pixel's viewing ray. The pixel count is checked from the header before
-any pixel is decoded, so a decompression bomb costs nothing.
+Images must be PNG or JPEG, rectified, each at exactly its view's size in the rig: a view
+of another size is rejected, because its calibration would not describe it (the engine
+resamples every view to the field's working resolution itself, with the intrinsics scaled
+to match). The pixel count is checked from the header before any pixel is decoded, so a
+decompression bomb costs nothing.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from PIL import Image, UnidentifiedImageError
 
 from viik.rig import CameraRig
 
-__all__ = ["ImageError", "decode_base64_views", "decode_views", "cache_key"]
+__all__ = ["ImageError", "decode_base64_views", "decode_views", "cache_key", "rig_digest"]
 
 MAX_PIXELS = 4096 * 4096
 #: Pillow modes whose conversion to RGB is exact: 8 bits per channel (or 1-bit).
@@ -44,10 +45,17 @@ def _check_names(names: list[str], rig: CameraRig, where: str) -> None:
             parts.append(f"missing views {missing}")
         if unknown:
             parts.append(f"unknown views {unknown}")
-        raise ImageError(where, f"{'; '.join(parts)}; the model's rig has views {expected}")
+        raise ImageError(where, f"{'; '.join(parts)}; the rig has views {expected}")
 
 
-def _decode_one(raw: bytes, field: str, rig: CameraRig) -> np.ndarray:
+def rig_digest(rig: CameraRig) -> bytes:
+    """sha256 of the rig's canonical JSON: the same images with another calibration are another image set."""
+    import json
+
+    return hashlib.sha256(json.dumps(rig.to_json(), sort_keys=True, separators=(",", ":")).encode()).digest()
+
+
+def _decode_one(raw: bytes, field: str, view) -> np.ndarray:
     try:
         with Image.open(io.BytesIO(raw)) as img:
             if img.format not in ("PNG", "JPEG"):
@@ -55,9 +63,9 @@ def _decode_one(raw: bytes, field: str, rig: CameraRig) -> np.ndarray:
             w, h = img.size
             if w * h > MAX_PIXELS:
                 raise ImageError(field, f"image is {w}x{h} pixels, over the limit of {MAX_PIXELS} pixels")
-            if (w, h) != (rig.width, rig.height):
-                raise ImageError(field, f"image is {w}x{h}; the model's rig needs {rig.width}x{rig.height} "
-                                        "(images are not resized)")
+            if (w, h) != (view.width, view.height):
+                raise ImageError(field, f"image is {w}x{h}; its view in the rig is {view.width}x{view.height} "
+                                        "(send the camera's rectified image at its calibrated size)")
             if img.mode not in _EIGHT_BIT_MODES:
                 # 16-bit or float pixels: convert("RGB") would clip them, not scale them.
                 raise ImageError(field, f"image mode {img.mode!r} is not 8 bits per channel; send 8-bit RGB "
@@ -84,6 +92,7 @@ def cache_key(payload: dict, rig: CameraRig, base64_encoded: bool) -> str:
     # The encoding is part of the key: base64 text sent as a multipart file part must not hit the
     # entry of the same text sent (and decoded) as JSON.
     digest = hashlib.sha256(b"base64\0" if base64_encoded else b"raw\0")
+    digest.update(rig_digest(rig))
     for name in rig.names:
         raw = payload[name]
         digest.update(name.encode() + b"\0")
@@ -92,10 +101,10 @@ def cache_key(payload: dict, rig: CameraRig, base64_encoded: bool) -> str:
     return digest.hexdigest()
 
 
-def decode_views(files: dict[str, bytes], rig: CameraRig) -> np.ndarray:
-    """Raw image bytes per view -> (V, 3, H, W) uint8 in rig order."""
+def decode_views(files: dict[str, bytes], rig: CameraRig) -> list[np.ndarray]:
+    """Raw image bytes per view -> (3, H_v, W_v) uint8 arrays in rig order."""
     _check_names(list(files), rig, "images")
-    return np.stack([_decode_one(files[name], f"images.{name}", rig).transpose(2, 0, 1) for name in rig.names])
+    return [_decode_one(files[v.name], f"images.{v.name}", v).transpose(2, 0, 1) for v in rig.views]
 
 
 def decode_base64_views(images: dict[str, str], rig: CameraRig) -> np.ndarray:

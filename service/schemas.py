@@ -23,7 +23,8 @@ TargetPose = Pose
 #: The per-result fields a request may leave out (``fields``); the others always come back.
 RESULT_FIELDS = ("self_collision_score", "env_collision_score", "env_collision_probability",
                  "flow_env_collision_score", "position_error_m", "angular_error_rad", "self_collision",
-                 "env_collision", "target_env_score", "best_env_score", "distance_to_seed", "proposal")
+                 "env_collision", "target_env_score", "best_env_score", "distance_to_seed", "proposal",
+                 "unobserved_fraction")
 ALWAYS_RETURNED = ("configurations", "valid", "status", "requested", "found")
 ResultField = Literal[RESULT_FIELDS]
 
@@ -74,6 +75,17 @@ class SolveOptions(BaseModel):
                     "(default: all). A planner that wants the goals alone sends []: the response is a third the size "
                     "and, in map mode, the closed-form goals are not scored (env_collision_score or "
                     "env_collision_probability asks for the scores)")
+    rig: dict | None = Field(
+        None, description="the cameras the images come from, in the model card's rig format: {\"views\": [{\"name\", "
+                          "\"width\", \"height\", \"intrinsics\" (3x3, pixels), \"extrinsics_T_base_camera\" "
+                          "(4x4, metres), \"frame\": \"opengl\" | \"opencv\"}]}; 1 to 6 views, 64 to 1920 pixels "
+                          "a side. Images must be rectified (undistorted). Default: the server's rig (viik serve "
+                          "--rig, VIIK_RIG), else the model's (GET /v1/model's rig; its scene_field.rig_envelope says "
+                          "which rigs the model was trained for)")
+    unobserved: Literal["occupied", "free"] = Field(
+        "occupied", description="how the image prediction treats space that fewer than two views see: as an "
+                                "obstacle (default: a goal through it is predicted colliding) or as the field "
+                                "predicts it. unobserved_fraction says how much of each goal's arm is there")
     image_key: str | None = Field(
         None, pattern=r"^[0-9a-f]{64}$",
         description="instead of the images: the image_key of an earlier response of this server, whose images it "
@@ -109,7 +121,8 @@ class SolveOptions(BaseModel):
 
 class SolveRequest(SolveOptions):
     images: dict[str, str] | None = Field(
-        None, description="view name -> base64 PNG or JPEG, one per view of the model's rig (or image_key)")
+        None, description="view name -> base64 PNG or JPEG, one per view of the rig, each at its view's width and "
+                          "height (or image_key)")
 
     @model_validator(mode="after")
     def _images_or_key(self) -> SolveRequest:
@@ -148,6 +161,9 @@ class PoseResult(BaseModel):
                           "target_env_score). On a short result a positive value is how much lower env_margin_m "
                           "would have to be for the best candidate to be predicted free (its exact self-collision "
                           "still decides). null in the other modes")
+    unobserved_fraction: list[float] | None = Field(
+        None, description="share of each configuration's link spheres (those scored against the environment) whose "
+                          "centre lies in space fewer than two views see; null for a model without a scene field")
     valid: list[bool] = Field(
         description="per configuration: within 1 mm / 0.5 deg of the target, exactly free of self-collision and, "
                     "where checked (a scene and verify), of the environment")

@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="VIIK_", protected_namespaces=(), extra="forbid")
 
     model_dir: Path = Field(DEFAULT_MODEL_DIR, description="directory with model.json and the ONNX files")
+    rig: Path | None = Field(None, description="a rig file (JSON, the model card's rig format; `viik rig` makes "
+                                               "one): the cameras of requests that send no rig (default: the "
+                                               "model's)")
     threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads")
     cache_size: int = Field(64, ge=0, le=100_000, description="image-code cache entries (LRU)")
     cache_bytes: int = Field(256 * 1024 * 1024, ge=0, description="image-code cache: most bytes it may hold")

@@ -20,11 +20,10 @@ TINY_FIELD = {"width": 8, "view_features": 8, "hidden": 16, "frequencies": 2}
 
 
 def tiny_field(seed: int = 0):
-    from viik.render import DEFAULT_RIG
     from viik.scene_field import SceneField, SceneFieldConfig
 
     torch.manual_seed(seed)
-    return SceneField(DEFAULT_RIG, SceneFieldConfig(**TINY_FIELD))
+    return SceneField(SceneFieldConfig(**TINY_FIELD))
 
 
 def tiny_model(seed: int = 0, **overrides):

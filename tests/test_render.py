@@ -35,14 +35,54 @@ def test_robot_configuration_and_jitter_change_the_image():
 def test_rig_json_round_trip_and_intrinsics():
     rig = CameraRig.from_json(DEFAULT_RIG.to_json())
     assert rig == DEFAULT_RIG
-    K = DEFAULT_RIG.views[0].intrinsics(128, 128)
+    K = DEFAULT_RIG.views[0].intrinsics
     assert K[0, 2] == 64 and K[1, 2] == 64 and np.isclose(K[0, 0], 64 / np.tan(np.radians(30)))
-    T = DEFAULT_RIG.views[0].extrinsics()
+    T = DEFAULT_RIG.views[0].extrinsics
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
     # The camera looks along its -z axis at the target.
     look = -T[:3, 2]
-    to_target = np.subtract(DEFAULT_RIG.views[0].target, DEFAULT_RIG.views[0].position)
+    to_target = np.subtract((0.3, 0.0, 0.3), DEFAULT_RIG.views[0].position)
     np.testing.assert_allclose(look, to_target / np.linalg.norm(to_target), atol=1e-12)
+
+
+def _blob_centre(image: np.ndarray) -> np.ndarray:
+    red = (image[..., 0] > 150) & (image[..., 1] < 80) & (image[..., 2] < 80)
+    ys, xs = np.nonzero(red)
+    return np.array([xs.mean() + 0.5, ys.mean() + 0.5])
+
+
+def test_any_intrinsics_render_where_the_rig_projects():
+    """Off-centre principal points, fx != fy and another size: a small red ball is drawn at the
+    pixel the calibration projects it to (within a pixel; the lit side biases the centroid)."""
+    from viik.rig import CameraView, look_at
+    from viik.scenes import Scene, Sphere
+
+    base = look_at("c", (1.5, 0.3, 0.8), (0.3, 0.0, 0.3), width=200, height=150, fovy_deg=55)
+    for dx, dy, sx in [(23, -11, 1.1), (-15, 20, 0.9)]:
+        K = base.intrinsics.copy()
+        K[0, 2] += dx
+        K[1, 2] += dy
+        K[0, 0] *= sx
+        view = CameraView("c", 200, 150, K, base.extrinsics)
+        for point in ([0.5, -0.2, 0.6], [0.2, 0.3, 0.2]):
+            scene = Scene(obstacles=[Sphere(position=point, radius=0.015, color=[1, 0, 0])])
+            image = SceneRenderer(scene, CameraRig((view,))).render(Q)["c"]
+            assert image.shape == (150, 200, 3)
+            np.testing.assert_allclose(_blob_centre(image), view.project(np.array([point]))[0][0], atol=1.0)
+
+
+def test_textures_change_the_pixels_not_the_geometry():
+    from viik.scenes import Scene
+    from viik.sdf import scene_distance
+
+    plain = {"type": "box", "size": [0.4, 0.4, 0.4], "position": [0.5, 0.0, 0.2], "color": [0.8, 0.2, 0.2]}
+    textured = {**plain, "texture": {"builtin": "checker", "color2": [0.1, 0.1, 0.9], "repeat": 10}}
+    a = SceneRenderer(Scene(obstacles=[plain])).render(Q)["front"]
+    b = SceneRenderer(Scene(obstacles=[textured])).render(Q)["front"]
+    assert (a != b).any(axis=-1).mean() > 0.02
+    points = np.random.default_rng(0).uniform(-1, 1, (100, 3))
+    assert np.array_equal(scene_distance(Scene(obstacles=[plain]), points),
+                          scene_distance(Scene(obstacles=[textured]), points))
 
 
 def test_flat_tiny_and_degenerate_meshes_render():

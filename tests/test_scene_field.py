@@ -18,20 +18,62 @@ from viik.sdf import scene_distance
 FOLDED = np.array([0.0, -1.5, 0.0, -2.9, 0.0, 1.5, 0.8])
 
 
+def _rig_tensors(rig=DEFAULT_RIG):
+    K, T = rig.arrays()
+    return torch.from_numpy(K)[None], torch.from_numpy(T)[None]
+
+
 def test_projection_lands_on_the_rendered_object():
     """A red ball rendered by MuJoCo is where the field's camera model projects its centre."""
     centre = [0.5, 0.3, 0.4]
     scene = Scene(obstacles=[{"type": "sphere", "radius": 0.05, "position": centre, "color": [1, 0, 0]}])
     views = render_views(scene, FOLDED)
-    uv, inside, depth = SceneField(DEFAULT_RIG)._project(torch.tensor([[centre]], dtype=torch.float32))
+    K, T = _rig_tensors()
+    uv, inside, depth, ray = SceneField()._project(K, T, torch.tensor([[centre]], dtype=torch.float32), (128, 128))
     for k, name in enumerate(DEFAULT_RIG.names):
         red = (views[name][..., 0] > 150) & (views[name][..., 1] < 80)
         ys, xs = np.nonzero(red)
         pixel = (uv[0, k, 0].numpy() + 1) / 2 * 128
         assert inside[0, k, 0] == 1 and len(xs) > 5
         assert abs(pixel[0] - (xs.mean() + 0.5)) < 1.5 and abs(pixel[1] - (ys.mean() + 0.5)) < 1.5, name
-    behind = SceneField(DEFAULT_RIG)._project(torch.tensor([[[3.0, 0.0, 1.0]]]))[1]   # behind the front camera
+        # the ray runs from the camera to the point, in the base frame
+        direction = np.subtract(centre, DEFAULT_RIG.views[k].position)
+        np.testing.assert_allclose(ray[0, k, 0].numpy(), direction / np.linalg.norm(direction), atol=1e-5)
+    behind = SceneField()._project(K, T, torch.tensor([[[3.0, 0.0, 1.0]]]), (128, 128))[1]   # behind the front camera
     assert behind[0, 0, 0] == 0
+
+
+def test_the_field_ignores_view_order_and_padding():
+    """Pooling over views: the same views in another order, or with padded views masked off,
+    give the same distances; a view that sees nothing of a point does not count it."""
+    torch.manual_seed(0)
+    field = tiny_field()
+    images = torch.randint(0, 256, (1, 4, 3, 128, 128), dtype=torch.uint8)
+    K, T = _rig_tensors()
+    points = torch.rand(1, 64, 3) - torch.tensor([0.2, 0.5, 0.0])
+    with torch.no_grad():
+        d, n = field(images, K, T, points)
+        order = torch.tensor([2, 0, 3, 1])
+        d2, n2 = field(images[:, order], K[:, order], T[:, order], points)
+        padded = torch.cat([images, torch.zeros_like(images[:, :2])], 1)
+        K6, T6 = torch.cat([K, K[:, :2]], 1), torch.cat([T, T[:, :2]], 1)
+        d3, n3 = field(padded, K6, T6, points, torch.tensor([[1, 1, 1, 1, 0, 0]], dtype=torch.float32))
+    torch.testing.assert_close(d, d2, atol=1e-5, rtol=0)
+    torch.testing.assert_close(d, d3, atol=1e-5, rtol=0)
+    assert torch.equal(n, n2) and torch.equal(n, n3) and n.max() <= 4
+
+
+def test_given_calibration_has_the_asked_size():
+    from viik.train_field import given_calibration
+
+    T = np.stack([v.extrinsics for v in DEFAULT_RIG.views])
+    rng = np.random.default_rng(0)
+    moved = np.linalg.inv(given_calibration(np.repeat(T[None], 200, 0), rng, 0.02, 1.0).astype(np.float64))
+    shift = np.linalg.norm(moved[..., :3, 3] - T[None, :, :3, 3], axis=-1)
+    cos = (np.einsum("svij,vij->sv", moved[..., :3, :3], T[:, :3, :3]) - 1) / 2
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    assert shift.max() <= 0.02 + 1e-5 and shift.mean() == pytest.approx(0.01, abs=0.002)
+    assert angle.max() <= 1.0 + 1e-3 and angle.mean() == pytest.approx(0.5, abs=0.1)
 
 
 def test_query_points_mix_where_the_service_asks():
@@ -55,7 +97,12 @@ def field_data(tmp_path_factory):
 def test_field_data_is_deterministic_and_resumes(field_data, tmp_path):
     out, spec = field_data
     data = load_field_data(out)
-    assert data.images.shape == (6, 4, 3, 128, 128) and data.points.shape == (6, 512, 3)
+    assert data.images.shape == (6, 6, 3, 128, 128) and data.points.shape == (6, 512, 3)
+    assert ((data.n_views >= 2) & (data.n_views <= 6)).all()
+    for i, n in enumerate(data.n_views):   # views past n_views are padding
+        assert not data.images[i, n:].any() and data.images[i, :n].reshape(n, -1).any(axis=1).all()
+        for K in data.intrinsics[i, :n]:   # every view at the working resolution, centre in the image
+            assert 0 < K[0, 2] < 128 and 0 < K[1, 2] < 128
     assert len(data.scenes) == 3 and data.q.shape == (900, 7) and set(data.image_scene) == {0, 1, 2}
     scene = Scene.model_validate_json(data.scenes[1])
     exact = scene_distance(scene, data.points[2].astype(np.float64))
@@ -103,8 +150,10 @@ def test_a_lower_quantile_predicts_nearer_obstacles(field_data, tmp_path):
                                model={"width": 8, "view_features": 8, "hidden": 32, "frequencies": 2})
         train_field(cfg, log=lambda *_: None)
         model, _ = load_field_checkpoint(tmp_path / f"q{tau}" / "field-checkpoint.pt")
+        from viik.train_field import true_rig
+
         with torch.no_grad():
-            means[tau] = float(model(torch.from_numpy(data.images[:2]), points).mean())
+            means[tau] = float(np.mean([model(*true_rig(data, i), points[i:i + 1])[0].mean() for i in range(2)]))
     assert means[0.2] < means[0.5] - 0.005, means
     with pytest.raises(ValueError, match="quantile"):
         train_field(FieldTrainConfig(data=str(out), out=str(tmp_path / "bad"), total_steps=1, quantile=1.0),
@@ -179,7 +228,7 @@ def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):
     torch.save({"model": old.state_dict(), "model_config": old.config.to_dict(), "step": 5, "wall_seconds": 1.0,
                 "rig": DEFAULT_RIG.to_json()}, tmp_path / "flow.pt")
     field = tiny_field()
-    torch.save({"model": field.state_dict(), "model_config": field.config.to_dict(), "rig": field.rig_json,
+    torch.save({"model": field.state_dict(), "model_config": field.config.to_dict(),
                 "step": 0, "wall_seconds": 0.0, "history": []}, tmp_path / "field.pt")
     new, _ = _warm_start(tmp_path / "flow.pt")
     x, pose = torch.randn(16, 10), torch.tensor([[0.4, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]]).repeat(16, 1)

@@ -105,14 +105,50 @@ def _scene_arg(name: str):
         raise SystemExit(str(exc)) from None
 
 
+def _rig_arg(path: str | None):
+    """The rig of ``--rig FILE``, or the default rig."""
+    from viik.rig import DEFAULT_RIG, CameraRig
+
+    return DEFAULT_RIG if path is None else CameraRig.from_json(_rig_file(path))
+
+
+def cmd_rig(args) -> int:
+    """Add (or replace) one camera in a rig file from a ROS camera_info YAML and the camera's pose."""
+    import yaml
+
+    from viik.geometry import pose_matrix
+    from viik.rig import CameraRig, RigError, rig_from_camera_info
+
+    out = Path(args.out)
+    try:
+        info = yaml.safe_load(Path(args.camera_info).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise SystemExit(f"error: --camera-info {args.camera_info}: {exc}") from None
+    x, y, z, a, b, c, d = args.pose
+    w, qx, qy, qz = (d, a, b, c) if args.xyzw else (a, b, c, d)
+    T = pose_matrix((x, y, z), (w, qx, qy, qz))
+    views = json.loads(out.read_text())["views"] if out.exists() else []
+    try:
+        view = rig_from_camera_info(info if isinstance(info, dict) else {}, T, args.name, args.frame)
+        views = [v for v in views if v.get("name") != args.name] + [view.to_json()]
+        rig = CameraRig.from_json({"views": views})
+    except RigError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    out.write_text(json.dumps(rig.to_json(), indent=1) + "\n")
+    print(f"wrote {out}: views {', '.join(rig.names)} ({view.width}x{view.height}, fovy {view.fovy_deg:.1f} deg)")
+    return 0
+
+
 def cmd_scenes_show(args) -> int:
     from PIL import Image
 
     from viik.render import contact_sheet, render_views
 
     scene = _scene_arg(args.scene)
-    views = render_views(scene, _parse_config(args.config, scene), seed=args.seed)
-    sheet = contact_sheet(views)
+    rig = _rig_arg(args.rig)
+    views = render_views(scene, _parse_config(args.config, scene), rig, seed=args.seed)
+    height = max(v.shape[0] for v in views.values())
+    sheet = contact_sheet({k: np.pad(v, ((0, height - v.shape[0]), (0, 0), (0, 0))) for k, v in views.items()})
     if args.scale != 1:
         sheet = np.asarray(Image.fromarray(sheet).resize((sheet.shape[1] * args.scale, sheet.shape[0] * args.scale),
                                                          Image.NEAREST))
@@ -124,19 +160,20 @@ def cmd_scenes_show(args) -> int:
 def cmd_scenes_render(args) -> int:
     from PIL import Image
 
-    from viik.render import DEFAULT_RIG, render_views
+    from viik.render import render_views
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene = _scene_arg(args.scene)
+    rig = _rig_arg(args.rig)
     q = _parse_config(args.config, scene)
-    views = render_views(scene, q, seed=args.seed)
+    views = render_views(scene, q, rig, seed=args.seed)
     files = {}
     for name, image in views.items():
         Image.fromarray(image).save(out / f"{name}.png")
         files[name] = f"{name}.png"
     meta = {"scene": args.scene, "seed": args.seed, "robot_configuration": q.tolist(), "views": files,
-            "rig": DEFAULT_RIG.to_json()}
+            "rig": rig.to_json()}
     (out / "views.json").write_text(json.dumps(meta, indent=1))
     print(f"wrote {len(files)} views and views.json to {out}")
     return 0
@@ -247,6 +284,15 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_evaluate_rigs(args) -> int:
+    from viik.rig_evaluation import evaluate_rigs, markdown_table
+
+    result = evaluate_rigs(Path(args.model), Path(args.out), args.scenes, args.targets, args.samples, args.seed,
+                           threads=args.threads)
+    print(markdown_table(result))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from viik.evaluate import EvaluationError, evaluate_model
 
@@ -298,6 +344,28 @@ def _read_views(folder: Path) -> dict[str, bytes]:
     return {name: f.read_bytes() for name, f in files.items()}
 
 
+def _rig_file(path: str) -> dict:
+    """A rig file's JSON, checked here so that a bad file fails before any request."""
+    from viik.rig import CameraRig, RigError
+
+    try:
+        data = json.loads(Path(path).read_text())
+        CameraRig.from_json(data)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"error: --rig {path}: {exc}") from None
+    except RigError as exc:
+        raise SystemExit(f"error: --rig {path}: {exc}") from None
+    return data
+
+
+def _rendered_rig(folder: Path) -> dict | None:
+    """The rig a `viik scenes render` folder's views.json names (the cameras of its images)."""
+    meta = folder / "views.json"
+    if not meta.is_file():
+        return None
+    return json.loads(meta.read_text()).get("rig")
+
+
 def _solve_body(args) -> dict:
     import base64
 
@@ -315,6 +383,9 @@ def _solve_body(args) -> dict:
             body["scene"] = json.loads(scene_file.read_text())
         else:
             body["scene_id"] = args.scene
+    rig = _rig_file(args.rig) if args.rig else _rendered_rig(Path(args.images))
+    if rig is not None:
+        body["rig"] = rig
     optional = {"seed": args.seed, "seed_configuration": args.seed_configuration,
                 "joint_limit_margin": args.joint_limit_margin, "env_margin_m": args.env_margin_m}
     body.update({k: v for k, v in optional.items() if v is not None})
@@ -538,6 +609,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=_seed, default=0, help="seed of the lighting and colour jitter")
         p.add_argument("--config", help="robot configuration: 7 joint angles in radians (default: the ready pose, "
                                         "or the nearest collision-free state where it collides)")
+        p.add_argument("--rig", default=None, help="a rig file (`viik rig` makes one from ROS camera_info): render "
+                                                   "what those cameras would see (default: the model's rig)")
         if name == "show":
             p.add_argument("--scale", type=int, default=1, help="enlarge the sheet this many times")
         p.set_defaults(func=func)
@@ -649,6 +722,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-card", action="store_true", help="store the summary in the model's model.json")
     p.set_defaults(func=cmd_evaluate)
 
+    p = sub.add_parser("evaluate-rigs", help="image-only goals under random rigs, calibration error, colour response "
+                                             "and mesh obstacles, judged with FCL (viik.rig_evaluation)")
+    p.add_argument("--model", required=True, help="model directory (model.json + ONNX)")
+    p.add_argument("--out", required=True, help="directory for rigs.json and rigs.md")
+    p.add_argument("--scenes", type=int, default=12, help="held-out workcells per condition")
+    p.add_argument("--targets", type=int, default=8, help="free target poses per workcell")
+    p.add_argument("--samples", type=int, default=200, help="goals asked for per target")
+    p.add_argument("--seed", type=_seed, default=2026)
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_evaluate_rigs)
+
     p = sub.add_parser("calibrate", help="choose the env score's safety margin on the calibration workcells")
     p.add_argument("--model", required=True, help="model directory (model.json + ONNX)")
     p.add_argument("--poses", type=int, default=10, help="targets per calibration workcell")
@@ -712,7 +796,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the response")
     p.add_argument("--api-key", default=None, help="bearer key [default: $VIIK_API_KEY]")
     p.add_argument("--out", default=None, help="write the whole response here as JSON")
+    p.add_argument("--rig", default=None, help="rig file of the cameras (default: the views.json of --images where "
+                                               "it names one, else the server's rig)")
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("rig", help="add a camera to a rig file from a ROS camera_info YAML and its pose",
+                       description="Adds (or replaces, by name) one view in the rig file --out, creating it: the "
+                                   "rectified camera of a ROS camera_info YAML (its projection matrix P, else K) "
+                                   "and the camera's pose in the robot base frame. Images sent with the rig must be "
+                                   "rectified, at camera_info's width and height.")
+    p.add_argument("--out", required=True, help="the rig file (JSON) to write or extend")
+    p.add_argument("--name", required=True, help="the view's name (the image of this camera is sent under it)")
+    p.add_argument("--camera-info", required=True, help="ROS camera_info YAML (camera_calibration's output)")
+    p.add_argument("--pose", type=float, nargs=7, required=True, metavar=("X", "Y", "Z", "QW", "QX", "QY", "QZ"),
+                   help="T_base_camera: the camera's position (m) and orientation (w, x, y, z) in the base frame")
+    p.add_argument("--xyzw", action="store_true", help="read the --pose quaternion as (x, y, z, w), ROS order")
+    p.add_argument("--frame", choices=["opencv", "opengl"], default="opencv",
+                   help="axes of the camera frame in --pose: opencv (x right, y down, z forward: ROS optical "
+                        "frames) or opengl (x right, y up, looking along -z)")
+    p.set_defaults(func=cmd_rig)
     for p in _every_parser(parser):
         p.formatter_class = _Help
         for action in p._actions:

@@ -17,8 +17,15 @@ A shard's content is fixed by (seed, shard index), so generation resumes by skip
 finished shards and two runs give identical files. Shards are written by a pool of
 worker processes (one renderer and one collision checker each).
 
-Layout: ``<out>/manifest.json`` and ``<out>/shard-<k>.npz`` with ``images`` (S*K, V, 3,
-H, W) uint8, ``points`` (S*K, P, 3) float16, ``distance`` (S*K, P) float16, ``image_scene``
+Each image set comes from its own rig: the default rig (camera and light jittered) or a
+random rig of :data:`viik.rig.ENVELOPE` whose cameras have a clear line of sight to the
+workspace, rendered at the rig's resolutions, degraded (:func:`viik.photometric.degrade`)
+and resampled to the field's working resolution with the intrinsics scaled to match.
+
+Layout: ``<out>/manifest.json`` and ``<out>/shard-<k>.npz`` with ``images`` (S*K, 6, 3,
+H, W) uint8 (views past ``n_views`` are zero), ``intrinsics`` (S*K, 6, 3, 3) at the working
+resolution, ``extrinsics`` (S*K, 6, 4, 4) the true ``T_base_camera`` (OpenGL axes),
+``n_views`` (S*K,), ``points`` (S*K, P, 3) float16, ``distance`` (S*K, P) float16, ``image_scene``
 (S*K,), ``robot_q`` (S*K, 7), ``q`` (S*n, 7) float32, ``pose`` (S*n, 7) float32, ``self``
 and ``env`` (S*n,) bool, ``label_scene`` (S*n,), and ``scenes`` (S,) their JSON.
 """
@@ -35,7 +42,7 @@ import numpy as np
 
 from viik.files import atomic_write
 
-__all__ = ["FieldDataSpec", "FIELD_BOX", "CALIBRATION_SEEDS", "generate_field_data", "load_field_data", "FieldData",
+__all__ = ["FieldDataSpec", "FIELD_BOX", "MAX_VIEWS", "CALIBRATION_SEEDS", "generate_field_data", "load_field_data", "FieldData",
            "sample_query_points"]
 
 #: The axis-aligned box (base frame, metres) the scene field covers: every link sphere of
@@ -60,7 +67,15 @@ class FieldDataSpec:
     scenes_per_shard: int = 20
     seed: int = 0
     processes: int = 2
+    #: share of image sets from the default rig (jittered); the rest from random rigs of the envelope
+    default_rig_fraction: float = 0.25
+    #: probabilities of 2, 3, 4, 5 and 6 views in a random rig: favours the usual 3-5
+    view_weights: tuple[float, ...] = (0.15, 0.2, 0.3, 0.25, 0.1)
+    image_size: int = 128              # the field's working resolution
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.view_weights = tuple(self.view_weights)
 
 
 def sample_query_points(scene, rng: np.random.Generator, n: int, robot_q: np.ndarray | None = None) -> np.ndarray:
@@ -74,7 +89,7 @@ def sample_query_points(scene, rng: np.random.Generator, n: int, robot_q: np.nda
     n_drawn = n // 12 if robot_q is not None else 0
     n_links = n - n_uniform - n_surface - n_drawn
     uniform = rng.uniform(lo, hi, (n_uniform, 3))
-    candidates = rng.uniform(lo, hi, (40 * n_surface, 3))
+    candidates = rng.uniform(lo, hi, (16 * n_surface, 3))
     near = candidates[np.abs(scene_distance(scene, candidates)) < 0.06]
     if len(near) < n_surface:
         near = np.concatenate([near, rng.uniform(lo, hi, (n_surface - len(near), 3))])
@@ -123,6 +138,41 @@ def _n_scenes(spec: FieldDataSpec) -> int:
     return spec.scenes + (10 if spec.builtin_image_sets > 0 else 0)
 
 
+#: Views a shard stores per image set (fewer are padded).
+MAX_VIEWS = 6
+
+
+def _clear_line_of_sight(scene, view, centre: np.ndarray) -> bool:
+    """No obstacle between the camera and the last 0.7 m before the workspace centre, and the
+    camera outside every obstacle: a real camera is not mounted behind a wall."""
+    from viik.sdf import scene_distance
+
+    position = view.extrinsics[:3, 3]
+    length = float(np.linalg.norm(centre - position))
+    if length <= 0.7:
+        return True
+    t = np.linspace(0, (length - 0.7) / length, 24)[:, None]
+    return bool((scene_distance(scene, position + t * (centre - position)) > 0.02).all())
+
+
+def _training_rig(scene, spec: FieldDataSpec, rng: np.random.Generator):
+    """(rig, augmentation) of one image set (module docstring)."""
+    from viik.render import TRAINING_AUGMENTATION, Augmentation
+    from viik.rig import DEFAULT_RIG, WORKSPACE_CENTRE, CameraRig, sample_rig
+
+    if rng.random() < spec.default_rig_fraction:
+        return DEFAULT_RIG, TRAINING_AUGMENTATION
+    n = 2 + int(rng.choice(len(spec.view_weights), p=np.asarray(spec.view_weights) / sum(spec.view_weights)))
+    views = []
+    for i in range(n):
+        for _ in range(12):
+            view = sample_rig(rng, n).views[i]
+            if _clear_line_of_sight(scene, view, WORKSPACE_CENTRE):
+                break
+        views.append(view)
+    return CameraRig(tuple(views)), Augmentation(light=0.3)
+
+
 def _make_shard(args: tuple[dict, int, str]) -> str:
     spec_dict, k, out = args
     import torch
@@ -130,7 +180,8 @@ def _make_shard(args: tuple[dict, int, str]) -> str:
     torch.set_num_threads(1)
     from viik.collision import CollisionChecker
     from viik.dataset import tcp_poses
-    from viik.render import DEFAULT_RIG, TRAINING_AUGMENTATION, SceneRenderer, stack_views
+    from viik.photometric import degrade, resample
+    from viik.render import SceneRenderer
     from viik.robot import sample_configurations
     from viik.sdf import scene_distance
 
@@ -139,22 +190,35 @@ def _make_shard(args: tuple[dict, int, str]) -> str:
     if path.exists():
         return path.name
     rng = np.random.default_rng([spec.seed, k])
-    arrays: dict[str, list] = {key: [] for key in ("images", "points", "distance", "image_scene", "robot_q", "q",
-                                                   "pose", "self", "env", "label_scene")}
+    size = spec.image_size
+    arrays: dict[str, list] = {key: [] for key in ("images", "intrinsics", "extrinsics", "n_views", "points",
+                                                   "distance", "image_scene", "robot_q", "q", "pose", "self", "env",
+                                                   "label_scene")}
     scenes_json = []
     for local, (scene, image_sets) in enumerate(_scenes_of_shard(spec, k)):
         scenes_json.append(scene.model_dump_json())
-        renderer = SceneRenderer(scene, DEFAULT_RIG)
         for _ in range(image_sets):
+            rig, augmentation = _training_rig(scene, spec, rng)
+            renderer = SceneRenderer(scene, rig)
             robot_q = _free_robot_pose(scene, rng)
-            views = renderer.render(robot_q, TRAINING_AUGMENTATION, int(rng.integers(2**31)))
+            views = renderer.render(robot_q, augmentation, int(rng.integers(2**31)))
+            renderer.close()
+            images = np.zeros((MAX_VIEWS, 3, size, size), np.uint8)
+            K = np.tile(np.eye(3, dtype=np.float32), (MAX_VIEWS, 1, 1))
+            T = np.tile(np.eye(4, dtype=np.float32), (MAX_VIEWS, 1, 1))
+            for j, view in enumerate(rig.views):
+                images[j] = resample(degrade(views[view.name], rng), size, size).transpose(2, 0, 1)
+                K[j] = view.resampled(size, size).intrinsics
+                T[j] = view.extrinsics
             points = sample_query_points(scene, rng, spec.points, robot_q)
-            arrays["images"].append(stack_views(views, DEFAULT_RIG))
+            arrays["images"].append(images)
+            arrays["intrinsics"].append(K)
+            arrays["extrinsics"].append(T)
+            arrays["n_views"].append(len(rig.views))
             arrays["points"].append(points.astype(np.float16))
             arrays["distance"].append(np.clip(scene_distance(scene, points), -0.5, 0.5).astype(np.float16))
             arrays["image_scene"].append(local)
             arrays["robot_q"].append(robot_q.astype(np.float32))
-        renderer.close()
         q = sample_configurations(spec.n_labels, rng)
         labels = CollisionChecker(scene).check(q)
         arrays["q"].append(q.astype(np.float32))
@@ -162,8 +226,9 @@ def _make_shard(args: tuple[dict, int, str]) -> str:
         arrays["self"].append(labels.self_collision)
         arrays["env"].append(labels.env_collision)
         arrays["label_scene"].append(np.full(spec.n_labels, local, np.int32))
-    stacked = {key: (np.stack(v) if key in ("images", "points", "distance", "robot_q") else
-                     np.asarray(v) if key == "image_scene" else np.concatenate(v)) for key, v in arrays.items()}
+    per_set = ("images", "intrinsics", "extrinsics", "points", "distance", "robot_q")
+    stacked = {key: (np.stack(v) if key in per_set else np.asarray(v) if key in ("image_scene", "n_views") else
+                     np.concatenate(v)) for key, v in arrays.items()}
     atomic_write(path, lambda tmp: np.savez(tmp, scenes=np.array(scenes_json), **stacked), suffix=".tmp.npz")
     return path.name
 
@@ -181,7 +246,7 @@ def generate_field_data(out: Path, spec: FieldDataSpec, log=print, first_scene: 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
-    header = asdict(spec)
+    header = json.loads(json.dumps(asdict(spec)))     # tuples as the manifest stores them: lists
     header.pop("processes")
     if first_scene:
         header["first_scene"] = first_scene
@@ -213,7 +278,10 @@ def generate_field_data(out: Path, spec: FieldDataSpec, log=print, first_scene: 
 class FieldData:
     """A scene-field dataset in memory; image sets and labels indexed by a global scene id."""
 
-    images: np.ndarray        # (I, V, 3, H, W) uint8
+    images: np.ndarray        # (I, 6, 3, H, W) uint8, views past n_views zero
+    intrinsics: np.ndarray    # (I, 6, 3, 3) at the working resolution
+    extrinsics: np.ndarray    # (I, 6, 4, 4) T_base_camera, OpenGL axes
+    n_views: np.ndarray       # (I,)
     points: np.ndarray        # (I, P, 3) float16
     distance: np.ndarray      # (I, P) float16
     image_scene: np.ndarray   # (I,) global scene index
@@ -235,12 +303,14 @@ def load_field_data(root: Path, max_shards: int | None = None) -> FieldData:
     offset = 0
     for path in shards:
         with np.load(path) as z:
-            for key in ("images", "points", "distance", "robot_q", "q", "pose", "self", "env"):
+            for key in ("images", "intrinsics", "extrinsics", "n_views", "points", "distance", "robot_q", "q", "pose",
+                        "self", "env"):
                 parts.setdefault(key, []).append(z[key])
             parts.setdefault("image_scene", []).append(z["image_scene"] + offset)
             parts.setdefault("label_scene", []).append(z["label_scene"] + offset)
             parts.setdefault("scenes", []).extend(z["scenes"].tolist())
             offset += len(z["scenes"])
     cat = {k: np.concatenate(v) for k, v in parts.items() if k != "scenes"}
-    return FieldData(cat["images"], cat["points"], cat["distance"], cat["image_scene"], cat["robot_q"], cat["q"],
+    return FieldData(cat["images"], cat["intrinsics"], cat["extrinsics"], cat["n_views"],
+                     cat["points"], cat["distance"], cat["image_scene"], cat["robot_q"], cat["q"],
                      cat["pose"], cat["self"], cat["env"], cat["label_scene"], parts["scenes"])

@@ -37,10 +37,11 @@ import torch
 from viik.dequantize import build_targets
 from viik.field_data import FIELD_BOX, load_field_data
 from viik.model import ModelConfig, VisionFlow
+from viik.rig import DEFAULT_RIG
 from viik.scene_field import GridSpec, grid_points
 from viik.schedule import warmup_cosine
 from viik.train import load_checkpoint, save_checkpoint
-from viik.train_field import GRID_STEP, load_field_checkpoint, split_image_sets
+from viik.train_field import GRID_STEP, load_field_checkpoint, split_image_sets, true_rig
 
 __all__ = ["FinetuneConfig", "condition_on_field", "blank_grid"]
 
@@ -73,7 +74,9 @@ def blank_grid(truncation: float = 0.15) -> np.ndarray:
     return np.clip(z, -truncation, truncation).reshape(spec.shape).astype(np.float32)
 
 
-def _grids(field_ckpt: Path, images: np.ndarray, path: Path, log, only: np.ndarray | None = None) -> np.ndarray:
+def _grids(field_ckpt: Path, data, path: Path, log, only: np.ndarray | None = None) -> np.ndarray:
+    """The field's grid of every image set of ``data`` (through its own rig), stored at ``path``."""
+    images = data.images
     spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
     if path.exists():
         grids = np.load(path, mmap_mode="r+")
@@ -87,7 +90,7 @@ def _grids(field_ckpt: Path, images: np.ndarray, path: Path, log, only: np.ndarr
     started = time.time()
     with torch.no_grad():
         for n, i in enumerate(todo):
-            grids[i] = field.grid(torch.from_numpy(images[i:i + 1]), spec)[0].numpy()
+            grids[i] = field.grid(*true_rig(data, i), spec)[0][0].numpy()
             if n % 200 == 199:
                 grids.flush()
                 log(f"grids {n + 1}/{len(todo)} ({time.time() - started:.0f} s)")
@@ -156,7 +159,7 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
         rank[order] = np.arange(len(order)) - first
         chosen = rank < cfg.sets_per_scene
         train_sets, val_sets = train_sets[chosen[train_sets]], val_sets[chosen[val_sets]]
-    grids = _grids(Path(cfg.field_checkpoint), data.images, out / "grids.npy", log,
+    grids = _grids(Path(cfg.field_checkpoint), data, out / "grids.npy", log,
                    np.concatenate([train_sets, val_sets]))
     if ckpt_path.exists():
         model, ckpt = load_checkpoint(ckpt_path)
@@ -187,8 +190,7 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     def checkpoint() -> None:
         payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
                    "wall_seconds": wall, "model_config": model.config.to_dict(), "train_config": asdict(cfg),
-                   "history": history, "rig": json.loads(json.dumps(load_field_checkpoint(
-                       Path(cfg.field_checkpoint))[1]["rig"])),
+                   "history": history, "rig": DEFAULT_RIG.to_json(),
                    "dataset": {"path": cfg.data, "scenes": len(data.scenes), "image_sets": int(len(data.images)),
                                "configurations": int(len(data.q))},
                    "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}

@@ -14,7 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GridSpec", "grid_points"]
+__all__ = ["GridSpec", "grid_points", "MIN_VIEWS_OBSERVED"]
+
+#: Grid nodes seen by fewer views than this are unobserved: one view cannot place a point on its ray.
+MIN_VIEWS_OBSERVED = 2
 
 
 @dataclass(frozen=True)

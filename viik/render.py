@@ -54,12 +54,39 @@ def _fmt(v: Sequence[float]) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
 
 
+_MARKS = {"checker": ("checker", "none"), "gradient": ("gradient", "none"), "noise": ("flat", "random"),
+          "grid": ("flat", "edge")}
+
+
+def _material_xml(obstacle, index: int, rgba: list[float]) -> tuple[str, str]:
+    """(asset XML, geom attribute) of a textured obstacle's material; ('', '') when untextured."""
+    t = obstacle.texture
+    if t is None:
+        return "", ""
+    builtin, mark = _MARKS[t.builtin]
+    c1, c2 = _fmt(rgba[:3]), _fmt(list(t.color2)[:3])
+    extra = f' mark="{mark}" markrgb="{c2}" random="{t.density:.6g}"' if mark != "none" else ""
+    # checker's squares come from rgb1/rgb2; flat+mark paints the marks in markrgb on rgb1.
+    texture = (f'<texture name="tex{index}" type="2d" builtin="{builtin}" rgb1="{c1}" rgb2="{c2}" '
+               f'width="64" height="64"{extra}/>')
+    material = (f'<material name="mat{index}" texture="tex{index}" texrepeat="{t.repeat:.6g} {t.repeat:.6g}" '
+                f'texuniform="true" rgba="1 1 1 {rgba[3]:.6g}"/>')
+    return texture + material, f' material="mat{index}"'
+
+
 def _geom_xml(obstacle, index: int) -> tuple[str, str]:
     """(asset XML, geom XML) of one obstacle."""
     T = obstacle.transform()
     quat = matrix_to_quaternion(T[None, :3, :3])[0]
     rgba = list(obstacle.color) + ([1.0] if len(obstacle.color) == 3 else [])
-    common = f'pos="{_fmt(T[:3, 3])}" quat="{_fmt(quat)}" rgba="{_fmt(rgba)}" contype="0" conaffinity="0"'
+    material_asset, material = _material_xml(obstacle, index, rgba)
+    common = (f'pos="{_fmt(T[:3, 3])}" quat="{_fmt(quat)}" rgba="{_fmt(rgba)}"{material} '
+              'contype="0" conaffinity="0"')
+    asset, geom = _shape_xml(obstacle, index, common)
+    return (material_asset + asset if geom else ""), geom
+
+
+def _shape_xml(obstacle, index: int, common: str) -> tuple[str, str]:
     if isinstance(obstacle, Box):
         return "", f'<geom type="box" size="{_fmt(np.asarray(obstacle.size) / 2)}" {common}/>'
     if isinstance(obstacle, Sphere):
@@ -103,6 +130,17 @@ def _link_assets(robot: Robot) -> tuple[list[str], list[str]]:
     return assets, names
 
 
+def _camera_xml(view: CameraView) -> str:
+    """A MuJoCo camera with the view's pose and exact intrinsics (focal lengths and principal
+    point in pixels; MuJoCo's sensor size only fixes the unit, any value gives the same image)."""
+    R, K = view.extrinsics[:3, :3], view.intrinsics
+    # MuJoCo takes the principal point as the image centre minus it (x and y in image pixels).
+    offset = (view.width / 2 - K[0, 2], view.height / 2 - K[1, 2])
+    return (f'<camera name="{view.name}" pos="{_fmt(view.position)}" xyaxes="{_fmt(R[:, 0])} {_fmt(R[:, 1])}" '
+            f'resolution="{view.width} {view.height}" sensorsize="{view.width / 1000:.6g} {view.height / 1000:.6g}" '
+            f'focalpixel="{K[0, 0]:.8g} {K[1, 1]:.8g}" principalpixel="{_fmt(offset)}"/>')
+
+
 def build_mjcf(scene: Scene, rig: CameraRig = DEFAULT_RIG, robot: Robot = PANDA) -> str:
     """MJCF of the scene, the robot's links as mocap bodies and the rig's cameras."""
     assets, meshes = _link_assets(robot)
@@ -120,17 +158,12 @@ def build_mjcf(scene: Scene, rig: CameraRig = DEFAULT_RIG, robot: Robot = PANDA)
             f'<body name="{link}" mocap="true"><geom type="mesh" mesh="{mesh}" rgba="{colour}" '
             f'contype="0" conaffinity="0"/></body>'
         )
-    cameras = []
-    for view in rig.views:
-        R = view.rotation()
-        cameras.append(
-            f'<camera name="{view.name}" pos="{_fmt(view.position)}" '
-            f'xyaxes="{_fmt(R[:, 0])} {_fmt(R[:, 1])}" fovy="{view.fovy_deg:.6g}"/>'
-        )
+    cameras = [_camera_xml(view) for view in rig.views]
+    width, height = max(v.width for v in rig.views), max(v.height for v in rig.views)
     return f"""<mujoco model="{scene.name}">
   <visual>
     <quality offsamples="0" shadowsize="1024"/>
-    <global offwidth="{rig.width}" offheight="{rig.height}"/>
+    <global offwidth="{width}" offheight="{height}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
     <rgba haze="0.75 0.8 0.85 1"/>
   </visual>
@@ -158,14 +191,17 @@ class SceneRenderer:
         self.scene, self.rig, self.robot = scene, rig, robot
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(scene, rig, robot))
         self.data = mujoco.MjData(self.model)
-        self._renderer = mujoco.Renderer(self.model, rig.height, rig.width)
+        # One offscreen renderer per image size among the views.
+        self._renderers = {size: mujoco.Renderer(self.model, size[1], size[0])
+                           for size in {(v.width, v.height) for v in rig.views}}
         self._cam_pos = self.model.cam_pos.copy()
         self._cam_quat = self.model.cam_quat.copy()
         self._light_pos = self.model.light_pos.copy()
         self._light_diffuse = self.model.light_diffuse.copy()
 
     def close(self) -> None:
-        self._renderer.close()
+        for renderer in self._renderers.values():
+            renderer.close()
 
     def _pose_robot(self, q: np.ndarray) -> None:
         T = self.robot.link_transforms(np.asarray(q, float).reshape(1, self.robot.dof))[0]
@@ -195,8 +231,9 @@ class SceneRenderer:
         mujoco.mj_forward(self.model, self.data)
         out = {}
         for view in self.rig.views:
-            self._renderer.update_scene(self.data, camera=view.name)
-            out[view.name] = self._renderer.render().copy()
+            renderer = self._renderers[(view.width, view.height)]
+            renderer.update_scene(self.data, camera=view.name)
+            out[view.name] = renderer.render().copy()
         return out
 
 

@@ -29,6 +29,7 @@ from viik.geometry import Finite, Orientation, pose_matrix
 
 __all__ = [
     "Orientation",
+    "Texture",
     "Box",
     "Sphere",
     "Cylinder",
@@ -79,12 +80,28 @@ class ShapeOrientation(Orientation):
     z: Finite = 0.0
 
 
+class Texture(BaseModel):
+    """A procedural surface texture, as MuJoCo's built-in textures make them: ``checker``
+    (two colours in squares), ``gradient`` (``color`` to ``color2``), ``noise`` (``color``
+    with a fraction ``density`` of random ``color2`` texels) or ``grid`` (``color`` with
+    ``color2`` lines). ``repeat`` is how many times the pattern repeats per metre of surface.
+    Rendering only: collision checking sees the shape, never its surface."""
+
+    model_config = ConfigDict(extra="forbid")
+    builtin: Literal["checker", "gradient", "noise", "grid"]
+    color2: Colour = Field(default_factory=lambda: [0.2, 0.2, 0.2])
+    repeat: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 4.0
+    density: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.3
+
+
 class _Shape(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str | None = None
     position: Vec3 = (0.0, 0.0, 0.0)
     orientation: ShapeOrientation = Field(default_factory=ShapeOrientation)
     color: Colour = Field(default_factory=lambda: [0.6, 0.6, 0.6])
+    # Left out of the JSON when absent, so that untextured scenes keep their text and keys.
+    texture: Texture | None = Field(None, exclude_if=lambda v: v is None)
 
     def transform(self) -> np.ndarray:
         """4x4 pose of the shape's frame in the base frame."""
@@ -564,8 +581,101 @@ def generate_workcell(seed: int, name: str | None = None) -> Scene:
     parts += _workcell_extras(rng)
     table = _mount_table()
     table["color"] = _random_colour(rng, _COLOURS["table"])
+    # Shapes beyond primitives and textured surfaces come from a stream of their own, so that
+    # the primitives of a seed are the ones it always had.
+    extra_rng = np.random.default_rng([seed, 11])
+    parts += _unfamiliar_shapes(extra_rng)
     obstacles = [table] + [o for o in parts if _clear_of_base(o) and _clear_of_robot(o)]
+    _texture_surfaces(extra_rng, obstacles)
     return Scene(name=name or f"workcell-{seed}", family=family or "open", clutter=clutter, obstacles=obstacles)
+
+
+def _mesh_dict(name: str, mesh, position, colour) -> dict:
+    return {"type": "mesh", "name": name, "position": list(map(float, position)),
+            "vertices": np.round(mesh.vertices, 5).tolist(), "faces": mesh.faces.tolist(), "color": colour}
+
+
+def _random_mesh(rng: np.random.Generator, name: str, position) -> dict:
+    """A watertight low-poly mesh: a ring, a lumpy convex blob, a curved sheet or a bent bar."""
+    import trimesh
+
+    kind = rng.choice(["ring", "blob", "sheet", "bar"])
+    if kind == "ring":
+        major = rng.uniform(0.08, 0.25)
+        mesh = trimesh.creation.torus(major, rng.uniform(0.015, 0.05), major_sections=24, minor_sections=8)
+    elif kind == "blob":
+        mesh = trimesh.convex.convex_hull(rng.normal(0, 1, (24, 3)) * rng.uniform(0.04, 0.16, 3))
+    elif kind == "sheet":   # a thick cylindrical arc: a curved panel
+        radius, height, thick = rng.uniform(0.2, 0.5), rng.uniform(0.2, 0.7), rng.uniform(0.02, 0.05)
+        angles = np.linspace(-1, 1, 12) * rng.uniform(0.4, 1.2)
+        ring = [(r, z) for r in (radius, radius - thick) for z in (-height / 2, height / 2)]
+        vertices = np.array([(r * math.cos(t) - radius, r * math.sin(t), z) for t in angles for r, z in ring])
+        faces = []
+        for k in range(len(angles) - 1):
+            a, b = 4 * k, 4 * k + 4      # corners: 0 outer bottom, 1 outer top, 2 inner bottom, 3 inner top
+            for i, j in ((0, 1), (1, 3), (3, 2), (2, 0)):
+                faces += [(a + i, b + i, b + j), (a + i, b + j, a + j)]
+        last = 4 * (len(angles) - 1)
+        faces += [(0, 1, 3), (0, 3, 2), (last, last + 3, last + 1), (last, last + 2, last + 3)]
+        mesh = trimesh.Trimesh(vertices, np.array(faces))
+        trimesh.repair.fix_normals(mesh)
+    else:                   # a bar bent in an L (two boxes that touch, never overlap)
+        w = rng.uniform(0.03, 0.08)
+        a, b = rng.uniform(0.15, 0.45, 2)
+        mesh = trimesh.util.concatenate([trimesh.creation.box((a, w, w), trimesh.transformations.translation_matrix(
+            (w / 2 + a / 2, 0, 0))), trimesh.creation.box((w, w, b), trimesh.transformations.translation_matrix((0, 0, b / 2)))])
+        mesh = trimesh.convex.convex_hull(mesh.vertices) if rng.random() < 0.3 else mesh
+    rotation = trimesh.transformations.random_rotation_matrix(rng.random(3))
+    mesh.apply_transform(rotation)
+    return _mesh_dict(name, mesh, position, _random_colour(rng))
+
+
+def _machine(rng: np.random.Generator, name: str) -> list[dict]:
+    """Another machine or a piece of furniture beside the robot: a composite of primitives."""
+    r, a = rng.uniform(0.55, 0.9), rng.uniform(-math.pi, math.pi)
+    x, y, yaw = r * math.cos(a), r * math.sin(a), rng.uniform(-math.pi, math.pi)
+    colour = _random_colour(rng, _COLOURS["metal"])
+    if rng.random() < 0.5:   # a machine: a cabinet, a column and an arm reaching out
+        w, d, h = rng.uniform(0.2, 0.45), rng.uniform(0.2, 0.45), rng.uniform(0.2, 0.6)
+        column = rng.uniform(0.3, 0.7)
+        reach = rng.uniform(0.15, 0.4)
+        c, s = math.cos(yaw), math.sin(yaw)
+        return [_box(f"{name}_cabinet", (x, y, h / 2), (w, d, h), colour, yaw),
+                {"type": "cylinder", "name": f"{name}_column", "position": [x, y, h + column / 2],
+                 "radius": rng.uniform(0.03, 0.07), "length": column, "color": colour},
+                _box(f"{name}_arm", (x + c * reach / 2, y + s * reach / 2, h + column), (reach, 0.06, 0.06),
+                     _random_colour(rng), yaw)]
+    # a stool or a small table: a top on four legs
+    size, height = rng.uniform(0.25, 0.55), rng.uniform(0.3, 0.75)
+    parts = [_box(f"{name}_top", (x, y, height), (size, size, 0.03), _random_colour(rng, _COLOURS["wood"]), yaw)]
+    c, s = math.cos(yaw), math.sin(yaw)
+    for i, (u, v) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+        lx, ly = 0.4 * size * u, 0.4 * size * v
+        parts.append(_box(f"{name}_leg{i}", (x + c * lx - s * ly, y + s * lx + c * ly, height / 2),
+                          (0.03, 0.03, height), colour, yaw))
+    return parts
+
+
+def _unfamiliar_shapes(rng: np.random.Generator) -> list[dict]:
+    """Meshes and composite machines in about half of the workcells."""
+    parts: list[dict] = []
+    for i in range(int(rng.choice(4, p=[0.5, 0.3, 0.15, 0.05]))):
+        r, a = rng.uniform(0.3, 0.85), rng.uniform(-math.pi, math.pi)
+        parts.append(_random_mesh(rng, f"mesh{i}", (r * math.cos(a), r * math.sin(a), rng.uniform(0.05, 0.8))))
+    if rng.random() < 0.25:
+        parts += _machine(rng, "machine")
+    return parts
+
+
+def _texture_surfaces(rng: np.random.Generator, obstacles: list[dict]) -> None:
+    """Procedural textures (:class:`Texture`) on the table, the walls and some obstacles."""
+    for o in obstacles:
+        name = o.get("name") or ""
+        chance = 0.5 if name == "table" or "wall" in name else 0.25
+        if rng.random() < chance:
+            o["texture"] = {"builtin": str(rng.choice(["checker", "gradient", "noise", "grid"])),
+                            "color2": _random_colour(rng, o["color"]), "repeat": float(rng.uniform(1, 12)),
+                            "density": float(rng.uniform(0.1, 0.6))}
 
 
 def _clear_of_robot(obstacle: dict) -> bool:

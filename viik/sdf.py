@@ -36,6 +36,9 @@ def _local(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return (points - transform[:3, 3]) @ transform[:3, :3]
 
 
+_MESHES: dict[int, tuple] = {}
+
+
 def obstacle_distance(obstacle, points: np.ndarray) -> np.ndarray:
     """(N,) signed distance of (N, 3) base-frame points to one obstacle."""
     p = _local(np.asarray(points, float), obstacle.transform())
@@ -55,8 +58,13 @@ def obstacle_distance(obstacle, points: np.ndarray) -> np.ndarray:
     if isinstance(obstacle, Mesh):
         import trimesh
 
-        vertices, faces = obstacle.triangles()
-        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        # Built once per obstacle object (a few kept): its spatial index is the costly part.
+        held = _MESHES.get(id(obstacle))
+        if held is None or held[0] is not obstacle:
+            if len(_MESHES) >= 32:
+                _MESHES.pop(next(iter(_MESHES)))
+            held = _MESHES[id(obstacle)] = (obstacle, trimesh.Trimesh(*obstacle.triangles(), process=False))
+        mesh = held[1]
         # trimesh counts inside as positive; ours is the usual convention (inside < 0).
         return -trimesh.proximity.signed_distance(mesh, p)
     raise TypeError(f"unsupported obstacle type {type(obstacle).__name__}")

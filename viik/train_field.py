@@ -7,14 +7,18 @@ distance (Koenker & Bassett 1978),
     L = mean_i w_i 2 rho_tau( clip(d(X_i), -T, T) - d_hat(X_i) ),   rho_tau(r) = r (tau - [r < 0]),
     w_i = 1 + 3 [ |d(X_i)| < 0.1 m ]
 
-(the band where a link sphere's radius plus margin decides collision counts more). At the
+(the band where a link sphere's radius plus margin decides collision counts more).
+
+Every image set carries its own rig (:mod:`viik.field_data`). Each step the network is given
+that rig as a user's calibration would give it: every camera pose perturbed by up to
+``calibration_m`` / ``calibration_deg`` (the images stay rendered from the true pose), views
+of rigs with three or more dropped at random (down to two), and every view's colours
+through a random white balance and tone curve (:func:`colour_jitter`). At the
 default tau = 0.5 this is the weighted L1 error, and the field predicts the median distance
 given the images; at tau < 0.5 it predicts a lower quantile, so that where the images leave
 an obstacle's place uncertain (seen by one view only, or against a background of its own
 colour) the field says "near" rather than the median's "probably not here", while where they
-determine it the quantile and the median agree. With
-photometric jitter of every view (gain, offset) so that the lighting of a real cell does
-not have to match the renderer's. AdamW with warm-up and cosine decay over
+determine it the quantile and the median agree. AdamW with warm-up and cosine decay over
 ``total_steps``; a checkpoint every few minutes and at the end, so a killed run resumes
 where it stopped. Validation (held-out workcells: the margin's calibration workcells where
 the dataset has them, else the last ``val_scenes`` of its randomised ones) reports the L1
@@ -33,12 +37,13 @@ import numpy as np
 import torch
 
 from viik.field_data import CALIBRATION_SEEDS, FIELD_BOX, FieldData, load_field_data
-from viik.rig import DEFAULT_RIG, CameraRig
-from viik.scene_field import GridSpec, SceneField, SceneFieldConfig
+from viik.photometric import PHOTOMETRIC
+from viik.scene_field import GridSpec, SceneField, SceneFieldConfig, warm_start
 from viik.schedule import warmup_cosine
 from viik.train import save_checkpoint
 
-__all__ = ["FieldTrainConfig", "train_field", "pinball", "load_field_checkpoint", "workcell_seeds", "seed_ranges", "GRID_STEP"]
+__all__ = ["FieldTrainConfig", "train_field", "pinball", "colour_jitter", "given_calibration", "true_rig",
+           "load_field_checkpoint", "workcell_seeds", "seed_ranges", "GRID_STEP"]
 
 #: Grid spacing of the service's distance grid (metres).
 GRID_STEP = 0.05
@@ -65,6 +70,13 @@ class FieldTrainConfig:
     model: dict = field(default_factory=dict)
     #: tau of the pinball loss (module docstring): 0.5 the median (weighted L1), lower is conservative.
     quantile: float = 0.5
+    #: calibration error given to the network: each camera moved and turned by up to this much
+    calibration_m: float = 0.02
+    calibration_deg: float = 1.0
+    #: chance that a rig of three or more views loses some (never below two)
+    view_dropout: float = 0.3
+    #: a field checkpoint whose image trunk a fresh run starts from (the fusion starts anew)
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         # refused here, before a run loads its dataset, rather than at its first step
@@ -96,17 +108,63 @@ def _lr(step: int, cfg: FieldTrainConfig) -> float:
 
 def load_field_checkpoint(path: Path) -> tuple[SceneField, dict]:
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    model = SceneField(CameraRig.from_json(ckpt["rig"]), SceneFieldConfig(**ckpt["model_config"]))
+    model = SceneField(SceneFieldConfig(**ckpt["model_config"]))
     model.load_state_dict(ckpt["model"])
     return model, ckpt
 
 
-def _jitter(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """Per-view photometric gain and offset on uint8 images -> float in [0, 255]."""
+def _uniform_log(low: float, high: float, shape: tuple, gen: torch.Generator) -> torch.Tensor:
+    return torch.exp(np.log(low) + (np.log(high) - np.log(low)) * torch.rand(shape, generator=gen))
+
+
+def colour_jitter(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """(S, V, 3, H, W) uint8 -> float in [0, 255]: per view a gain per channel and a gamma,
+    drawn log-uniformly in :data:`viik.photometric.PHOTOMETRIC`'s ranges, and an exposure offset,
+    ``255 (g_c I / 255)^gamma + o``."""
     s, v = images.shape[:2]
-    gain = 1 + 0.15 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
-    offset = 12 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
-    return (images.float() * gain + offset).clamp(0, 255)
+    gain = _uniform_log(*PHOTOMETRIC.gain, (s, v, 3, 1, 1), gen)
+    gamma = _uniform_log(*PHOTOMETRIC.gamma, (s, v, 1, 1, 1), gen)
+    offset = 10 * (2 * torch.rand((s, v, 1, 1, 1), generator=gen) - 1)
+    x = (images.float() / 255 * gain).clamp(0, 1) ** gamma
+    return (255 * x + offset).clamp(0, 255)
+
+
+def _rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle -> (..., 3, 3) rotation (Rodrigues)."""
+    angle = np.linalg.norm(axis_angle, axis=-1, keepdims=True)
+    k = axis_angle / np.maximum(angle, 1e-12)
+    K = np.zeros(axis_angle.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    a = angle[..., None]
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def given_calibration(extrinsics: np.ndarray, rng: np.random.Generator, position_m: float,
+                      rotation_deg: float) -> np.ndarray:
+    """``T_camera_base`` (..., 4, 4) float32 as a calibration would give it: every camera of the
+    true ``T_base_camera`` (..., 4, 4) moved by up to ``position_m`` and turned by up to
+    ``rotation_deg`` (directions uniform, magnitudes uniform in the range)."""
+    shape = extrinsics.shape[:-2]
+    step = rng.normal(size=shape + (3,))
+    step *= (position_m * rng.uniform(size=shape + (1,))) / np.linalg.norm(step, axis=-1, keepdims=True)
+    axis = rng.normal(size=shape + (3,))
+    axis *= np.radians(rotation_deg) * rng.uniform(size=shape + (1,)) / np.linalg.norm(axis, axis=-1, keepdims=True)
+    T = extrinsics.astype(np.float64).copy()
+    T[..., :3, :3] = _rotation(axis) @ T[..., :3, :3]
+    T[..., :3, 3] += step
+    return np.linalg.inv(T).astype(np.float32)
+
+
+def _view_mask(n_views: np.ndarray, rng: np.random.Generator, dropout: float, max_views: int) -> np.ndarray:
+    """(S, V) float32: the views of each set that the step uses (some dropped, never below two)."""
+    mask = np.zeros((len(n_views), max_views), np.float32)
+    for i, n in enumerate(n_views):
+        keep = np.arange(n)
+        if n > 2 and rng.random() < dropout:
+            keep = rng.choice(n, int(rng.integers(2, n)), replace=False)
+        mask[i, keep] = 1
+    return mask
 
 
 def workcell_seeds(data: FieldData, sets: np.ndarray) -> list[int]:
@@ -152,6 +210,14 @@ def split_image_sets(data: FieldData, val_scenes: int) -> tuple[np.ndarray, np.n
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
+def true_rig(data: FieldData, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Image set ``i``'s images (1, n, 3, H, W), intrinsics and exact ``T_camera_base``."""
+    n = int(data.n_views[i])
+    T = np.linalg.inv(data.extrinsics[i, :n].astype(np.float64)).astype(np.float32)
+    return (torch.from_numpy(data.images[i:i + 1, :n]), torch.from_numpy(data.intrinsics[i:i + 1, :n]),
+            torch.from_numpy(T[None]))
+
+
 @torch.no_grad()
 def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: int = 12) -> dict:
     """L1 (mm), IoU of d < 0 above the table, and per-scene sphere-score AUC on the grid."""
@@ -161,10 +227,10 @@ def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: in
     model.eval()
     l1, inter, union = [], 0, 0
     for i in sets:
-        images = torch.from_numpy(data.images[i:i + 1])
+        images, K, T = true_rig(data, i)
         pts = torch.from_numpy(data.points[i:i + 1].astype(np.float32))
         d = torch.from_numpy(data.distance[i].astype(np.float32)).clamp(-model.config.truncation, model.config.truncation)
-        pred = model(images, pts)[0]
+        pred = model(images, K, T, pts)[0][0]
         l1.append((pred - d).abs().mean().item())
         above = pts[0, :, 2] > 0.01
         inter += int(((pred < 0) & (d < 0) & above).sum())
@@ -176,7 +242,7 @@ def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: in
         if scene in seen or len(seen) >= max_grids:
             continue
         seen.add(scene)
-        grid = model.grid(torch.from_numpy(data.images[i:i + 1]), spec)[0].numpy()
+        grid = model.grid(*true_rig(data, i), spec)[0][0].numpy()
         rows = data.label_scene == scene
         scores = environment_scores(grid, spec, data.q[rows].astype(np.float64))
         aucs.append(roc_auc(scores, data.env_flag[rows]))
@@ -201,7 +267,10 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
         log(f"resuming {ckpt_path} at step {step} ({wall / 60:.1f} min trained)")
     else:
         torch.manual_seed(cfg.seed)
-        model, ckpt, step, wall, history = SceneField(DEFAULT_RIG, SceneFieldConfig(**cfg.model)), None, 0, 0.0, []
+        model, ckpt, step, wall, history = SceneField(SceneFieldConfig(**cfg.model)), None, 0, 0.0, []
+        if cfg.init_from:
+            state = torch.load(cfg.init_from, map_location="cpu", weights_only=False)["model"]
+            log(f"image trunk from {cfg.init_from}: {len(warm_start(model, state))} tensors")
     model.to(cfg.device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, step])
@@ -218,7 +287,7 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
 
     def checkpoint() -> None:
         payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
-                   "wall_seconds": wall, "model_config": model.config.to_dict(), "rig": model.rig_json,
+                   "wall_seconds": wall, "model_config": model.config.to_dict(),
                    "train_config": asdict(cfg), "history": history, "trained_workcells": trained,
                    "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
         save_checkpoint(ckpt_path, payload)
@@ -230,12 +299,16 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
     while step < cfg.total_steps and time.time() < deadline:
         sets = rng.choice(train_sets, cfg.sets, replace=False)
         rows = rng.integers(0, data.points.shape[1], (cfg.sets, cfg.points))
-        images = _jitter(torch.from_numpy(data.images[sets]), gen)
+        images = colour_jitter(torch.from_numpy(data.images[sets]), gen)
+        K = torch.from_numpy(data.intrinsics[sets])
+        T_cb = torch.from_numpy(given_calibration(data.extrinsics[sets], rng, cfg.calibration_m, cfg.calibration_deg))
+        mask = torch.from_numpy(_view_mask(data.n_views[sets], rng, cfg.view_dropout, data.images.shape[1]))
         pts = torch.from_numpy(np.take_along_axis(data.points[sets], rows[..., None], 1).astype(np.float32))
         d = torch.from_numpy(np.take_along_axis(data.distance[sets], rows, 1).astype(np.float32))
         for group in optimiser.param_groups:
             group["lr"] = _lr(step, cfg)
-        pred = model(images.to(cfg.device), pts.to(cfg.device))
+        pred = model(images.to(cfg.device), K.to(cfg.device), T_cb.to(cfg.device), pts.to(cfg.device),
+                     mask.to(cfg.device))[0]
         d = d.to(cfg.device)
         weight = 1 + 3 * (d.abs() < 0.1).float()
         loss = (weight * pinball(d.clamp(-T, T) - pred, cfg.quantile)).mean()

@@ -85,6 +85,9 @@ def _result(s, options) -> dict:
         item["proposal"] = [PROPOSALS[k] for k in s.proposal.tolist()]
     if s.distance_to_seed is not None and wants("distance_to_seed"):
         item["distance_to_seed"] = rounded(s.distance_to_seed, 7)
+    if wants("unobserved_fraction"):
+        fraction = getattr(s, "unobserved_fraction", None)
+        item["unobserved_fraction"] = None if fraction is None else rounded(fraction, 4)
     if options.verify and wants("env_collision"):
         item["env_collision"] = None if s.env_collision is None else flags(s.env_collision)
     return item
@@ -107,7 +110,7 @@ async def solve(request: Request, inputs: SolveInput = Depends(solve_input)) -> 
             code = inputs.code if inputs.code is not None else engine.cached_code(inputs.key)
             hit = code is not None
             if not hit:
-                code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key)
+                code, hit = await run_in_threadpool(engine.encode, inputs.images, inputs.key, inputs.rig)
             t_encode = time.perf_counter() - t0
             (metrics.cache_hits if hit else metrics.cache_misses).inc()
             scene, (solutions, timings) = await run_in_threadpool(_solve, engine, code, inputs, cancel)
@@ -132,11 +135,17 @@ def _solve(engine: Engine, code, inputs: SolveInput, cancel: threading.Event):
     """(the prepared scene, kept for a later scene_key, or None; the engine's answer), in one thread hop."""
     options = inputs.options
     scene = engine.scenes.prepare(inputs.scene)
-    return scene, engine.solve(
+    if options.unobserved == "free":
+        code = engine.trusting_unobserved(code)
+    solutions, timings = engine.solve(
         code, inputs.targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
         options.collision_free_only, options.temperature, inputs.deadline, cancel, options.joint_limit_margin,
         inputs.seed_configuration, options.wants("env_collision_score") or options.wants("env_collision_probability"),
         options.wants("target_env_score"), options.env_margin_m)
+    if options.wants("unobserved_fraction"):
+        for s in solutions:
+            s.unobserved_fraction = engine.unobserved_fraction(code, s.configurations)
+    return scene, (solutions, timings)
 
 
 def _respond(solutions, options, model_id: str, timing: dict, started: float, hit: bool,

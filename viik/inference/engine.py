@@ -44,9 +44,12 @@ from viik.analytic_ik import Q7_SWEEP_STEP, feasible_q7, reflect_into, sweep_cel
 from viik.cell_posterior import CellPosterior
 from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
+from viik.grid import MIN_VIEWS_OBSERVED
 from viik.inference.check_pool import PreparedScene, SceneCache, UniformBatch, shared_pool
 from viik.inference.model_card import load_model_card
+from viik.photometric import resample
 from viik.refine import refine_samples
+from viik.rig import CameraRig, RigError
 from viik.scenes import Scene
 from viik.spheres import SphereModel
 
@@ -116,6 +119,11 @@ class ImageCode:
     feature: np.ndarray
     grid: np.ndarray | None = None
     serial: int = field(default_factory=lambda: next(_CODE_SERIALS), compare=False)
+    #: (X, Y, Z) bool: grid nodes seen by at least two views (None: the model says nothing of it).
+    #: ``grid`` scores unobserved nodes as obstacle (``unobserved="occupied"``, the default);
+    #: ``predicted_grid`` is the field's own guess there, for ``unobserved="free"``.
+    observed: np.ndarray | None = None
+    predicted_grid: np.ndarray | None = None
     #: The clearance (m) the predicted scores demand of every link sphere, where one request
     #: asks for its own (``Engine.solve(env_margin=...)``); None: the model card's margin.
     env_margin: float | None = None
@@ -139,6 +147,7 @@ class PoseSolution:
     valid: np.ndarray | None = None            # (n,) on target, self-free and, where checked, env-free
     distance_to_seed: np.ndarray | None = None  # (n,) ||q - seed||_2 when a seed configuration was given
     proposal: np.ndarray | None = None         # (n,) map mode: PROPOSALS index (flow, uniform_q7, guided_q7)
+    unobserved_fraction: np.ndarray | None = None  # (n,) share of the arm's spheres in space no two views see
     requested: int = 0
     target_env_score: float | None = None      # the hand and fingers at the target, predicted
     best_env_score: float | None = None        # collision_free_only by prediction: the best candidate's score
@@ -161,6 +170,9 @@ class Engine:
         if self.card.flow_dim != self.robot.dof + 3:
             raise ValueError(f"{self.model_dir}: flow_dim {self.card.flow_dim} does not fit {self.robot.dof} joints")
         self.rig = self.card.camera_rig()
+        #: The working resolution the field takes every view at (square).
+        self.image_size = int((self.card.scene_field.architecture or {}).get("image_size", 128)) \
+            if self.card.scene_field else self.rig.width
         self.latent_dim = self.card.onnx.latent_dim
         self.max_rounds = max_rounds
         # Scale of the flow's base noise z ~ N(0, T^2 I): lower T trades diversity for
@@ -185,6 +197,7 @@ class Engine:
         #: The scenes of recent requests, prepared, by key (``scene_key``).
         self.scenes = SceneCache()
         self._n_links = len(self.robot.link_names)
+        self._env_spheres = self.spheres.subset(self.robot.env_links)
         # Exact checks of large batches run in worker processes (FCL holds the GIL).
         self.checks = shared_pool(check_processes, pin_check_workers)
         self.ready = False
@@ -203,8 +216,7 @@ class Engine:
         from viik.inference.check_pool import warm_paths
 
         warm_paths()       # the kernels and every check path, in this process (the workers do their own)
-        images = np.zeros((len(self.rig.views), 3, self.rig.height, self.rig.width), np.uint8)
-        code = self.encode_images(images)
+        code = self.encode_images([np.zeros((3, v.height, v.width), np.uint8) for v in self.rig.views])
         T = self.robot.tcp_transform(self.robot.ready[None])[0]
         self.solve(code, [T], 16, refine=True, verify=True, scene=None, seed=0)
         self.checks.warm_up()
@@ -218,24 +230,81 @@ class Engine:
         """The cached :class:`ImageCode` of the image set ``key``, or None."""
         return self.cache.get(key)
 
-    def encode_images(self, images: np.ndarray) -> ImageCode:
-        """(V, 3, H, W) uint8 -> :class:`ImageCode` (no cache)."""
-        outputs = self._encoder.run(None, {"images": images[None]})
-        grid = outputs[1][0] if len(outputs) > 1 else None
-        return ImageCode(outputs[0], grid)
+    def encode_images(self, images, rig: CameraRig | None = None) -> ImageCode:
+        """Images of every view of ``rig`` (default: :attr:`rig`), in its order — a (V, 3, H, W)
+        uint8 array or a list of (3, H_v, W_v) — -> :class:`ImageCode` (no cache).
 
-    def encode(self, images, key: str) -> tuple[ImageCode, bool]:
-        """(V, 3, H, W) uint8, or a callable returning it (decoded only on a cache miss),
-        -> (:class:`ImageCode`, cache_hit). ``key`` names the image set in the cache
-        (:func:`service.images.cache_key`)."""
+        Each view is resampled to the field's working resolution with its intrinsics scaled to
+        match (:meth:`viik.rig.CameraView.resampled`), so the rig's views may differ in size."""
+        rig = self.rig if rig is None else rig
+        size = self.image_size
+        views = [resample(np.ascontiguousarray(np.asarray(image).transpose(1, 2, 0)), size, size).transpose(2, 0, 1)
+                 for image in images]
+        K, T = rig.resampled(size, size).arrays()
+        outputs = self._encoder.run(None, {"images": np.stack(views)[None], "intrinsics": K[None],
+                                           "T_camera_base": T[None]})
+        if len(outputs) < 3:
+            return ImageCode(outputs[0], outputs[1][0] if len(outputs) > 1 else None)
+        grid, observed = outputs[1][0], outputs[2][0] >= MIN_VIEWS_OBSERVED
+        conservative = np.where(observed, grid, -self.field_truncation).astype(grid.dtype)
+        return ImageCode(outputs[0], conservative, observed=observed, predicted_grid=grid)
+
+    def encode(self, images, key: str, rig: CameraRig | None = None) -> tuple[ImageCode, bool]:
+        """Images as :meth:`encode_images` takes them, or a callable returning them (decoded only on
+        a cache miss), -> (:class:`ImageCode`, cache_hit). ``key`` names the image set and its
+        rig in the cache (:func:`service.images.cache_key`)."""
         cached = self.cache.get(key)
         if cached is not None:
             return cached, True
         if callable(images):
             images = images()
-        code = self.encode_images(images)
+        code = self.encode_images(images, rig)
         self.cache.put(key, code)
         return code, False
+
+    @property
+    def max_views(self) -> int:
+        envelope = self.card.scene_field.rig_envelope if self.card.scene_field else None
+        return int(envelope["views"][1]) if envelope else len(self.rig.views)
+
+    def accept_rig(self, data: dict) -> CameraRig:
+        """A request's rig, checked (:meth:`viik.rig.CameraRig.from_json`); raises
+        :class:`viik.rig.RigError`. A model trained on one rig only takes that rig."""
+        rig = CameraRig.from_json(data, self.max_views)
+        envelope = self.card.scene_field.rig_envelope if self.card.scene_field else None
+        if envelope is None and rig != self.rig:
+            raise RigError("rig", f"model {self.model_id} was trained on one rig only and takes no other; leave rig "
+                                  "out")
+        return rig
+
+    def use_default_rig(self, path: Path) -> None:
+        """Take the rig file at ``path`` as the rig of requests that send none (``viik serve --rig``)."""
+        import json
+
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise RigError("rig", f"{path}: not a readable JSON rig file ({exc})") from None
+        self.rig = self.accept_rig(data)
+
+    def trusting_unobserved(self, code: ImageCode) -> ImageCode:
+        """``code`` with unobserved space scored as the field predicts it (``unobserved="free"``)."""
+        if code.predicted_grid is None:
+            return code
+        return replace(code, grid=code.predicted_grid, serial=next(_CODE_SERIALS))
+
+    def unobserved_fraction(self, code: ImageCode, q: np.ndarray) -> np.ndarray | None:
+        """(N,) share of each configuration's link spheres (those scored against the environment)
+        whose centre lies in space no two views see; None where the model has no visibility."""
+        if code.observed is None or not len(q):
+            return None if code.observed is None else np.zeros(0)
+        centres = self.spheres.world_centres(q, self.robot)[:, self._env_spheres]
+        spec = self.field_spec
+        index = np.rint((centres - np.asarray(spec.lo)) / spec.step).astype(np.int64)
+        inside = ((index >= 0) & (index < np.asarray(spec.shape))).all(-1)
+        index = np.clip(index, 0, np.asarray(spec.shape) - 1)
+        seen = code.observed[index[..., 0], index[..., 1], index[..., 2]] & inside
+        return 1.0 - seen.mean(axis=1)
 
     # -- sampling ------------------------------------------------------------------------
     def sample(self, code: ImageCode | np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,

@@ -81,6 +81,9 @@ class SceneFieldCard(_Open):
     truncation_m: float = 0.15
     score: ScoreCard = ScoreCard()
     spheres: dict[str, Any] | None = None
+    architecture: dict[str, Any] = {}
+    #: the rigs the field was trained for (:meth:`viik.rig.RigEnvelope.to_json`)
+    rig_envelope: dict[str, Any] | None = None
 
 
 class ModelCard(_Open):
