@@ -4,11 +4,12 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 SYSTEM_STAMP := $(VENV)/.system-packages
-# Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering.
-APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6
+# Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering; Chromium and its
+# driver run the inspector page's browser test.
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6 chromium chromium-driver
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
-	field-data field-train field-data-2000 field-train-2000 field-data-4000 field-train-4000 field-data-8000 field-train-8000 field-data-8000-9999 field-train-q25 condition calibrate wheel load soak demo promote image-check
+	field-data field-train condition calibrate wheel load soak demo promote image-check
 
 # The recipe below writes into runs/; the shipped model (models/viik-panda-default) changes
 # only by `make promote`. NEW_MODEL is where `make export` puts the new one.
@@ -17,13 +18,13 @@ NEW_MODEL ?= runs/model
 # The flow `make condition` starts from: the shipped base flow, or after `make train`, yours:
 #   make condition BASE_FLOW=runs/default/checkpoint.pt
 BASE_FLOW ?= $(SHIPPED)/base-flow-checkpoint.pt
-# The scene field `make export` puts in the encoder and `make promote` ships: the fourth stage's.
-FIELD ?= runs/field-8000/field-checkpoint.pt
+# The scene field `make export` puts in the encoder and `make promote` ships: make field-train's.
+FIELD ?= runs/field-rigs/field-checkpoint.pt
 # The conditioned flow `make export` puts in the sampler and `make promote` ships: make condition's.
 FLOW ?= runs/conditioned/checkpoint.pt
 
 $(SYSTEM_STAMP):
-	@if ! ldconfig -p | grep -q 'libEGL_mesa'; then \
+	@if ! ldconfig -p | grep -q 'libEGL_mesa' || ! command -v chromedriver >/dev/null; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); \
 	  else echo "need root to install $(APT_PACKAGES) (or install them yourself)"; exit 1; fi; fi
 	@mkdir -p $(VENV) && touch $@
@@ -61,6 +62,7 @@ bench: install
 	$(BIN)/python -m bench.request_forms --json docs/bench/request_forms.json
 	$(BIN)/python -m bench.image_only_margin --json docs/bench/image-only-margin.json
 	$(BIN)/python -m bench.field_error --json docs/bench/field-error.json
+	$(BIN)/python -m bench.image_pathway --json docs/bench/image-pathway.json
 
 # Load on loopback: 1, 4, 16, 64 clients and an open-loop overload at twice capacity (about 1 minute).
 load: install
@@ -78,72 +80,29 @@ train: install
 	$(BIN)/viik train --data data/default --out runs/default --minutes 120 --total-steps 45000 --batch 512 \
 	  --lr 5e-4 --validate-every 1500
 
-# The shipped model's recipe (README, "The default model"): scene-field data, the field,
-# the flow conditioned on it (warm start from the first flow), export, margin, evaluation.
+# The shipped scene field's recipe (docs/model.md): 1000 randomised workcells x 2 image sets, each from
+# its own rig (a quarter the default rig, the rest random rigs of the envelope), the built-ins x 8; then
+# the field, its image trunk from the single-rig field it replaced (base-field-checkpoint.pt).
 field-data: install
-	$(BIN)/viik field data --out data/field --scenes 1000 --builtin-image-sets 8 --image-sets 2 --labels 4000
+	$(BIN)/viik field data --out data/field-rigs --scenes 1000 --builtin-image-sets 8 --image-sets 2 --labels 1000 \
+	  --scenes-per-shard 10
 
 field-train: install
-	$(BIN)/viik field train --data data/field --out runs/field --minutes 60 --total-steps 11000
-
-# The field's second stage (twelfth session): 2000 workcells (shards 0-49, workcells 0-999, are
-# drawn from field-data's seeds, shard for shard), resumed from the first stage's checkpoint on a longer cosine at a
-# lower peak. The shipped field is this stage's; the flow stays the one conditioned on the first.
-field-data-2000: install
-	$(BIN)/viik field data --out data/field-2000 --scenes 2000 --builtin-image-sets 8 --image-sets 2 --labels 4000
-
-field-train-2000: install
-	mkdir -p runs/field-2000
-	[ -f runs/field-2000/field-checkpoint.pt ] || cp runs/field/field-checkpoint.pt runs/field-2000/
-	$(BIN)/viik field train --data data/field-2000 --out runs/field-2000 --minutes 75 --total-steps 25000 --lr 6e-4
-
-# The field's third stage (sixteenth session): 4000 workcells (0-1999 drawn from field-data-2000's seeds, shard for shard),
-# resumed from the second stage's (runs/field-2000, make field-train-2000) on a cosine to 37 000 steps; the calibration workcells 1960-1999 stay
-# held out (they are its validation workcells, viik.train_field.split_image_sets).
-field-data-4000: install
-	$(BIN)/viik field data --out data/field-4000 --scenes 4000 --builtin-image-sets 8 --image-sets 2 --labels 4000
-
-field-train-4000: install
-	mkdir -p runs/field-4000
-	[ -f runs/field-4000/field-checkpoint.pt ] || cp runs/field-2000/field-checkpoint.pt runs/field-4000/
-	$(BIN)/viik field train --data data/field-4000 --out runs/field-4000 --minutes 75 --total-steps 37000 --lr 6e-4 --validate-every 2000
-
-# The field's fourth stage (seventeenth session): 8000 workcells (0-3999 are field-data-4000's, shard for shard: the
-# session hard-linked those 200 shards and made the other 201), resumed from the third stage's (runs/field-4000, make
-# field-train-4000) at 2.0e-4 (a peak of 1.2e-3 on that schedule) on a cosine to 49 000 steps; the calibration workcells 1960-1999 stay held out.
-field-data-8000: install
-	$(BIN)/viik field data --out data/field-8000 --scenes 8000 --builtin-image-sets 8 --image-sets 2 --labels 4000
-
-field-train-8000: install
-	mkdir -p runs/field-8000
-	[ -f runs/field-8000/field-checkpoint.pt ] || cp runs/field-4000/field-checkpoint.pt runs/field-8000/
-	$(BIN)/viik field train --data data/field-8000 --out runs/field-8000 --minutes 85 --total-steps 49000 --lr 1.2e-3 --validate-every 2000
-
-# Tried in the eighteenth session and NOT shipped (docs/benchmarks.md, "Eighteenth session"): the fourth stage's field
-# (runs/field-8000) resumed at 2.0e-4 on a cosine to 52 000 steps with the pinball loss at tau = 0.25 (viik.train_field:
-# a lower quantile of the distance, conservative where the images leave an obstacle's place uncertain) on 2000
-# workcells no stage saw (8000-9999, shard for shard those of a 10 000-workcell dataset) and the built-ins; its
-# validation workcells are the last 40 (9960-9999). It moved errors between workcells rather than removing them.
-field-data-8000-9999: install
-	$(BIN)/viik field data --out data/field-8000-9999 --scenes 10000 --first-scene 8000 --builtin-image-sets 8 --image-sets 2 --labels 4000
-
-field-train-q25: install
-	mkdir -p runs/field-q25
-	[ -f runs/field-q25/field-checkpoint.pt ] || cp runs/field-8000/field-checkpoint.pt runs/field-q25/
-	$(BIN)/viik field train --data data/field-8000-9999 --out runs/field-q25 --minutes 30 --total-steps 52000 --lr 2e-2 --validate-every 1000 --quantile 0.25
+	$(BIN)/viik field train --data data/field-rigs --out runs/field-rigs --minutes 80 --total-steps 10000 \
+	  --validate-every 2000 --init-from $(SHIPPED)/base-field-checkpoint.pt --keep-snapshots
 
 condition: install
 	# 5000 steps on the scenes' uniform configurations, then resumed, tilted towards the free ones
 	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
-	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
+	  --field-checkpoint $(FIELD) --data data/field-rigs --out runs/conditioned \
 	  --minutes 15 --total-steps 5000 --lr 1e-4
 	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
-	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
+	  --field-checkpoint $(FIELD) --data data/field-rigs --out runs/conditioned \
 	  --minutes 19 --total-steps 33000 --lr 1e-4 --free-weight 4
 	# the 19-minute budget ended that schedule early (the shipped run: step 23 139); anneal 4500 more steps
 	step=$$($(BIN)/python -c "import torch; print(torch.load('runs/conditioned/checkpoint.pt', weights_only=False)['step'])"); \
 	$(BIN)/viik field condition --flow-checkpoint $(BASE_FLOW) \
-	  --field-checkpoint runs/field/field-checkpoint.pt --data data/field --out runs/conditioned \
+	  --field-checkpoint $(FIELD) --data data/field-rigs --out runs/conditioned \
 	  --minutes 6 --total-steps $$((step + 4500)) --lr 1e-4 --free-weight 4
 
 # A new model folder (NEW_MODEL), never the shipped one; then calibrate and evaluate it there.
@@ -162,6 +121,7 @@ MODEL ?= $(NEW_MODEL)
 EVAL_OUT ?= $(MODEL)/evaluation
 evaluate: install
 	$(BIN)/viik evaluate --model $(MODEL) --out $(EVAL_OUT) --write-card
+	$(BIN)/viik evaluate-rigs --model $(MODEL) --out $(EVAL_OUT)
 
 # The explicit step that replaces the shipped model: NEW_MODEL's card and ONNX files, and the
 # checkpoints it came from (for resuming), into models/viik-panda-default.
@@ -169,7 +129,7 @@ promote:
 	@test -f $(NEW_MODEL)/model.json || { echo "no model in $(NEW_MODEL): run make export (and calibrate, evaluate) first"; exit 1; }
 	cp $(NEW_MODEL)/model.json $(NEW_MODEL)/encoder.onnx $(NEW_MODEL)/sampler.onnx $(SHIPPED)/
 	[ "$(FLOW)" = "$(SHIPPED)/train-checkpoint.pt" ] || cp $(FLOW) $(SHIPPED)/train-checkpoint.pt
-	cp $(FIELD) $(SHIPPED)/field-checkpoint.pt
+	[ "$(FIELD)" = "$(SHIPPED)/field-checkpoint.pt" ] || cp $(FIELD) $(SHIPPED)/field-checkpoint.pt
 	[ "$(BASE_FLOW)" = "$(SHIPPED)/base-flow-checkpoint.pt" ] || cp $(BASE_FLOW) $(SHIPPED)/base-flow-checkpoint.pt
 	@echo "models/viik-panda-default replaced; run make test and commit it"
 

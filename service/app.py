@@ -25,6 +25,7 @@ from pathlib import Path
 
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers, MutableHeaders
@@ -35,8 +36,8 @@ from viik import __version__
 from viik.inference import Engine
 from viik.service.deps import Gate, require_api_key
 from viik.service.errors import ServiceError, error_response, validation_detail
-from viik.service.routers import health, model, solve
-from viik.service.schemas import SolveRequest
+from viik.service.routers import health, inspect, model, solve
+from viik.service.schemas import InspectRequest, SolveRequest
 from viik.service.settings import Settings, unknown_variables
 
 __all__ = ["create_app", "API_PREFIX"]
@@ -168,6 +169,30 @@ def _offline_docs(app: FastAPI) -> None:
                               redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
 
 
+#: The inspector page's files (service/ui), served by the service itself: no CDN, works offline.
+UI_FILES = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8",
+            "style.css": "text/css; charset=utf-8"}
+
+
+def _inspector_page(app: FastAPI) -> None:
+    """``GET /ui``: the inspector page. Static and public like /docs (it holds no data); every
+    API call it makes carries the key the user types, under the same rules as any client."""
+    ui = Path(__file__).parent / "ui"
+
+    def serve(name: str) -> Response:
+        return Response((ui / name).read_bytes(), media_type=UI_FILES[name], headers={"Cache-Control": "no-cache"})
+
+    @app.get("/ui", include_in_schema=False)
+    async def page():
+        return serve("index.html")
+
+    @app.get("/ui/{name}", include_in_schema=False)
+    async def asset(name: str):
+        if name not in UI_FILES:
+            raise StarletteHTTPException(404)
+        return serve(name)
+
+
 async def _load_engine(app: FastAPI, settings: Settings) -> None:
     """Load (unless given) and warm up the engine; a failure is logged, kept for /readyz and
     stops the server (``viik serve`` then exits with status 1)."""
@@ -229,6 +254,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         app.include_router(health.router, prefix=prefix, include_in_schema=in_schema)
         app.include_router(solve.router, prefix=prefix, dependencies=secured, include_in_schema=in_schema)
     app.include_router(model.router, prefix=API_PREFIX, dependencies=secured)
+    app.include_router(inspect.router, prefix=API_PREFIX, dependencies=secured)
     app.include_router(model.metrics_router, dependencies=secured)
 
     if settings.log_requests and not access_log.handlers:
@@ -243,6 +269,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         app.add_middleware(RemoteGZip, minimum_size=settings.gzip_min_bytes, loopback=settings.gzip_loopback)
     app.add_middleware(RequestContext, settings=settings, metrics=metrics)
     _offline_docs(app)
+    _inspector_page(app)
 
     @app.exception_handler(ServiceError)
     async def on_service_error(request: Request, exc: ServiceError):
@@ -273,6 +300,10 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             for name, definition in schema.pop("$defs", {}).items():
                 components.setdefault(name, definition)
             components["SolveRequest"] = schema
+            inspect_schema = InspectRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, definition in inspect_schema.pop("$defs", {}).items():
+                components.setdefault(name, definition)
+            components["InspectRequest"] = inspect_schema
             app.openapi_schema = spec
         return app.openapi_schema
 

@@ -255,6 +255,23 @@ async def _decode(engine: Engine, decoder, payload, rig: CameraRig) -> tuple[obj
     return images, key, time.perf_counter() - t0
 
 
+async def read_body(request: Request, limit: int, timeout_s: float) -> bytes:
+    """The whole request body within the server's size and time limits (413, 408)."""
+    return await _read_body(request, limit, timeout_s)
+
+
+async def decode_request_images(engine: Engine, images: dict[str, str], rig: CameraRig) -> tuple[list, str, float]:
+    """(decoded views in rig order, the image set's cache key, seconds): base64 views, always
+    decoded (a caller that draws them needs the pixels, cached or not); 422 naming the view."""
+    t0 = time.perf_counter()
+    try:
+        key = cache_key(images, rig, base64_encoded=True)
+        decoded = await run_in_threadpool(decode_base64_views, images, rig)
+    except ImageError as exc:
+        raise ServiceError(422, "invalid_image", [(exc.field, exc.message)]) from None
+    return decoded, key, time.perf_counter() - t0
+
+
 async def solve_input(request: Request) -> AsyncIterator[SolveInput]:
     """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view).
 

@@ -11,7 +11,7 @@ from viik.scenes import Scene
 
 __all__ = ["Finite", "Orientation", "Pose", "TargetPose", "RESULT_FIELDS", "ALWAYS_RETURNED", "SolveOptions",
            "SolveRequest", "PoseResult", "Timings", "SolveResponse", "ErrorItem", "ErrorResponse", "Health",
-           "Readiness"]
+           "Readiness", "InspectRequest", "InspectResponse", "InspectedGoal", "InspectedView"]
 
 # Responses forbid undeclared fields: the service validates every body it sends against
 # these models, so a field added in code but not here fails the tests instead of drifting.
@@ -227,3 +227,72 @@ class Readiness(BaseModel):
     model_config = _RESPONSE
     status: str = Field(description="'ready' once the model is loaded and warmed up")
     model: str
+
+
+class InspectRequest(BaseModel):
+    """``POST /v1/inspect``: an image set and its rig, optionally the robot's joint state, one
+    target and a scene."""
+
+    model_config = ConfigDict(extra="forbid")
+    images: dict[str, str] = Field(description="view name -> base64 PNG or JPEG, as POST /v1/solve takes them")
+    rig: dict | None = Field(None, description="the cameras of the images, as POST /v1/solve takes it")
+    joint_state: list[Finite] | None = Field(
+        None, description="the robot's joint state in the images (radians): its outline is drawn through the "
+                          "calibration, and calibration_agreement says how well it matches the images")
+    pose: Pose | None = Field(None, description="a target: a handful of its image-only goals are drawn")
+    goals: int = Field(6, ge=0, le=20, strict=True, description="how many goals of the target to draw")
+    scene: Scene | None = None
+    scene_id: str | None = None
+    seed: int = Field(0, ge=0, le=2**63 - 1, strict=True)
+
+    @model_validator(mode="after")
+    def _one_scene(self) -> InspectRequest:
+        if self.scene is not None and self.scene_id is not None:
+            raise ValueError("give one of scene and scene_id, not both")
+        return self
+
+    @field_validator("scene_id")
+    @classmethod
+    def _known_scene(cls, v: str | None) -> str | None:
+        from viik.scenes import BUILTIN_SCENES
+
+        if v is not None and v not in BUILTIN_SCENES:
+            raise ValueError(f"unknown scene_id {v!r}; built-in scenes are {', '.join(BUILTIN_SCENES)}")
+        return v
+
+
+class InspectedGoal(BaseModel):
+    model_config = _RESPONSE
+    configuration: list[float]
+    env_collision_score: float = Field(description="predicted from the images (m, margin included); < 0 free")
+    predicted_free: bool
+    self_collision: bool
+    env_collision: bool | None = Field(description="exact (FCL) with a scene, else null")
+    valid: bool
+
+
+class InspectedView(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: str
+    width: int
+    height: int
+    calibration_agreement: float | None = Field(
+        None, description="gradient on the robot's projected outline over gradient beside it: about 1 when the "
+                          "outline misses the robot (a calibration or joint-state error), well above 1 when it "
+                          "follows it; null without a joint state")
+
+
+class InspectResponse(BaseModel):
+    model_config = _RESPONSE
+    model: str
+    picture_png: str = Field(description="base64 PNG: per view the image, the robot's outline, the predicted "
+                                         "obstacle surface coloured by depth, unobserved space shaded, the goals; "
+                                         "below, top-down and side maps of predicted (and exact) occupancy")
+    views: list[InspectedView]
+    goals: list[InspectedGoal]
+    calibration_agreement: float | None = Field(description="the median of the views' agreements (null without "
+                                                            "a joint state)")
+    unobserved_share: float = Field(description="share of the field's grid that fewer than two views see")
+    occupancy: dict | None = Field(description="with a scene: IoU of predicted and exact occupancy per map")
+    image_key: str
+    timings_ms: dict[str, float]

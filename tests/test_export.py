@@ -37,8 +37,17 @@ def test_dynamic_batch(tiny_model_dir):
     card = load_model_card(tiny_model_dir).to_json()
     sampler = ort.InferenceSession(str(tiny_model_dir / card["files"]["sampler"]["path"]))
     encoder = ort.InferenceSession(str(tiny_model_dir / card["files"]["encoder"]["path"]))
-    h = encoder.run(None, {"images": np.zeros((3, 4, 3, 128, 128), np.uint8)})[0]
-    assert h.shape == (3, card["onnx"]["feature_dim"])
+    from viik.rig import DEFAULT_RIG
+
+    # any number of image sets and of views: three sets of two views, then one of five
+    K, T = DEFAULT_RIG.arrays()
+    for sets, views in ((3, 2), (1, 5)):
+        pick = np.arange(views) % 4
+        outputs = encoder.run(None, {"images": np.zeros((sets, views, 3, 128, 128), np.uint8),
+                                     "intrinsics": np.repeat(K[pick][None], sets, 0),
+                                     "T_camera_base": np.repeat(T[pick][None], sets, 0)})
+        assert outputs[0].shape == (sets, card["onnx"]["feature_dim"]) and outputs[2].max() <= views
+    h = outputs[0]
     for n in (1, 17, 1000):
         out = sampler.run(None, {"image_feature": h[:1], "pose": np.tile([[0.4, 0, 0.4, 0, 1, 0, 0]], (n, 1)).astype(
             np.float32), "z": np.zeros((n, 10), np.float32), "eps": np.zeros((n, card["onnx"]["latent_dim"]),

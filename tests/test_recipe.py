@@ -32,29 +32,21 @@ def test_make_train_is_the_shipped_base_flows_recipe():
     assert float(flags["minutes"]) == config["minutes"] and float(flags["lr"]) == config["lr"]
 
 
-def test_make_field_train_8000_is_the_shipped_fields_recipe():
+def test_make_field_train_is_the_shipped_fields_recipe():
     ckpt = torch.load(REPO / SHIPPED / "field-checkpoint.pt", map_location="cpu", weights_only=False)
     config = ckpt["train_config"]
-    lines = _dry_run("field-train-8000").splitlines()
-    # resumed from the third stage, whose own recipe is `make field-train-4000` (itself resumed
-    # from `make field-train-2000`, resumed from `make field-train`)
-    assert any("cp runs/field-4000/field-checkpoint.pt runs/field-8000/" in x for x in lines)
-    flags = _flags(next(x for x in lines if " field train " in x))
-    for name in ("data", "out", "total_steps"):
+    line = next(x for x in _dry_run("field-train").splitlines() if " field train " in x)
+    flags = _flags(line)
+    for name in ("data", "out", "total_steps", "validate_every"):
         assert flags[name] == str(config[name]), (name, flags[name], config[name])
-    assert float(flags["minutes"]) == config["minutes"] and float(flags["lr"]) == config["lr"]
-    assert ckpt["step"] == config["total_steps"], "the shipped field ended its schedule"
-    for stage, copies in (("field-train", None), ("field-train-2000", "runs/field/"),
-                          ("field-train-4000", "runs/field-2000/")):
-        recipe = _dry_run(stage).splitlines()
-        earlier = _flags(next(x for x in recipe if " field train " in x))
-        # its last validation (every validate_every steps, 1000 by default) is in the history
-        end, every = int(earlier["total_steps"]), int(earlier.get("validate_every", 1000))
-        assert any(end - every < h["step"] <= end for h in ckpt["history"]), f"no {stage} stage in its history"
-        if copies:
-            assert any(f"cp {copies}field-checkpoint.pt" in x for x in recipe), f"{stage} does not resume {copies}"
+    assert float(flags["minutes"]) == config["minutes"]
+    assert float(flags.get("lr", 1.5e-3)) == config["lr"]
+    assert flags["init_from"] == f"{SHIPPED}/base-field-checkpoint.pt" and config["init_from"].endswith(
+        "base-field-checkpoint.pt")
+    data_line = next(x for x in _dry_run("field-data").splitlines() if " field data " in x)
+    assert _flags(data_line)["out"] == config["data"]
     assert f"--field-checkpoint {config['out']}/field-checkpoint.pt" in _dry_run("export")
-    # the margin's calibration workcells stayed out of every stage
+    # the margin's calibration workcells stayed out of training
     from viik.field_data import CALIBRATION_SEEDS
 
     assert not set(ckpt["trained_workcells"]) & set(CALIBRATION_SEEDS)

@@ -123,3 +123,35 @@ def test_ros_camera_info_with_a_projection_matrix():
     assert np.allclose(view.extrinsics, T_opengl)
     with pytest.raises(RigError, match="camera_matrix"):
         rig_from_camera_info({"image_width": 640, "image_height": 480}, T_opengl @ _FLIP)
+
+
+def test_viik_rig_builds_a_rig_from_camera_info_and_scenes_render_uses_it(tmp_path):
+    """`viik rig` twice (two cameras from ROS camera_info YAML and an optical-frame pose), then
+    `viik scenes render --rig`: views of the calibrated sizes, and views.json carries the rig."""
+    from PIL import Image
+
+    from viik.cli import main
+    from viik.geometry import matrix_to_quaternion
+
+    info = tmp_path / "camera_info.yaml"
+    info.write_text("image_width: 320\nimage_height: 240\ncamera_name: cam\n"
+                    "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [260, 0, 161, 0, 260, 119, 0, 0, 1]\n"
+                    "distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n"
+                    "  data: [0, 0, 0, 0, 0]\n")
+    rig_file = tmp_path / "rig.json"
+    for name, position in (("east", (0.4, -1.6, 1.0)), ("west", (0.4, 1.6, 1.0))):
+        T = look_at(name, position, (0.3, 0.0, 0.3)).extrinsics @ _FLIP      # the optical (OpenCV) frame
+        q = matrix_to_quaternion(T[None, :3, :3])[0]
+        assert main(["rig", "--out", str(rig_file), "--name", name, "--camera-info", str(info), "--pose",
+                     *map(str, T[:3, 3]), *map(str, q)]) == 0
+    rig = CameraRig.from_json(json.loads(rig_file.read_text()))
+    assert rig.names == ["east", "west"] and rig.views[0].intrinsics[0, 2] == 161
+    np.testing.assert_allclose(rig.views[1].position, (0.4, 1.6, 1.0), atol=1e-9)
+    out = tmp_path / "views"
+    assert main(["scenes", "render", "env-1", "--rig", str(rig_file), "--out", str(out)]) == 0
+    assert Image.open(out / "east.png").size == (320, 240)
+    assert CameraRig.from_json(json.loads((out / "views.json").read_text())["rig"]) == rig
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"views": [dict(rig.views[0].to_json(), frame="ros")]}))
+    with pytest.raises(SystemExit, match="frame"):
+        main(["scenes", "render", "env-1", "--rig", str(bad), "--out", str(out)])

@@ -561,7 +561,10 @@ def test_env_margin_shifts_every_predicted_score_one_for_one(engine, images):
     np.testing.assert_allclose(shift, -0.03, atol=3e-6)
     assert low["target_env_score"] == pytest.approx(base["target_env_score"] - 0.03, abs=3e-6)
     probability = 1 / (1 + np.exp(-np.asarray(low["env_collision_score"]) / card["probability_scale_m"]))
-    np.testing.assert_allclose(low["env_collision_probability"], probability, atol=2e-6)
+    # the scores come rounded to 1e-6 m: through the sigmoid's slope (at most 1 / (4 scale)) that
+    # is up to 2.5e-5 of probability, and the probabilities are rounded to 1e-6 themselves
+    np.testing.assert_allclose(low["env_collision_probability"], probability,
+                               atol=0.5e-6 / (4 * card["probability_scale_m"]) + 1e-6)
     for bad in (-0.2, 0.5, "0.01", float("nan")):
         r = call(engine, "POST", "/v1/solve", content=json.dumps(body(images, env_margin_m=bad)),
                  headers={"Content-Type": "application/json"})

@@ -269,3 +269,51 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
     assert all(len(q) == 0 for q, b in zip(kept, best) if b > shipped.env_margin + 1e-6), list(zip(best, map(len, kept)))
     q = np.concatenate([q for q in kept if len(q)])
     assert checker.check(q).env_collision.mean() <= 0.02
+
+
+def _image_only_collisions(shipped, scene, images, rig, targets) -> tuple[int, int]:
+    """(colliding, returned) image-only goals (collision_free_only, no scene) over ``targets``,
+    judged by FCL against ``scene``."""
+    from viik.collision import CollisionChecker
+
+    checker = CollisionChecker(scene)
+    code = shipped.encode_images(images, rig)
+    colliding = returned = 0
+    for k, T in enumerate(targets):
+        (r,), _ = shipped.solve(code, [T], 100, refine=True, verify=False, scene=None, seed=k,
+                                collision_free_only=True)
+        if len(r.configurations):
+            colliding += int(checker.check(r.configurations).env_collision.sum())
+            returned += len(r.configurations)
+    return colliding, returned
+
+
+def test_shipped_model_needs_the_images_own_calibration(shipped):
+    """The rig ablation: the same images of random 4-view rigs, sent once with their own
+    calibration and once with another random rig's (the same view names and sizes), in held-out
+    workcells. With the wrong calibration the image-only goals collide at least twice as often,
+    and by a margin: a field that ignored the calibration would tie them."""
+    from viik.collision import free_configurations
+    from viik.render import render_views
+    from viik.rig import CameraRig, CameraView, sample_rig
+    from viik.scenes import generate_workcell
+
+    rng = np.random.default_rng(8)
+    rates = {"own": [0, 0], "other": [0, 0]}
+    for seed in (900_003, 900_007, 900_011):
+        scene = generate_workcell(seed)
+        q = free_configurations(scene, 9, rng)
+        targets = shipped.robot.tcp_transform(q[1:])
+        rig = sample_rig(rng, 4)
+        wrong = sample_rig(rng, 4)
+        wrong = CameraRig(tuple(CameraView(v.name, v.width, v.height, w.resampled(v.width, v.height).intrinsics,
+                                           w.extrinsics) for v, w in zip(rig.views, wrong.views)))
+        views = render_views(scene, q[0], rig)
+        images = [views[name].transpose(2, 0, 1) for name in rig.names]
+        for name, given in (("own", rig), ("other", wrong)):
+            c, n = _image_only_collisions(shipped, scene, images, given, targets)
+            rates[name][0] += c
+            rates[name][1] += n
+    own, other = (c / max(n, 1) for c, n in rates.values())
+    assert rates["own"][1] >= 300 and rates["other"][1] >= 100, rates
+    assert other >= 2 * own and other >= own + 0.03, rates

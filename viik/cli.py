@@ -213,7 +213,8 @@ def cmd_field_data(args) -> int:
     from viik.field_data import FieldDataSpec, generate_field_data
 
     spec = FieldDataSpec(scenes=args.scenes, builtin_image_sets=args.builtin_image_sets, image_sets=args.image_sets,
-                         points=args.points, n_labels=args.labels, seed=args.seed, processes=args.processes)
+                         points=args.points, n_labels=args.labels, seed=args.seed, processes=args.processes,
+                         scenes_per_shard=args.scenes_per_shard, default_rig_fraction=args.default_rig_fraction)
     try:
         manifest = generate_field_data(Path(args.out), spec, first_scene=args.first_scene)
     except ValueError as exc:
@@ -228,6 +229,9 @@ def cmd_field_train(args) -> int:
     cfg = FieldTrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
                            sets=args.sets, points=args.points, lr=args.lr, seed=args.seed, threads=args.threads,
                            device=args.device, validate_every=args.validate_every, quantile=args.quantile,
+                           calibration_m=args.calibration_m, calibration_deg=args.calibration_deg,
+                           view_dropout=args.view_dropout, init_from=args.init_from,
+                           keep_snapshots=args.keep_snapshots,
                            model=json.loads(args.model) if args.model else {})
     try:
         train_field(cfg)
@@ -342,6 +346,47 @@ def _read_views(folder: Path) -> dict[str, bytes]:
     if missing:
         raise SystemExit(f"error: --images {folder}: missing {', '.join(missing)}")
     return {name: f.read_bytes() for name, f in files.items()}
+
+
+def cmd_inspect(args) -> int:
+    """Draw what the model sees in a folder of views (in-process: the model, no server)."""
+    from PIL import Image
+
+    from viik.geometry import pose_matrix
+    from viik.inference import Engine
+    from viik.inference.inspect import inspect_images
+    from viik.rig import RigError
+    from viik.service.images import ImageError, decode_views
+    from viik.shipped_models import DEFAULT_MODEL_DIR
+
+    folder = Path(args.images)
+    files = _read_views(folder)
+    meta = json.loads((folder / "views.json").read_text()) if (folder / "views.json").is_file() else {}
+    engine = Engine(Path(args.model) if args.model else DEFAULT_MODEL_DIR, threads=args.threads, check_processes=1)
+    try:
+        rig_json = _rig_file(args.rig) if args.rig else meta.get("rig")
+        rig = engine.accept_rig(rig_json) if rig_json else engine.rig
+        images = decode_views(files, rig)
+    except (RigError, ImageError) as exc:
+        raise SystemExit(f"error: {getattr(exc, 'field', '')}: {getattr(exc, 'message', exc)}") from None
+    joints = args.joint_state if args.joint_state is not None else meta.get("robot_configuration")
+    target = None
+    if args.pose:
+        x, y, z, a, b, c, d = args.pose
+        target = pose_matrix((x, y, z), (d, a, b, c) if args.xyzw else (a, b, c, d))
+    scene = _scene_arg(args.scene) if args.scene else None
+    code = engine.encode_images(images, rig)
+    result = inspect_images(engine, code, rig, images, None if joints is None else np.asarray(joints, float), target,
+                            scene, args.goals, args.seed)
+    engine.checks.close()
+    Image.fromarray(result.picture).save(args.out)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=1))
+    agreement = result.calibration_agreement
+    print(f"wrote {args.out}: {len(rig.views)} views, calibration agreement "
+          f"{'-' if agreement is None else f'{agreement:.2f}'}, {100 * result.unobserved_share:.1f} % of the grid "
+          f"unobserved, {len(result.goals)} goals drawn")
+    return 0
 
 
 def _rig_file(path: str) -> dict:
@@ -653,8 +698,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--first-scene", type=int, default=0,
-                   help="leave out the workcells before this one (a multiple of 20): shards identical to the "
-                        "whole dataset's, for a stage on workcells the earlier stages never saw")
+                   help="leave out the workcells before this one (a multiple of --scenes-per-shard): shards identical "
+                        "to the whole dataset's, for a stage on workcells the earlier stages never saw")
+    p.add_argument("--scenes-per-shard", type=int, default=20, help="workcells per shard file")
+    p.add_argument("--default-rig-fraction", type=float, default=0.25,
+                   help="share of image sets from the default rig; the others from random rigs of the envelope")
     p.set_defaults(func=cmd_field_data)
     p = field.add_parser("train", help="train the scene field (resumes from OUT/field-checkpoint.pt)")
     p.add_argument("--data", required=True)
@@ -672,6 +720,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quantile", type=_quantile, default=0.5,
                    help="tau of the pinball loss: 0.5 the median distance (weighted L1); lower predicts a lower "
                         "quantile, conservative where the images leave an obstacle's place uncertain")
+    p.add_argument("--calibration-m", type=float, default=0.02,
+                   help="calibration error given to the network: each camera moved by up to this (metres)")
+    p.add_argument("--calibration-deg", type=float, default=1.0, help="... and turned by up to this (degrees)")
+    p.add_argument("--view-dropout", type=float, default=0.3,
+                   help="chance that a rig of three or more views loses some of them in a step (never below two)")
+    p.add_argument("--init-from", default=None,
+                   help="a field checkpoint whose image trunk a fresh run starts from (the fusion starts anew)")
+    p.add_argument("--keep-snapshots", action="store_true",
+                   help="keep each validation's checkpoint as OUT/field-checkpoint-STEP.pt (for a training curve)")
     p.set_defaults(func=cmd_field_train)
     p = field.add_parser("validate", help="a field checkpoint's L1, IoU and sphere-score AUC on a dataset's "
                                           "validation workcells (its last --val-scenes)")
@@ -799,6 +856,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", default=None, help="rig file of the cameras (default: the views.json of --images where "
                                                "it names one, else the server's rig)")
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("inspect", help="a picture of what the model sees in a folder of views (no server needed)",
+                       description="Draws, per view, the image, the robot's outline at --joint-state through the "
+                                   "calibration, the predicted obstacle surface coloured by depth, unobserved space "
+                                   "shaded and, with --pose, a handful of goals; below, top-down and side maps of "
+                                   "the predicted occupancy (against the exact one with --scene).")
+    p.add_argument("--images", required=True, help="a `viik scenes render` folder or one image per view")
+    p.add_argument("--rig", default=None, help="rig file (default: the folder's views.json rig, else the model's)")
+    p.add_argument("--joint-state", type=float, nargs=7, default=None, metavar="Q",
+                   help="the robot's joint state in the images (default: the folder's views.json one)")
+    p.add_argument("--pose", type=float, nargs=7, default=None, metavar=("X", "Y", "Z", "QW", "QX", "QY", "QZ"),
+                   help="a target whose goals are drawn")
+    p.add_argument("--xyzw", action="store_true", help="read the --pose quaternion as (x, y, z, w)")
+    p.add_argument("--scene", default=None, help="built-in id or scene .json: exact verdicts and occupancy")
+    p.add_argument("--goals", type=int, default=6, help="goals of the target to draw")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--model", default=None, help="model directory (default: the shipped model)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", required=True, help="the PNG to write")
+    p.add_argument("--json", default=None, help="also write the data behind the picture here")
+    p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("rig", help="add a camera to a rig file from a ROS camera_info YAML and its pose",
                        description="Adds (or replaces, by name) one view in the rig file --out, creating it: the "

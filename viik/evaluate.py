@@ -36,7 +36,8 @@ from viik.collision import CollisionChecker, free_configurations
 from viik.field_data import CALIBRATION_SEEDS
 from viik.files import atomic_write_text
 from viik.metrics import free_set_figures, roc_auc
-from viik.render import SceneRenderer, stack_views
+from viik.render import SceneRenderer
+from viik.rig import sample_rig
 from viik.robot import PANDA, sample_configurations
 from viik.scenes import Scene, builtin_scene_ids, generate_workcell, load_scene
 
@@ -96,7 +97,7 @@ def _draw_targets(scene: Scene, poses: int, rng: np.random.Generator) -> tuple[n
     return q[0], q[1:]
 
 
-def evaluation_inputs(scene: Scene, rig, poses: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def evaluation_inputs(scene: Scene, rig, poses: int, seed: int) -> tuple[np.ndarray, list[np.ndarray]]:
     """(``poses`` target configurations, the "own" image set) that :func:`evaluate_model` draws
     for ``scene`` with this per-scene ``seed`` (:func:`evaluation_seed`): the same draws in the
     same order, so that a benchmark judges the evaluation's own targets and images."""
@@ -123,14 +124,16 @@ def _image_only_goals(engine, code, targets: np.ndarray, samples: int, seed: int
     return counts, env, seconds, best
 
 
-def _image_set(scene: Scene, rig, rng: np.random.Generator, robot_q: np.ndarray | None = None) -> np.ndarray:
+def _image_set(scene: Scene, rig, rng: np.random.Generator, robot_q: np.ndarray | None = None) -> list[np.ndarray]:
+    """The views of ``scene`` from ``rig``, (3, H, W) each in rig order, the robot at ``robot_q``."""
     if robot_q is None:
         robot_q = _free_targets(scene, 1, rng)[0]
     renderer = SceneRenderer(scene, rig)
     try:
-        return stack_views(renderer.render(robot_q, seed=int(rng.integers(2**31))), rig)
+        views = renderer.render(robot_q, seed=int(rng.integers(2**31)))
     finally:
         renderer.close()
+    return [views[name].transpose(2, 0, 1) for name in rig.names]
 
 
 def _blank_scene(scene: Scene) -> Scene:
@@ -379,7 +382,8 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     configurations is at most ``target_collision`` and at most a third of the share among
     all returned (the score must remove two thirds of the collisions, not merely ride on a
     low base rate), while keeping at least ``min_kept`` of the truly free; if none does all
-    three, the largest margin that still keeps ``min_kept``. ``keep_margin`` (metres, on the
+    three, the largest margin that still keeps ``min_kept``. A model that takes any rig is
+    calibrated on the default rig and random rigs of its envelope, workcell by workcell in turn. ``keep_margin`` (metres, on the
     sweep's 5 mm grid) keeps that margin instead: the operating point stays where it was, and
     the card records the sweep and what the rule would have picked (``rule_pick``).
     """
@@ -402,10 +406,14 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
     engine = Engine(Path(model_dir), threads=threads, cache_size=0)
     rng = np.random.default_rng(seed)
     scores, colliding = [], []
-    for i in CALIBRATION_SEEDS:
+    takes_rigs = field is not None and field.rig_envelope is not None
+    for n, i in enumerate(CALIBRATION_SEEDS):
         scene = generate_workcell(i)
         robot_q, targets_q = _draw_targets(scene, poses, rng)
-        code = engine.encode_images(_image_set(scene, engine.rig, rng, robot_q))
+        # A model that serves any rig of its envelope is calibrated on the default rig and on
+        # random rigs of the envelope, in turn: one margin has to serve both.
+        rig = sample_rig(rng) if takes_rigs and n % 2 else engine.rig
+        code = engine.encode_images(_image_set(scene, rig, rng, robot_q), rig)
         targets = PANDA.tcp_transform(targets_q)
         for k, T in enumerate(targets):
             (sol,), _ = engine.solve(code, [T], samples, refine=True, verify=True, scene=scene, seed=seed + k)

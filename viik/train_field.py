@@ -77,6 +77,9 @@ class FieldTrainConfig:
     view_dropout: float = 0.3
     #: a field checkpoint whose image trunk a fresh run starts from (the fusion starts anew)
     init_from: str | None = None
+    #: also keep the checkpoint of every validation as field-checkpoint-<step>.pt (a training curve
+    #: of what the user receives can then be evaluated afterwards)
+    keep_snapshots: bool = False
 
     def __post_init__(self) -> None:
         # refused here, before a run loads its dataset, rather than at its first step
@@ -219,8 +222,10 @@ def true_rig(data: FieldData, i: int) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 @torch.no_grad()
-def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: int = 12) -> dict:
-    """L1 (mm), IoU of d < 0 above the table, and per-scene sphere-score AUC on the grid."""
+def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: int = 24) -> dict:
+    """L1 (mm), IoU of d < 0 above the table, and the sphere-score AUC on the grid of up to
+    ``max_grids`` image sets (spread over ``sets``) for their scenes' labelled configurations, over
+    all of them and split by default and random rigs."""
     from viik.env_score import environment_scores
     from viik.metrics import roc_auc
 
@@ -236,19 +241,30 @@ def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: in
         inter += int(((pred < 0) & (d < 0) & above).sum())
         union += int((((pred < 0) | (d < 0)) & above).sum())
     spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)
-    aucs, seen = [], set()
-    for i in sets:
+    aucs: dict[str, list[float]] = {"default": [], "random": []}
+    for i in sets[np.linspace(0, len(sets) - 1, min(max_grids, len(sets))).astype(int)]:
         scene = int(data.image_scene[i])
-        if scene in seen or len(seen) >= max_grids:
-            continue
-        seen.add(scene)
         grid = model.grid(*true_rig(data, i), spec)[0][0].numpy()
         rows = data.label_scene == scene
         scores = environment_scores(grid, spec, data.q[rows].astype(np.float64))
-        aucs.append(roc_auc(scores, data.env_flag[rows]))
+        aucs["default" if is_default_rig(data, i) else "random"].append(roc_auc(scores, data.env_flag[rows]))
     model.train()
+
+    def mean(values: list[float]) -> float:
+        return float(np.nanmean(values)) if values else float("nan")
+
     return {"val_l1_mm": 1000 * float(np.mean(l1)), "val_iou": inter / max(union, 1),
-            "val_auc_uniform": float(np.nanmean(aucs)) if aucs else float("nan")}
+            "val_auc_uniform": mean(aucs["default"] + aucs["random"]), "val_auc_default_rig": mean(aucs["default"]),
+            "val_auc_random_rigs": mean(aucs["random"])}
+
+
+def is_default_rig(data: FieldData, i: int) -> bool:
+    """Whether image set ``i`` was rendered from the default rig (its stored poses are that rig's)."""
+    from viik.rig import DEFAULT_RIG
+
+    n = len(DEFAULT_RIG.views)
+    return int(data.n_views[i]) == n and np.allclose(data.extrinsics[i, :n],
+                                                     np.stack([v.extrinsics for v in DEFAULT_RIG.views]), atol=1e-5)
 
 
 def train_field(cfg: FieldTrainConfig, log=print) -> dict:
@@ -285,12 +301,12 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
     n_params = sum(p.numel() for p in model.parameters())
     log(f"scene field: {n_params / 1e6:.3f} M parameters")
 
-    def checkpoint() -> None:
+    def checkpoint(path: Path = ckpt_path) -> None:
         payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
                    "wall_seconds": wall, "model_config": model.config.to_dict(),
                    "train_config": asdict(cfg), "history": history, "trained_workcells": trained,
                    "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
-        save_checkpoint(ckpt_path, payload)
+        save_checkpoint(path, payload)
 
     T = model.config.truncation
     deadline = time.time() + cfg.minutes * 60
@@ -330,6 +346,8 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
             model.to(cfg.device)
             history.append(metrics)
             log(json.dumps(metrics))
+            if cfg.keep_snapshots:
+                checkpoint(out / f"field-checkpoint-{step}.pt")
         if now - last_ckpt > cfg.checkpoint_minutes * 60:
             checkpoint()
             last_ckpt = now

@@ -10,9 +10,9 @@ Example:
 
 from viik_client.client import AsyncClient, Client
 from viik_client.errors import ViikError
-from viik_client.models import ModelCard, Pose, PoseResult, SolveResult, Timings, load_views
+from viik_client.models import ModelCard, Pose, PoseResult, SolveResult, Timings, load_rig, load_views
 
 __version__ = "0.3.0"
 
 __all__ = ["Client", "AsyncClient", "ViikError", "Pose", "PoseResult", "SolveResult", "Timings", "ModelCard",
-           "load_views", "__version__"]
+           "load_views", "load_rig", "__version__"]

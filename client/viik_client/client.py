@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import json
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -37,7 +38,8 @@ class _BaseClient:
         self.reuse_images = reuse_images
         self._image_keys: OrderedDict[str, str] = OrderedDict()
 
-    def _solve_plan(self, images: dict[str, bytes], *options) -> tuple[str, dict | None, Callable[[], dict]]:
+    def _solve_plan(self, images: dict[str, bytes], *options, rig: dict | None = None,
+                    unobserved: str | None = None) -> tuple[str, dict | None, Callable[[], dict]]:
         """(digest of the images, a body naming them by the server's image_key or None, the
         full body). With ``reuse_images`` the images this client sent before (the same bytes)
         go as the key their response gave: the server neither receives, parses nor hashes
@@ -46,13 +48,17 @@ class _BaseClient:
         for name in sorted(images):
             data = images[name]
             digest.update(name.encode() + b"\0" + (data if isinstance(data, bytes) else str(data).encode()) + b"\1")
+        # The same images under another calibration are another image set on the server.
+        digest.update(json.dumps(rig, sort_keys=True).encode() if rig is not None else b"default rig")
         digest = digest.hexdigest()
+        extra = {k: v for k, v in (("rig", rig), ("unobserved", unobserved)) if v is not None}
         key = self._image_keys.get(digest) if self.reuse_images else None
         by_key = None
         if key is not None:
-            by_key = self._solve_body(None, *options)
+            by_key = {**self._solve_body(None, *options), **extra}
+            by_key.pop("rig", None)          # the key names the images with their rig
             by_key["image_key"] = key
-        return digest, by_key, lambda: self._solve_body(images, *options)
+        return digest, by_key, lambda: {**self._solve_body(images, *options), **extra}
 
     def _remember(self, digest: str, result: SolveResult) -> SolveResult:
         key = getattr(result, "image_key", None)
@@ -159,8 +165,12 @@ class Client(_BaseClient):
               temperature: float | None = None, deadline_ms: int | None = None,
               seed_configuration: Sequence[float] | None = None,
               joint_limit_margin: float | None = None, fields: Sequence[str] | None = None,
-              scene_key: str | None = None, env_margin_m: float | None = None) -> SolveResult:
-        """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the model's rig. A shed
+              scene_key: str | None = None, env_margin_m: float | None = None, rig: dict | None = None,
+              unobserved: str | None = None) -> SolveResult:
+        """POST /v1/solve. ``images``: PNG/JPEG bytes per view name of the rig, each at its view's
+        size. ``rig``: the cameras (the model card's rig format, e.g. :func:`load_rig` of a file
+        ``viik rig`` wrote; default the server's). ``unobserved``: ``"free"`` to judge space no
+        two views see as the field predicts it instead of as an obstacle. A shed
         request (503) is retried after its Retry-After, ``retries`` times.
 
         ``seed_configuration``: the robot's current joint state; each result comes back valid
@@ -177,7 +187,8 @@ class Client(_BaseClient):
         ``reuse_images=False``); where the server no longer has them, they are sent again."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin, fields, scene_key, env_margin_m)
+                                                joint_limit_margin, fields, scene_key, env_margin_m, rig=rig,
+                                                unobserved=unobserved)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, self._request(
@@ -242,11 +253,13 @@ class AsyncClient(_BaseClient):
                     temperature: float | None = None, deadline_ms: int | None = None,
                     seed_configuration: Sequence[float] | None = None,
                     joint_limit_margin: float | None = None, fields: Sequence[str] | None = None,
-                    scene_key: str | None = None, env_margin_m: float | None = None) -> SolveResult:
+                    scene_key: str | None = None, env_margin_m: float | None = None, rig: dict | None = None,
+                    unobserved: str | None = None) -> SolveResult:
         """POST /v1/solve (see :meth:`Client.solve`)."""
         digest, by_key, full = self._solve_plan(images, poses, num_solutions, collision_free_only, refine, verify,
                                                 scene, scene_id, seed, temperature, deadline_ms, seed_configuration,
-                                                joint_limit_margin, fields, scene_key, env_margin_m)
+                                                joint_limit_margin, fields, scene_key, env_margin_m, rig=rig,
+                                                unobserved=unobserved)
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, await self._request(

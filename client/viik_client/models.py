@@ -94,6 +94,8 @@ class PoseResult(BaseModel):
     found: int
     distance_to_seed: list[float] | None = None
     proposal: list[str] | None = None
+    #: share of each configuration's arm in space fewer than two views see (None: no scene field)
+    unobserved_fraction: list[float] | None = None
 
     def valid_configurations(self) -> list[list[float]]:
         """The configurations the service marked valid (on target, self-free, env-free where checked)."""
@@ -181,6 +183,13 @@ def load_views(directory: str | Path) -> dict[str, bytes]:
     directory = Path(directory)
     meta = json.loads((directory / "views.json").read_text())
     return {name: (directory / file).read_bytes() for name, file in meta["views"].items()}
+
+
+def load_rig(path: str | Path) -> dict:
+    """A rig file (``viik rig`` writes them) or a ``viik scenes render`` folder's views.json: the
+    ``rig`` to send with :meth:`viik_client.Client.solve`."""
+    data = json.loads(Path(path).read_text())
+    return data["rig"] if "rig" in data and "views" not in data else data
 
 
 def encode_images(images: dict[str, bytes]) -> dict[str, str]:

@@ -191,6 +191,7 @@ class Engine:
         files = self.card.files
         self._encoder = ort.InferenceSession(str(self.model_dir / files["encoder"].path), options,
                                              providers=["CPUExecutionProvider"])
+        self._takes_calibration = {i.name for i in self._encoder.get_inputs()} >= {"intrinsics", "T_camera_base"}
         self._sampler = ort.InferenceSession(str(self.model_dir / files["sampler"].path), options,
                                              providers=["CPUExecutionProvider"])
         self.cache = FeatureCache(cache_size, cache_bytes)
@@ -237,6 +238,9 @@ class Engine:
         Each view is resampled to the field's working resolution with its intrinsics scaled to
         match (:meth:`viik.rig.CameraView.resampled`), so the rig's views may differ in size."""
         rig = self.rig if rig is None else rig
+        if not self._takes_calibration:   # a model of one fixed rig: its images as they are
+            outputs = self._encoder.run(None, {"images": np.stack(list(images))[None]})
+            return ImageCode(outputs[0], outputs[1][0] if len(outputs) > 1 else None)
         size = self.image_size
         views = [resample(np.ascontiguousarray(np.asarray(image).transpose(1, 2, 0)), size, size).transpose(2, 0, 1)
                  for image in images]
