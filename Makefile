@@ -88,7 +88,7 @@ field-data: install
 	  --scenes-per-shard 10
 
 field-train: install
-	$(BIN)/viik field train --data data/field-rigs --out runs/field-rigs --minutes 80 --total-steps 10000 \
+	$(BIN)/viik field train --data data/field-rigs --out runs/field-rigs --minutes 78 --total-steps 8600 \
 	  --validate-every 2000 --init-from $(SHIPPED)/base-field-checkpoint.pt --keep-snapshots
 
 condition: install

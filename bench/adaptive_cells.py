@@ -6,7 +6,7 @@ and the unseen workcell, 5 targets each): ``Engine.solve`` in map mode (1000 ver
 goals, shipped model, the workcell's own rendered images, two check processes), with the
 closed-form pool's cells re-weighted after each chunk by what their checks found
 (:mod:`viik.cell_posterior`, the default) and without (``ADAPTIVE_CELLS`` off: the cells drawn
-from the fixed prior, as before 2026-12-14's fourth session), and re-weighted but with the
+from the fixed prior, as before 2026-12-14), and re-weighted but with the
 image field left out of the prior (the exact self-collision screen alone: the learned part's
 ablation). The settings alternate per repeat in one process (the order reversed every other
 repeat). Per target: the median time,

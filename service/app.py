@@ -115,6 +115,12 @@ class RequestContext:
             return error_response(400, "bad_host", [("Host", f"{host[:100]!r} is not an allowed host "
                                                               "(VIIK_ALLOWED_HOSTS)")])
         length = headers.get("content-length")
+        if length is not None and "transfer-encoding" in headers:
+            # RFC 9112 6.1: a message with both is ambiguous framing (request smuggling); reject
+            # it and close the connection rather than pick one of the two.
+            return error_response(400, "ambiguous_framing", [(
+                "Transfer-Encoding", "sent with Content-Length; send one of the two (RFC 9112 6.1)")],
+                {"Connection": "close"})
         if length is not None:
             if not length.isdigit():
                 return error_response(400, "bad_request", [("Content-Length", "not a number")])

@@ -78,8 +78,8 @@ def test_evaluate_writes_json_and_markdown(tiny_model_dir, tmp_path):
 
 
 def test_calibration_refuses_workcells_the_field_learnt_from(tmp_path):
-    """A margin chosen on scenes the field was trained on would be optimistic (the twelfth
-    session's second stage trained on the first stage's calibration workcells 960-971)."""
+    """A margin chosen on scenes the field was trained on would be optimistic (a second stage of
+    2026-12-15 trained on the first stage's calibration workcells 960-971)."""
     from tests.conftest import SHIPPED_MODEL
     from viik.evaluate import CALIBRATION_SEEDS, EvaluationError, calibrate_margin
 

@@ -153,3 +153,28 @@ def test_the_sdk_sends_the_rig_and_keeps_image_keys_per_rig(engine, other_rig, o
     assert again.image_key == first.image_key and again.image_cache_hit
     assert other.image_key != first.image_key and not other.image_cache_hit
     assert len(first.results[0].unobserved_fraction) == 20
+
+
+def test_a_server_rig_is_the_default_of_requests_without_one(engine, other_rig, other_images, tmp_path):
+    """`viik serve --rig FILE` (VIIK_RIG): requests without a rig get it, GET /v1/model shows it,
+    and a bad file stops the server with its reason."""
+    from viik.inference import Engine
+    from viik.rig import RigError
+
+    path = tmp_path / "rig.json"
+    path.write_text(json.dumps(other_rig.to_json()))
+    served = Engine(engine.model_dir, threads=1, check_processes=1)
+    try:
+        served.use_default_rig(path)
+        served.warm_up()
+        card = call(served, "GET", "/v1/model").json()
+        assert CameraRig.from_json(card["rig"]) == other_rig
+        plain = call(served, "POST", "/v1/solve", json=_body(other_images))
+        assert plain.status_code == 200, plain.text
+        sent = call(engine, "POST", "/v1/solve", json=_body(other_images, other_rig.to_json())).json()
+        assert plain.json()["image_key"] == sent["image_key"]
+        (tmp_path / "bad.json").write_text(json.dumps({"views": [dict(other_rig.views[0].to_json(), width=10)]}))
+        with pytest.raises(RigError, match="width"):
+            served.use_default_rig(tmp_path / "bad.json")
+    finally:
+        served.checks.close()

@@ -138,7 +138,7 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
     """What the user waits for: map mode (1000 verified-free goals, the cells re-weighted by
     the exact checks) on env-5 targets whose solution sets are 10-50 % free checks fewer
     candidates with env-5's own images than with the field left out (the self screen alone)
-    and than with the table-only images' field. Measured with the twelfth session's field:
+    and than with the table-only images' field. Measured with the 2026-12-15 single-rig field:
     6798 against 10 236 and 10 282 over the six targets (its first-stage field: 6767); an
     ignored or constant field would tie them."""
     from viik.collision import CollisionChecker

@@ -586,7 +586,7 @@ def cmd_serve(args) -> int:
 
     flags = {"model_dir": Path(args.model) if args.model else None, "threads": args.threads,
              "check_processes": args.check_processes, "api_key": args.api_key, "allowed_hosts": args.allowed_hosts,
-             "max_in_flight": args.max_in_flight}
+             "max_in_flight": args.max_in_flight, "rig": Path(args.rig) if args.rig else None}
     try:
         settings = load_settings(**{k: v for k, v in flags.items() if v is not None})
     except SettingsError as exc:
@@ -822,6 +822,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="accepted Host headers, comma-separated [VIIK_ALLOWED_HOSTS, default localhost,127.0.0.1,::1]")
     p.add_argument("--max-in-flight", type=int, default=None,
                    help="solve requests computed at once [VIIK_MAX_IN_FLIGHT, default 2]")
+    p.add_argument("--rig", default=None,
+                   help="rig file of the cameras of requests that send no rig [VIIK_RIG, default: the model's]")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
                    help="log level of the service (the access log is VIIK_LOG_REQUESTS)")
     p.set_defaults(func=cmd_serve)

@@ -12,9 +12,11 @@ from viik.service.deps import get_metrics, ready_engine
 router = APIRouter(tags=["model"])
 
 
-@router.get("/model", summary="the model card (model.json)", response_model=ModelCard)
+@router.get("/model", summary="the model card (model.json); its rig is the one requests without a rig get",
+            response_model=ModelCard)
 async def model_card(engine: Engine = Depends(ready_engine)) -> ModelCard:
-    return engine.card
+    # The server's rig (viik serve --rig) where one is set, else the model's own.
+    return engine.card.model_copy(update={"rig": engine.rig.to_json()})
 
 
 metrics_router = APIRouter(tags=["model"])
