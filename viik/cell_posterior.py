@@ -58,7 +58,8 @@ PRIOR_FLOOR = 0.02
 #: 1000-goal need draws (about 1.25 x 1.05 x 1000 / rate: ~1500 at the hard targets' 85-90 %)
 #: splits that need into two round trips for a re-weighting it barely uses (free 87 % before,
 #: 90 % after, env-1). ``bench.adaptive_cells --first-chunk N`` (two runs, 2 repeats each,
-#: 2026-12-14): 512: 18 599 checked, 536 ms, worst coverage 92 %; 1600: 19 452, 478 ms, 92 %; in-process A/B, 8 hard targets a scene, 1000 goals, alternated in one process: summed
+#: 2026-12-14): 512: 18 599 checked, 536 ms, worst coverage 92 %; 1600: 19 452, 478 ms, 92 %;
+#: in-process A/B, 8 hard targets a scene, 1000 goals, alternated in one process: summed
 #: 217 -> 204, 268 -> 240, 208 -> 198 ms (env-1, env-5, unseen); 4000 goals, 4 targets: 258 ->
 #: 265, 357 -> 352, 181 -> 171 ms (no cap at all: 287 -> 295, 366 -> 376, 204 -> 213: the
 #: re-weighting pays there). Earlier, 256: 19 627 checked, worst coverage 85 %.
