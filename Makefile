@@ -110,11 +110,10 @@ export: install
 	$(BIN)/viik export --checkpoint $(FLOW) --field-checkpoint $(FIELD) --out $(NEW_MODEL) \
 	  --model-id viik-panda-default --temperature 0.6
 
-# The shipped operating point is +20 mm since the fourth-stage field (+25 mm before, where map mode's guide was
-# tuned): the fourth stage's collisions among predicted-free there are at or below the third stage's at +25 mm
-# (README, "The fourth-stage field"); the sweep and what the rule alone would pick go into the card.
+# The margin: the smallest on the sweep whose predicted-free goals collide at most 0.5 % of the time on the
+# calibration workcells (default and random rigs in turn), keeping at least half of the free (docs/rig.md).
 calibrate: install
-	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card --keep-margin 0.020
+	$(BIN)/viik calibrate --model $(NEW_MODEL) --write-card --target-collision 0.005 --min-kept 0.5
 
 # Evaluates NEW_MODEL into NEW_MODEL/evaluation; the README's tables: make evaluate MODEL=$(SHIPPED) EVAL_OUT=docs/evaluation
 MODEL ?= $(NEW_MODEL)
@@ -122,6 +121,7 @@ EVAL_OUT ?= $(MODEL)/evaluation
 evaluate: install
 	$(BIN)/viik evaluate --model $(MODEL) --out $(EVAL_OUT) --write-card
 	$(BIN)/viik evaluate-rigs --model $(MODEL) --out $(EVAL_OUT)
+	$(BIN)/python -m bench.rig_curve --run runs/field-rigs --model $(MODEL) --json $(EVAL_OUT)/rig-curve.json
 
 # The explicit step that replaces the shipped model: NEW_MODEL's card and ONNX files, and the
 # checkpoints it came from (for resuming), into models/viik-panda-default.

@@ -26,7 +26,7 @@ from pathlib import Path
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Histogram, Info
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -57,6 +57,7 @@ class _Metrics:
         self.cache_misses = Counter("viik_image_cache_misses_total", "Image-feature cache misses",
                                     registry=self.registry)
         self.solutions = Counter("viik_solutions_total", "Configurations returned", registry=self.registry)
+        self.providers = Info("viik_onnxruntime", "The onnxruntime execution providers in use", registry=self.registry)
 
 
 class RequestContext:
@@ -207,7 +208,8 @@ async def _load_engine(app: FastAPI, settings: Settings) -> None:
         if engine is None:
             engine = await run_in_threadpool(
                 Engine, settings.model_dir, settings.threads, settings.cache_size, settings.max_rounds,
-                settings.check_processes, settings.cache_bytes, settings.pin_check_workers)
+                settings.check_processes, settings.cache_bytes, settings.pin_check_workers, settings.provider_list)
+        app.state.metrics.providers.info({"providers": ",".join(getattr(engine, "providers", []))})
         if settings.rig is not None:
             engine.use_default_rig(settings.rig)
         if not engine.ready:

@@ -33,7 +33,7 @@ from viik.service.schemas import SolveOptions, SolveRequest
 from viik.service.settings import Settings
 
 __all__ = ["get_settings", "get_engine", "ready_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput",
-           "bearer", "Gate", "gate_ticket"]
+           "bearer", "Gate"]
 
 #: ``Authorization: Bearer <key>``; declared in openapi.json as the ``HTTPBearer`` scheme.
 bearer = HTTPBearer(auto_error=False, description="the service's API key (VIIK_API_KEY), when one is set")
@@ -100,16 +100,6 @@ class Gate:
         _, parse = self._semaphores()
         async with parse:
             yield
-
-
-async def gate_ticket(request: Request):
-    """Admits a solve request before its body is read (503 when full), releases it when done."""
-    gate = request.app.state.gate
-    gate.enter()
-    try:
-        yield gate
-    finally:
-        gate.leave()
 
 
 def get_engine(request: Request) -> Engine:
@@ -275,7 +265,7 @@ async def decode_request_images(engine: Engine, images: dict[str, str], rig: Cam
 async def solve_input(request: Request) -> AsyncIterator[SolveInput]:
     """Parse a solve request: JSON (base64 views) or multipart (a ``request`` part and one file per view).
 
-    The engine (503 while loading), the settings and the admission gate (:func:`gate_ticket`,
+    The engine (503 while loading), the settings and the admission gate (:class:`Gate`,
     entered before the body is read, left when the request is done) are taken here rather
     than as dependencies of their own: each dependency costs FastAPI's resolver time on every
     request."""

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
                                                "one): the cameras of requests that send no rig (default: the "
                                                "model's)")
     threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads")
+    providers: str = Field("CPUExecutionProvider", description="onnxruntime execution providers in order of "
+                                                               "preference, comma-separated (e.g. "
+                                                               "CUDAExecutionProvider,CPUExecutionProvider)")
     cache_size: int = Field(64, ge=0, le=100_000, description="image-code cache entries (LRU)")
     cache_bytes: int = Field(256 * 1024 * 1024, ge=0, description="image-code cache: most bytes it may hold")
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
@@ -70,6 +73,10 @@ class Settings(BaseSettings):
         if v is not None and not v.strip():
             raise ValueError("is empty: unset it to serve without authentication, or set a real key")
         return v
+
+    @property
+    def provider_list(self) -> tuple[str, ...]:
+        return tuple(p.strip() for p in self.providers.split(",") if p.strip())
 
     def host_allowed(self, host: str) -> bool:
         """Whether a Host header (with or without port) is in :attr:`allowed_hosts`."""

@@ -315,7 +315,8 @@ def cmd_calibrate(args) -> int:
 
     try:
         result = calibrate_margin(Path(args.model), poses=args.poses, samples=args.samples, threads=args.threads,
-                                  write_card=args.write_card, keep_margin=args.keep_margin)
+                                  write_card=args.write_card, keep_margin=args.keep_margin,
+                                  target_collision=args.target_collision, min_kept=args.min_kept)
     except (ModelCardError, EvaluationError) as exc:
         raise SystemExit(f"error: {exc}") from None
     for row in result["sweep"]:
@@ -799,6 +800,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-margin", type=float, default=None,
                    help="keep this margin (metres, a multiple of 0.005) instead of the rule's pick; the sweep and "
                         "the pick are still recorded")
+    p.add_argument("--target-collision", type=float, default=0.025,
+                   help="the rule: the smallest margin whose predicted-free goals collide at most this often ...")
+    p.add_argument("--min-kept", type=float, default=0.7, help="... while keeping at least this share of the free")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("serve", help="serve a model over HTTP (POST /v1/solve)", formatter_class=_Help,

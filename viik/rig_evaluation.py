@@ -37,7 +37,7 @@ from viik.render import SceneRenderer
 from viik.rig import DEFAULT_RIG, ENVELOPE, CameraRig, RigEnvelope, perturb_rig, sample_rig
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell
 
-__all__ = ["Condition", "CONDITIONS", "evaluate_rigs", "markdown_table", "colour_response", "test_workcells"]
+__all__ = ["Condition", "CONDITIONS", "evaluate_rigs", "markdown_table", "colour_response", "evaluation_workcells"]
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,7 @@ def colour_response(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.round(255 * x).astype(np.uint8)
 
 
-def test_workcells(n: int, meshes: bool) -> list[Scene]:
+def evaluation_workcells(n: int, meshes: bool) -> list[Scene]:
     """The first ``n`` held-out workcells (with at least one mesh obstacle where ``meshes``)."""
     out = []
     for seed in WORKCELL_TEST_SEEDS:
@@ -156,7 +156,7 @@ def evaluate_rigs(model_dir: Path, out: Path | None = None, scenes: int = 12, ta
     started = time.time()
     for c_index, condition in enumerate(conditions):
         rows = [_scene_figures(engine, scene, condition, targets, samples, seed + 1000 * c_index + i)
-                for i, scene in enumerate(test_workcells(scenes, condition.meshes))]
+                for i, scene in enumerate(evaluation_workcells(scenes, condition.meshes))]
         summary = _summary(rows)
         result["conditions"][condition.name] = {"summary": summary, "workcells": rows}
         log(f"{condition.name}: env {summary['env_pct']:.2f} %, >= half {summary['at_least_half_pct']:.0f} %, "
@@ -179,4 +179,17 @@ def markdown_table(result: dict) -> str:
         s = entry["summary"]
         lines.append(f"| {name} | {s['env_pct']:.2f} % | {s['at_least_half_pct']:.0f} % | {s['hard_auc']:.3f} "
                      f"({s['hard_targets']}) | {s['goals']} |")
+    lines += ["", "Per workcell: colliding / returned image-only goals, targets with at least half the goals "
+              f"asked for (of {result['targets_per_scene']}).", ""]
+    names = list(result["conditions"])
+    scenes = [row["scene"] for row in result["conditions"][names[0]]["workcells"]]
+    lines += ["| workcell | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for i, scene in enumerate(scenes):
+        cells = []
+        for name in names:
+            rows = result["conditions"][name]["workcells"]
+            r = rows[i] if i < len(rows) else None
+            label = "" if r is None or r["scene"] == scene else f"{r['scene']}: "
+            cells.append("" if r is None else f"{label}{r['colliding_goals']}/{r['goals']}, {r['targets_at_least_half']}")
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -30,6 +30,15 @@ _ERRORS = {status: {"model": ErrorResponse} for status in (400, 401, 408, 413, 4
 async def inspect(request: Request) -> Response:
     started = time.perf_counter()
     engine, settings = get_engine(request), get_settings(request)
+    gate = request.app.state.gate
+    gate.enter()           # admitted before the body is read (503 when the queue is full), as a solve is
+    try:
+        return await _inspect(request, engine, settings, gate, started)
+    finally:
+        gate.leave()
+
+
+async def _inspect(request: Request, engine, settings, gate, started: float) -> Response:
     content_type = request.headers.get("content-type", "")
     if content_type and not content_type.startswith("application/json"):
         raise ServiceError(415, "unsupported_media_type", [("Content-Type", f"{content_type!r}; send application/json")])
@@ -47,7 +56,7 @@ async def inspect(request: Request) -> Response:
     images, key, decode_s = await decode_request_images(engine, options.images, rig)
     scene = options.scene if options.scene is not None else (load_scene(options.scene_id) if options.scene_id else None)
     target = None if options.pose is None else next(iter(pose_matrices([options.pose])))
-    async with request.app.state.gate.admit():
+    async with gate.admit():
         t0 = time.perf_counter()
         code, hit = await run_in_threadpool(engine.encode, images, key, rig)
         t1 = time.perf_counter()

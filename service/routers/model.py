@@ -16,7 +16,7 @@ router = APIRouter(tags=["model"])
             response_model=ModelCard)
 async def model_card(engine: Engine = Depends(ready_engine)) -> ModelCard:
     # The server's rig (viik serve --rig) where one is set, else the model's own.
-    return engine.card.model_copy(update={"rig": engine.rig.to_json()})
+    return engine.card.model_copy(update={"rig": engine.rig.to_json(), "serving": {"providers": engine.providers}})
 
 
 metrics_router = APIRouter(tags=["model"])

@@ -64,7 +64,8 @@ SOLUTION_ANGULAR_TOLERANCE_RAD = float(np.radians(0.5))
 def _nbytes(value) -> int:
     if isinstance(value, np.ndarray):
         return value.nbytes
-    return sum(a.nbytes for a in (getattr(value, "feature", None), getattr(value, "grid", None)) if a is not None)
+    arrays = (getattr(value, name, None) for name in ("feature", "grid", "observed", "predicted_grid"))
+    return sum(a.nbytes for a in arrays if a is not None)
 
 
 class FeatureCache:
@@ -161,7 +162,7 @@ class Engine:
 
     def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8,
                  check_processes: int = 1, cache_bytes: int = 256 * 1024 * 1024,
-                 pin_check_workers: bool = False) -> None:
+                 pin_check_workers: bool = False, providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> None:
         self.model_dir = Path(model_dir)
         self.card = load_model_card(self.model_dir)
         self.model_id = self.card.model_id
@@ -189,11 +190,17 @@ class Engine:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         files = self.card.files
+        missing = [p for p in providers if p not in ort.get_available_providers()]
+        if missing or not providers:
+            raise ValueError(f"onnxruntime execution providers {missing or list(providers)} are not available here; "
+                             f"this onnxruntime has {ort.get_available_providers()}")
         self._encoder = ort.InferenceSession(str(self.model_dir / files["encoder"].path), options,
-                                             providers=["CPUExecutionProvider"])
+                                             providers=list(providers))
         self._takes_calibration = {i.name for i in self._encoder.get_inputs()} >= {"intrinsics", "T_camera_base"}
         self._sampler = ort.InferenceSession(str(self.model_dir / files["sampler"].path), options,
-                                             providers=["CPUExecutionProvider"])
+                                             providers=list(providers))
+        #: The execution providers the sessions use, in order (GET /v1/model, /metrics).
+        self.providers = self._sampler.get_providers()
         self.cache = FeatureCache(cache_size, cache_bytes)
         #: The scenes of recent requests, prepared, by key (``scene_key``).
         self.scenes = SceneCache()
@@ -302,7 +309,8 @@ class Engine:
         whose centre lies in space no two views see; None where the model has no visibility."""
         if code.observed is None or not len(q):
             return None if code.observed is None else np.zeros(0)
-        centres = self.spheres.world_centres(q, self.robot)[:, self._env_spheres]
+        frames = self.link_frames(q)[:, :self._n_links]
+        centres = self.spheres.world_centres_from_transforms(frames, self.robot.env_links)[:, self._env_spheres]
         spec = self.field_spec
         index = np.rint((centres - np.asarray(spec.lo)) / spec.step).astype(np.int64)
         inside = ((index >= 0) & (index < np.asarray(spec.shape))).all(-1)
