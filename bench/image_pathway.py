@@ -2,7 +2,7 @@
 
 Four views of env-1 from the default rig (128 x 128) and four from a random rig of the
 envelope at 640 x 480, through what the service runs on a cache miss
-(:func:`viik.service.images.decode_views`, then :meth:`viik.inference.engine.Engine.encode_images`),
+(:func:`viik.inference.images.decode_views`, then :meth:`viik.inference.engine.Engine.encode_images`),
 with onnxruntime on the given threads; the median of ``--repeats`` runs after a warm-up.
 
 Run: ``python -m bench.image_pathway [--model DIR] [--threads 2] [--json docs/bench/image-pathway.json]``.
@@ -27,7 +27,7 @@ from viik.inference.engine import Engine
 from viik.render import render_views
 from viik.rig import DEFAULT_RIG, RigEnvelope, sample_rig
 from viik.scenes import load_scene
-from viik.service.images import decode_views
+from viik.inference.images import decode_views
 
 
 def _png(image: np.ndarray) -> bytes:

@@ -263,7 +263,7 @@ class Engine:
     def encode(self, images, key: str, rig: CameraRig | None = None) -> tuple[ImageCode, bool]:
         """Images as :meth:`encode_images` takes them, or a callable returning them (decoded only on
         a cache miss), -> (:class:`ImageCode`, cache_hit). ``key`` names the image set and its
-        rig in the cache (:func:`service.images.cache_key`)."""
+        rig in the cache (:func:`viik.inference.images.cache_key`)."""
         cached = self.cache.get(key)
         if cached is not None:
             return cached, True
