@@ -24,10 +24,10 @@ import numpy as np
 from PIL import Image
 
 from viik.inference.engine import Engine
+from viik.inference.images import decode_views
 from viik.render import render_views
 from viik.rig import DEFAULT_RIG, RigEnvelope, sample_rig
 from viik.scenes import load_scene
-from viik.inference.images import decode_views
 
 
 def _png(image: np.ndarray) -> bytes:

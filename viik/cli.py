@@ -355,9 +355,9 @@ def cmd_inspect(args) -> int:
 
     from viik.geometry import pose_matrix
     from viik.inference import Engine
+    from viik.inference.images import ImageError, decode_views
     from viik.inference.inspect import inspect_images
     from viik.rig import RigError
-    from viik.inference.images import ImageError, decode_views
     from viik.shipped_models import DEFAULT_MODEL_DIR
 
     folder = Path(args.images)
