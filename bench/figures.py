@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     tcp = PANDA.tcp_transform(q)[:, :3, 3]
     elbow = PANDA.link_transforms(refined.q)[:, 4, :3, 3]
     view = next(v for v in engine.rig.views if v.name == args.view)
-    K, E = view.intrinsics(engine.rig.width, engine.rig.height), view.extrinsics()
+    K, E = view.intrinsics, view.extrinsics
     predicted_free = (s_self < 0) & (s_env < 0)
     verified_free = ~verified.self_collision & ~verified.env_collision & refined.converged
     fig, axes = plt.subplots(1, 2, figsize=(10, 5.2), dpi=110)

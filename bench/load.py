@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         with urllib.request.urlopen(f"{server.url}/v1/model", timeout=10) as r:
             card = json.load(r)
         names = [v["name"] for v in card["rig"]["views"]]
-        payload = json.dumps({"images": random_views(names, card["rig"]["width"]), "poses": [POSE],
+        payload = json.dumps({"images": random_views(names, card["rig"]["views"][0]["width"]), "poses": [POSE],
                               "num_solutions": args.solutions, "seed": 0}).encode()
         report = asyncio.run(_run(server.url, payload, levels, seconds, overload_s))
     report["settings"] = {"solutions": args.solutions, "seconds": seconds, "overload_s": overload_s,

@@ -46,7 +46,7 @@ def test_real_images_decode_exactly_or_are_rejected(mode, fmt, size, seed):
     except (OSError, ValueError, KeyError):
         return                                  # Pillow cannot write this mode in this format
     try:
-        views = decode_views(_views(buf.getvalue()), RIG)
+        views = np.stack(decode_views(_views(buf.getvalue()), RIG))
     except ImageError as exc:
         assert exc.field == "images.front"
         return

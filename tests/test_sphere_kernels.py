@@ -114,6 +114,8 @@ def test_primitive_table_distances_equal_obstacle_distance():
     rng = np.random.default_rng(3)
     points = rng.uniform([-0.8, -0.8, -0.1], [0.8, 0.8, 1.2], (4000, 3))
     for o, obstacle in enumerate(scene.obstacles):
+        if not table.primitive[o]:      # a mesh: obstacle_distance alone (the table has no formula for it)
+            continue
         want = obstacle_distance(obstacle, points)
         got = table.distances(points, np.full(len(points), o))
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)

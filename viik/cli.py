@@ -292,7 +292,7 @@ def cmd_evaluate_rigs(args) -> int:
     from viik.rig_evaluation import evaluate_rigs, markdown_table
 
     result = evaluate_rigs(Path(args.model), Path(args.out), args.scenes, args.targets, args.samples, args.seed,
-                           threads=args.threads)
+                           threads=args.threads, margin=args.env_margin_m)
     print(markdown_table(result))
     return 0
 
@@ -789,6 +789,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=200, help="goals asked for per target")
     p.add_argument("--seed", type=_seed, default=2026)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--env-margin-m", type=float, default=None, help="the requests' margin (default: the card's)")
     p.set_defaults(func=cmd_evaluate_rigs)
 
     p = sub.add_parser("calibrate", help="choose the env score's safety margin on the calibration workcells")

@@ -24,7 +24,7 @@ Example:
     ['front', 'left', 'right', 'top']
     >>> CameraRig.from_json(DEFAULT_RIG.to_json()) == DEFAULT_RIG
     True
-    >>> DEFAULT_RIG.resampled(64, 64).views[0].intrinsics[0, 2]
+    >>> float(DEFAULT_RIG.resampled(64, 64).views[0].intrinsics[0, 2])
     32.0
 """
 
@@ -246,7 +246,7 @@ def rig_from_camera_info(info: dict, T_base_camera, name: str = "camera", frame:
     >>> info = {"image_width": 640, "image_height": 480,
     ...         "camera_matrix": {"rows": 3, "cols": 3, "data": [500, 0, 320, 0, 500, 240, 0, 0, 1]}}
     >>> T = look_at("c", (1.7, 0, 1), (0.3, 0, 0.3)).extrinsics @ np.diag([1, -1, -1, 1])
-    >>> rig_from_camera_info(info, T).intrinsics[0, 0]
+    >>> float(rig_from_camera_info(info, T).intrinsics[0, 0])
     500.0
     """
     def flat(key_yaml: str, key_msg: str):

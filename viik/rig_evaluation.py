@@ -96,7 +96,8 @@ def _true_rig(condition: Condition, rng: np.random.Generator, envelope: RigEnvel
     return sample_rig(rng, condition.views, envelope)
 
 
-def _scene_figures(engine, scene: Scene, condition: Condition, targets: int, samples: int, seed: int) -> dict:
+def _scene_figures(engine, scene: Scene, condition: Condition, targets: int, samples: int, seed: int,
+                   margin: float | None = None) -> dict:
     rng = np.random.default_rng(seed)
     q = free_configurations(scene, targets + 1, rng)
     robot_q, target_q = q[0], q[1:]
@@ -119,7 +120,7 @@ def _scene_figures(engine, scene: Scene, condition: Condition, targets: int, sam
     counts, collide, aucs = [], [], []
     for k, T in enumerate(T_targets):
         (goals,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
-                                   collision_free_only=True)
+                                   collision_free_only=True, env_margin=margin)
         counts.append(len(goals.configurations))
         if len(goals.configurations):
             collide.append(checker.check(goals.configurations).env_collision)
@@ -145,17 +146,18 @@ def _summary(rows: list[dict]) -> dict:
 
 def evaluate_rigs(model_dir: Path, out: Path | None = None, scenes: int = 12, targets: int = 8, samples: int = 200,
                   seed: int = 2026, conditions: tuple[Condition, ...] = CONDITIONS, threads: int = 2,
-                  log=print) -> dict:
+                  log=print, margin: float | None = None) -> dict:
     """Every condition's figures (module docstring) for the model in ``model_dir``; written to
-    ``out``/rigs.json and rigs.md when given."""
+    ``out``/rigs.json and rigs.md when given. ``margin``: the request's ``env_margin_m`` (None:
+    the model card's)."""
     from viik.inference.engine import Engine
 
     engine = Engine(Path(model_dir), threads=threads, check_processes=1)
     result = {"model": engine.model_id, "scenes": scenes, "targets_per_scene": targets, "samples": samples,
-              "seed": seed, "conditions": {}}
+              "seed": seed, "margin_m": engine.env_margin if margin is None else margin, "conditions": {}}
     started = time.time()
     for c_index, condition in enumerate(conditions):
-        rows = [_scene_figures(engine, scene, condition, targets, samples, seed + 1000 * c_index + i)
+        rows = [_scene_figures(engine, scene, condition, targets, samples, seed + 1000 * c_index + i, margin)
                 for i, scene in enumerate(evaluation_workcells(scenes, condition.meshes))]
         summary = _summary(rows)
         result["conditions"][condition.name] = {"summary": summary, "workcells": rows}

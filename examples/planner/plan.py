@@ -170,14 +170,11 @@ def _rrt_connect(scene: Scene, start: np.ndarray, goals: list[list[float]], seco
 
 def write_path_picture(scene: Scene, path: np.ndarray, out: Path, frames: int = 5, size: int = 256) -> None:
     """The front (top row) and left (bottom row) views at ``frames`` waypoints, start to goal."""
-    import dataclasses
-
     from PIL import Image
 
     from viik.render import DEFAULT_RIG, SceneRenderer
 
-    rig = dataclasses.replace(DEFAULT_RIG, views=tuple(v for v in DEFAULT_RIG.views if v.name in ("front", "left")),
-                              width=size, height=size)
+    rig = DEFAULT_RIG.subset(["front", "left"]).resampled(size, size)
     renderer = SceneRenderer(scene, rig)
     try:
         picks = np.linspace(0, len(path) - 1, frames).round().astype(int)

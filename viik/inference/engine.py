@@ -312,10 +312,12 @@ class Engine:
         frames = self.link_frames(q)[:, :self._n_links]
         centres = self.spheres.world_centres_from_transforms(frames, self.robot.env_links)[:, self._env_spheres]
         spec = self.field_spec
-        index = np.rint((centres - np.asarray(spec.lo)) / spec.step).astype(np.int64)
-        inside = ((index >= 0) & (index < np.asarray(spec.shape))).all(-1)
-        index = np.clip(index, 0, np.asarray(spec.shape) - 1)
-        seen = code.observed[index[..., 0], index[..., 1], index[..., 2]] & inside
+        shape = np.asarray(spec.shape)
+        rel = (centres - np.asarray(spec.lo)) * (1.0 / spec.step) + 0.5      # nearest node: floor(rel)
+        inside = ((rel >= 0) & (rel < shape)).all(-1)
+        index = np.minimum(np.maximum(rel.astype(np.int32), 0), shape - 1)
+        flat = (index[..., 0] * shape[1] + index[..., 1]) * shape[2] + index[..., 2]
+        seen = code.observed.reshape(-1)[flat] & inside
         return 1.0 - seen.mean(axis=1)
 
     # -- sampling ------------------------------------------------------------------------
@@ -809,6 +811,11 @@ class Engine:
         rng = np.random.default_rng(seed)
         timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
         exact_env = verify and scene is not None
+        if exact_env and collision_free_only:
+            # Map mode: the exact checks decide and the predictions only guide them, so they read
+            # the field's own guess where no two views see (treating it as obstacle would only
+            # misguide the search).
+            code = self.trusting_unobserved(code)
         # Hashed and dumped once for every check task of this call.
         scene = PreparedScene.of(scene)
         on_target_needed = refine or verify
