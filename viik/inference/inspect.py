@@ -42,6 +42,8 @@ DISPLAY_WIDTH = 320
 _SHIFTS = [(6, 0), (-6, 0), (0, 6), (0, -6), (4, 4), (-4, 4), (4, -4), (-4, -4)]
 #: Grid nodes whose predicted distance is within this band (m) are drawn as the obstacle surface.
 _SURFACE_BAND = (-0.03, 0.025)
+#: The surface and the maps show what stands above the table's top (z = 0), not the table.
+_ABOVE_TABLE_M = 0.02
 
 
 @dataclass
@@ -183,7 +185,8 @@ def _view_panel(engine, code, view: CameraView, image: np.ndarray, nodes: np.nda
         panel[mask] = (0.45 * panel[mask] + 0.55 * np.array([90, 90, 110])).astype(np.uint8)
         data["unobserved_pixels"] = float(mask.mean())
     d = grid.reshape(-1)
-    surface = inside & (d > _SURFACE_BAND[0]) & (d < _SURFACE_BAND[1])
+    # the table top (z = 0) is in every workcell: left out, so the obstacles on it stand out
+    surface = inside & (d > _SURFACE_BAND[0]) & (d < _SURFACE_BAND[1]) & (nodes[:, 2] > _ABOVE_TABLE_M)
     if surface.any():
         order = np.argsort(-depth[surface])             # far first: the near ones are drawn over them
         u = uv[surface, 0][order].astype(int)
@@ -233,14 +236,15 @@ def _maps(engine, code, scene) -> tuple[np.ndarray, dict]:
     """Top-down (x right... as seen from above) and side maps of predicted against exact occupancy."""
     spec = engine.field_spec
     grid = code.predicted_grid if code.predicted_grid is not None else code.grid
-    predicted = grid < 0
-    exact = None if scene is None else _exact_occupancy(scene, grid_points(spec)).reshape(spec.shape)
+    above = spec.lo[2] + spec.step * np.arange(spec.shape[2]) > _ABOVE_TABLE_M
+    predicted = (grid < 0) & above
+    exact = None if scene is None else _exact_occupancy(scene, grid_points(spec)).reshape(spec.shape) & above
     panels, data = [], {}
     for name, axis in (("top", 2), ("side", 1)):
         p = predicted.any(axis=axis)
         rgb = np.full(p.shape + (3,), 30, np.uint8)
         if code.observed is not None:
-            rgb[~code.observed.any(axis=axis)] = (70, 70, 90)
+            rgb[~(code.observed & above).any(axis=axis)] = (70, 70, 90)
         if exact is None:
             rgb[p] = (240, 160, 40)
         else:
