@@ -29,6 +29,15 @@ ALWAYS_RETURNED = ("configurations", "valid", "status", "requested", "found")
 ResultField = Literal[RESULT_FIELDS]
 
 
+def _builtin_scene_id(v: str | None) -> str | None:
+    """A built-in scene id, or a ValueError that lists them."""
+    from viik.scenes import BUILTIN_SCENES
+
+    if v is not None and v not in BUILTIN_SCENES:
+        raise ValueError(f"unknown scene_id {v!r}; built-in scenes are {', '.join(BUILTIN_SCENES)}")
+    return v
+
+
 class SolveOptions(BaseModel):
     """Everything of a solve request except the images."""
 
@@ -112,11 +121,7 @@ class SolveOptions(BaseModel):
     @field_validator("scene_id")
     @classmethod
     def _known_scene(cls, v: str | None) -> str | None:
-        from viik.scenes import BUILTIN_SCENES
-
-        if v is not None and v not in BUILTIN_SCENES:
-            raise ValueError(f"unknown scene_id {v!r}; built-in scenes are {', '.join(BUILTIN_SCENES)}")
-        return v
+        return _builtin_scene_id(v)
 
 
 class SolveRequest(SolveOptions):
@@ -254,11 +259,7 @@ class InspectRequest(BaseModel):
     @field_validator("scene_id")
     @classmethod
     def _known_scene(cls, v: str | None) -> str | None:
-        from viik.scenes import BUILTIN_SCENES
-
-        if v is not None and v not in BUILTIN_SCENES:
-            raise ValueError(f"unknown scene_id {v!r}; built-in scenes are {', '.join(BUILTIN_SCENES)}")
-        return v
+        return _builtin_scene_id(v)
 
 
 class InspectedGoal(BaseModel):
