@@ -124,9 +124,7 @@ def cmd_rig(args) -> int:
         info = yaml.safe_load(Path(args.camera_info).read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise SystemExit(f"error: --camera-info {args.camera_info}: {exc}") from None
-    x, y, z, a, b, c, d = args.pose
-    w, qx, qy, qz = (d, a, b, c) if args.xyzw else (a, b, c, d)
-    T = pose_matrix((x, y, z), (w, qx, qy, qz))
+    T = pose_matrix(*_position_wxyz(args.pose, args.xyzw))
     views = json.loads(out.read_text())["views"] if out.exists() else []
     try:
         view = rig_from_camera_info(info if isinstance(info, dict) else {}, T, args.name, args.frame)
@@ -373,8 +371,7 @@ def cmd_inspect(args) -> int:
     joints = args.joint_state if args.joint_state is not None else meta.get("robot_configuration")
     target = None
     if args.pose:
-        x, y, z, a, b, c, d = args.pose
-        target = pose_matrix((x, y, z), (d, a, b, c) if args.xyzw else (a, b, c, d))
+        target = pose_matrix(*_position_wxyz(args.pose, args.xyzw))
     scene = _scene_arg(args.scene) if args.scene else None
     code = engine.encode_images(images, rig)
     result = inspect_images(engine, code, rig, images, None if joints is None else np.asarray(joints, float), target,
@@ -388,6 +385,16 @@ def cmd_inspect(args) -> int:
           f"{'-' if agreement is None else f'{agreement:.2f}'}, {100 * result.unobserved_share:.1f} % of the grid "
           f"unobserved, {len(result.goals)} goals drawn")
     return 0
+
+
+def _position_wxyz(values, xyzw: bool) -> tuple[tuple, tuple]:
+    """A ``--pose`` (x, y, z and a quaternion, w first or, with ``--xyzw``, last) as (position, (w, x, y, z)).
+
+    >>> _position_wxyz([1, 2, 3, 0, 0, 0, 1], xyzw=True)
+    ((1, 2, 3), (1, 0, 0, 0))
+    """
+    x, y, z, a, b, c, d = values
+    return (x, y, z), ((d, a, b, c) if xyzw else (a, b, c, d))
 
 
 def _rig_file(path: str) -> dict:
@@ -417,9 +424,8 @@ def _solve_body(args) -> dict:
 
     poses = []
     for values in args.pose:
-        x, y, z, a, b, c, d = values
-        w, qx, qy, qz = (d, a, b, c) if args.xyzw else (a, b, c, d)
-        poses.append({"position": [x, y, z], "orientation": {"w": w, "x": qx, "y": qy, "z": qz}})
+        position, (w, qx, qy, qz) = _position_wxyz(values, args.xyzw)
+        poses.append({"position": list(position), "orientation": {"w": w, "x": qx, "y": qy, "z": qz}})
     body = {"images": {k: base64.b64encode(v).decode() for k, v in _read_views(Path(args.images)).items()},
             "poses": poses, "num_solutions": args.num_solutions, "refine": args.refine, "verify": args.verify,
             "collision_free_only": args.collision_free_only}

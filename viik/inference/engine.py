@@ -274,16 +274,19 @@ class Engine:
         return code, False
 
     @property
+    def rig_envelope(self) -> dict | None:
+        """The rigs the model was trained for (the card's ``scene_field.rig_envelope``), None for one rig."""
+        return self.card.scene_field.rig_envelope if self.card.scene_field else None
+
+    @property
     def max_views(self) -> int:
-        envelope = self.card.scene_field.rig_envelope if self.card.scene_field else None
-        return int(envelope["views"][1]) if envelope else len(self.rig.views)
+        return int(self.rig_envelope["views"][1]) if self.rig_envelope else len(self.rig.views)
 
     def accept_rig(self, data: dict) -> CameraRig:
         """A request's rig, checked (:meth:`viik.rig.CameraRig.from_json`); raises
         :class:`viik.rig.RigError`. A model trained on one rig only takes that rig."""
         rig = CameraRig.from_json(data, self.max_views)
-        envelope = self.card.scene_field.rig_envelope if self.card.scene_field else None
-        if envelope is None and rig != self.rig:
+        if self.rig_envelope is None and rig != self.rig:
             raise RigError("rig", f"model {self.model_id} was trained on one rig only and takes no other; leave rig "
                                   "out")
         return rig
