@@ -5,8 +5,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 SYSTEM_STAMP := $(VENV)/.system-packages
 # Debian's Mesa gives EGL on the CPU (llvmpipe) for MuJoCo's offscreen rendering; Chromium and its
-# driver run the inspector page's browser test.
-APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6 chromium chromium-driver
+# driver run the inspector page's browser test; HAProxy the replicas test; bubblewrap the
+# read-only root filesystem test.
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1 libglx-mesa0 libgles2 libosmesa6 chromium chromium-driver haproxy bubblewrap
 
 .PHONY: install system-packages serve test lint bench bench-trac-ik train data export evaluate docs openapi clean \
 	field-data field-train condition calibrate wheel load soak demo promote image-check
@@ -24,7 +25,8 @@ FIELD ?= runs/field-rigs/field-checkpoint.pt
 FLOW ?= runs/conditioned/checkpoint.pt
 
 $(SYSTEM_STAMP):
-	@if ! ldconfig -p | grep -q 'libEGL_mesa' || ! command -v chromedriver >/dev/null; then \
+	@if ! ldconfig -p | grep -q 'libEGL_mesa' || ! command -v chromedriver >/dev/null || \
+	    ! command -v haproxy >/dev/null || ! command -v bwrap >/dev/null; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); \
 	  else echo "need root to install $(APT_PACKAGES) (or install them yourself)"; exit 1; fi; fi
 	@mkdir -p $(VENV) && touch $@

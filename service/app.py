@@ -254,6 +254,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     app.state.settings = settings
     app.state.engine = engine
     app.state.load_error = None
+    app.state.draining = False          # set on SIGTERM by DrainingServer: /readyz then says 503
     app.state.metrics = metrics = _Metrics()
     app.state.gate = Gate(settings.max_in_flight, settings.max_queue)
 

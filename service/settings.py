@@ -60,6 +60,10 @@ class Settings(BaseSettings):
     keep_alive_s: float = Field(5.0, gt=0, le=600, description="idle keep-alive connections are closed after this")
     max_connections: int = Field(256, ge=4, le=100_000, description="open connections; beyond, uvicorn answers 503")
     shutdown_timeout_s: float = Field(10.0, gt=0, le=600, description="on SIGTERM, in-flight requests get this long")
+    drain_s: float = Field(0.0, ge=0, le=600, description="on SIGTERM, /v1/readyz answers 503 for this long while "
+                                                        "requests are still served, before the server stops "
+                                                        "accepting (a load balancer's health checks take the "
+                                                        "replica out first)")
     gzip_min_bytes: int = Field(4096, ge=0, description="responses at least this large are gzipped for clients "
                                                         "that accept it (0: never)")
     gzip_loopback: bool = Field(False, description="gzip for clients on loopback too (by default only for remote "

@@ -15,4 +15,10 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+# numba reads NUMBA_CACHE_DIR once, when first imported: make it writable before then (a
+# read-only root filesystem otherwise stops every @njit(cache=True) definition).
+from viik.numba_cache import choose_cache_dir  # noqa: E402
+
+choose_cache_dir()
+
 __version__ = "0.1.0"

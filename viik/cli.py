@@ -589,6 +589,7 @@ def cmd_serve(args) -> int:
 
     from viik.inference import ModelCardError, load_model_card
     from viik.service import create_app
+    from viik.service.draining import DrainingServer
     from viik.service.settings import SettingsError, load_settings, unknown_variables
 
     flags = {"model_dir": Path(args.model) if args.model else None, "threads": args.threads,
@@ -624,7 +625,7 @@ def cmd_serve(args) -> int:
                             timeout_keep_alive=max(1, round(settings.keep_alive_s)),
                             timeout_graceful_shutdown=max(1, round(settings.shutdown_timeout_s)),
                             h11_max_incomplete_event_size=64 * 1024)
-    server = uvicorn.Server(config)
+    server = DrainingServer(config, app.state, settings.drain_s)
     app.state.stop_server = lambda: setattr(server, "should_exit", True)
     server.run(sockets=[sock])
     if app.state.load_error:

@@ -8,11 +8,11 @@ Example:
     ...     goals = result.results[0].collision_free()
 """
 
-from viik_client.client import AsyncClient, Client
+from viik_client.client import ROUTE_HEADER, AsyncClient, Client
 from viik_client.errors import ViikError
 from viik_client.models import ModelCard, Pose, PoseResult, SolveResult, Timings, load_rig, load_views
 
 __version__ = "0.3.0"
 
 __all__ = ["Client", "AsyncClient", "ViikError", "Pose", "PoseResult", "SolveResult", "Timings", "ModelCard",
-           "load_views", "load_rig", "__version__"]
+           "load_views", "load_rig", "ROUTE_HEADER", "__version__"]

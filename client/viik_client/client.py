@@ -18,10 +18,20 @@ import httpx
 from viik_client.errors import ViikError
 from viik_client.models import ModelCard, Pose, SolveResult, encode_images
 
-__all__ = ["Client", "AsyncClient", "DEFAULT_TIMEOUT", "API_PREFIX"]
+__all__ = ["Client", "AsyncClient", "DEFAULT_TIMEOUT", "API_PREFIX", "ROUTE_HEADER"]
 
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
 API_PREFIX = "/v1"
+#: Sent with every solve: a digest of its images and rig, the same whether the images travel
+#: or their ``image_key`` does. A balancer that hashes on it (HAProxy's ``balance hdr(...)``,
+#: docs/deploy.md) sends a planner's repeated requests to the replica that keeps their images.
+ROUTE_HEADER = "X-Viik-Route-Key"
+#: Statuses a balancer answers when the replica behind it failed or went away: retried, since
+#: a solve computes and stores nothing (the same request, the same answer).
+_GATEWAY_STATUSES = (502, 504)
+#: Transport failures that happen before a response: a connection refused or dropped by a
+#: replica that stopped. Timeouts are not among them (the request may still be computing).
+_RETRIED_TRANSPORT = (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
 
 
 class _BaseClient:
@@ -60,6 +70,11 @@ class _BaseClient:
             by_key["image_key"] = key
         return digest, by_key, lambda: {**self._solve_body(images, *options), **extra}
 
+    @staticmethod
+    def _route(digest: str) -> dict[str, str]:
+        """The routing header of a solve whose images and rig have ``digest``."""
+        return {ROUTE_HEADER: digest[:32]}
+
     def _remember(self, digest: str, result: SolveResult) -> SolveResult:
         key = getattr(result, "image_key", None)
         if self.reuse_images and isinstance(key, str):
@@ -79,9 +94,15 @@ class _BaseClient:
         self._image_keys.pop(digest, None)
         return True
 
-    def _retry_after(self, response: httpx.Response, attempt: int) -> float | None:
-        """Seconds to wait before retrying a shed request (503 + Retry-After), or None to give up."""
-        if response.status_code != 503 or attempt >= self.retries:
+    def _retry_after(self, response: httpx.Response | None, attempt: int) -> float | None:
+        """Seconds to wait before retrying, or None to give up: a shed request (503, after its
+        Retry-After), a balancer's 502/504 or a dropped connection (``response`` None; after
+        0.2 s, doubling), ``retries`` times."""
+        if attempt >= self.retries:
+            return None
+        if response is None or response.status_code in _GATEWAY_STATUSES:
+            return min(0.2 * 2 ** attempt, self.max_retry_wait_s)
+        if response.status_code != 503:
             return None
         try:
             wait = float(response.headers.get("retry-after", "1"))
@@ -151,10 +172,14 @@ class Client(_BaseClient):
         while True:
             try:
                 response = self._http.request(method, path, **kwargs)
+            except _RETRIED_TRANSPORT as exc:
+                response, failure = None, exc
             except httpx.TransportError as exc:
                 raise ViikError(0, f"transport error: {exc}") from exc
             wait = self._retry_after(response, attempt)
             if wait is None:
+                if response is None:
+                    raise ViikError(0, f"transport error: {failure}") from failure
                 return self._check(response)
             time.sleep(wait)
             attempt += 1
@@ -192,12 +217,13 @@ class Client(_BaseClient):
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, self._request(
-                    "POST", f"{API_PREFIX}/solve", json=by_key)))
+                    "POST", f"{API_PREFIX}/solve", json=by_key, headers=self._route(digest))))
             except ViikError as exc:
                 if not self._forgotten(digest, exc):
                     raise
         return self._remember(digest, self._parse(SolveResult, self._request("POST", f"{API_PREFIX}/solve",
-                                                                             json=full())))
+                                                                             json=full(),
+                                                                             headers=self._route(digest))))
 
     def model(self) -> ModelCard:
         """GET /v1/model: the served model's card."""
@@ -239,10 +265,14 @@ class AsyncClient(_BaseClient):
         while True:
             try:
                 response = await self._http.request(method, path, **kwargs)
+            except _RETRIED_TRANSPORT as exc:
+                response, failure = None, exc
             except httpx.TransportError as exc:
                 raise ViikError(0, f"transport error: {exc}") from exc
             wait = self._retry_after(response, attempt)
             if wait is None:
+                if response is None:
+                    raise ViikError(0, f"transport error: {failure}") from failure
                 return self._check(response)
             await asyncio.sleep(wait)
             attempt += 1
@@ -263,12 +293,13 @@ class AsyncClient(_BaseClient):
         if by_key is not None:
             try:
                 return self._remember(digest, self._parse(SolveResult, await self._request(
-                    "POST", f"{API_PREFIX}/solve", json=by_key)))
+                    "POST", f"{API_PREFIX}/solve", json=by_key, headers=self._route(digest))))
             except ViikError as exc:
                 if not self._forgotten(digest, exc):
                     raise
         return self._remember(digest, self._parse(SolveResult, await self._request("POST", f"{API_PREFIX}/solve",
-                                                                                   json=full())))
+                                                                                   json=full(),
+                                                                                   headers=self._route(digest))))
 
     async def model(self) -> ModelCard:
         return self._parse(ModelCard, await self._request("GET", f"{API_PREFIX}/model"))

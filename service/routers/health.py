@@ -20,6 +20,9 @@ async def healthz() -> Health:
             responses={503: {"model": ErrorResponse}})
 async def readyz(request: Request):
     engine = request.app.state.engine
+    if request.app.state.draining:
+        # SIGTERM with VIIK_DRAIN_S: still serving, but balancers should send no new requests.
+        return error_response(503, "draining", [("model", "the server is shutting down")])
     if engine is None or not engine.ready:
         error = request.app.state.load_error
         if error:
