@@ -5,8 +5,8 @@ shipped configuration (deploy/haproxy/haproxy.cfg), then measures, side by side 
 
 * **key hit rate**: a planner's ``--requests`` requests in one workcell (the same images,
   other poses), the SDK reusing the image key, with hashing on ``X-Viik-Route-Key`` against
-  round robin; and the same for ``--workcells`` planners taking turns, each replica's
-  image cache smaller than their number (where hashing also halves each replica's share);
+  round robin; and the same number from ``--clients`` planners at once, each in its own
+  workcell;
 * **rolling restart**: ``--clients`` SDK clients send solves back to back while each
   replica in turn gets SIGTERM (it drains: not ready, still serving), exits and comes
   back; every request must complete;
@@ -209,17 +209,26 @@ def _pose(k: int):
     return Pose(position=(x, y + 0.01 * (k % 7), z), orientation=(0.0, 1.0, 0.0, 0.0))
 
 
-def hit_rate(lb: Balanced, names: list[str], requests: int, workcells: int = 1, first_seed: int = 0) -> dict:
-    """``requests`` solves from one SDK client, taking turns over ``workcells`` image sets:
-    the share sent by image key that the replica reached already knew (no 409, no resend)."""
-    transport = CountingTransport()
-    sets = [workcell_images(first_seed + w, names) for w in range(workcells)]
-    with _client(lb.url, transport) as client:
-        for k in range(requests):
-            client.solve(sets[k % workcells], [_pose(k)], num_solutions=50, seed=k, fields=[])
-    unknown = transport.statuses.get(409, 0)
-    by_key = requests - workcells       # every request after each set's first goes by key
-    return {"requests": requests, "workcells": workcells, "sent_with_images": transport.with_images,
+def hit_rate(lb: Balanced, names: list[str], requests: int, planners: int = 1, first_seed: int = 0) -> dict:
+    """``planners`` SDK clients at once, each in its own workcell (image set), ``requests`` solves
+    in all: the share of those sent by image key that reached a replica knowing the key (no
+    409, no resend). Keys are per replica: one another replica issued is unknown there."""
+    transports = [CountingTransport() for _ in range(planners)]
+
+    def planner(p: int) -> None:
+        images = workcell_images(first_seed + p, names)
+        with _client(lb.url, transports[p]) as client:
+            for k in range(p, requests, planners):
+                client.solve(images, [_pose(k)], num_solutions=50, seed=k, fields=[])
+
+    threads = [threading.Thread(target=planner, args=(p,)) for p in range(planners)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    unknown = sum(t.statuses.get(409, 0) for t in transports)
+    by_key = requests - planners       # every request after a planner's first goes by key
+    return {"requests": requests, "planners": planners, "sent_with_images": sum(t.with_images for t in transports),
             "key_unknown_409": unknown, "key_hit_rate": round((by_key - unknown) / by_key, 3) if by_key else None}
 
 
@@ -303,9 +312,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--replicas", type=int, default=2)
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--requests", type=int, default=100)
-    parser.add_argument("--workcells", type=int, default=8)
-    parser.add_argument("--cache-size", type=int, default=6, help="image-code cache entries per replica "
-                        "in the several-workcells row (fewer than --workcells)")
     parser.add_argument("--settle-s", type=float, default=3.0)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
@@ -321,9 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     for balance in ("hash", "roundrobin"):
         with Balanced(args.replicas, balance) as lb:
             report[f"one_workcell_{balance}"] = hit_rate(lb, names, args.requests)
-        with Balanced(args.replicas, balance, env={"VIIK_CACHE_SIZE": str(args.cache_size)}) as lb:
-            report[f"{args.workcells}_workcells_{balance}"] = hit_rate(lb, names, args.requests, args.workcells,
-                                                                        first_seed=1000)
+            report[f"{args.clients}_planners_{balance}"] = hit_rate(lb, names, args.requests, args.clients,
+                                                                    first_seed=1000)
         print(json.dumps({k: v for k, v in report.items() if balance in k}), flush=True)
     with Balanced(args.replicas) as lb:
         report["rolling_restart"] = rolling_restart(lb, names, args.clients, args.settle_s)

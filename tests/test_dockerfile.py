@@ -147,3 +147,28 @@ def test_the_image_check_applies_dockerignore():
         assert check.dockerignored(excluded, patterns), excluded
     for kept in ("viik/robot.py", "models/viik-panda-default/encoder.onnx", "client/viik_client/client.py"):
         assert not check.dockerignored(kept, patterns), kept
+
+
+def test_gpu_image_is_the_service_with_the_same_onnxruntime_for_cuda():
+    stages = _stages()
+    gpu = stages["gpu"]["lines"]
+    assert {re.search(r"--from=(\S+)", x).group(1) for x in gpu if "--from=" in x} == {"gpu-build"}
+    assert stages["gpu-build"]["base"] == "build"
+    serve = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]["serve"]
+    version = next(d.split("==")[1] for d in serve if d.startswith("onnxruntime=="))
+    install = " ".join(x for x in stages["gpu-build"]["lines"] if "pip" in x)
+    assert "pip uninstall -y onnxruntime" in install and f"onnxruntime-gpu[cuda,cudnn]=={version}" in install
+    assert any("VIIK_PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider" in x for x in gpu)
+    assert any(re.match(r"USER (?!root|0\b)\w+", x) for x in gpu)
+    assert stages["runtime"]["lines"][-1] == gpu[-1], "the same command as the CPU image"
+
+
+def test_trainer_image_pins_torch_as_the_project_does():
+    stages = _stages()
+    train = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]["train"]
+    torch = next(d for d in train if d.startswith("torch=="))
+    install = " ".join(x for x in stages["trainer-build"]["lines"] if "pip install" in x)
+    assert torch in install and "download.pytorch.org/whl/cpu" in install and "'.[train]'" in install
+    trainer = stages["trainer"]["lines"]
+    assert any(re.match(r"USER (?!root|0\b)\w+", x) for x in trainer)
+    assert json.loads(next(x for x in trainer if x.startswith("ENTRYPOINT")).split(None, 1)[1]) == ["viik"]

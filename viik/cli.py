@@ -214,7 +214,7 @@ def cmd_field_data(args) -> int:
                          points=args.points, n_labels=args.labels, seed=args.seed, processes=args.processes,
                          scenes_per_shard=args.scenes_per_shard, default_rig_fraction=args.default_rig_fraction)
     try:
-        manifest = generate_field_data(Path(args.out), spec, first_scene=args.first_scene)
+        manifest = generate_field_data(Path(args.out), spec, first_scene=args.first_scene, shards=args.shards)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
     print(json.dumps(manifest))
@@ -709,6 +709,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave out the workcells before this one (a multiple of --scenes-per-shard): shards identical "
                         "to the whole dataset's, for a stage on workcells the earlier stages never saw")
     p.add_argument("--scenes-per-shard", type=int, default=20, help="workcells per shard file")
+    p.add_argument("--shards", type=int, default=None,
+                   help="make only this many shards from --first-scene on: one worker's part of a sharded job "
+                        "(e.g. a Kubernetes Indexed Job, --first-scene = index x shards x scenes-per-shard)")
     p.add_argument("--default-rig-fraction", type=float, default=0.25,
                    help="share of image sets from the default rig; the others from random rigs of the envelope")
     p.set_defaults(func=cmd_field_data)

@@ -233,30 +233,39 @@ def _make_shard(args: tuple[dict, int, str]) -> str:
     return path.name
 
 
-def generate_field_data(out: Path, spec: FieldDataSpec, log=print, first_scene: int = 0) -> dict:
+def generate_field_data(out: Path, spec: FieldDataSpec, log=print, first_scene: int = 0,
+                        shards: int | None = None) -> dict:
     """Generate (or resume) the scene-field dataset into ``out``; returns the manifest.
 
     ``first_scene`` (a multiple of ``spec.scenes_per_shard``) leaves out the shards before it:
     a dataset of workcells ``first_scene .. spec.scenes - 1`` (and the built-ins), each shard
     identical to the same shard of the whole dataset, for a stage that learns from workcells
-    the earlier stages never saw."""
-    if first_scene % spec.scenes_per_shard or not 0 <= first_scene < spec.scenes:
+    the earlier stages never saw. ``shards`` makes only that many from there: one worker's
+    part of a sharded job (deploy/field-data-job.yaml), whose manifest is then
+    ``manifest-<first shard>.json`` so that workers sharing ``out`` never write one file."""
+    if first_scene % spec.scenes_per_shard or not 0 <= first_scene < _n_scenes(spec):
         raise ValueError(f"first_scene {first_scene}: must be a multiple of {spec.scenes_per_shard} "
-                         f"in [0, {spec.scenes})")
+                         f"in [0, {_n_scenes(spec)})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    manifest_path = out / "manifest.json"
+    first_shard = first_scene // spec.scenes_per_shard
+    if shards is not None and shards < 1:
+        raise ValueError(f"shards {shards}: at least 1")
+    manifest_path = out / ("manifest.json" if shards is None else f"manifest-{first_shard:04d}.json")
     header = json.loads(json.dumps(asdict(spec)))     # tuples as the manifest stores them: lists
     header.pop("processes")
     if first_scene:
         header["first_scene"] = first_scene
+    if shards is not None:
+        header["shards"] = shards
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         if old["spec"] != header:
             raise ValueError(f"{manifest_path}: exists with other settings; use a new directory to change them")
     manifest_path.write_text(json.dumps({"spec": header, "complete": False}, indent=1))
     n_shards = -(-_n_scenes(spec) // spec.scenes_per_shard)
-    first_shard = first_scene // spec.scenes_per_shard
+    if shards is not None:
+        n_shards = min(n_shards, first_shard + shards)
     todo = [k for k in range(first_shard, n_shards) if not (out / f"shard-{k:04d}.npz").exists()]
     started = time.time()
     log(f"{n_shards} shards, {len(todo)} to make, {spec.processes} processes")

@@ -190,6 +190,10 @@ class Engine:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         files = self.card.files
+        if "CUDAExecutionProvider" in providers and hasattr(ort, "preload_dlls"):
+            # onnxruntime-gpu with its [cuda,cudnn] extras (the GPU image): CUDA and cuDNN come
+            # from the nvidia-* wheels, which onnxruntime finds only when asked to load them.
+            ort.preload_dlls()
         missing = [p for p in providers if p not in ort.get_available_providers()]
         if missing or not providers:
             raise ValueError(f"onnxruntime execution providers {missing or list(providers)} are not available here; "
