@@ -6,6 +6,23 @@
 #
 # The service is published on 127.0.0.1 only; set VIIK_BIND=0.0.0.0 to expose it (the key is
 # required either way). Call it from the host with: curl -H "Authorization: Bearer $VIIK_API_KEY" ...
+#
+# Two replicas behind HAProxy, routed by image key (docs/deploy.md), on port 8080:
+#   docker compose --profile replicas up --build viik-1 viik-2 balancer
+x-replica: &replica
+  image: viik
+  build:
+    context: .
+    target: runtime
+  profiles: [replicas]
+  read_only: true
+  tmpfs: [/tmp]
+  environment:
+    VIIK_THREADS: "2"
+    VIIK_ALLOWED_HOSTS: "localhost,127.0.0.1"
+    VIIK_DRAIN_S: "3"
+    VIIK_API_KEY: "${VIIK_API_KEY:?set VIIK_API_KEY}"
+  stop_grace_period: 20s
 services:
   viik:
     build:
@@ -37,5 +54,20 @@ services:
     command: ["--url", "http://viik:8000", "--scene", "env-5", "--out", "/out/path.json", "--picture", "/out/path.png"]
     volumes:
       - planner-out:/out
+  viik-1: *replica
+  viik-2: *replica
+  balancer:
+    image: haproxy:2.6
+    profiles: [replicas]
+    ports: ["${VIIK_BIND:-127.0.0.1}:8080:8000"]
+    environment:
+      VIIK_LB_BIND: "0.0.0.0:8000"
+      VIIK_REPLICA_1: "viik-1:8000"
+      VIIK_REPLICA_2: "viik-2:8000"
+    volumes:
+      - ./deploy/haproxy/haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro
+    depends_on:
+      viik-1: {condition: service_healthy}
+      viik-2: {condition: service_healthy}
 volumes:
   planner-out: {}

@@ -9,8 +9,9 @@ import torch
 
 from tests.conftest import TINY_CONFIG
 from viik.dataset import DatasetError, DatasetSpec, generate_dataset, load_dataset
+from viik.model import VisionFlow
 from viik.scenes import load_scene
-from viik.train import CheckpointError, TrainConfig, load_checkpoint, train
+from viik.train import CheckpointError, FlowTask, TrainConfig, load_checkpoint, train
 
 MBCONV_CONFIG = {**TINY_CONFIG, "pathway": "mbconv"}
 
@@ -85,6 +86,10 @@ def test_training_lowers_the_loss(tiny_dataset, tmp_path):
     cfg = TrainConfig(data=str(out), out=str(tmp_path / "run"), minutes=5, total_steps=120, batch=128, threads=1,
                       validate_every=60, warmup_steps=10, lr=3e-3, model=MBCONV_CONFIG)
     summary = train(cfg, log=lambda *_: None)
-    _, ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    model, ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert summary["step"] == 120
-    assert ckpt["history"][-1]["val_nll"] < ckpt["history"][0]["val_nll"]
+    # Held out, against the same network untrained (same seed, same validation noise).
+    task = FlowTask(cfg, load_dataset(out), model.config)
+    torch.manual_seed(cfg.seed)
+    untrained = task.validate(VisionFlow(model.config), 0)["val_nll"]
+    assert task.validate(model, 120)["val_nll"] < untrained - 0.05, (untrained, ckpt["history"])

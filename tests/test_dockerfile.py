@@ -134,7 +134,8 @@ def test_the_image_check_carries_out_every_instruction_of_the_dockerfile():
     assert used <= handled, used - handled
     assert args["PYTHON_IMAGE"].startswith("python:3.11")
     for service in _compose()["services"].values():
-        assert service["build"]["target"] in stages
+        if "build" in service:            # the balancer is HAProxy's own image
+            assert service["build"]["target"] in stages
     # Every stage's base is another stage or the one Python image the check stands in for.
     assert {s["from"] for s in stages.values()} <= set(stages) | {args["PYTHON_IMAGE"]}
 
@@ -172,3 +173,25 @@ def test_trainer_image_pins_torch_as_the_project_does():
     trainer = stages["trainer"]["lines"]
     assert any(re.match(r"USER (?!root|0\b)\w+", x) for x in trainer)
     assert json.loads(next(x for x in trainer if x.startswith("ENTRYPOINT")).split(None, 1)[1]) == ["viik"]
+
+
+def test_compose_replicas_profile_is_two_read_only_replicas_behind_the_shipped_haproxy_config():
+    compose = _compose()
+    services = compose["services"]
+    replicas = [services[name] for name in ("viik-1", "viik-2")]
+    balancer = services["balancer"]
+    for service in (*replicas, balancer):
+        assert service["profiles"] == ["replicas"]
+    config = (REPO / "deploy" / "haproxy" / "haproxy.cfg").read_text()
+    mount = next(v for v in balancer["volumes"] if "haproxy.cfg" in v)
+    assert mount.split(":")[0] == "./deploy/haproxy/haproxy.cfg"
+    # every address the configuration reads from the environment, the balancer sets
+    assert set(re.findall(r"\$\{(VIIK_[A-Z0-9_]+)\}", config)) == set(balancer["environment"])
+    assert {balancer["environment"][f"VIIK_REPLICA_{i}"].split(":")[0] for i in (1, 2)} == {"viik-1", "viik-2"}
+    assert "balance hdr(X-Viik-Route-Key)" in config and "uri /v1/readyz" in config
+    for replica in replicas:
+        assert replica["build"]["target"] == "runtime" and replica["read_only"] is True and "/tmp" in replica["tmpfs"]
+        drain = float(replica["environment"]["VIIK_DRAIN_S"])
+        assert drain + 10 < float(replica["stop_grace_period"].rstrip("s")), "drain and shutdown fit the grace"
+        assert replica["environment"]["VIIK_API_KEY"].startswith("${VIIK_API_KEY:?")
+    assert all(c["condition"] == "service_healthy" for c in balancer["depends_on"].values())

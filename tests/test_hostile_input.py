@@ -260,14 +260,15 @@ def test_a_stalled_body_times_out_with_408(tiny_model_dir, engine):
 
 def test_checker_cache_is_bounded_by_weight(monkeypatch):
     from viik.inference import verify
+    from viik.lru import WeightedLRU
 
-    monkeypatch.setattr(verify, "CHECKER_CACHE_WEIGHT", 25_000)
+    monkeypatch.setattr(verify, "_cache", WeightedLRU(verify.CHECKER_CACHE_ENTRIES, 25_000))
     mesh = {"type": "mesh", "vertices": [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], "faces": [[0, 1, 2]] * 5_000}
     scenes = [Scene.model_validate({"name": f"s{i}", "obstacles": [dict(mesh, position=[0.5 + i * 0.01, 0, 0])]})
               for i in range(12)]
     for scene in scenes:
         verify.checker_for(scene)
-    assert sum(w for _, w in verify._cache.values()) <= 25_000
+    assert verify._cache.weight <= 25_000
     assert len(verify._cache) <= 5 and verify.checker_for(scenes[-1]) is verify.checker_for(scenes[-1])
 
 

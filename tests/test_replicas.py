@@ -104,3 +104,15 @@ def test_rolling_restart_and_kill_9_under_four_clients_lose_no_request():
     assert killed["failed"] == 0 and killed["completed"] > 20, killed
     # No 5xx reached the user: what the balancer answered for the killed replica was retried.
     assert set(killed["responses_by_status"]) <= {"200", "409", "502", "503"}
+
+
+def test_the_shipped_haproxy_configuration_is_valid_as_it_stands():
+    import os
+    import subprocess
+
+    from bench.replicas import CONFIG
+
+    env = {**os.environ, "VIIK_LB_BIND": "127.0.0.1:18000", "VIIK_REPLICA_1": "127.0.0.1:18001",
+           "VIIK_REPLICA_2": "127.0.0.1:18002"}
+    check = subprocess.run(["haproxy", "-c", "-f", str(CONFIG)], env=env, capture_output=True, text=True)
+    assert check.returncode == 0, check.stdout + check.stderr

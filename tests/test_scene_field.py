@@ -171,7 +171,7 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     _, ckpt = load_field_checkpoint(tmp_path / "run" / "field-checkpoint.pt")
     assert summary["step"] == 60 and len(ckpt["history"]) == 2
     assert ckpt["history"][1]["val_l1_mm"] < ckpt["history"][0]["val_l1_mm"] + 1e-9 or \
-        ckpt["history"][1]["train_loss_mm"] < ckpt["history"][0]["train_loss_mm"]
+        ckpt["history"][1]["train_loss"] < ckpt["history"][0]["train_loss"]
     assert ckpt["trained_workcells"] == [0, 1]      # workcell 2 validates
     # a resumed stage keeps what the earlier stages learnt from (the calibration's guard)
     ckpt["trained_workcells"] = [7]

@@ -227,6 +227,8 @@ def cmd_field_train(args) -> int:
     cfg = FieldTrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
                            sets=args.sets, points=args.points, lr=args.lr, seed=args.seed, threads=args.threads,
                            device=args.device, validate_every=args.validate_every, quantile=args.quantile,
+                           warmup_steps=args.warmup_steps, val_scenes=args.val_scenes, log_every=args.log_every,
+                           checkpoint_minutes=args.checkpoint_minutes,
                            calibration_m=args.calibration_m, calibration_deg=args.calibration_deg,
                            view_dropout=args.view_dropout, init_from=args.init_from,
                            keep_snapshots=args.keep_snapshots,
@@ -720,13 +722,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of this run")
     p.add_argument("--total-steps", type=int, default=12_000, help="length of the cosine schedule")
-    p.add_argument("--sets", type=int, default=4, help="image sets per step")
+    p.add_argument("--sets", type=int, default=4,
+                   help="image sets per step: the global batch (under torchrun each of N processes takes sets/N)")
     p.add_argument("--points", type=int, default=2048, help="query points per image set and step")
     p.add_argument("--lr", type=float, default=1.5e-3)
+    p.add_argument("--warmup-steps", type=int, default=300, help="steps of linear warm-up before the cosine decay")
     p.add_argument("--seed", type=_seed, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads per process")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--validate-every", type=int, default=1000)
+    p.add_argument("--val-scenes", type=int, default=40,
+                   help="validation workcells: the calibration ones where the dataset has them, else its last N")
+    p.add_argument("--log-every", type=int, default=100, help="steps between loss lines")
+    p.add_argument("--checkpoint-minutes", type=float, default=3.0, help="minutes between checkpoints")
     p.add_argument("--model", help='architecture overrides as JSON, e.g. \'{"width": 32}\'')
     p.add_argument("--quantile", type=_quantile, default=0.5,
                    help="tau of the pinball loss: 0.5 the median distance (weighted L1); lower predicts a lower "

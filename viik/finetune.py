@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,32 +39,28 @@ from viik.field_data import FIELD_BOX, load_field_data
 from viik.model import ModelConfig, VisionFlow
 from viik.rig import DEFAULT_RIG
 from viik.scene_field import GridSpec, grid_points
-from viik.schedule import warmup_cosine
-from viik.train import load_checkpoint, save_checkpoint
+from viik.train import load_checkpoint
 from viik.train_field import GRID_STEP, load_field_checkpoint, split_image_sets, true_rig
+from viik.training_loop import LoopConfig, Shard, run_training, start_distributed
 
 __all__ = ["FinetuneConfig", "condition_on_field", "blank_grid"]
 
 
-@dataclass
-class FinetuneConfig:
+@dataclass(kw_only=True)
+class FinetuneConfig(LoopConfig):
     flow_checkpoint: str
     field_checkpoint: str
     data: str
-    out: str
     minutes: float = 30.0
     total_steps: int = 6000
+    #: configurations per step (the global batch: with N processes, each takes batch / N)
     batch: int = 512
     lr: float = 3e-4
-    min_lr: float = 1e-5
     warmup_steps: int = 200
-    seed: int = 0
-    threads: int = 2
     validate_every: int = 500
     val_scenes: int = 40
     sets_per_scene: int = 1           # image sets per scene used (0: all)
     free_weight: float = 1.0          # draw collision-free configurations this many times as often
-    checkpoint_minutes: float = 3.0
 
 
 def blank_grid(truncation: float = 0.15) -> np.ndarray:
@@ -96,10 +92,6 @@ def _grids(field_ckpt: Path, data, path: Path, log, only: np.ndarray | None = No
                 log(f"grids {n + 1}/{len(todo)} ({time.time() - started:.0f} s)")
     grids.flush()
     return np.asarray(grids)
-
-
-def _lr(step: int, cfg: FinetuneConfig) -> float:
-    return warmup_cosine(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.total_steps)
 
 
 def _warm_start(flow_ckpt: Path) -> tuple[VisionFlow, dict]:
@@ -142,8 +134,54 @@ def _validate(model: VisionFlow, data, grids: np.ndarray, sets: np.ndarray, gen:
     return {"val_nll": float(np.mean(own)), "val_nll_blank_grid": float(np.mean(empty))}
 
 
+class ConditionTask:
+    """The conditioning's part of :func:`viik.training_loop.run_training`: one image set per
+    step, its grid, and ``batch`` configurations of its scene (free ones ``free_weight`` times
+    as likely)."""
+
+    def __init__(self, cfg: FinetuneConfig, data, grids: np.ndarray, train_sets: np.ndarray, val_sets: np.ndarray,
+                 model_config: ModelConfig) -> None:
+        self.cfg, self.data, self.grids, self.config = cfg, data, grids, model_config
+        self.train_sets, self.val_sets = train_sets, val_sets
+        self.rows_of = {int(s): np.flatnonzero(data.label_scene == s) for s in np.unique(data.label_scene)}
+        # Tilting the training distribution towards this scene's free configurations makes the
+        # flow's proposals themselves avoid its obstacles (the flags keep saying which collide).
+        free = ~(data.self_flag | data.env_flag)
+        self.p_of = {s: np.where(free[r], cfg.free_weight, 1.0) / np.where(free[r], cfg.free_weight, 1.0).sum()
+                     for s, r in self.rows_of.items()}
+
+    def batch(self, rng: np.random.Generator, gen: torch.Generator, shard: Shard):
+        data = self.data
+        i = int(rng.choice(self.train_sets))
+        scene = int(data.image_scene[i])
+        rows = rng.choice(self.rows_of[scene], self.cfg.batch, p=self.p_of[scene])
+        q, pose = torch.from_numpy(data.q[rows]), torch.from_numpy(data.pose[rows])
+        x = build_targets(q, torch.from_numpy(data.self_flag[rows]), torch.from_numpy(data.env_flag[rows]),
+                          self.config.flag_noise, self.config.pad_noise, gen)
+        eps = torch.randn((len(rows), self.config.latent_dim), generator=gen)
+        grid = torch.from_numpy(self.grids[i:i + 1].astype(np.float32))
+        return grid, shard.take(x), shard.take(pose), shard.take(eps)
+
+    def loss(self, model: VisionFlow, batch) -> torch.Tensor:
+        grid, x, pose, eps = batch
+        return -model.log_prob(x, model.image_feature(grid), pose, eps).mean() / x.shape[1]
+
+    def validate(self, model: VisionFlow, step: int) -> dict:
+        # The same noise at every validation: the figures differ by the model alone.
+        gen = torch.Generator().manual_seed(self.cfg.seed * 31)
+        return _validate(model, self.data, self.grids, self.val_sets, gen)
+
+    def checkpoint_extra(self) -> dict:
+        data = self.data
+        return {"rig": DEFAULT_RIG.to_json(),
+                "dataset": {"path": self.cfg.data, "scenes": len(data.scenes), "image_sets": int(len(data.images)),
+                            "configurations": int(len(data.q))}}
+
+
 def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
     """Fine-tune (or resume) into ``cfg.out``/checkpoint.pt, a checkpoint :mod:`viik.train` can load."""
+    shard = start_distributed(cfg.device)
+    say = log if shard.rank == 0 else (lambda *_: None)
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -159,77 +197,23 @@ def condition_on_field(cfg: FinetuneConfig, log=print) -> dict:
         rank[order] = np.arange(len(order)) - first
         chosen = rank < cfg.sets_per_scene
         train_sets, val_sets = train_sets[chosen[train_sets]], val_sets[chosen[val_sets]]
-    grids = _grids(Path(cfg.field_checkpoint), data, out / "grids.npy", log,
-                   np.concatenate([train_sets, val_sets]))
+    wanted = np.concatenate([train_sets, val_sets])
+    if shard.rank == 0:                 # one process computes the grids; the others read them
+        grids = _grids(Path(cfg.field_checkpoint), data, out / "grids.npy", log, wanted)
+    if shard.world > 1:
+        torch.distributed.barrier()
+    if shard.rank != 0:
+        grids = np.asarray(np.load(out / "grids.npy", mmap_mode="r"))
     if ckpt_path.exists():
         model, ckpt = load_checkpoint(ckpt_path)
-        step, wall, history = ckpt["step"], ckpt["wall_seconds"], ckpt["history"]
-        log(f"resuming {ckpt_path} at step {step}")
+        say(f"resuming {ckpt_path} at step {ckpt['step']}")
     else:
         model, base = _warm_start(Path(cfg.flow_checkpoint))
-        ckpt, step, wall = None, 0, 0.0
-        history = [{"warm_start_from": str(cfg.flow_checkpoint), "base_steps": base.get("step"),
-                    "base_pathway": base.get("model_config", {}).get("pathway")}]
-    optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-5)
-    rng = np.random.default_rng([cfg.seed, step])
-    gen = torch.Generator().manual_seed(cfg.seed * 31 + step)
-    if ckpt is not None:
-        optimiser.load_state_dict(ckpt["optimiser"])
-        rng.bit_generator.state = ckpt["rng"]["numpy"]
-        gen.set_state(ckpt["rng"]["torch"])
-    rows_of = {int(s): np.flatnonzero(data.label_scene == s) for s in np.unique(data.label_scene)}
-    # Tilting the training distribution towards this scene's free configurations makes the
-    # flow's proposals themselves avoid its obstacles (the flags keep saying which collide).
-    free = ~(data.self_flag | data.env_flag)
-    p_of = {s: np.where(free[r], cfg.free_weight, 1.0) / np.where(free[r], cfg.free_weight, 1.0).sum()
-            for s, r in rows_of.items()}
-    if step == 0:
-        history.append({"step": 0, **_validate(model, data, grids, val_sets, gen)})
-        log(json.dumps(history[-1]))
-
-    def checkpoint() -> None:
-        payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
-                   "wall_seconds": wall, "model_config": model.config.to_dict(), "train_config": asdict(cfg),
-                   "history": history, "rig": DEFAULT_RIG.to_json(),
-                   "dataset": {"path": cfg.data, "scenes": len(data.scenes), "image_sets": int(len(data.images)),
-                               "configurations": int(len(data.q))},
-                   "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
-        save_checkpoint(ckpt_path, payload)
-
-    deadline = time.time() + cfg.minutes * 60
-    last_ckpt, t_prev, ema = time.time(), time.time(), None
-    model.train()
-    while step < cfg.total_steps and time.time() < deadline:
-        i = int(rng.choice(train_sets))
-        scene = int(data.image_scene[i])
-        rows = rng.choice(rows_of[scene], cfg.batch, p=p_of[scene])
-        q, pose = torch.from_numpy(data.q[rows]), torch.from_numpy(data.pose[rows])
-        x = build_targets(q, torch.from_numpy(data.self_flag[rows]), torch.from_numpy(data.env_flag[rows]),
-                          model.config.flag_noise, model.config.pad_noise, gen)
-        eps = torch.randn((len(rows), model.config.latent_dim), generator=gen)
-        for group in optimiser.param_groups:
-            group["lr"] = _lr(step, cfg)
-        h = model.image_feature(torch.from_numpy(grids[i:i + 1].astype(np.float32)))
-        loss = -model.log_prob(x, h, pose, eps).mean() / x.shape[1]
-        optimiser.zero_grad(set_to_none=True)
-        if not torch.isfinite(loss):
-            continue
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimiser.step()
-        step += 1
-        now = time.time()
-        wall += now - t_prev
-        t_prev = now
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        if step % cfg.validate_every == 0:
-            history.append({"step": step, "wall_min": round(wall / 60, 2), "train_nll": ema,
-                            **_validate(model, data, grids, val_sets, gen)})
-            log(json.dumps(history[-1]))
-        if now - last_ckpt > cfg.checkpoint_minutes * 60:
-            checkpoint()
-            last_ckpt = now
-    checkpoint()
-    summary = {"step": step, "wall_minutes": wall / 60, "last": history[-1]}
-    log(json.dumps(summary))
-    return summary
+        ckpt = {"step": 0, "wall_seconds": 0.0, "optimiser": None,
+                "history": [{"warm_start_from": str(cfg.flow_checkpoint), "base_steps": base.get("step"),
+                             "base_pathway": base.get("model_config", {}).get("pathway")}]}
+    task = ConditionTask(cfg, data, grids, train_sets, val_sets, model.config)
+    if ckpt["step"] == 0 and shard.rank == 0:
+        ckpt["history"].append({"step": 0, **task.validate(model, 0)})
+        say(json.dumps(ckpt["history"][-1]))
+    return run_training(cfg, task, model, ckpt_path, ckpt, log, shard)

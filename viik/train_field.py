@@ -18,9 +18,8 @@ default tau = 0.5 this is the weighted L1 error, and the field predicts the medi
 given the images; at tau < 0.5 it predicts a lower quantile, so that where the images leave
 an obstacle's place uncertain (seen by one view only, or against a background of its own
 colour) the field says "near" rather than the median's "probably not here", while where they
-determine it the quantile and the median agree. AdamW with warm-up and cosine decay over
-``total_steps``; a checkpoint every few minutes and at the end, so a killed run resumes
-where it stopped. Validation (held-out workcells: the margin's calibration workcells where
+determine it the quantile and the median agree. The loop, its schedule, checkpoints and
+processes are :mod:`viik.training_loop`'s. Validation (held-out workcells: the margin's calibration workcells where
 the dataset has them, else the last ``val_scenes`` of its randomised ones) reports the L1
 error, occupancy IoU and, on the grid the service would compute, the ROC-AUC of the sphere
 score for the scenes' FCL-labelled configurations.
@@ -29,8 +28,7 @@ score for the scenes' FCL-labelled configurations.
 from __future__ import annotations
 
 import json
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +37,7 @@ import torch
 from viik.field_data import CALIBRATION_SEEDS, FIELD_BOX, FieldData, load_field_data
 from viik.photometric import PHOTOMETRIC
 from viik.scene_field import GridSpec, SceneField, SceneFieldConfig, warm_start
-from viik.schedule import warmup_cosine
-from viik.train import save_checkpoint
+from viik.training_loop import LoopConfig, Shard, run_training, start_distributed
 
 __all__ = ["FieldTrainConfig", "train_field", "pinball", "colour_jitter", "given_calibration", "true_rig",
            "load_field_checkpoint", "workcell_seeds", "seed_ranges", "GRID_STEP"]
@@ -49,24 +46,18 @@ __all__ = ["FieldTrainConfig", "train_field", "pinball", "colour_jitter", "given
 GRID_STEP = 0.05
 
 
-@dataclass
-class FieldTrainConfig:
+@dataclass(kw_only=True)
+class FieldTrainConfig(LoopConfig):
     data: str
-    out: str
-    minutes: float = 60.0
     total_steps: int = 12_000
+    #: image sets per step (the global batch: with N processes, each takes sets / N)
     sets: int = 4
     points: int = 2048
     lr: float = 1.5e-3
     min_lr: float = 3e-5
     weight_decay: float = 1e-4
     warmup_steps: int = 300
-    seed: int = 0
-    threads: int = 2
-    device: str = "cpu"
-    validate_every: int = 1000
     val_scenes: int = 40
-    checkpoint_minutes: float = 3.0
     model: dict = field(default_factory=dict)
     #: tau of the pinball loss (module docstring): 0.5 the median (weighted L1), lower is conservative.
     quantile: float = 0.5
@@ -77,9 +68,6 @@ class FieldTrainConfig:
     view_dropout: float = 0.3
     #: a field checkpoint whose image trunk a fresh run starts from (the fusion starts anew)
     init_from: str | None = None
-    #: also keep the checkpoint of every validation as field-checkpoint-<step>.pt (a training curve
-    #: of what the user receives can then be evaluated afterwards)
-    keep_snapshots: bool = False
 
     def __post_init__(self) -> None:
         # refused here, before a run loads its dataset, rather than at its first step
@@ -103,10 +91,6 @@ def pinball(residual: torch.Tensor, tau: float) -> torch.Tensor:
     """
     _check_quantile(tau)
     return 2 * residual * (tau - (residual < 0).to(residual.dtype))
-
-
-def _lr(step: int, cfg: FieldTrainConfig) -> float:
-    return warmup_cosine(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.total_steps)
 
 
 def load_field_checkpoint(path: Path) -> tuple[SceneField, dict]:
@@ -267,53 +251,16 @@ def is_default_rig(data: FieldData, i: int) -> bool:
                                                      np.stack([v.extrinsics for v in DEFAULT_RIG.views]), atol=1e-5)
 
 
-def train_field(cfg: FieldTrainConfig, log=print) -> dict:
-    """Train (or resume) the scene field into ``cfg.out``; returns the final summary."""
-    torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path = out / "field-checkpoint.pt"
-    data = load_field_data(Path(cfg.data))
-    train_sets, val_sets = split_image_sets(data, cfg.val_scenes)
-    log(f"{len(data.images)} image sets ({len(train_sets)} train, {len(val_sets)} validation), "
-        f"{len(data.scenes)} scenes")
-    if ckpt_path.exists():
-        model, ckpt = load_field_checkpoint(ckpt_path)
-        step, wall, history = ckpt["step"], ckpt["wall_seconds"], ckpt["history"]
-        log(f"resuming {ckpt_path} at step {step} ({wall / 60:.1f} min trained)")
-    else:
-        torch.manual_seed(cfg.seed)
-        model, ckpt, step, wall, history = SceneField(SceneFieldConfig(**cfg.model)), None, 0, 0.0, []
-        if cfg.init_from:
-            state = torch.load(cfg.init_from, map_location="cpu", weights_only=False)["model"]
-            log(f"image trunk from {cfg.init_from}: {len(warm_start(model, state))} tensors")
-    model.to(cfg.device)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng([cfg.seed, step])
-    gen = torch.Generator().manual_seed(cfg.seed * 7919 + step)
-    if ckpt is not None:
-        optimiser.load_state_dict(ckpt["optimiser"])
-        rng.bit_generator.state = ckpt["rng"]["numpy"]
-        gen.set_state(ckpt["rng"]["torch"])
-    # Which workcells the field has learnt from, over every stage that recorded it: what the
-    # margin's calibration (viik.evaluate.CALIBRATION_SEEDS) must stay clear of.
-    trained = sorted(set(ckpt.get("trained_workcells", []) if ckpt else []) | set(workcell_seeds(data, train_sets)))
-    n_params = sum(p.numel() for p in model.parameters())
-    log(f"scene field: {n_params / 1e6:.3f} M parameters")
+class FieldTask:
+    """The scene field's part of :func:`viik.training_loop.run_training` (module docstring)."""
 
-    def checkpoint(path: Path = ckpt_path) -> None:
-        payload = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "step": step,
-                   "wall_seconds": wall, "model_config": model.config.to_dict(),
-                   "train_config": asdict(cfg), "history": history, "trained_workcells": trained,
-                   "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}}
-        save_checkpoint(path, payload)
+    def __init__(self, cfg: FieldTrainConfig, data: FieldData, train_sets: np.ndarray, val_sets: np.ndarray,
+                 trained: list[int]) -> None:
+        self.cfg, self.data, self.train_sets, self.val_sets, self.trained = cfg, data, train_sets, val_sets, trained
 
-    T = model.config.truncation
-    deadline = time.time() + cfg.minutes * 60
-    last_ckpt, t_prev, ema = time.time(), time.time(), None
-    model.train()
-    while step < cfg.total_steps and time.time() < deadline:
-        sets = rng.choice(train_sets, cfg.sets, replace=False)
+    def batch(self, rng: np.random.Generator, gen: torch.Generator, shard: Shard) -> tuple[torch.Tensor, ...]:
+        cfg, data = self.cfg, self.data
+        sets = rng.choice(self.train_sets, cfg.sets, replace=False)
         rows = rng.integers(0, data.points.shape[1], (cfg.sets, cfg.points))
         images = colour_jitter(torch.from_numpy(data.images[sets]), gen)
         K = torch.from_numpy(data.intrinsics[sets])
@@ -321,37 +268,47 @@ def train_field(cfg: FieldTrainConfig, log=print) -> dict:
         mask = torch.from_numpy(_view_mask(data.n_views[sets], rng, cfg.view_dropout, data.images.shape[1]))
         pts = torch.from_numpy(np.take_along_axis(data.points[sets], rows[..., None], 1).astype(np.float32))
         d = torch.from_numpy(np.take_along_axis(data.distance[sets], rows, 1).astype(np.float32))
-        for group in optimiser.param_groups:
-            group["lr"] = _lr(step, cfg)
-        pred = model(images.to(cfg.device), K.to(cfg.device), T_cb.to(cfg.device), pts.to(cfg.device),
-                     mask.to(cfg.device))[0]
-        d = d.to(cfg.device)
+        return tuple(shard.take(x) for x in (images, K, T_cb, mask, pts, d))
+
+    def loss(self, model: SceneField, batch: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        device = next(model.parameters()).device
+        images, K, T_cb, mask, pts, d = (x.to(device) for x in batch)
+        pred = model(images, K, T_cb, pts, mask)[0]
+        T = model.config.truncation
         weight = 1 + 3 * (d.abs() < 0.1).float()
-        loss = (weight * pinball(d.clamp(-T, T) - pred, cfg.quantile)).mean()
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimiser.step()
-        step += 1
-        now = time.time()
-        wall += now - t_prev
-        t_prev = now
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        if step % 100 == 0:
-            log(json.dumps({"step": step, "loss_mm": round(1000 * ema, 2), "lr": _lr(step, cfg),
-                            "wall_min": round(wall / 60, 2)}))
-        if step % cfg.validate_every == 0 and len(val_sets):
-            metrics = {"step": step, "wall_min": round(wall / 60, 2), "train_loss_mm": 1000 * ema,
-                       **validate(model.cpu(), data, val_sets)}
-            model.to(cfg.device)
-            history.append(metrics)
-            log(json.dumps(metrics))
-            if cfg.keep_snapshots:
-                checkpoint(out / f"field-checkpoint-{step}.pt")
-        if now - last_ckpt > cfg.checkpoint_minutes * 60:
-            checkpoint()
-            last_ckpt = now
-    checkpoint()
-    summary = {"step": step, "wall_minutes": wall / 60, "last": history[-1] if history else None}
-    log(json.dumps(summary))
-    return summary
+        return (weight * pinball(d.clamp(-T, T) - pred, self.cfg.quantile)).mean()
+
+    def validate(self, model: SceneField, step: int) -> dict:
+        return validate(model.cpu(), self.data, self.val_sets) if len(self.val_sets) else {}
+
+    def checkpoint_extra(self) -> dict:
+        return {"trained_workcells": self.trained}
+
+
+def train_field(cfg: FieldTrainConfig, log=print) -> dict:
+    """Train (or resume) the scene field into ``cfg.out``; returns the final summary. Under
+    ``torchrun --nproc-per-node N`` the N processes share each step (docs/deploy.md)."""
+    shard = start_distributed(cfg.device)
+    say = log if shard.rank == 0 else (lambda *_: None)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "field-checkpoint.pt"
+    data = load_field_data(Path(cfg.data))
+    train_sets, val_sets = split_image_sets(data, cfg.val_scenes)
+    say(f"{len(data.images)} image sets ({len(train_sets)} train, {len(val_sets)} validation), "
+        f"{len(data.scenes)} scenes")
+    if ckpt_path.exists():
+        model, ckpt = load_field_checkpoint(ckpt_path)
+        say(f"resuming {ckpt_path} at step {ckpt['step']} ({ckpt['wall_seconds'] / 60:.1f} min trained)")
+    else:
+        torch.manual_seed(cfg.seed)
+        model, ckpt = SceneField(SceneFieldConfig(**cfg.model)), None
+        if cfg.init_from:
+            state = torch.load(cfg.init_from, map_location="cpu", weights_only=False)["model"]
+            say(f"image trunk from {cfg.init_from}: {len(warm_start(model, state))} tensors")
+    # Which workcells the field has learnt from, over every stage that recorded it: what the
+    # margin's calibration (viik.evaluate.CALIBRATION_SEEDS) must stay clear of.
+    trained = sorted(set(ckpt.get("trained_workcells", []) if ckpt else []) | set(workcell_seeds(data, train_sets)))
+    say(f"scene field: {sum(p.numel() for p in model.parameters()) / 1e6:.3f} M parameters")
+    task = FieldTask(cfg, data, train_sets, val_sets, trained)
+    return run_training(cfg, task, model, ckpt_path, ckpt, log, shard)

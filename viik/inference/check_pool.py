@@ -35,7 +35,7 @@ import multiprocessing as mp
 import os
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +43,7 @@ import numpy as np
 from viik.collision import CollisionChecker
 from viik.env_score import FieldScorer
 from viik.geometry import pose_errors
+from viik.lru import WeightedLRU
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene, scene_cache_key, scene_json
 
@@ -67,7 +68,7 @@ STAGE_ROWS = 1024
 STAGE_ROW_S = 50e-6
 STAGE_MIN_ROWS = 32
 
-_checkers: OrderedDict = OrderedDict()
+_checkers = WeightedLRU(_WORKER_CHECKERS)       # bounded by weight too, once the limit is known
 
 
 def _worker_init(cpu: int | None = None) -> None:
@@ -189,18 +190,18 @@ def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> Collis
     """This worker's checker for the scene ``key``, built from ``scene_json`` where it has none;
     None where it has none and was sent no JSON (a large scene's JSON crosses once: the caller
     sends it again, :meth:`CheckPool._scene_args`)."""
-    from viik.inference.verify import CHECKER_CACHE_WEIGHT, _weight, cache_get, cache_keep
+    from viik.inference.verify import CHECKER_CACHE_WEIGHT, scene_weight
 
     entry = (robot_name, key)
-    hit = cache_get(_checkers, entry)
+    hit = _checkers.get(entry)
     if hit is not None:
         return hit
     if scene_json is None and key != "none":
         return None
     scene = Scene.model_validate_json(scene_json) if scene_json else None
     # Bounded by weight (obstacles + mesh faces) as the serving process's cache is.
-    return cache_keep(_checkers, entry, CollisionChecker(scene, robot=robot_by_name(robot_name)), _weight(scene),
-                      _WORKER_CHECKERS, CHECKER_CACHE_WEIGHT)
+    _checkers.max_weight = CHECKER_CACHE_WEIGHT
+    return _checkers.keep(entry, CollisionChecker(scene, robot=robot_by_name(robot_name)), scene_weight(scene))
 
 
 def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):
@@ -252,13 +253,11 @@ class SceneCache:
     def __init__(self, entries: int = 32, weight: int | None = None) -> None:
         from viik.inference.verify import CHECKER_CACHE_WEIGHT
 
-        self.entries, self.weight = entries, CHECKER_CACHE_WEIGHT if weight is None else weight
-        self._scenes: OrderedDict[str, tuple[PreparedScene, int]] = OrderedDict()
-        self._lock = threading.Lock()
+        self._scenes = WeightedLRU(entries, CHECKER_CACHE_WEIGHT if weight is None else weight)
 
     def prepare(self, scene: Scene | PreparedScene | None) -> PreparedScene | None:
         """``scene`` prepared, and kept (the cached one where the same scene was prepared before)."""
-        from viik.inference.verify import _weight, cache_keep
+        from viik.inference.verify import scene_weight
 
         prepared = PreparedScene.of(scene)
         if prepared is None:
@@ -266,15 +265,11 @@ class SceneCache:
         hit = self.get(prepared.key)
         if hit is not None:
             return hit
-        weight = _weight(prepared.scene)          # (a mesh's triangles: only for a scene not kept yet)
-        with self._lock:
-            return cache_keep(self._scenes, prepared.key, prepared, weight, self.entries, self.weight)
+        # (a mesh's triangles counted only for a scene not kept yet)
+        return self._scenes.keep(prepared.key, prepared, scene_weight(prepared.scene))
 
     def get(self, key: str) -> PreparedScene | None:
-        from viik.inference.verify import cache_get
-
-        with self._lock:
-            return cache_get(self._scenes, key)
+        return self._scenes.get(key)
 
 
 def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:
@@ -492,8 +487,8 @@ class _Draws:
         return UniformBatch(q, env, arm, pos, ang, self.checked, cell_checked, cell_free, self.drawn)
 
 
-_scorers: OrderedDict = OrderedDict()
 _WORKER_SCORERS = 8
+_scorers = WeightedLRU(_WORKER_SCORERS)
 
 
 def _worker_scorer(scorer: FieldScorer | str | None) -> FieldScorer | None | bool:
@@ -501,14 +496,9 @@ def _worker_scorer(scorer: FieldScorer | str | None) -> FieldScorer | None | boo
     False where this worker has not kept it (the caller resends it)."""
     if isinstance(scorer, str):
         kept = _scorers.get(scorer)
-        if kept is None:
-            return False
-        _scorers.move_to_end(kept.token)
-        return kept
+        return False if kept is None else kept
     if scorer is not None and scorer.token:
-        _scorers[scorer.token] = scorer
-        while len(_scorers) > _WORKER_SCORERS:
-            _scorers.popitem(last=False)
+        _scorers.put(scorer.token, scorer)
     return scorer
 
 
@@ -686,8 +676,8 @@ class CheckPool:
         self.pin = pin
         self._workers: list[_Worker] | None = None
         self._lock = threading.Lock()
-        self._scorers_sent: OrderedDict = OrderedDict()     # scorer token -> tasks that carried it
-        self._scenes_sent: OrderedDict = OrderedDict()      # large scene's key -> tasks that carried its JSON
+        self._scorers_sent = WeightedLRU(4 * _WORKER_SCORERS)   # scorer token -> tasks that carried it
+        self._scenes_sent = WeightedLRU(64)                      # large scene's key -> tasks that carried its JSON
 
     def _pool(self) -> list[_Worker]:
         """The workers, started on first use (spawned: a fork of a threaded server is unsafe)."""
@@ -849,17 +839,16 @@ class CheckPool:
         every task (about 0.6 ms a round trip of two tasks)."""
         if scorer is None or not scorer.token:
             return scorer
-        return scorer if self._sent_before(self._scorers_sent, scorer.token, 4 * _WORKER_SCORERS) < \
+        return scorer if self._sent_before(self._scorers_sent, scorer.token) < \
             2 * self.processes else scorer.token
 
-    def _sent_before(self, table: OrderedDict, key: str, keep: int) -> int:
-        """How many tasks carried ``key``'s payload before this one, counted in ``table`` (the
-        ``keep`` most recent keys)."""
-        with self._lock:
-            sent = table.pop(key, 0)
-            table[key] = sent + 1
-            while len(table) > keep:
-                table.popitem(last=False)
+    @staticmethod
+    def _sent_before(table: WeightedLRU, key: str) -> int:
+        """How many tasks carried ``key``'s payload before this one, counted in ``table`` (its
+        most recent keys)."""
+        with table.lock:
+            sent = table.get(key, 0)
+            table.put(key, sent + 1)
         return sent
 
     def _scene_args(self, scene: Scene | PreparedScene | None, full: bool = False) -> tuple[str, str | None]:
@@ -874,7 +863,7 @@ class CheckPool:
             return "none", None
         if full or len(prepared.json) <= SCENE_JSON_ONCE_BYTES:
             return prepared.key, prepared.json
-        sent = self._sent_before(self._scenes_sent, prepared.key, 64)
+        sent = self._sent_before(self._scenes_sent, prepared.key)
         return prepared.key, prepared.json if sent < 2 * self.processes else None
 
     def _resend(self, function, scene: Scene | PreparedScene | None, robot_name: str, rests: list[tuple],

@@ -33,7 +33,6 @@ import itertools
 import os
 import threading
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -47,6 +46,7 @@ from viik.geometry import pose7, pose_errors, pose_matrix
 from viik.grid import MIN_VIEWS_OBSERVED
 from viik.inference.check_pool import PreparedScene, SceneCache, UniformBatch, shared_pool
 from viik.inference.model_card import load_model_card
+from viik.lru import WeightedLRU
 from viik.photometric import resample
 from viik.refine import refine_samples
 from viik.rig import CameraRig, RigError
@@ -68,9 +68,9 @@ def _nbytes(value) -> int:
     return sum(a.nbytes for a in arrays if a is not None)
 
 
-class FeatureCache:
-    """A thread-safe LRU of image codes keyed by sha256 of the image bytes, bounded both by
-    entries (``size``) and by the bytes of the arrays it holds (``max_bytes``).
+class FeatureCache(WeightedLRU):
+    """Image codes by key (:class:`viik.lru.WeightedLRU`), bounded both by entries (``size``)
+    and by the bytes of the arrays they hold (``max_bytes``).
 
     Example:
         >>> cache = FeatureCache(size=8, max_bytes=1000)
@@ -81,35 +81,14 @@ class FeatureCache:
     """
 
     def __init__(self, size: int, max_bytes: int = 256 * 1024 * 1024) -> None:
-        self.size, self.max_bytes = size, max_bytes
-        self._items: OrderedDict[str, object] = OrderedDict()
-        self._bytes: dict[str, int] = {}
-        self.nbytes = 0
-        self._lock = threading.Lock()
+        super().__init__(size, max_bytes)
 
-    def get(self, key: str) -> np.ndarray | None:
-        with self._lock:
-            value = self._items.get(key)
-            if value is not None:
-                self._items.move_to_end(key)
-            return value
+    def put(self, key: str, value, weight: float | None = None) -> bool:
+        return super().put(key, value, _nbytes(value) if weight is None else weight)
 
-    def put(self, key: str, value) -> None:
-        size = _nbytes(value)
-        if self.size == 0 or size > self.max_bytes:
-            return
-        with self._lock:
-            if key in self._items:
-                self.nbytes -= self._bytes[key]
-            self._items[key], self._bytes[key] = value, size
-            self.nbytes += size
-            self._items.move_to_end(key)
-            while len(self._items) > self.size or self.nbytes > self.max_bytes:
-                old, _ = self._items.popitem(last=False)
-                self.nbytes -= self._bytes.pop(old)
-
-    def __len__(self) -> int:
-        return len(self._items)
+    @property
+    def nbytes(self) -> int:
+        return int(self.weight)
 
 
 @dataclass(frozen=True)

@@ -9,25 +9,24 @@ processes (:mod:`viik.inference.check_pool`), each with its own checkers.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
 from viik.collision import CollisionChecker
 from viik.geometry import pose_errors
+from viik.lru import WeightedLRU
 from viik.robot import PANDA, Robot
 from viik.scenes import Mesh, Scene, scene_cache_key
 
-__all__ = ["Verification", "verify_configurations", "checker_for", "checker_lock"]
+__all__ = ["Verification", "verify_configurations", "checker_for", "checker_lock", "scene_weight"]
 
 #: Checkers are cached by scene hash, bounded by weight (obstacles plus mesh faces, what their
 #: FCL models hold), not by count: 20 distinct 6 MB meshes must not pin gigabytes.
 CHECKER_CACHE_WEIGHT = 1_000_000
 CHECKER_CACHE_ENTRIES = 32
 
-_cache: OrderedDict[tuple[str, int], tuple[CollisionChecker, int]] = OrderedDict()
-_cache_guard = threading.Lock()
+_cache = WeightedLRU(CHECKER_CACHE_ENTRIES, CHECKER_CACHE_WEIGHT)
 
 
 @dataclass
@@ -38,48 +37,23 @@ class Verification:
     env_collision: np.ndarray | None
 
 
-def _weight(scene: Scene | None) -> int:
+def scene_weight(scene: Scene | None) -> int:
+    """What a scene's FCL models hold, as the caches weigh it: obstacles plus mesh faces."""
     if scene is None:
         return 1
     return len(scene.obstacles) + sum(len(o.triangles()[1]) for o in scene.obstacles if isinstance(o, Mesh))
-
-
-def cache_get(cache: OrderedDict, key):
-    """The value a weighted LRU (an OrderedDict of ``key -> (value, weight)``, the caller's lock
-    held) keeps under ``key``, marked the most recent; None if none."""
-    hit = cache.get(key)
-    if hit is None:
-        return None
-    cache.move_to_end(key)
-    return hit[0]
-
-
-def cache_keep(cache: OrderedDict, key, value, weight: int, entries: int, max_weight: int):
-    """Keep ``value`` under ``key`` in a weighted LRU (:func:`cache_get`), or return the one
-    already there (another thread built it first); then drop the least recent while more than
-    ``entries`` or more than ``max_weight`` in all are kept (the newest always stays)."""
-    hit = cache.get(key)
-    if hit is not None:
-        return hit[0]
-    cache[key] = (value, weight)
-    while len(cache) > 1 and (len(cache) > entries or sum(w for _, w in cache.values()) > max_weight):
-        cache.popitem(last=False)
-    return value
 
 
 def checker_for(scene: Scene | None, robot: Robot = PANDA, scene_key: str | None = None) -> CollisionChecker:
     """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds).
     ``scene_key``: the scene's :func:`viik.scenes.scene_cache_key`, where the caller has it."""
     key = (scene_key or (scene_cache_key(scene) if scene is not None else "none"), id(robot))
-    with _cache_guard:
-        hit = cache_get(_cache, key)
+    hit = _cache.get(key)
     if hit is not None:
         return hit
     checker = CollisionChecker(scene, robot=robot)
     checker.lock = threading.Lock()
-    weight = _weight(scene)
-    with _cache_guard:
-        return cache_keep(_cache, key, checker, weight, CHECKER_CACHE_ENTRIES, CHECKER_CACHE_WEIGHT)
+    return _cache.keep(key, checker, scene_weight(scene))
 
 
 def checker_lock(checker: CollisionChecker) -> threading.Lock:
