@@ -421,55 +421,25 @@ def _rendered_rig(folder: Path) -> dict | None:
     return json.loads(meta.read_text()).get("rig")
 
 
-def _solve_body(args) -> dict:
-    import base64
+def _solve_call(args) -> tuple[dict[str, bytes], list, dict]:
+    """(images, poses, options) of the SDK's ``Client.solve`` for a ``viik solve`` command line."""
+    from viik_client import Pose
 
-    poses = []
-    for values in args.pose:
-        position, (w, qx, qy, qz) = _position_wxyz(values, args.xyzw)
-        poses.append({"position": list(position), "orientation": {"w": w, "x": qx, "y": qy, "z": qz}})
-    body = {"images": {k: base64.b64encode(v).decode() for k, v in _read_views(Path(args.images)).items()},
-            "poses": poses, "num_solutions": args.num_solutions, "refine": args.refine, "verify": args.verify,
-            "collision_free_only": args.collision_free_only}
+    images = _read_views(Path(args.images))           # first: a bad views.json is named before its rig is read
+    poses = [Pose(*_position_wxyz(values, args.xyzw)) for values in args.pose]
+    options: dict = {"num_solutions": args.num_solutions, "refine": args.refine, "verify": args.verify,
+                     "collision_free_only": args.collision_free_only}
     if args.scene:
         scene_file = Path(args.scene)
         if scene_file.suffix == ".json" and scene_file.exists():
-            body["scene"] = json.loads(scene_file.read_text())
+            options["scene"] = json.loads(scene_file.read_text())
         else:
-            body["scene_id"] = args.scene
+            options["scene_id"] = args.scene
     rig = _rig_file(args.rig) if args.rig else _rendered_rig(Path(args.images))
-    if rig is not None:
-        body["rig"] = rig
-    optional = {"seed": args.seed, "seed_configuration": args.seed_configuration,
+    optional = {"rig": rig, "seed": args.seed, "seed_configuration": args.seed_configuration,
                 "joint_limit_margin": args.joint_limit_margin, "env_margin_m": args.env_margin_m}
-    body.update({k: v for k, v in optional.items() if v is not None})
-    return body
-
-
-def _post_json(url: str, body: dict, api_key: str | None, timeout: float) -> dict:
-    """POST JSON with the standard library (the CLI needs no HTTP client); errors as one line."""
-    import urllib.error
-    import urllib.request
-
-    headers = {"Content-Type": "application/json"}
-    if api_key:
-        headers["Authorization"] = f"Bearer {api_key}"
-    request = urllib.request.Request(url, data=json.dumps(body).encode(), headers=headers, method="POST")
-    try:
-        with urllib.request.urlopen(request, timeout=timeout) as response:
-            return json.loads(response.read())
-    except urllib.error.HTTPError as exc:
-        text = exc.read().decode("utf-8", "replace")
-        try:
-            err = json.loads(text)
-            detail = "; ".join(f"{d.get('field')}: {d.get('message')}" for d in err.get("detail", []))
-            message = f"{err.get('error')}: {detail}"
-        except (ValueError, AttributeError):
-            message = text[:300]
-        raise SystemExit(f"error: {url} answered {exc.code}: {message}") from None
-    except (urllib.error.URLError, OSError) as exc:
-        reason = getattr(exc, "reason", exc)
-        raise SystemExit(f"error: cannot reach {url}: {reason} (is `viik serve` running?)") from None
+    options.update({k: v for k, v in optional.items() if v is not None})
+    return images, poses, options
 
 
 def solve_summary(response: dict) -> str:
@@ -513,14 +483,27 @@ def solve_summary(response: dict) -> str:
 
 
 def cmd_solve(args) -> int:
+    """POST /v1/solve through the SDK (its retries, its errors) and print the summary table."""
     if args.scene and not Path(args.scene).exists():
         from viik.scenes import BUILTIN_SCENES
 
         if args.scene not in BUILTIN_SCENES:
             raise SystemExit(f"error: --scene {args.scene!r}: neither a scene .json file nor a built-in id "
                              f"({', '.join(BUILTIN_SCENES)})")
-    api_key = args.api_key or os.environ.get("VIIK_API_KEY")
-    response = _post_json(args.url.rstrip("/") + "/v1/solve", _solve_body(args), api_key, args.timeout)
+    try:
+        from viik_client import Client, ViikError
+    except ImportError:
+        raise SystemExit("error: viik solve needs the SDK: pip install ./client (make install does)") from None
+    url = args.url.rstrip("/")
+    images, poses, options = _solve_call(args)
+    try:
+        with Client(url, api_key=args.api_key or os.environ.get("VIIK_API_KEY"), timeout=args.timeout) as client:
+            response = client.solve(images, poses, **options).model_dump(mode="json", exclude_unset=True)
+    except ViikError as exc:
+        if exc.status == 0:
+            raise SystemExit(f"error: cannot reach {url}: {exc.error} (is `viik serve` running?)") from None
+        detail = "; ".join(f"{d.get('field')}: {d.get('message')}" for d in exc.detail)
+        raise SystemExit(f"error: {url}/v1/solve answered {exc.status}: {exc.error}: {detail}") from None
     print(solve_summary(response))
     if args.out:
         from viik.files import atomic_write_text
