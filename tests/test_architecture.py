@@ -62,3 +62,100 @@ def test_one_import_root():
     for name in ("service", "export"):
         r = subprocess.run([sys.executable, "-c", f"import {name}"], capture_output=True, text=True, cwd="/")
         assert r.returncode != 0 and "ModuleNotFoundError" in r.stderr
+
+
+# --- the import graph, lazy imports included -------------------------------------------------
+
+#: What serving must never reach, however deep or late the import.
+TRAINING_STACK = ("torch", "mujoco", "pytorch_kinematics", "onnx", "onnxscript", "tqdm")
+
+
+def _module_name(path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    if parts[0] in ("service", "export"):
+        parts = ["viik", *parts]
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _runtime_imports(path) -> set[str]:
+    """Every module a file may import when it is imported or its functions run: module level
+    and inside functions alike, but not under ``if TYPE_CHECKING:`` (annotations only) or
+    ``if __name__ == "__main__":`` (the file run as a tool)."""
+
+    def skipped(node) -> bool:
+        if not isinstance(node, ast.If):
+            return False
+        test = ast.unparse(node.test)
+        return test in ("TYPE_CHECKING", "typing.TYPE_CHECKING") or test.replace("'", '"') == '__name__ == "__main__"'
+
+    out: set[str] = set()
+    stack = [ast.parse(path.read_text())]
+    while stack:
+        node = stack.pop()
+        for child in ast.iter_child_nodes(node):
+            if skipped(child):
+                stack.extend(child.orelse)
+                continue
+            if isinstance(child, ast.Import):
+                out |= {a.name for a in child.names}
+            elif isinstance(child, ast.ImportFrom) and child.module and child.level == 0:
+                out |= {child.module} | {f"{child.module}.{a.name}" for a in child.names}
+            stack.append(child)
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    files = [p for root in ("viik", "service", "export") for p in (REPO / root).rglob("*.py")
+             if "__pycache__" not in p.parts]
+    modules = {_module_name(p): p for p in files}
+    graph = {}
+    for name, path in modules.items():
+        deps = set()
+        for imported in _runtime_imports(path):
+            parts = imported.split(".")
+            known = next((".".join(parts[:k]) for k in range(len(parts), 0, -1) if ".".join(parts[:k]) in modules),
+                         None)
+            deps.add(known or parts[0])
+        deps.discard(name)
+        graph[name] = deps - {"viik"}          # the package root only sets the environment
+    return graph
+
+
+def _reach(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, stack = set(), [start]
+    while stack:
+        for dep in graph.get(stack.pop(), ()):
+            if dep not in seen:
+                seen.add(dep)
+                stack.append(dep)
+    return seen
+
+
+def test_no_module_defines_a_module_getattr():
+    # A module __getattr__ hides an import from every static check (it was how serving reached torch).
+    for path in (REPO / "viik").rglob("*.py"):
+        tree = ast.parse(path.read_text())
+        assert not any(isinstance(n, ast.FunctionDef) and n.name == "__getattr__" for n in tree.body), path
+
+
+def test_the_import_graph_has_no_cycle():
+    graph = _graph()
+    cycles = sorted(m for m in graph if m != "viik.cli" and m in _reach(graph, m))
+    assert not cycles, f"modules on an import cycle: {cycles}"
+
+
+@pytest.mark.parametrize("root", ["viik.inference", "viik.service.app"])
+def test_serving_cannot_reach_the_training_stack_even_lazily(root):
+    graph = _graph()
+    reached = _reach(graph, root)
+    bad = sorted(m for m in reached if m.split(".")[0] in TRAINING_STACK)
+    culprits = sorted(m for m in reached if graph.get(m, set()) & set(bad))
+    assert not bad, f"{root} reaches {bad} through {culprits}"
+
+
+def test_the_graph_check_sees_lazy_imports(tmp_path):
+    # The checker itself: an import inside a function counts, one under TYPE_CHECKING does not.
+    path = tmp_path / "m.py"
+    path.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\n"
+                    "def f():\n    import mujoco\n")
+    assert _runtime_imports(path) == {"typing", "typing.TYPE_CHECKING", "mujoco"}

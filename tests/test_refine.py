@@ -6,7 +6,8 @@ import torch
 from tests.test_robot import reference_tcp
 from viik.analytic_ik import analytic_ik, feasible_q7, nearest_analytic_solution, sweep_cells
 from viik.refine import refine_configurations, refine_samples
-from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, panda, pose_errors, sample_configurations
+from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, pose_errors, sample_configurations
+from viik.torch_kinematics import panda
 
 
 def _targets(q):

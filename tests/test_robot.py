@@ -7,7 +7,6 @@ import torch
 from viik.robot import (
     JOINT_LOWER,
     JOINT_UPPER,
-    PandaKinematics,
     Pose,
     denormalize_joints,
     matrix_to_quaternion,
@@ -16,6 +15,7 @@ from viik.robot import (
     quaternion_to_matrix,
     sample_configurations,
 )
+from viik.torch_kinematics import TorchKinematics as PandaKinematics
 
 # Franka's published modified (Craig) DH parameters: a_{i-1}, d_i, alpha_{i-1}.
 DH = [(0, 0.333, 0), (0, 0, -np.pi / 2), (0, 0.316, np.pi / 2), (0.0825, 0, np.pi / 2),

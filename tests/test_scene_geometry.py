@@ -8,11 +8,12 @@ from viik.chain import UrdfChain
 from viik.collision import CollisionChecker
 from viik.env_score import environment_scores, interpolate_grid
 from viik.field_data import FIELD_BOX
-from viik.robot import LINK_NAMES, URDF_PATH, panda, sample_configurations
+from viik.robot import LINK_NAMES, PANDA, URDF_PATH, sample_configurations
 from viik.scene_field import GridSpec, grid_points
 from viik.scenes import Scene, load_scene
 from viik.sdf import obstacle_distance, scene_distance
 from viik.spheres import fit_sphere_model, load_sphere_model
+from viik.torch_kinematics import panda
 
 ROTATED = {"w": 0.8535534, "x": 0.1464466, "y": 0.3535534, "z": 0.3535534}   # 45° about z then x
 
@@ -87,8 +88,9 @@ def test_spheres_cover_the_link_meshes(scoring):
 def test_frozen_sphere_models_are_what_the_fit_gives():
     from viik.spheres import SCORING_SPHERE_MODEL_PATH
 
-    for fitted, frozen in ((fit_sphere_model(), load_sphere_model()),
-                           (fit_sphere_model(multiplier=2, minimax=True), load_sphere_model(SCORING_SPHERE_MODEL_PATH))):
+    for fitted, frozen in ((fit_sphere_model(PANDA), load_sphere_model()),
+                           (fit_sphere_model(PANDA, multiplier=2, minimax=True),
+                            load_sphere_model(SCORING_SPHERE_MODEL_PATH))):
         np.testing.assert_allclose(fitted.radii, frozen.radii, atol=1e-4)
         np.testing.assert_allclose(fitted.centre, frozen.centre, atol=1e-4)
     # the scoring model is the tighter one: about 1.5 cm less on the arm's big links

@@ -80,7 +80,7 @@ class FieldDataSpec:
 
 def sample_query_points(scene, rng: np.random.Generator, n: int, robot_q: np.ndarray | None = None) -> np.ndarray:
     """(n, 3) query points of the four kinds in the module docstring (fractions 1/4, 1/4, 5/12, 1/12)."""
-    from viik.robot import sample_configurations
+    from viik.robot import PANDA, sample_configurations
     from viik.sdf import scene_distance
     from viik.spheres import load_sphere_model
 
@@ -96,27 +96,27 @@ def sample_query_points(scene, rng: np.random.Generator, n: int, robot_q: np.nda
     surface = near[rng.choice(len(near), n_surface, replace=False)] + rng.normal(0, 0.005, (n_surface, 3))
     spheres = load_sphere_model()
     env = spheres.subset(tuple(range(1, len(spheres.links))))
-    centres = spheres.world_centres(sample_configurations(max(8, 3 * n_links // len(env)), rng))[:, env].reshape(-1, 3)
+    centres = spheres.world_centres(sample_configurations(max(8, 3 * n_links // len(env)), rng), PANDA)[:, env].reshape(-1, 3)
     d = scene_distance(scene, centres)
     weight = np.exp(-np.clip(d, 0, None) / 0.08)
     links = centres[rng.choice(len(centres), n_links, replace=len(centres) < n_links, p=weight / weight.sum())]
     parts = [uniform, surface, links + rng.normal(0, 0.01, links.shape)]
     if n_drawn:
-        drawn = spheres.world_centres(robot_q[None])[0, env]
+        drawn = spheres.world_centres(robot_q[None], PANDA)[0, env]
         parts.append(drawn[rng.integers(len(drawn), size=n_drawn)] + rng.normal(0, 0.03, (n_drawn, 3)))
     return np.clip(np.concatenate(parts), lo, hi)
 
 
 def _free_robot_pose(scene, rng: np.random.Generator) -> np.ndarray:
     """A random configuration whose spheres are clear of the obstacles (the robot in the images)."""
-    from viik.robot import sample_configurations
+    from viik.robot import PANDA, sample_configurations
     from viik.sdf import scene_distance
     from viik.spheres import load_sphere_model
 
     spheres = load_sphere_model()
     env = spheres.subset(tuple(range(1, len(spheres.links))))
     q = sample_configurations(32, rng)
-    c = spheres.world_centres(q)[:, env]
+    c = spheres.world_centres(q, PANDA)[:, env]
     clearance = (scene_distance(scene, c.reshape(-1, 3)).reshape(len(q), -1) - spheres.radii[env]).min(1)
     return q[int(np.argmax(clearance))]
 

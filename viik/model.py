@@ -25,12 +25,11 @@ from torch import nn
 from viik.dequantize import flow_dim
 from viik.encoder import ImageEncoder
 from viik.flow import ConditionalFlow
+from viik.pose_normalisation import POSITION_CENTRE_M, POSITION_SCALE_M
 
 __all__ = ["ModelConfig", "VisionFlow", "SceneCode", "pose_features", "POSE_FEATURES"]
 
 POSE_FEATURES = 12
-_POSITION_CENTRE = (0.0, 0.0, 0.35)
-_POSITION_SCALE = 0.6
 
 
 @dataclass(frozen=True)
@@ -71,8 +70,8 @@ def _quat_to_rotation(qwxyz: torch.Tensor) -> torch.Tensor:
 
 def pose_features(pose: torch.Tensor) -> torch.Tensor:
     """(B, 7) [x, y, z, qw, qx, qy, qz] -> (B, 12): scaled position + rotation matrix rows."""
-    centre = torch.tensor(_POSITION_CENTRE, dtype=pose.dtype, device=pose.device)
-    return torch.cat([(pose[:, :3] - centre) / _POSITION_SCALE, _quat_to_rotation(pose[:, 3:])], dim=-1)
+    centre = torch.tensor(POSITION_CENTRE_M, dtype=pose.dtype, device=pose.device)
+    return torch.cat([(pose[:, :3] - centre) / POSITION_SCALE_M, _quat_to_rotation(pose[:, 3:])], dim=-1)
 
 
 class SceneCode(nn.Module):

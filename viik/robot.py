@@ -383,11 +383,10 @@ def _fitted_spheres(robot: Robot, scoring: bool, fit):
 
 
 def _limits_like(robot: Robot, v):
-    if type(v).__module__.startswith("torch"):
-        import torch
-
-        return (torch.as_tensor(robot.lower, dtype=v.dtype, device=v.device),
-                torch.as_tensor(robot.upper, dtype=v.dtype, device=v.device))
+    """The joint limits as ``v`` is: numpy arrays, or tensors of its dtype and device (built by
+    the tensor's own ``new_tensor``: this module never imports torch)."""
+    if hasattr(v, "new_tensor"):
+        return v.new_tensor(robot.lower), v.new_tensor(robot.upper)
     return robot.lower, robot.upper
 
 
@@ -461,12 +460,3 @@ def denormalize_joints(u, robot: Robot = PANDA):
 def sample_configurations(n: int, seed: int | np.random.Generator, robot: Robot = PANDA) -> np.ndarray:
     """(n, dof) configurations drawn uniformly within the joint limits."""
     return robot.sample_configurations(n, seed)
-
-
-def __getattr__(name: str):
-    # The torch kinematics (pytorch-kinematics) load on first use only: serving needs no torch.
-    if name in ("PandaKinematics", "panda"):
-        from viik import torch_kinematics
-
-        return {"PandaKinematics": torch_kinematics.TorchKinematics, "panda": torch_kinematics.panda}[name]
-    raise AttributeError(f"module 'viik.robot' has no attribute {name!r}")

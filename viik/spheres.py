@@ -16,8 +16,9 @@ Two users:
   runs only for the rest.
 
 Example:
+    >>> from viik.robot import PANDA
     >>> model = load_sphere_model()
-    >>> centres = model.world_centres(np.zeros((2, 7)))     # (2, S, 3)
+    >>> centres = model.world_centres(np.zeros((2, 7)), PANDA)     # (2, S, 3)
     >>> centres.shape[1] == len(model.radii)
     True
 """
@@ -28,11 +29,14 @@ import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from viik.robot import PANDA, Robot
 from viik.sphere_kernels import place_spheres
+
+if TYPE_CHECKING:       # the robot module asks this one for its sphere model: no import back at run time
+    from viik.robot import Robot
 
 __all__ = ["SphereModel", "load_sphere_model", "fit_sphere_model", "SPHERES_PER_LINK", "SPHERE_MODEL_PATH",
            "SCORING_SPHERE_MODEL_PATH", "spheres_for_link"]
@@ -75,7 +79,7 @@ class SphereModel:
         out[:, idx] = place_spheres(transforms, self.link[idx], self.centre[idx])
         return out
 
-    def world_centres(self, q: np.ndarray, robot: Robot = PANDA) -> np.ndarray:
+    def world_centres(self, q: np.ndarray, robot: Robot) -> np.ndarray:
         """(N, S, 3) sphere centres of (N, dof) configurations of ``robot``."""
         return self.world_centres_from_transforms(robot.chain.link_transforms(np.asarray(q, float), self.links))
 
@@ -134,7 +138,7 @@ def spheres_for_link(robot: Robot, name: str) -> int:
     return int(np.clip(round(extent / 0.06), 2, 8))
 
 
-def fit_sphere_model(robot: Robot = PANDA, samples: int = 4000, seed: int = 0, multiplier: int = 1,
+def fit_sphere_model(robot: Robot, samples: int = 4000, seed: int = 0, multiplier: int = 1,
                      minimax: bool = False) -> SphereModel:
     """Fit the covering described in the module docstring to every link's mesh.
 
@@ -166,7 +170,9 @@ def fit_sphere_model(robot: Robot = PANDA, samples: int = 4000, seed: int = 0, m
 
 
 if __name__ == "__main__":  # python -m viik.spheres: refit and write both frozen models
-    SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model().to_json(), indent=1) + "\n")
-    SCORING_SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model(multiplier=2, minimax=True).to_json(), indent=1)
-                                         + "\n")
+    from viik.robot import PANDA
+
+    SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model(PANDA).to_json(), indent=1) + "\n")
+    SCORING_SPHERE_MODEL_PATH.write_text(json.dumps(fit_sphere_model(PANDA, multiplier=2, minimax=True).to_json(),
+                                                    indent=1) + "\n")
     print(f"wrote {SPHERE_MODEL_PATH} and {SCORING_SPHERE_MODEL_PATH}")

@@ -17,7 +17,8 @@ import torch
 from viik.dataset import TrainingData, load_dataset
 from viik.dequantize import build_targets, split_samples
 from viik.model import ModelConfig, VisionFlow, count_parameters
-from viik.robot import denormalize_joints, panda, pose_errors
+from viik.robot import denormalize_joints, pose_errors
+from viik.torch_kinematics import panda
 from viik.training_loop import LoopConfig, Shard, run_training, start_distributed
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "CheckpointError", "FlowTask"]

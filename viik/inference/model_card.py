@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from viik.files import atomic_write_text, sha256_file
 from viik.grid import GridSpec
+from viik.pose_normalisation import POSITION_CENTRE_M, POSITION_SCALE_M
 from viik.rig import DEFAULT_RIG, CameraRig
 from viik.robot import PANDA, Robot, robot_by_name
 
@@ -145,8 +146,6 @@ def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model
                      training: dict, evaluation: dict | None = None, parity: dict | None = None,
                      temperature: float = 1.0, scene_field: dict | None = None, robot: Robot = PANDA) -> dict:
     """Write ``model.json`` for exported files; returns the card as a dict."""
-    from viik.model import _POSITION_CENTRE, _POSITION_SCALE
-
     out_dir = Path(out_dir)
     dof = robot.dof
     card = {
@@ -156,8 +155,8 @@ def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model
         "rig": rig or DEFAULT_RIG.to_json(),
         "normalisation": {
             "joints": "q_norm = 2 (q - lower) / (upper - lower) - 1",
-            "pose_position_centre_m": list(_POSITION_CENTRE),
-            "pose_position_scale_m": _POSITION_SCALE,
+            "pose_position_centre_m": list(POSITION_CENTRE_M),
+            "pose_position_scale_m": POSITION_SCALE_M,
             "pose_input": "[x, y, z, qw, qx, qy, qz] in the robot base frame",
             "images": "uint8 RGB, (sets, views, 3, height, width) in rig view order",
         },
