@@ -5,7 +5,7 @@ For each hard target of ``bench.map_mode --hard`` (solution sets 2-50 % free; en
 and the unseen workcell, 5 targets each): ``Engine.solve`` in map mode (1000 verified-free
 goals, shipped model, the workcell's own rendered images, two check processes), with the
 closed-form pool's cells re-weighted after each chunk by what their checks found
-(:mod:`viik.cell_posterior`, the default) and without (``ADAPTIVE_CELLS`` off: the cells drawn
+(:mod:`viik.cell_posterior`, the default) and without (the policy's ``adaptive_cells`` off: the cells drawn
 from the fixed prior, as before 2026-12-14), and re-weighted but with the
 image field left out of the prior (the exact self-collision screen alone: the learned part's
 ablation). The settings alternate per repeat in one process (the order reversed every other
@@ -22,11 +22,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-import viik.inference.engine as engine_module
 from bench.map_mode import _cells, _reference_cells, _targets
 from viik import analytic_ik, cell_posterior
 from viik.collision import CollisionChecker
@@ -36,7 +36,7 @@ from viik.render import render_views
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 
-#: name -> (ADAPTIVE_CELLS, the image field in the guided pool's prior, the exact self screen in it)
+#: name -> (the policy's adaptive_cells, guide_field, guide_self_screen)
 SETTINGS = {"fixed prior": (False, True, True), "re-weighted by the checks": (True, True, True),
             "re-weighted, no image field": (True, False, True), "re-weighted, no self screen": (True, True, False)}
 
@@ -68,17 +68,14 @@ def main(argv: list[str] | None = None) -> int:
         jobs += [(label, j, code, T, scene, _reference_cells(T, checker)) for j, T in enumerate(targets)]
     runs: dict[str, dict[tuple[str, int], list]] = {name: {} for name in SETTINGS}
     names = list(SETTINGS)
-    saved = engine_module.ADAPTIVE_CELLS
-    guided = engine._guided_cells
+    default = engine.policy
     try:
         for r in range(args.repeats):
             for name in names if r % 2 == 0 else names[::-1]:
-                engine_module.ADAPTIVE_CELLS, field, screen = SETTINGS[name]
+                adaptive, field, screen = SETTINGS[name]
                 # The ablations of the prior's two parts: without the image field (the learned
                 # part: what route (b3) of bench.map_mode uses), without the exact self screen.
-                # (Bound as use_field / use_screen: the engine passes keywords of its own.)
-                engine._guided_cells = lambda *a, use_field=field, use_screen=screen, **k: guided(
-                    *a, **k, field=use_field, self_screen=use_screen)
+                engine.policy = replace(default, adaptive_cells=adaptive, guide_field=field, guide_self_screen=screen)
                 for label, j, code, T, scene, reference in jobs:
                     analytic_ik.clear_caches()        # each call pays for its own sweep and cells
                     t0 = time.perf_counter()
@@ -87,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
                     coverage = len(_cells(T, res.configurations) & reference) / len(reference)
                     runs[name].setdefault((label, j), []).append((seconds, res.drawn, coverage, res.status))
     finally:
-        engine_module.ADAPTIVE_CELLS = saved
-        engine._guided_cells = guided
+        engine.policy = default
     rows = []
     print(f"{'scene':16} {'target':>6} " + " ".join(f"{name + ': ms, checked, coverage':>44}" for name in names))
     for label, j, *_ in jobs:

@@ -57,7 +57,7 @@ from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
 from viik.geometry import matrix_to_quaternion
 from viik.inference.check_pool import CheckPool
-from viik.inference.engine import GUIDE_SELF_FLOOR
+from viik.inference.map_policy import MapModePolicy
 from viik.robot import PANDA, URDF_PATH
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell, load_scene
 from viik.server_process import ServerProcess
@@ -127,7 +127,7 @@ def _screened_route(T: np.ndarray, k: int, check, self_free, rng: np.random.Gene
     first, last, branch = sweep_cells(T)
     _, solutions, _ = feasible_q7(T)
     centre = solutions[(first + last) // 2, branch]
-    posterior = CellPosterior(first, last, branch, np.where(self_free(centre), 1.0, GUIDE_SELF_FLOOR))
+    posterior = CellPosterior(first, last, branch, np.where(self_free(centre), 1.0, MapModePolicy().guide_self_floor))
     free, checked, rate = [], 0, 0.95
     while sum(len(f) for f in free) < k and checked < 100 * k:
         need = k - sum(len(f) for f in free)

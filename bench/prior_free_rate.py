@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +61,12 @@ def main(argv: list[str] | None = None) -> int:
             q7 = np.random.default_rng(2).uniform(engine.robot.lower[6], engine.robot.upper[6], 4000)
             solutions, valid = analytic_ik(np.broadcast_to(T, (4000, 4, 4)), q7)
             uniform_free = is_free(scene, solutions[valid][:2000])
-            variants = [engine._guided_cells(code, T, {"score": 0.0}, field=f, self_screen=sc)
-                        for f, sc in ((False, True), (True, True), (True, False))]
+            variants = []
+            default = engine.policy
+            for f, sc in ((False, True), (True, True), (True, False)):
+                engine.policy = replace(default, guide_field=f, guide_self_screen=sc)
+                variants.append(engine._guided_cells(code, T, {"score": 0.0}))
+            engine.policy = default
             rates = [is_free(scene, cell_solutions(T, 2000, np.random.default_rng(3), *cells)).mean()
                      for cells in variants]
             print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {rates[0]:>14.2f} {rates[1]:>7.2f} {rates[2]:>11.2f} "

@@ -9,6 +9,7 @@ import io
 import json
 import threading
 import time
+from dataclasses import replace
 
 import httpx
 import numpy as np
@@ -355,7 +356,7 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
     """Guidance that avoids the only free cells (every weight but the floors inverted) costs
     checks, never goals. With the cells re-weighted by the exact checks (the default), the
     draws follow what the checks find, not the prediction: fewer of them than uniform draws
-    would need. Without (``ADAPTIVE_CELLS`` off), map mode sees the guided pool far less often
+    would need. Without (the policy's ``adaptive_cells`` off), map mode sees the guided pool far less often
     free than the probe's uniform draws and goes back to them."""
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker
@@ -374,9 +375,9 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
         return first, last, branch, np.where(free, 1e-9, 1.0)
 
     monkeypatch.setattr(engine_module.Engine, "_guided_cells", misleading)
-    monkeypatch.setattr(engine_module, "ADAPTIVE_CELLS", adaptive)
-    monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
-    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 0.0)       # no flow to fall back on
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, adaptive_cells=adaptive))
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=1.01))
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=0.0))       # no flow to fall back on
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
     assert res.status == "ok" and res.valid.all()
@@ -386,7 +387,7 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
         uniform_need = 300 / checker.free(solutions[valid][::5]).mean()
         assert res.drawn < uniform_need, (res.drawn, uniform_need)
     else:
-        assert kinds.count("uniform_q7") > engine_module.PROBE_SIZE, "uniform draws beyond the probe's"
+        assert kinds.count("uniform_q7") > engine.policy.probe_size, "uniform draws beyond the probe's"
 
 
 def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
@@ -449,7 +450,7 @@ def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
         assert res.position_error_m.max() <= 1e-3
         assert all(want is not None for _, _, want in tasks)
         if T is free_T and n == 10:
-            assert len(tasks) == 1 and tasks[0][1] < engine_module.PROBE_SIZE, tasks
+            assert len(tasks) == 1 and tasks[0][1] < engine.policy.probe_size, tasks
         elif T is free_T:
             # the probe and one chunk (or, where the field calls the set free, one task)
             assert len(tasks) <= 2 and tasks[-1][1] < tasks[-1][0], tasks
@@ -477,7 +478,7 @@ def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeyp
     monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
-    assert sizes[0] == int(engine_module.CHUNK_DRAW_SLACK * engine_module.PROBE_SKIP_SLACK * 300 + 16)
+    assert sizes[0] == int(engine.policy.chunk_draw_slack * engine.policy.probe_skip_slack * 300 + engine.policy.round_extra)
     assert res.status == "ok" and res.found == 300 and res.valid.all()
     labels = checker.check(res.configurations)
     assert not labels.self_collision.any() and not labels.env_collision.any()
@@ -548,7 +549,7 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
         started.clear()
         guided.clear()
         queued.clear()
-        monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 0.0 if all_free else 1.01)
+        monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=0.0 if all_free else 1.01))
         [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
         assert res.status == "ok" and res.found == 300 and res.valid.all()
         labels = checker.check(res.configurations)

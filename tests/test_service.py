@@ -7,6 +7,7 @@ import base64
 import io
 import json
 import time
+from dataclasses import replace
 
 import httpx
 import numpy as np
@@ -390,11 +391,11 @@ def test_collision_free_only_gives_up_at_once_on_an_unreachable_pose(engine, ima
 
 
 def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pose_at_once(engine, monkeypatch):
-    """Map mode with a need the probe alone meets (<= PROBE_SIZE) draws q7 directly, with no
+    """Map mode with a need the probe alone meets (<= the policy's ``probe_size``) draws q7 directly, with no
     sweep first; every goal is exact and free; an unreachable target still ends at once as
     unreachable (the sweep behind the direct draws finds nothing), not after every round."""
     import viik.analytic_ik as closed_form
-    from viik.inference.engine import PROBE_SIZE
+    PROBE_SIZE = engine.policy.probe_size
 
     scene = load_scene("env-1")
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
@@ -686,11 +687,11 @@ def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, 
     # Never skip the flow (the probe's threshold and the closed-form pool's "poor" rate above any
     # rate, one guided chunk of 64 enough to judge it): the probe's uniform candidates, then the
     # guided pool's and the flow's.
-    monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
-    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 1.01)
-    monkeypatch.setattr(engine_module, "FLOW_TRY_AFTER", 32)
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=1.01))
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=1.01))
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_after=32))
     monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
-    monkeypatch.setattr(engine_module, "UNIFORM_CHUNK", 64)
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, uniform_chunk=64))
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
                                                     verify=True, scene_id="env-8", seed=4)).json()["results"][0]
     assert r["status"] == "ok" and r["found"] == 200
@@ -711,11 +712,11 @@ def test_map_mode_returns_no_configuration_twice_even_where_flow_samples_project
     row made a copy of the row before it."""
     import viik.inference.engine as engine_module
 
-    monkeypatch.setattr(engine_module, "PROBE_ALL_FREE", 1.01)
-    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 1.01)
-    monkeypatch.setattr(engine_module, "FLOW_TRY_AFTER", 32)
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=1.01))
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=1.01))
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_after=32))
     monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
-    monkeypatch.setattr(engine_module, "UNIFORM_CHUNK", 64)
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, uniform_chunk=64))
     cheap = engine._cheap_stage
 
     def paired(*args, **kwargs):
@@ -747,9 +748,8 @@ def test_map_mode_does_not_idle_rounds_waiting_for_an_untried_flow(engine, image
     with the flow never tried: every round must draw until the need is met. (A round-ending
     rule once counted the untried flow's prior rate as the better pool, so rounds 2-7 ended
     at once and the request came back partial or used all 8 rounds.)"""
-    import viik.inference.engine as engine_module
 
-    monkeypatch.setattr(engine_module, "FLOW_TRY_RATE", 0.0)
+    monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=0.0))
     rounds = []
     probe = Engine._probe
 
@@ -826,10 +826,9 @@ def test_no_dependency_runs_in_the_thread_pool(engine, images, monkeypatch):
 
 def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     """A reachable target whose whole solution set collides (a box around the robot): once every
-    cell has been drawn BLOCKED_DRAWS_PER_RAD densely with nothing free, map mode stops
+    cell has been drawn the policy's ``blocked_draws_per_rad`` densely with nothing free, map mode stops
     (partial, nothing found) instead of spending every round. A target with a sliver of free
     solutions is not stopped by it: it still finds them."""
-    import viik.inference.engine as engine_module
     from viik.scenes import Scene
 
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
@@ -837,13 +836,13 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     boxed = Scene(obstacles=[{"type": "box", "size": [5.0, 5.0, 5.0]}])
     [blocked], _ = engine.solve(code, [T], 1000, refine=True, verify=True, scene=boxed, seed=0, collision_free_only=True)
     assert blocked.status == "partial" and blocked.found == 0
-    saved = engine_module.BLOCKED_DRAWS_PER_RAD
+    saved = engine.policy
     try:
-        engine_module.BLOCKED_DRAWS_PER_RAD = float("inf")       # the rule off: every round is spent
+        engine.policy = replace(saved, blocked_draws_per_rad=float("inf"))   # the rule off: every round is spent
         [spent], _ = engine.solve(code, [T], 1000, refine=True, verify=True, scene=boxed, seed=0,
                                   collision_free_only=True)
     finally:
-        engine_module.BLOCKED_DRAWS_PER_RAD = saved
+        engine.policy = saved
     assert spent.status == "partial" and spent.drawn > 2 * blocked.drawn
     # About 6 % of this env-5 target's set is free, and 8000 goals take more than one round; with
     # the density bar at 0 the rule is judged at every round, and it must not end a search that
@@ -854,25 +853,24 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     sparse_T = np.eye(4)
     sparse_T[:3, :3], sparse_T[:3, 3] = R, [-0.1788026718672864, -0.20645779311129359, 0.2081001148171095]
     env5 = load_scene("env-5")
-    engine_module.BLOCKED_DRAWS_PER_RAD = 0.0
+    engine.policy = replace(saved, blocked_draws_per_rad=0.0)
     try:
         [some], _ = engine.solve(code, [sparse_T], 8000, refine=True, verify=True, scene=env5, seed=0,
                                  collision_free_only=True)
     finally:
-        engine_module.BLOCKED_DRAWS_PER_RAD = saved
+        engine.policy = saved
     assert some.status == "ok" and some.found == 8000
     verdict = verify_configurations(some.configurations, sparse_T, env5)
     assert not (verdict.env_collision | verdict.self_collision).any()
 
 
 def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monkeypatch):
-    """A request of several poses with a small need each (n <= MANY_PROBES_NEED) probes them
+    """A request of several poses with a small need each (n <= the policy's ``many_probes_need``) probes them
     all in one task per worker, each for its whole need drawn directly: one call,
     every pose's job in it, and every goal returned still exact, verified free by an
     independent check, distinct, each pose ``ok``; an unreachable pose among them is still
     ``unreachable`` (no sweep first: its probe finds nothing). The single-target path is left
     for one pose."""
-    import viik.inference.engine as engine_module
     from viik.collision import free_configurations
 
     engine = Engine(tiny_model_dir, threads=1, check_processes=2)
@@ -890,7 +888,7 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     far[:3, 3] = [3.0, 0.0, 0.5]                               # 3 m away: out of reach
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     n = 100
-    assert n <= engine_module.MANY_PROBES_NEED
+    assert n <= engine.policy.many_probes_need
     results, _ = engine.solve(code, targets + [far], n, refine=True, verify=True, scene=scene, seed=3,
                               collision_free_only=True)
     assert calls[:1] == [7], "the seven probes in one call (later rounds' chunks may make more)"

@@ -117,6 +117,8 @@ def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
     self-collision) on env-1 targets whose solution sets are 10-50 % free: with env-1's images it
     finds free goals more often than with the self-collision screen alone, and than with the
     table-only images' field. A constant or ignored field would tie them."""
+    from dataclasses import replace
+
     from viik.analytic_ik import cell_solutions
     from viik.collision import CollisionChecker
 
@@ -124,10 +126,15 @@ def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
     checker = CollisionChecker(scenes["env-1"])
     targets = _partly_free_targets(scenes["env-1"], checker, 200)
     rates = {"own": [], "self only": [], "blank images": []}
+    default = shipped.policy
+    policies = {"own": default, "self only": replace(default, guide_field=False), "blank images": default}
     for T in targets:
-        for name, kwargs in (("own", {}), ("self only", {"field": False}), ("blank images", {})):
-            cells = shipped._guided_cells(code["blank" if name == "blank images" else "env-1"], T, {"score": 0.0},
-                                          **kwargs)
+        for name, policy in policies.items():
+            shipped.policy = policy
+            try:
+                cells = shipped._guided_cells(code["blank" if name == "blank images" else "env-1"], T, {"score": 0.0})
+            finally:
+                shipped.policy = default
             q = cell_solutions(T, 1000, np.random.default_rng(0), *cells)
             rates[name].append(checker.free(q).mean())
     own, self_only, blank = (float(np.mean(v)) for v in rates.values())
@@ -147,14 +154,16 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
     code, scenes = codes
     env5 = scenes["env-5"]
     targets = _partly_free_targets(env5, CollisionChecker(env5), 300)
-    real = type(shipped)._guided_cells
+    from dataclasses import replace
+
+    default = shipped.policy
     checked = {}
     for name, image, field in (("own", "env-5", True), ("self only", "env-5", False), ("blank images", "blank", True)):
-        shipped._guided_cells = lambda *a, field=field, **k: real(shipped, *a, **k, field=field)
+        shipped.policy = replace(default, guide_field=field)
         try:
             results = [shipped.solve(code[image], [T], 1000, True, True, env5, 0, True)[0][0] for T in targets]
         finally:
-            del shipped._guided_cells
+            shipped.policy = default
         assert all(r.status == "ok" and r.valid.all() for r in results)
         checked[name] = sum(r.drawn for r in results)
     assert checked["own"] < 0.9 * checked["self only"], checked
@@ -190,7 +199,9 @@ def test_shipped_field_skips_the_probe_only_where_the_set_is_nearly_free(shipped
 
     from viik.analytic_ik import feasible_q7
     from viik.collision import CollisionChecker, free_configurations
-    from viik.inference.engine import PROBE_SKIP_PREDICTED
+    from viik.inference.map_policy import MapModePolicy
+
+    PROBE_SKIP_PREDICTED = MapModePolicy().probe_skip_predicted
     from viik.robot import PANDA
 
     code, scenes = codes

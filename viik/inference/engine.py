@@ -45,6 +45,7 @@ from viik.env_score import FieldScorer, environment_scores
 from viik.geometry import pose7, pose_errors, pose_matrix
 from viik.grid import MIN_VIEWS_OBSERVED
 from viik.inference.check_pool import PreparedScene, SceneCache, UniformBatch, shared_pool
+from viik.inference.map_policy import MapModePolicy
 from viik.inference.model_card import load_model_card
 from viik.lru import WeightedLRU
 from viik.photometric import resample
@@ -141,8 +142,11 @@ class Engine:
 
     def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8,
                  check_processes: int = 1, cache_bytes: int = 256 * 1024 * 1024,
-                 pin_check_workers: bool = False, providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> None:
+                 pin_check_workers: bool = False, providers: tuple[str, ...] = ("CPUExecutionProvider",),
+                 policy: MapModePolicy | None = None) -> None:
         self.model_dir = Path(model_dir)
+        #: Map mode's search policy (:mod:`viik.inference.map_policy`): every tuning constant.
+        self.policy = policy or MapModePolicy()
         self.card = load_model_card(self.model_dir)
         self.model_id = self.card.model_id
         # The robot and its limits are the model's (the card's), never a module constant.
@@ -453,14 +457,15 @@ class Engine:
         timings["verify"] += time.perf_counter() - t0
         return pending
 
-    def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, field: bool = True,
-                      self_screen: bool = True, margin: float = 0.0,
+    def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, margin: float = 0.0,
                       field_free: np.ndarray | None = None, started_screen=None) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
         (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
 
-            w = width x (sigmoid(-arm_score / GUIDE_TEMPERATURE_M) + GUIDE_FLOOR) x (1 if self-free else GUIDE_SELF_FLOOR)
+            w = width x (sigmoid(-arm_score / T_g) + f_g) x (1 if self-free else s_g)
+
+        (T_g, f_g, s_g: the policy's ``guide_temperature_m``, ``guide_floor``, ``guide_self_floor``)
 
         where ``arm_score`` is the image field's predicted score of links 1-6 (the hand is the
         same in every solution) and self-freedom is exact (FCL; it needs no map). The floors
@@ -470,12 +475,13 @@ class Engine:
         :mod:`viik.cell_posterior`, a misleading prior is mostly corrected before that). (A
         defensive mixture, 10 % of the draws uniform, was measured and not kept: 15-62 %
         slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's
-        closed-form sweep or an unreachable target. ``field`` and ``self_screen`` (ablations,
-        :mod:`bench.prior_free_rate`) leave either factor out; ``field_free``: the field's
+        closed-form sweep or an unreachable target. The policy's ``guide_field`` and
+        ``guide_self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave either factor out; ``field_free``: the field's
         factor (:meth:`_field_free`) where the probe already computed it; ``started_screen``: the
         self screen started early (:meth:`_start_self_screen`), collected here (and read even
-        where ``self_screen`` is off, so that its worker is free for its next task)."""
+        where the self screen is off, so that its worker is free for its next task)."""
         t0 = time.perf_counter()
+        field, self_screen = self.policy.guide_field, self.policy.guide_self_screen
         cells = self._uniform_cells(T, margin)
         if cells is None:
             _collect(started_screen)
@@ -493,7 +499,7 @@ class Engine:
         else:
             _collect(started_screen)
         timings["score"] += time.perf_counter() - t0
-        return first, last, branch, _guide_weight(weight, field_free if field else None, self_free)
+        return first, last, branch, _guide_weight(weight, field_free if field else None, self_free, self.policy)
 
     def _guided_cells_many(self, code: ImageCode, targets: list[np.ndarray], timings: dict, margin: float,
                            field_frees: list[np.ndarray | None]) -> list[tuple | None]:
@@ -518,7 +524,7 @@ class Engine:
             self_free[doubt] = pending.result()
         for j, predicted_free, free in zip(live, fields, np.split(self_free, splits)):
             first, last, branch, weight = cells[j]
-            out[j] = (first, last, branch, _guide_weight(weight, predicted_free, free))
+            out[j] = (first, last, branch, _guide_weight(weight, predicted_free, free, self.policy))
         timings["score"] += time.perf_counter() - t0
         return out
 
@@ -537,28 +543,28 @@ class Engine:
     def _field_free(self, code: ImageCode, T: np.ndarray, cells: tuple) -> np.ndarray | None:
         """Per cell of ``cells`` (:meth:`_uniform_cells`), the image field's predicted chance that
         its centre configuration is free of the environment, sigmoid(-arm_score /
-        GUIDE_TEMPERATURE_M) (links 1-6: the hand is the same in every solution); None without
+        ``policy.guide_temperature_m``) (links 1-6: the hand is the same in every solution); None without
         a field."""
         if self.scorer(code) is None:
             return None
         return self._field_free_at(code, _cell_centres(T, cells))
 
     def _field_free_at(self, code: ImageCode, q: np.ndarray) -> np.ndarray:
-        # sigmoid(-arm_score / GUIDE_TEMPERATURE_M) of configurations q (links 1-6), a scorer given.
+        # sigmoid(-arm_score / policy.guide_temperature_m) of configurations q (links 1-6), a scorer given.
         arm = self.scorer(code).arm_scores(self.link_frames(q)[:, :self._n_links])
-        return 1 / (1 + np.exp(np.clip(arm / GUIDE_TEMPERATURE_M, -50, 50)))
+        return 1 / (1 + np.exp(np.clip(arm / self.policy.guide_temperature_m, -50, 50)))
 
     def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
         """The share of a target's solution set predicted free before any map is used: the
         cells' widths w, the image field's per-cell env prediction f (:meth:`_field_free`) and
         whether the cell's centre is proven self-free by the checks' cheap exact stages s
         (the field cannot see self-collision), sum(w f s) / sum(w); 0 without a field. The
-        self proof runs only where sum(w f) / sum(w) already reaches PROBE_SKIP_PREDICTED."""
+        self proof runs only where sum(w f) / sum(w) already reaches ``policy.probe_skip_predicted``."""
         if field_free is None:
             return 0.0
         width = cells[3]
         share = float((width * field_free).sum() / width.sum())
-        if share < PROBE_SKIP_PREDICTED:
+        if share < self.policy.probe_skip_predicted:
             return share
         proven = self._self_free_proven(_cell_centres(T, cells))
         return float((width * field_free * proven).sum() / width.sum())
@@ -594,32 +600,33 @@ class Engine:
                plain: dict, posterior: dict, predicted: dict, distinct, expired=None,
                screens: dict | None = None, scored: bool = True, small_direct: bool = False,
                many: bool = False, deadline: float | None = None) -> list[int]:
-        """Map mode's first look at each new target: PROBE_SIZE uniform candidates, checked
+        """Map mode's first look at each new target: ``policy.probe_size`` uniform candidates, checked
         exactly and the free ones scored (fewer where a small need is met first); their free rate
         says whether the flow is worth running, and the free ones are kept; its per-cell results
-        start the target's :class:`CellPosterior` (``posterior``). Where more than PROBE_SIZE
+        start the target's :class:`CellPosterior` (``posterior``). Where more than ``policy.probe_size``
         goals are needed and the image field predicts the target's solution set all but free
-        (at least PROBE_SKIP_PREDICTED of it, width-weighted over its cells, the cell centres
+        (at least ``policy.probe_skip_predicted`` of it, width-weighted over its cells, the cell centres
         proven self-free; ``predicted`` keeps the per-cell predictions for the guided pool),
         the probe is the whole need instead, drawn generously over the workers and checked only
         until the need is met: one round trip where the probe and the first chunk would take
         two, its rate serving as the probe's. Where the field predicts less than
-        EARLY_SCREEN_BELOW of the set free (a guided pool is then all but sure to follow), the
+        ``policy.early_screen_below`` of the set free (a guided pool is then all but sure to follow), the
         guided pool's self screen starts in one worker before the probe runs here (``screens``:
         target -> the started screen, for :meth:`_guided_cells`). Returns the targets whose
         sweep has no feasible point inside the joint-limit margin: nothing can be found for
         them. ``expired()`` true stops before the next target's probe. With ``small_direct`` a
-        target whose need is at most PROBE_SIZE (and no joint-limit margin) draws its probe's q7
+        target whose need is at most ``policy.probe_size`` (and no joint-limit margin) draws its probe's q7
         directly (``robot.uniform_solutions``, no cells, no sweep unless the draws find too
         little): K = 10 in-process, 6 targets a scene, alternated, summed: random 21 -> 14,
         29 -> 19, 23 -> 15 ms; hard 54 -> 50, 50 -> 33, 43 -> 34 ms; K = 64 random 38 -> 28,
         57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable: it ends there. With
-        ``many`` (several targets needing at most MANY_PROBES_NEED goals each) every target is
+        ``many`` (several targets needing at most ``policy.many_probes_need`` goals each) every target is
         probed for its whole need, drawn directly, all in one task per worker (no sweep, field
         prediction or early screen here)."""
+        P = self.policy
         direct = set()
         for i in probe:
-            if small_direct and n - have[i] <= (MANY_PROBES_NEED if many else PROBE_SIZE) and margin <= 0:
+            if small_direct and n - have[i] <= (P.many_probes_need if many else P.probe_size) and margin <= 0:
                 direct.add(i)        # drawn directly: no cells (a later round sweeps if it needs them)
                 continue
             # Drawn from the sweep's cells (the reachability test's sweep, already made here), so
@@ -629,28 +636,29 @@ class Engine:
         probe = [i for i in probe if i not in empty]
         # Several targets with a small need each: every probe is sized first, then all go to the
         # workers in one task each (:meth:`CheckPool.submit_uniform_many`): one round trip, both
-        # cores checking, where each probe would run here in turn (see MANY_PROBES).
+        # cores checking, where each probe would run here in turn (see policy.many_probes).
         jobs: list[tuple] = []
         for i in probe:
             if expired is not None and expired():
                 break
-            # PROBE_SIZE draws run in this process (measured: on hard targets those 64 checks here
+            # policy.probe_size draws run in this process (measured: on hard targets those 64 checks here
             # cost less than a round trip to the workers), ending early where a small need is met.
-            need, size = n - have[i], PROBE_SIZE
+            need, size = n - have[i], P.probe_size
             if many:
                 # With many probes in the workers' tasks, a probe of the whole need costs no round
                 # trip of its own, and a set all but free is then done in one: no field needed to
                 # decide that (0.5 ms a target: the field at ~80 cell centres each). Checked only
                 # until the need is met, so the slack costs nothing where the set is free.
-                size = max(PROBE_SIZE, int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16)))
-            elif plain.get(i) is not None and need > PROBE_SIZE:
+                size = max(P.probe_size, int(min(P.round_max, P.chunk_draw_slack * P.probe_skip_slack * need +
+                                                 P.round_extra)))
+            elif plain.get(i) is not None and need > P.probe_size:
                 t0 = time.perf_counter()
                 predicted[i] = self._field_free(code, targets[i], plain[i])
                 timings["score"] += time.perf_counter() - t0
                 share = self.predicted_free_share(targets[i], plain[i], predicted[i])
-                if share >= PROBE_SKIP_PREDICTED:
-                    size = int(min(10000, CHUNK_DRAW_SLACK * PROBE_SKIP_SLACK * need + 16))
-                elif share < EARLY_SCREEN_BELOW and screens is not None:
+                if share >= P.probe_skip_predicted:
+                    size = int(min(P.round_max, P.chunk_draw_slack * P.probe_skip_slack * need + P.round_extra))
+                elif share < P.early_screen_below and screens is not None:
                     t0 = time.perf_counter()
                     screens[i] = self._start_self_screen(_cell_centres(targets[i], plain[i]), one_worker=True)
                     timings["score"] += time.perf_counter() - t0
@@ -686,7 +694,8 @@ class Engine:
         arm_checked[i][1] += batch.checked
         arm_free[i][1] += len(batch.q)
         probe_counts[i] = (len(batch.q), batch.checked)
-        if ADAPTIVE_CELLS and batch.cell_checked is not None and len(batch.q) < PROBE_ALL_FREE * batch.checked:
+        P = self.policy
+        if P.adaptive_cells and batch.cell_checked is not None and len(batch.q) < P.probe_all_free * batch.checked:
             # Not where the set is (nearly) all free: nothing to learn, and small chunks would cost round trips.
             posterior[i] = CellPosterior(*plain[i][:3], prior=(len(batch.q) + 1) / (batch.checked + 2))
             posterior[i].update(batch.cell_checked, batch.cell_free)
@@ -727,8 +736,8 @@ class Engine:
         (sampling, refinement, scores). Uniform candidates are drawn, checked and, the free
         ones, scored in the check workers (:meth:`CheckPool.submit_uniform`), a chunk at a
         time as the checks ask for them; one chunk starts before the flow samples, so the
-        workers check while this process samples. A probe of PROBE_SIZE uniform candidates
-        is checked first (:meth:`_probe`): at PROBE_ALL_FREE or more free, the closed-form pool
+        workers check while this process samples. A probe of ``policy.probe_size`` uniform candidates
+        is checked first (:meth:`_probe`): at ``policy.probe_all_free`` or more free, the closed-form pool
         stays uniform and the flow is not run for that target (a prior has nothing to save);
         closed-form chunks are drawn generously and checked only until the need is met
         (:func:`viik.inference.check_pool.uniform_batch`). Otherwise the
@@ -736,15 +745,15 @@ class Engine:
         are re-weighted by what their exact checks found (:class:`CellPosterior`, the
         probe's checks included; chunks of at most ``cell_posterior.FIRST_CHUNK`` draws until
         that many were checked). The flow is tried only where that pool proves poor (under
-        FLOW_TRY_RATE free), and then gets 90 % of a round's need while its checked
+        ``policy.flow_try_rate`` free), and then gets 90 % of a round's need while its checked
         candidates are the more often free per cost (Laplace-smoothed ``(free + 1) /
         (checked + 2)``), a tenth when they are not. Each chunk of exact checks is taken from
         the pool more often free so far (each pool once first), and a round ends when the
         better pool is used up, so the next draws more of it. A kept uniform candidate has no
         raw flow sample: its flow-flag fields hold -1, its exact label, and ``proposal`` says
         which pool it came from. A target none of whose draws was ever free stops (``partial``)
-        once its whole solution set has been drawn BLOCKED_DRAWS_PER_RAD densely; judged by the
-        predictions instead (no scene or no verify), once PREDICTED_GIVE_UP_DRAWS samples gave
+        once its whole solution set has been drawn ``policy.blocked_draws_per_rad`` densely; judged by the
+        predictions instead (no scene or no verify), once ``policy.predicted_give_up_draws`` samples gave
         not one keepable goal.
 
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
@@ -794,6 +803,7 @@ class Engine:
                 raise ValueError("env_margin: this model has no scene field, so its environment scores (the flow's "
                                  "flag outputs) have no margin to set")
             code = replace(code, env_margin=float(env_margin))
+        P = self.policy
         rng = np.random.default_rng(seed)
         timings = {"sample": 0.0, "refine": 0.0, "score": 0.0, "verify": 0.0}
         exact_env = verify and scene is not None
@@ -812,11 +822,11 @@ class Engine:
             if margin <= 0:
                 return np.ones(len(q), bool)
             return ((q >= inner_lower) & (q <= inner_upper)).all(axis=1)
-        map_small = collision_free_only and refine and exact_env and self.has_sweep and n <= PROBE_SIZE and \
-            margin <= 0 and SMALL_DIRECT
-        # Several targets with a small need each: probed all at once in the workers (MANY_PROBES).
+        map_small = collision_free_only and refine and exact_env and self.has_sweep and n <= P.probe_size and \
+            margin <= 0 and P.small_direct
+        # Several targets with a small need each: probed all at once in the workers (policy.many_probes).
         map_many = collision_free_only and refine and exact_env and self.has_sweep and margin <= 0 and \
-            SMALL_DIRECT and len(targets) >= MANY_PROBES and n <= MANY_PROBES_NEED and self.checks.processes > 1
+            P.small_direct and len(targets) >= P.many_probes and n <= P.many_probes_need and self.checks.processes > 1
         # A map-mode need the probe alone meets (or is likely to, several targets' small needs)
         # draws q7 directly (robot.uniform_solutions, which sweeps only where the draws find too
         # little): no sweep first. Its reachability is then what the probe finds (status below).
@@ -877,23 +887,23 @@ class Engine:
         def distinct(i: int, batch: UniformBatch) -> UniformBatch:
             rows = fresh_rows(i, batch.q)
             return batch if rows is None else batch.select(rows)
-        # A flow candidate costs about nine times a closed-form one: the flow is the better pool
-        # only when its candidates are this many times as often free.
-        cost = np.array([FLOW_COST_RATIO, 1.0])
+        # A flow candidate costs policy.flow_cost_ratio closed-form ones: the flow is the better
+        # pool only when its candidates are that many times as often free.
+        cost = np.array([P.flow_cost_ratio, 1.0])
 
         def expired() -> bool:
             return (deadline is not None and time.monotonic() >= deadline) or (cancel is not None and cancel.is_set())
 
         def chunk_size(i: int, k: int, need: int) -> int:
             """Candidates of pool k (0 flow, 1 closed form) the next chunk of target i checks for ``need``."""
-            rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else 0.95
+            rate = arm_free[i][k] / arm_checked[i][k] if arm_checked[i][k] else P.unseen_rate
             if k == 1 and i in posterior:
                 rate = posterior[i].expected_rate()   # what the re-weighted draws should give
-            return max(64, int(1.05 * need / max(rate, 0.05)))
+            return max(P.min_chunk, int(P.need_slack * need / max(rate, P.chunk_rate_floor)))
 
         def uniform_draws(i: int, size: int, budget: int) -> int:
             """Closed-form draws of target i's next chunk of ``size`` checks, within ``budget``."""
-            m = min(budget, UNIFORM_CHUNK, int(CHUNK_DRAW_SLACK * size))
+            m = min(budget, P.uniform_chunk, int(P.chunk_draw_slack * size))
             if guided.get(i) is not None and i in posterior:
                 m = posterior[i].chunk(m)   # small first chunks: the re-weighting starts sooner
             return m
@@ -911,7 +921,7 @@ class Engine:
         for round_index in range(self.max_rounds if collision_free_only else 1):
             if collision_free_only and not exact_env:
                 for i in range(len(targets)):
-                    if accepted[i] == 0 and drawn[i] >= PREDICTED_GIVE_UP_DRAWS:
+                    if accepted[i] == 0 and drawn[i] >= P.predicted_give_up_draws:
                         # Judged by the predictions: after this many samples none of them was
                         # predicted free (and self-free), so the flow's further rounds, drawn from
                         # the same distribution, would only repeat it (1000 goals inside a shelf:
@@ -933,7 +943,7 @@ class Engine:
                         reach[i] = False   # drawn directly: not even the sweep behind the draws found one
                 for i in todo:
                     if round_index and accepted[i] == 0 and i in posterior and (posterior[i].checked >= (
-                            BLOCKED_DRAWS_PER_RAD * Q7_SWEEP_STEP * posterior[i].width)).all():
+                            P.blocked_draws_per_rad * Q7_SWEEP_STEP * posterior[i].width)).all():
                         # The whole solution set drawn this densely and not one draw free (flow or
                         # closed form): it is blocked, and more rounds would only repeat it (a box
                         # around the robot, 1000 goals asked: 110 344 draws and 2.0 s before).
@@ -942,9 +952,10 @@ class Engine:
                 if not todo:
                     break
                 for i in todo:
-                    if guided.get(i) is not None and arm_checked[i][1] >= FLOW_TRY_AFTER:
+                    if guided.get(i) is not None and arm_checked[i][1] >= P.flow_try_after:
                         free_u, checked_u = probe_counts[i]
-                        if (arm_free[i][1] + 1) / (arm_checked[i][1] + 2) < 0.5 * (free_u + 1) / (checked_u + 2):
+                        if (arm_free[i][1] + 1) / (arm_checked[i][1] + 2) < \
+                                P.guide_mislead_ratio * (free_u + 1) / (checked_u + 2):
                             guided[i] = None   # the predictions mislead here: back to uniform draws
                             if i in posterior:
                                 posterior[i].set_prior((free_u + 1) / (checked_u + 2))
@@ -952,9 +963,9 @@ class Engine:
                         continue     # guided already, or its probe stopped by the deadline
                     if expired():
                         break
-                    if probe_rate(i) < PROBE_ALL_FREE and map_many:
+                    if probe_rate(i) < P.probe_all_free and map_many:
                         to_guide.append(i)    # below, all of them at once
-                    elif probe_rate(i) < PROBE_ALL_FREE:
+                    elif probe_rate(i) < P.probe_all_free:
                         # Not all free: the closed-form pool is guided from now on, measured afresh.
                         guide(i, self._guided_cells(code, targets[i], timings, margin=margin,
                                                     field_free=predicted.get(i), started_screen=screens.pop(i, None)))
@@ -973,7 +984,8 @@ class Engine:
                 # Exact checks are lazy (only as many as the shortfall needs), so a surplus of
                 # candidates costs only the cheap stages: a quarter more than the expected need.
                 size = shortfall if not collision_free_only else \
-                    int(min(10000, max(shortfall + 16, 1.25 * shortfall / max(rate, 0.02))))
+                    int(min(P.round_max, max(shortfall + P.round_extra,
+                                             P.round_slack * shortfall / max(rate, P.round_rate_floor))))
                 if map_mode:
                     # Flow candidates cost ~45 us each here, closed-form ones ~1.5 us to draw in the workers: the
                     # flow, once tried, gets most of the need while its checked candidates are the more
@@ -985,18 +997,20 @@ class Engine:
                                     [1.0, probe_rate(i)])
                     if arm_checked[i][0] == 0:
                         # The flow is tried only once the closed-form pool (guided where the probe found
-                        # collisions) has shown itself poor: below FLOW_TRY_RATE free.
-                        poor = arm_checked[i][1] > 0 and seen[1] < FLOW_TRY_RATE
-                        size = int(FLOW_FIRST_SHARE * 1.25 * shortfall) if poor and \
-                            probe_rate(i) < PROBE_ALL_FREE else 0
+                        # collisions) has shown itself poor: below policy.flow_try_rate free.
+                        poor = arm_checked[i][1] > 0 and seen[1] < P.flow_try_rate
+                        size = int(P.flow_first_share * P.round_slack * shortfall) if poor and \
+                            probe_rate(i) < P.probe_all_free else 0
                     elif rates[0] >= cost[0] * rates[1]:
-                        size = int(min(10000, 1.25 * shortfall * 0.9 / max(seen[0], 0.05)))
+                        size = int(min(P.round_max, P.round_slack * shortfall * P.flow_share /
+                                       max(seen[0], P.chunk_rate_floor)))
                     else:
-                        size = max(32, int(0.1 * shortfall))
+                        size = max(P.flow_explore_min, int(P.flow_explore_share * shortfall))
                     # Twice the expected need, and at least 256: chunks are sized to the need, so the
                     # slack costs nothing where the rate holds, and a small shortfall at a low rate
                     # (a few goals at 5 % free) is not left to the luck of one chunk per round.
-                    uniform_sizes.append(int(min(10000, 256 + 2.5 * shortfall / max(seen[1], 0.02))))
+                    uniform_sizes.append(int(min(P.round_max, P.closed_form_base +
+                                                 P.closed_form_slack * shortfall / max(seen[1], P.round_rate_floor))))
                 sizes.append(size)
             prefetch: dict = {}
             if map_mode:
@@ -1007,10 +1021,10 @@ class Engine:
                 for j, i in enumerate(todo):
                     rate_u = arm_free[i][1] / max(arm_checked[i][1], 1)
                     m = int(min(uniform_sizes[j], ROW_CHUNK, sizes[j],
-                                0.5 * 1.05 * (n - have[i]) / max(rate_u, 0.05)))
+                                P.prefetch_share * P.need_slack * (n - have[i]) / max(rate_u, P.chunk_rate_floor)))
                     rates = (arm_free[i] + 1) / (arm_checked[i] + 2) / cost
                     # Not where the flow has already shown itself the better pool: the chunk would be wasted.
-                    if sizes[j] > 0 and m >= MIN_PREFETCH and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
+                    if sizes[j] > 0 and m >= P.min_prefetch and (arm_checked[i][0] == 0 or rates[1] >= rates[0]):
                         prefetch[i] = (self._uniform(code, targets[i], m, scene, rng, margin, timings,
                                                     pool_cells(i), scored=scores, deadline=deadline), m)
                         uniform_sizes[j] -= m
@@ -1026,7 +1040,7 @@ class Engine:
                     m = uniform_draws(i, chunk_size(i, 1, need), uniform_sizes[j])
                     if m > 0:
                         jobs.append((j, i, m, need))
-                if len(jobs) >= MANY_PROBES:
+                if len(jobs) >= P.many_probes:
                     t0 = time.perf_counter()
                     batched = self.checks.submit_uniform_many(
                         [(targets[i], m, int(rng.integers(2**62)), pool_cells(i), need) for _, i, m, need in jobs],
@@ -1124,14 +1138,14 @@ class Engine:
                         rates = (arm_free[i] + 1) / (arm_checked[i] + 2) / cost
                         unseen = [k for k in left if arm_checked[i][k] == 0]
                         k = unseen[0] if unseen else max(left, key=lambda a: rates[a])
-                        if map_mode and not unseen and rates[k] < 0.5 * rates[arm_checked[i] > 0].max() and \
+                        if map_mode and not unseen and rates[k] < P.round_end_ratio * rates[arm_checked[i] > 0].max() and \
                                 round_index < self.max_rounds - 1:
                             # The better pool is used up: end the round, the next one draws more of it.
                             # (Only a pool already drawn from counts: an untried flow's prior rate is
                             # no reason to end a round that will not try it.)
                             break
-                        if map_mode and k == 1 and arm_checked[i][0] == 0 and arm_checked[i][1] >= FLOW_TRY_AFTER \
-                                and arm_free[i][1] < FLOW_TRY_RATE * arm_checked[i][1] and \
+                        if map_mode and k == 1 and arm_checked[i][0] == 0 and arm_checked[i][1] >= P.flow_try_after \
+                                and arm_free[i][1] < P.flow_try_rate * arm_checked[i][1] and \
                                 round_index < self.max_rounds - 1:
                             # The closed form's pool is poor here and the flow untried: the next round tries it.
                             break
@@ -1149,10 +1163,10 @@ class Engine:
                             flow_free += list(kept_free if new is None else kept_free[new])
                             n_checked, n_free = len(chunk), int(free.sum())
                         else:
-                            # Closed-form draws: bounded by UNIFORM_CHUNK, not ROW_CHUNK (no flow rows),
+                            # Closed-form draws: bounded by policy.uniform_chunk, not ROW_CHUNK (no flow rows),
                             # so a pool measured poor needs fewer round trips (measured: 5 % less time
                             # summed over the 15 hard targets than at 2048, an A/B in one process).
-                            # Drawn generously (CHUNK_DRAW_SLACK) and checked only until the need is
+                            # Drawn generously (policy.chunk_draw_slack) and checked only until the need is
                             # met (staged checks in the workers): a rate a little lower than the one
                             # measured so far costs no further round trip.
                             m = uniform_draws(i, size, budget)
@@ -1242,14 +1256,15 @@ def _collect(screen: tuple | None) -> None:
         screen[2].result()
 
 
-def _guide_weight(width: np.ndarray, field_free: np.ndarray | None, self_free: np.ndarray | None) -> np.ndarray:
+def _guide_weight(width: np.ndarray, field_free: np.ndarray | None, self_free: np.ndarray | None,
+                  P: MapModePolicy) -> np.ndarray:
     """The guided pool's cell weights (:meth:`Engine._guided_cells`): width x (field_free +
-    GUIDE_FLOOR) x (1 if self-free else GUIDE_SELF_FLOOR), each factor left out where None."""
+    ``policy.guide_floor``) x (1 if self-free else ``policy.guide_self_floor``), each factor left out where None."""
     weight = width
     if field_free is not None:
-        weight = weight * (field_free + GUIDE_FLOOR)
+        weight = weight * (field_free + P.guide_floor)
     if self_free is not None:
-        weight = weight * np.where(self_free, 1.0, GUIDE_SELF_FLOOR)
+        weight = weight * np.where(self_free, 1.0, P.guide_self_floor)
     return weight
 
 
@@ -1261,84 +1276,8 @@ def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
     return solutions[(first + last) // 2, branch]
 
 
-#: Map-mode requests with at least MANY_PROBES targets and at most MANY_PROBES_NEED goals asked
-#: for each draw every target's probe directly for its whole need (no sweep first), all the
-#: probes in one task per worker (:meth:`CheckPool.submit_uniform_many`), each stage's FK and
-#: checks for all of a worker's targets in one call (:func:`uniform_batches`), and guide the
-#: targets that need it with one field evaluation and one self screen for all of them
-#: (:meth:`_guided_cells_many`), instead of one target after another here. In-process,
-#: env-1 / env-5 / an unseen workcell, medians of 4, alternated, before -> after: 64 poses x
-#: 100 goals 277 / 380 / 247 -> 124 / 151 / 97 ms; 16 x 100 65 / 88 / 56 -> 33 / 29 / 21 ms;
-#: 64 x 10 97 / 83 / 72 -> 55 / 53 / 46 ms; 8 x 256 54 / 66 / 55 -> 42 / 27 / 26 ms. Larger needs
-#: keep the single-target path (4 x 1000 with the first version of this: 57 / 78 / 67 ms against
-#: 62 / 63 / 64; there the field's sizing of each probe and its early screen pay).
-MANY_PROBES = 2
-MANY_PROBES_NEED = 256
-#: Map mode's probe: uniform candidates checked first for each target, and the free rate among
-#: them at which the flow is not run (the solution set is nearly all free: nothing to save).
-PROBE_SIZE = 64
-#: Map-mode needs of at most PROBE_SIZE draw their probe's q7 directly, with no sweep first.
-SMALL_DIRECT = True
-PROBE_ALL_FREE = 0.9
-#: The probe is the whole need (PROBE_SKIP_SLACK times it, drawn CHUNK_DRAW_SLACK times
-#: generously, over the workers) where more than PROBE_SIZE goals are needed and the image
-#: field predicts at least this share of the solution set free of the environment and the
-#: checks' cheap exact stages prove the same share self-free (the field cannot see
-#: self-collision: one env-1 target predicted 99 % env-free, and env-free, was 49 %
-#: self-free). On 300 targets (TCP poses of free configurations in env-1, env-3, env-5 and two
-#: unseen workcells, shipped model, scratch study 2026-12-14) the field alone called 85 free:
-#: 82 of them >= 90 % free, none below 85 % (a wrong call costs checks, whose free goals are kept).
-PROBE_SKIP_PREDICTED = 0.98
-PROBE_SKIP_SLACK = 1.05
-#: Below this predicted free share the guided pool's self screen starts before the probe.
-EARLY_SCREEN_BELOW = 0.8
-#: A target none of whose draws was ever free stops once every cell of its solution set has
-#: had this many draws per radian of q7 (map mode; 64 in a full 0.05 rad cell): a free band
-#: 0.005 rad wide then gets 6.4 draws on average and is missed with chance about e^-6.4 = 0.2 %.
-BLOCKED_DRAWS_PER_RAD = 1280.0
-#: ``collision_free_only`` judged by the predictions (no scene, or no verify): a target none
-#: of whose samples has been kept after this many draws stops (``partial``). A target whose
-#: predicted-free share under the flow is 1 in 4000 is stopped with chance e^-5 = 0.7 %, and
-#: would have got about 18 goals from the 71 250 draws of the eight rounds.
-PREDICTED_GIVE_UP_DRAWS = 20000
-#: A closed-form chunk draws up to this many times its expected need (1.05 x need / rate); its
-#: checks stop once the need is met, so the slack costs only where the rate was lower than
-#: measured, and then saves a round trip.
-CHUNK_DRAW_SLACK = 1.25
-#: The smallest uniform chunk started while the flow samples (smaller ones are not worth a task).
-MIN_PREFETCH = 64
-#: The flow's share of the first round's need where the probe found the set not all free (it
-#: is being measured against the guided pool), and its cost per candidate relative to a
-#: closed-form one's (sampling, refinement and scores against drawing; both are then checked).
-FLOW_FIRST_SHARE = 0.25
-FLOW_COST_RATIO = 1.5
-#: The flow is first tried for a target once this many closed-form candidates were checked
-#: and fewer than FLOW_TRY_RATE of them were free: where the guided pool does well, the
-#: flow's candidates (about 45 us each, sampled in this process, against about 1.5 us to draw a
-#: guided one; both then cost an exact check, 10-60 us) cost more than they save: at
-#: r_guided free, the flow pays only above about 2 r_guided, and its sampling runs here while
-#: the workers wait. Measured in-process (``Engine.solve`` on bench.map_mode's
-#: --hard targets, 2026-12-14): at 0.3 the flow ran on 3 of the 15 targets and made all three
-#: slower than never trying it (env-5 #1, 9 % free overall: 305 -> 274 ms; workcell-900007 #2:
-#: 119 -> 89 ms; #4: 159 -> 120 ms); at 0.45 the two targets it added were 1.6x slower. So
-#: it is kept only for a guided pool that is nearly all wasted.
-FLOW_TRY_AFTER = 256
-FLOW_TRY_RATE = 0.05
-#: The guided pool's weights (:meth:`Engine._guided_cells`): the field's temperature and floor
-#: (metres of predicted penetration) and the floor of a cell whose centre self-collides.
-GUIDE_TEMPERATURE_M = 0.01
-GUIDE_FLOOR = 0.02
-GUIDE_SELF_FLOOR = 0.05
 #: The per-solution ``proposal`` values, by PoseSolution.proposal index.
 PROPOSALS = ("flow", "uniform_q7", "guided_q7")
-
-#: Map mode re-weights the closed-form pool's cells by what the exact checks of earlier draws
-#: found (:mod:`viik.cell_posterior`); False draws them from the fixed prior (an ablation).
-ADAPTIVE_CELLS = True
-
-#: The largest chunk of closed-form draws (map mode): about 0.1 s of checks for hard targets,
-#: checked in stages that stop at the request's deadline.
-UNIFORM_CHUNK = 8192
 
 #: Rows per batch (ONNX run, refinement, scoring): bounds memory for requests of many poses x
 #: solutions, and how far past its deadline a request can run (about 0.1 s of work per batch).
