@@ -29,7 +29,7 @@ COPY client ./client
 RUN pip install '.[serve]' ./client
 # numba compiles viik's sphere kernels and FK once, here, into a cache the runtime user owns.
 ENV NUMBA_CACHE_DIR=/opt/numba-cache
-RUN python -c "from viik import sphere_kernels; from viik.collision import CollisionChecker; from viik.robot import PANDA; sphere_kernels.warm_up(); CollisionChecker(None).free(PANDA.sample_configurations(200, 0))"
+RUN python -c "from viik.robot import PANDA, sphere_kernels; from viik.collision import CollisionChecker, sdf; sphere_kernels.warm_up(); sdf.warm_up(); CollisionChecker(None).free(PANDA.sample_configurations(200, 0))"
 
 FROM build AS planner-build
 # hadolint ignore=DL3013

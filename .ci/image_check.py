@@ -48,7 +48,7 @@ from viik.collision import free_configurations
 from viik.robot import PANDA
 from viik.scenes import load_scene
 from viik_client import Client, Pose
-from viik.geometry import matrix_to_quaternion
+from viik.robot.geometry import matrix_to_quaternion
 scene = load_scene("env-1")
 q = free_configurations(scene, 2, np.random.default_rng(0))
 views = {{name: base64.b64decode(text) for name, text in _png_views(scene, q[0]).items()}}

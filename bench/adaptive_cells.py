@@ -5,7 +5,7 @@ For each hard target of ``bench.map_mode --hard`` (solution sets 2-50 % free; en
 and the unseen workcell, 5 targets each): ``Engine.solve`` in map mode (1000 verified-free
 goals, shipped model, the workcell's own rendered images, two check processes), with the
 closed-form pool's cells re-weighted after each chunk by what their checks found
-(:mod:`viik.cell_posterior`, the default) and without (the policy's ``adaptive_cells`` off: the cells drawn
+(:mod:`viik.inference.cell_posterior`, the default) and without (the policy's ``adaptive_cells`` off: the cells drawn
 from the fixed prior, as before 2026-12-14), and re-weighted but with the
 image field left out of the prior (the exact self-collision screen alone: the learned part's
 ablation). The settings alternate per repeat in one process (the order reversed every other
@@ -14,7 +14,7 @@ candidates checked (``drawn``) and coverage of the free (q7, branch) cells (the 
 ``bench.map_mode``).
 
 Run: ``python -m bench.adaptive_cells [--repeats 4] [--json docs/bench/adaptive_cells.json]`` (``make bench``);
-``--sharpness`` and ``--first-chunk`` set :mod:`viik.cell_posterior`'s constants for the run.
+``--sharpness`` and ``--first-chunk`` set :mod:`viik.inference.cell_posterior`'s constants for the run.
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from bench.map_mode import _cells, _reference_cells, _targets
-from viik import analytic_ik, cell_posterior
 from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
-from viik.inference import Engine
-from viik.render import render_views
+from viik.ik import analytic_ik
+from viik.inference import Engine, cell_posterior
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
+from viik.vision.render import render_views
 
 #: name -> (the policy's adaptive_cells, guide_field, guide_self_screen)
 SETTINGS = {"fixed prior": (False, True, True), "re-weighted by the checks": (True, True, True),
@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", default=str(DEFAULT_MODEL_DIR), help="model folder (default: the shipped one)")
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--sharpness", type=float, default=None,
-                        help="viik.cell_posterior.SHARPNESS for this run (the draw weights' power of r)")
-    parser.add_argument("--first-chunk", type=int, default=None, help="viik.cell_posterior.FIRST_CHUNK for this run")
+                        help="viik.inference.cell_posterior.SHARPNESS for this run (the draw weights' power of r)")
+    parser.add_argument("--first-chunk", type=int, default=None, help="viik.inference.cell_posterior.FIRST_CHUNK for this run")
     args = parser.parse_args(argv)
     if args.sharpness is not None:
         cell_posterior.SHARPNESS = args.sharpness

@@ -23,14 +23,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
-    from viik import sphere_kernels
-    from viik.collision import CollisionChecker, LabelPool
-    from viik.robot import sample_configurations
+    from viik.collision import CollisionChecker, LabelPool, sdf
+    from viik.robot import sphere_kernels
+    from viik.robot.description import sample_configurations
     from viik.scenes import Box, Scene, load_scene
 
     q = sample_configurations(args.n, 0)
     # Compiled (or loaded from numba's cache) before any timing, as the service's warm-up does.
     sphere_kernels.warm_up()
+    sdf.warm_up()
     CollisionChecker(None).link_transforms(q[:2])
     rng = np.random.default_rng(1)
     # Ten obstacles: the table top and nine boxes in the workspace.
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     # What map mode checks: exact solutions of one target each (bench.map_mode's targets in
     # env-5, 1000 closed-form solutions at uniform q7 per target), the free mask per 1000.
     from bench.map_mode import _targets
-    from viik.analytic_ik import uniform_solutions
+    from viik.ik.analytic_ik import uniform_solutions
 
     env5 = load_scene("env-5")
     checker = CollisionChecker(env5)

@@ -2,18 +2,18 @@
 costs in free goals at an equal collision rate.
 
 The image-only score of a configuration is ``max_s (r_s + m - D(c_s))`` over its link spheres
-(:mod:`viik.env_score`), D the distance the service reads at sphere centre c_s. Three sources
+(:mod:`viik.vision.env_score`), D the distance the service reads at sphere centre c_s. Three sources
 of D, on the same configurations:
 
 - each ``--model``'s field on its grid, named by the model's folder (what the service reads:
   the encoder's output, trilinear between nodes);
-- ``exact_grid``: the exact signed distance (:func:`viik.sdf.scene_distance`) on the same
+- ``exact_grid``: the exact signed distance (:func:`viik.collision.sdf.scene_distance`) on the same
   grid, clipped to the same truncation (what a perfect field would give at this grid);
 - ``exact``: the exact distance at the centre itself.
 
 Configurations: for each of ``viik evaluate``'s targets (its seeds: the same targets and image
 sets as docs/evaluation), ``--per-target`` closed-form solutions at uniform q7 over every
-branch (:func:`viik.analytic_ik.uniform_solutions`), the exactly self-colliding ones left
+branch (:func:`viik.ik.analytic_ik.uniform_solutions`), the exactly self-colliding ones left
 out (the service never returns them), each judged by FCL against the true scene.
 
 Figures per model and group (built-in scenes, unseen workcells):
@@ -41,15 +41,15 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.analytic_ik import uniform_solutions
 from viik.collision import CollisionChecker
-from viik.env_score import FieldScorer, interpolate_grid
-from viik.evaluate import evaluation_inputs, evaluation_seed, held_out_workcells
-from viik.grid import grid_points
+from viik.collision.sdf import scene_distance
+from viik.evaluation.evaluate import evaluation_inputs, evaluation_seed, held_out_workcells
+from viik.ik.analytic_ik import uniform_solutions
 from viik.inference import Engine
 from viik.scenes import builtin_scene_ids, load_scene
-from viik.sdf import scene_distance
 from viik.shipped_models import DEFAULT_MODEL_DIR
+from viik.vision.env_score import FieldScorer, interpolate_grid
+from viik.vision.grid import grid_points
 
 #: Collision shares among the kept configurations at which the free kept are compared.
 RATES = (0.005, 0.01, 0.02)

@@ -22,11 +22,11 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from viik.evaluate import held_out_workcells
+    from viik.collision.sdf import scene_distance
+    from viik.evaluation.evaluate import held_out_workcells
     from viik.inference.engine import Engine
-    from viik.render import render_views, stack_views
-    from viik.scene_field import grid_points
-    from viik.sdf import scene_distance
+    from viik.vision.render import render_views, stack_views
+    from viik.vision.scene_field import grid_points
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--model", default="models/viik-panda-default")

@@ -41,13 +41,13 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
 
     from viik.collision import free_configurations
+    from viik.ik.refine import refine_samples
     from viik.inference.engine import Engine
     from viik.inference.verify import verify_configurations
-    from viik.refine import refine_samples
-    from viik.render import SceneRenderer, stack_views
     from viik.robot import PANDA
     from viik.scenes import load_scene
     from viik.shipped_models import DEFAULT_MODEL_DIR
+    from viik.vision.render import SceneRenderer, stack_views
 
     torch.set_num_threads(2)
     scene = load_scene(args.scene)

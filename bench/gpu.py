@@ -65,8 +65,8 @@ def _poses(n: int):
     from viik_client import Pose
 
     from viik.collision import free_configurations
-    from viik.geometry import matrix_to_quaternion
     from viik.robot import PANDA
+    from viik.robot.geometry import matrix_to_quaternion
     from viik.scenes import load_scene
 
     q = free_configurations(load_scene("env-3"), n, np.random.default_rng(0))

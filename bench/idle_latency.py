@@ -28,7 +28,7 @@ import numpy as np
 from bench.map_mode import _closed_form_route, _png_views, _targets
 from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
-from viik.geometry import matrix_to_quaternion
+from viik.robot.geometry import matrix_to_quaternion
 from viik.scenes import load_scene
 from viik.server_process import ServerProcess
 

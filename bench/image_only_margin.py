@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.evaluate import evaluation_seed, held_out_workcells, image_only_margins
+from viik.evaluation.evaluate import evaluation_seed, held_out_workcells, image_only_margins
 from viik.inference import Engine
 from viik.scenes import builtin_scene_ids, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR

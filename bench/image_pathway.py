@@ -25,9 +25,9 @@ from PIL import Image
 
 from viik.inference.engine import Engine
 from viik.inference.images import decode_views
-from viik.render import render_views
-from viik.rig import DEFAULT_RIG, RigEnvelope, sample_rig
 from viik.scenes import load_scene
+from viik.vision.render import render_views
+from viik.vision.rig import DEFAULT_RIG, RigEnvelope, sample_rig
 
 
 def _png(image: np.ndarray) -> bytes:

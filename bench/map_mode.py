@@ -21,7 +21,7 @@ Three routes, on the same targets and the same FCL collision checker (its free-m
     closed-form solutions drawn from the sweep's cells (at most 0.05 rad of q7 on one branch)
     weighted by whether the cell's centre configuration self-collides (exact, FCL; it needs no
     map), and re-weighted after each chunk by what its exact checks found
-    (:mod:`viik.cell_posterior`), the screen and the checks on two processes: what viik's
+    (:mod:`viik.inference.cell_posterior`), the screen and the checks on two processes: what viik's
     guided pool does without the image field.
 (c) TRAC-IK (pytracik: Speed, 5 ms, eps 1e-3, one random seed per solution) + the same
     exact checks, one thread, until K are free.
@@ -50,15 +50,15 @@ from pathlib import Path
 
 import numpy as np
 
-from viik import analytic_ik as closed_form
-from viik.analytic_ik import analytic_ik, cell_solutions, feasible_q7, sweep_cells
-from viik.cell_posterior import CellPosterior
 from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
-from viik.geometry import matrix_to_quaternion
+from viik.ik import analytic_ik as closed_form
+from viik.ik.analytic_ik import analytic_ik, cell_solutions, feasible_q7, sweep_cells
+from viik.inference.cell_posterior import CellPosterior
 from viik.inference.check_pool import CheckPool
 from viik.inference.map_policy import MapModePolicy
-from viik.robot import PANDA, URDF_PATH
+from viik.robot.description import PANDA, URDF_PATH
+from viik.robot.geometry import matrix_to_quaternion
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell, load_scene
 from viik.server_process import ServerProcess
 
@@ -70,7 +70,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def _png_views(scene: Scene, q: np.ndarray) -> dict[str, str]:
     from PIL import Image
 
-    from viik.render import SceneRenderer
+    from viik.vision.render import SceneRenderer
 
     renderer = SceneRenderer(scene)
     try:
@@ -122,7 +122,7 @@ def _closed_form_route(T: np.ndarray, k: int, check, rng: np.random.Generator) -
 def _screened_route(T: np.ndarray, k: int, check, self_free, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """(k free goals, candidates checked): route (b3), the sweep's cells weighted by exact
     self-collision at their centres (no map, no learning), drawn and checked in chunks, the
-    cells re-weighted after each chunk by what its checks found (viik.cell_posterior, with
+    cells re-weighted after each chunk by what its checks found (viik.inference.cell_posterior, with
     viik's first-chunk cap), as viik's guided pool is."""
     first, last, branch = sweep_cells(T)
     _, solutions, _ = feasible_q7(T)

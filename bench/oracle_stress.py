@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from tests.test_independent_oracle import Oracle, _random_scene, _target
-    from viik.analytic_ik import analytic_ik
+    from viik.ik.analytic_ik import analytic_ik
     from viik.inference import Engine
     from viik.robot import PANDA
     from viik.scenes import Scene

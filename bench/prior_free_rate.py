@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from bench.map_mode import _targets
-from viik.analytic_ik import analytic_ik, cell_solutions
-from viik.free_state import is_free
+from viik.collision.free_state import is_free
+from viik.ik.analytic_ik import analytic_ik, cell_solutions
+from viik.ik.refine import refine_samples
 from viik.inference import Engine
-from viik.refine import refine_samples
-from viik.render import render_views
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
+from viik.vision.render import render_views
 
 COLUMNS = ("uniform_q7", "self_screened", "guided", "field_only", "flow", "flow_best_half")
 

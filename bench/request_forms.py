@@ -33,7 +33,7 @@ import numpy as np
 
 from bench.map_mode import _png_views, _targets
 from viik.files import atomic_write_text
-from viik.geometry import matrix_to_quaternion
+from viik.robot.geometry import matrix_to_quaternion
 from viik.scenes import Scene, load_scene
 from viik.server_process import ServerProcess
 

@@ -1,6 +1,6 @@
 """The image-only figures against training time: each kept field checkpoint of a run
 (``viik field train --keep-snapshots``) exported with the model's flow and judged by
-:func:`viik.rig_evaluation.evaluate_rigs` on a few conditions, with fewer workcells than the
+:func:`viik.evaluation.rig_evaluation.evaluate_rigs` on a few conditions, with fewer workcells than the
 full evaluation (the same protocol and seeds, so the last point is comparable in kind).
 
 Run: ``python -m bench.rig_curve --run runs/field-rigs --model runs/model [--json docs/bench/rig-curve.json]``.
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from viik.rig_evaluation import CONDITIONS, evaluate_rigs
+from viik.evaluation.rig_evaluation import CONDITIONS, evaluate_rigs
 
 #: The rows of the curve: the default rig, random 4- and 2-view rigs.
 CURVE_CONDITIONS = tuple(c for c in CONDITIONS if c.name in ("today's rig", "random 4-view rigs",
@@ -29,12 +29,12 @@ CURVE_CONDITIONS = tuple(c for c in CONDITIONS if c.name in ("today's rig", "ran
 def _export(field_checkpoint: Path, model: Path, flow_checkpoint: Path, out: Path) -> None:
     """A copy of ``model`` whose encoder is this field's (the flow and the card's margin as they are)."""
     from viik.export.onnx_export import ENCODER_FILE, export_model
-    from viik.field_data import FIELD_BOX
     from viik.files import sha256_file
     from viik.inference.model_card import MODEL_CARD
-    from viik.scene_field import GridSpec
-    from viik.train import load_checkpoint
-    from viik.train_field import GRID_STEP, load_field_checkpoint
+    from viik.training.field_data import FIELD_BOX
+    from viik.training.train import load_checkpoint
+    from viik.training.train_field import GRID_STEP, load_field_checkpoint
+    from viik.vision.scene_field import GridSpec
 
     shutil.copytree(model, out, dirs_exist_ok=True)
     card = json.loads((model / MODEL_CARD).read_text())

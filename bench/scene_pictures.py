@@ -13,9 +13,9 @@ OUT = Path(__file__).resolve().parent.parent / "docs" / "scenes"
 
 
 def main() -> int:
-    from viik.free_state import free_configuration
-    from viik.render import contact_sheet, render_views
+    from viik.collision.free_state import free_configuration
     from viik.scenes import builtin_scene_ids, load_scene
+    from viik.vision.render import contact_sheet, render_views
 
     OUT.mkdir(parents=True, exist_ok=True)
     for sid in builtin_scene_ids():

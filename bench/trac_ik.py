@@ -30,14 +30,14 @@ def main(argv: list[str] | None = None) -> int:
     import pytracik
 
     from viik.collision import free_configurations
-    from viik.geometry import matrix_to_quaternion
+    from viik.ik.refine import refine_samples
     from viik.inference.engine import Engine
     from viik.inference.verify import verify_configurations
-    from viik.refine import refine_samples
-    from viik.render import SceneRenderer, stack_views
-    from viik.robot import PANDA, URDF_PATH
+    from viik.robot.description import PANDA, URDF_PATH
+    from viik.robot.geometry import matrix_to_quaternion
     from viik.scenes import load_scene
     from viik.shipped_models import DEFAULT_MODEL_DIR
+    from viik.vision.render import SceneRenderer, stack_views
 
     scene = load_scene(args.scene)
     rng = np.random.default_rng(0)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from viik.export.onnx_export import export_model, parity_check
 from viik.inference.model_card import write_model_card
-from viik.model import count_parameters
-from viik.train import CheckpointError, load_checkpoint
+from viik.sampler.model import count_parameters
+from viik.training.train import CheckpointError, load_checkpoint
 
 __all__ = ["export_checkpoint", "field_card_section", "PARITY_TOLERANCE"]
 
@@ -22,9 +22,9 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
     """(field, grid spec, model-card section) for a "field" model; (None, None, None) otherwise."""
     if model.config.pathway != "field":
         return None, None, None
-    from viik.field_data import FIELD_BOX
-    from viik.scene_field import GridSpec
-    from viik.train_field import GRID_STEP, load_field_checkpoint
+    from viik.training.field_data import FIELD_BOX
+    from viik.training.train_field import GRID_STEP, load_field_checkpoint
+    from viik.vision.scene_field import GridSpec
 
     path = Path(field_checkpoint or ckpt.get("train_config", {}).get("field_checkpoint", ""))
     if not path.is_file():
@@ -37,7 +37,7 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
                 "dataset": fckpt.get("train_config", {}).get("data"), "last_validation": history[-1] if history else None,
                 "hardware": "2-core CPU (no GPU)"}
     if "trained_workcells" in fckpt:
-        from viik.train_field import seed_ranges
+        from viik.training.train_field import seed_ranges
 
         training["trained_workcells"] = seed_ranges(fckpt["trained_workcells"])
     return field, spec, field_card_section(field, spec, training, env_margin)
@@ -45,9 +45,9 @@ def _scene_field(model, ckpt: dict, field_checkpoint: Path | None, env_margin: f
 
 def field_card_section(field, spec, training: dict, env_margin: float) -> dict:
     """The model card's ``scene_field`` entry: grid, score definition and margin, the sphere model."""
-    from viik.grid import MIN_VIEWS_OBSERVED
-    from viik.rig import ENVELOPE
-    from viik.spheres import SCORING_SPHERE_MODEL_PATH, load_sphere_model
+    from viik.robot.spheres import SCORING_SPHERE_MODEL_PATH, load_sphere_model
+    from viik.vision.grid import MIN_VIEWS_OBSERVED
+    from viik.vision.rig import ENVELOPE
 
     return {
         "grid": spec.to_json(),
@@ -91,7 +91,7 @@ def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
         "last_validation": history[-1] if history else None,
     }
     eval_summary = json.loads(Path(evaluation).read_text()).get("summary") if evaluation else None
-    from viik.rig import DEFAULT_RIG
+    from viik.vision.rig import DEFAULT_RIG
 
     # A field model takes any rig of its envelope; the card's rig is the default a request without one gets.
     rig = DEFAULT_RIG.to_json() if field is not None else ckpt["rig"]

@@ -2,8 +2,8 @@
 
 * ``encoder.onnx``: for the "field" pathway, images (S, V, 3, H, W) uint8 at the field's
   working resolution, intrinsics (S, V, 3, 3) at that resolution and T_camera_base
-  (S, V, 4, 4) (OpenGL axes, :mod:`viik.rig`), any number of views V -> image_feature
-  (S, F), distance_grid (S, X, Y, Z) (the scene field on its grid, :mod:`viik.scene_field`)
+  (S, V, 4, 4) (OpenGL axes, :mod:`viik.vision.rig`), any number of views V -> image_feature
+  (S, F), distance_grid (S, X, Y, Z) (the scene field on its grid, :mod:`viik.vision.scene_field`)
   and view_count (S, X, Y, Z) (how many views see each node); the flow's scene code is
   computed from the grid. Runs once per image set; the service caches the outputs by a hash
   of the image bytes and the rig.
@@ -21,9 +21,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from viik.dequantize import flow_dim, split_samples
-from viik.model import VisionFlow
 from viik.robot import Robot, robot_by_name
+from viik.sampler.dequantize import flow_dim, split_samples
+from viik.sampler.model import VisionFlow
 
 __all__ = ["ENCODER_FILE", "SAMPLER_FILE", "OPSET", "export_model", "parity_check", "SamplerGraph", "FieldEncoderGraph"]
 
@@ -70,7 +70,7 @@ def _encoder_inputs(model: VisionFlow, field, images: np.ndarray) -> tuple[torch
     """The encoder's inputs for (S, V, 3, H, W) images: with a field, the default rig's calibration too."""
     if field is None:
         return (torch.from_numpy(images),)
-    from viik.rig import DEFAULT_RIG
+    from viik.vision.rig import DEFAULT_RIG
 
     K, T = DEFAULT_RIG.resampled(images.shape[-1], images.shape[-2]).arrays()
     s = images.shape[0]
@@ -122,7 +122,7 @@ def parity_check(model: VisionFlow, out_dir: Path, batch: int = 64, seed: int = 
     """Max |torch - onnxruntime| of both graphs on the same random images, poses and noise."""
     import onnxruntime as ort
 
-    from viik.geometry import pose7
+    from viik.robot.geometry import pose7
 
     model = model.eval().cpu()
     rng = np.random.default_rng(seed)

@@ -22,15 +22,15 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
-from viik.geometry import pose_matrices
 from viik.inference import Engine, ImageCode
 from viik.inference.check_pool import PreparedScene
-from viik.rig import CameraRig, RigError
-from viik.scenes import SCENE_CACHE_KEY_PREFIX, Scene, load_scene
+from viik.robot.geometry import pose_matrices
+from viik.scenes.scene import SCENE_CACHE_KEY_PREFIX, Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail
 from viik.service.images import ImageError, cache_key, decode_base64_views, decode_views
 from viik.service.schemas import SolveOptions, SolveRequest
 from viik.service.settings import Settings
+from viik.vision.rig import CameraRig, RigError
 
 __all__ = ["get_settings", "get_engine", "ready_engine", "get_metrics", "require_api_key", "solve_input", "SolveInput",
            "bearer", "Gate"]

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from viik.geometry import Finite, Orientation, Pose
+from viik.robot.geometry import Finite, Orientation, Pose
 from viik.scenes import Scene
 
 __all__ = ["Finite", "Orientation", "Pose", "TargetPose", "RESULT_FIELDS", "ALWAYS_RETURNED", "SolveOptions",
@@ -17,7 +17,7 @@ __all__ = ["Finite", "Orientation", "Pose", "TargetPose", "RESULT_FIELDS", "ALWA
 # these models, so a field added in code but not here fails the tests instead of drifting.
 _RESPONSE = ConfigDict(extra="forbid")
 
-#: A target pose on the wire (:class:`viik.geometry.Pose`): position [x, y, z] m, orientation {w, x, y, z}.
+#: A target pose on the wire (:class:`viik.robot.geometry.Pose`): position [x, y, z] m, orientation {w, x, y, z}.
 TargetPose = Pose
 
 #: The per-result fields a request may leave out (``fields``); the others always come back.

@@ -20,14 +20,14 @@ TINY_FIELD = {"width": 8, "view_features": 8, "hidden": 16, "frequencies": 2}
 
 
 def tiny_field(seed: int = 0):
-    from viik.scene_field import SceneField, SceneFieldConfig
+    from viik.vision.scene_field import SceneField, SceneFieldConfig
 
     torch.manual_seed(seed)
     return SceneField(SceneFieldConfig(**TINY_FIELD))
 
 
 def tiny_model(seed: int = 0, **overrides):
-    from viik.model import ModelConfig, VisionFlow
+    from viik.sampler.model import ModelConfig, VisionFlow
 
     torch.manual_seed(seed)
     model = VisionFlow(ModelConfig(**{**TINY_CONFIG, **overrides}))
@@ -43,10 +43,10 @@ def tiny_model(seed: int = 0, **overrides):
 def tiny_model_dir(tmp_path_factory) -> Path:
     from viik.export import export_model, parity_check, write_model_card
     from viik.export.cli import field_card_section
-    from viik.field_data import FIELD_BOX
-    from viik.render import DEFAULT_RIG
-    from viik.scene_field import GridSpec
-    from viik.train_field import GRID_STEP
+    from viik.training.field_data import FIELD_BOX
+    from viik.training.train_field import GRID_STEP
+    from viik.vision.render import DEFAULT_RIG
+    from viik.vision.scene_field import GridSpec
 
     model, field = tiny_model(), tiny_field()
     spec = GridSpec.over_box(*FIELD_BOX, GRID_STEP)

@@ -159,3 +159,22 @@ def test_the_graph_check_sees_lazy_imports(tmp_path):
     path.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\n"
                     "def f():\n    import mujoco\n")
     assert _runtime_imports(path) == {"typing", "typing.TYPE_CHECKING", "mujoco"}
+
+
+def test_the_layer_packages_depend_on_each_other_without_a_cycle():
+    """viik.robot, viik.collision, ... (README, "Layout"): the package graph is a hierarchy."""
+    graph = _graph()
+
+    def package(module: str) -> str:
+        return ".".join(module.split(".")[:2])
+
+    packages: dict[str, set[str]] = {}
+    for module, deps in graph.items():
+        if module.startswith("viik.") and module != "viik.cli":
+            packages.setdefault(package(module), set()).update(
+                package(d) for d in deps if d.startswith("viik.") and package(d) != package(module))
+    cycles = sorted(p for p in packages if p in _reach(packages, p))
+    assert not cycles, f"packages on a dependency cycle: {cycles}"
+    # The runtime sits below everything that needs torch.
+    assert not _reach(packages, "viik.inference") & {"viik.sampler", "viik.training", "viik.evaluation",
+                                                     "viik.service", "viik.export"}

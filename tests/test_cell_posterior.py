@@ -1,9 +1,9 @@
-"""The cells' posterior free rates (viik.cell_posterior): the formula, the neighbours, the floor."""
+"""The cells' posterior free rates (viik.inference.cell_posterior): the formula, the neighbours, the floor."""
 
 import numpy as np
 
-from viik.analytic_ik import cell_solutions, sweep_cells
-from viik.cell_posterior import FIRST_CHUNK, NEIGHBOUR_WEIGHT, PRIOR_FLOOR, PRIOR_WEIGHT, SHARPNESS, CellPosterior
+from viik.ik.analytic_ik import cell_solutions, sweep_cells
+from viik.inference.cell_posterior import FIRST_CHUNK, NEIGHBOUR_WEIGHT, PRIOR_FLOOR, PRIOR_WEIGHT, SHARPNESS, CellPosterior
 from viik.robot import PANDA
 
 

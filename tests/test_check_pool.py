@@ -32,10 +32,10 @@ def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
     """The free-mask task and map mode's uniform task (drawn, checked and scored in the
     workers) against this process: every returned solution is exact, free by the full checks,
     scored as the field scorer scores it here, and the free share is neither 0 nor 1."""
-    from viik.env_score import FieldScorer
-    from viik.field_data import FIELD_BOX
-    from viik.scene_field import GridSpec, grid_points
-    from viik.sdf import scene_distance
+    from viik.collision.sdf import scene_distance
+    from viik.training.field_data import FIELD_BOX
+    from viik.vision.env_score import FieldScorer
+    from viik.vision.scene_field import GridSpec, grid_points
 
     scene = load_scene("env-5")
     checker = CollisionChecker(scene)
@@ -68,10 +68,10 @@ def test_a_scorer_crosses_to_the_workers_once_and_a_worker_without_it_gets_it_ag
     """After its first tasks a scorer travels as its token; a worker that never kept it (here:
     the pool restarted, its workers fresh) answers None and the part is resent in full, so
     every batch is scored, the same as the first."""
-    from viik.env_score import FieldScorer
-    from viik.field_data import FIELD_BOX
-    from viik.scene_field import GridSpec, grid_points
-    from viik.sdf import scene_distance
+    from viik.collision.sdf import scene_distance
+    from viik.training.field_data import FIELD_BOX
+    from viik.vision.env_score import FieldScorer
+    from viik.vision.scene_field import GridSpec, grid_points
 
     scene = load_scene("env-1")
     spec = GridSpec.over_box(*FIELD_BOX, 0.05)
@@ -146,8 +146,8 @@ def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
     """Map mode's cell draws come back with per-cell counts of draws checked and found free
     (what the posterior learns from): they add up to the batch, agree with each returned
     solution's own cell, and equal what this process counts for the same seed."""
-    from viik.analytic_ik import feasible_q7, sweep_cells
     from viik.collision import free_configurations
+    from viik.ik.analytic_ik import feasible_q7, sweep_cells
     from viik.inference.check_pool import uniform_batch
 
     scene = load_scene("env-5")
@@ -299,8 +299,8 @@ def test_staged_checks_stop_at_the_need():
     """With ``want`` the draws and checks stop once that many are free (every one exact and
     free, the per-cell counts those of what was checked, stages after the first where it fell
     short); over the workers each part checks to its share of ``want``."""
-    from viik.analytic_ik import sweep_cells
     from viik.collision import free_configurations
+    from viik.ik.analytic_ik import sweep_cells
     from viik.inference.check_pool import uniform_batch
 
     scene = load_scene("env-5")
@@ -338,13 +338,13 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
     dealt to the workers whole, come back in job order, each the batch this process draws and
     checks with the same seed alone; so do they with every stage of all the jobs checked in one
     call (uniform_batches), and again from fresh workers that must be sent the scorer."""
-    from viik.analytic_ik import sweep_cells
     from viik.collision import free_configurations
-    from viik.env_score import FieldScorer
-    from viik.field_data import FIELD_BOX
+    from viik.collision.sdf import scene_distance
+    from viik.ik.analytic_ik import sweep_cells
     from viik.inference.check_pool import uniform_batch, uniform_batches
-    from viik.scene_field import GridSpec, grid_points
-    from viik.sdf import scene_distance
+    from viik.training.field_data import FIELD_BOX
+    from viik.vision.env_score import FieldScorer
+    from viik.vision.scene_field import GridSpec, grid_points
 
     scene = load_scene("env-1")
     checker = CollisionChecker(scene)

@@ -83,7 +83,7 @@ def test_version(capsys):
 
 
 def test_render_default_is_a_free_state_even_where_the_ready_pose_collides(tmp_path, capsys):
-    from viik.free_state import is_free
+    from viik.collision.free_state import is_free
     from viik.robot import PANDA
     from viik.scenes import load_scene
 

@@ -39,7 +39,7 @@ def test_the_planner_plans_in_every_builtin_scene():
     from pathlib import Path
 
     from examples.planner.plan import plan
-    from viik.free_state import is_free
+    from viik.collision.free_state import is_free
     from viik.scenes import BUILTIN_SCENES, load_scene
 
     def views_dirs() -> set:

@@ -1,14 +1,14 @@
-"""The certified separating direction (viik.convex_separation) never calls touching hulls
+"""The certified separating direction (viik.collision.convex_separation) never calls touching hulls
 apart, and calls apart nearly every near pair that FCL's hull test finds apart."""
 
 import fcl
 import numpy as np
 import pytest
 
-import viik.collision as collision
+import viik.collision.checker as collision
 from tests.test_scene_geometry import _shapes
 from viik.collision import CollisionChecker
-from viik.convex_separation import hull_graph, hull_primitive_apart, hulls_apart
+from viik.collision.convex_separation import hull_graph, hull_primitive_apart, hulls_apart
 from viik.robot import PANDA
 from viik.scenes import Scene, load_scene
 
@@ -98,7 +98,7 @@ def test_hull_graph_links_each_vertex_to_its_hull_neighbours():
 def test_warm_up_compiles_every_variant_the_checks_call():
     """After the workers' warm-up, map mode's checks (free masks on frames sliced from FK's,
     labels, self-only masks) compile nothing more: no request pays for numba."""
-    import viik.convex_separation as convex_separation
+    import viik.collision.convex_separation as convex_separation
     from viik.inference.check_pool import uniform_batch, warm_paths
 
     warm_paths()

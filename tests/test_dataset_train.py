@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from tests.conftest import TINY_CONFIG
-from viik.dataset import DatasetError, DatasetSpec, generate_dataset, load_dataset
-from viik.model import VisionFlow
+from viik.sampler.model import VisionFlow
 from viik.scenes import load_scene
-from viik.train import CheckpointError, FlowTask, TrainConfig, load_checkpoint, train
+from viik.training.dataset import DatasetError, DatasetSpec, generate_dataset, load_dataset
+from viik.training.train import CheckpointError, FlowTask, TrainConfig, load_checkpoint, train
 
 MBCONV_CONFIG = {**TINY_CONFIG, "pathway": "mbconv"}
 

@@ -130,7 +130,7 @@ def test_job_workers_sharing_a_folder_make_the_shards_of_the_whole_dataset(tmp_p
     one `viik field data` run of the whole dataset (byte for byte)."""
     import numpy as np
 
-    from viik.field_data import FieldDataSpec, generate_field_data
+    from viik.training.field_data import FieldDataSpec, generate_field_data
 
     spec = FieldDataSpec(scenes=2, builtin_image_sets=0, image_sets=1, points=64, n_labels=20, seed=0, processes=1,
                          scenes_per_shard=1, default_rig_fraction=0.5, image_size=32)

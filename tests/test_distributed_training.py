@@ -3,7 +3,7 @@ at the same global batch: the same losses step by step (within float summation o
 checkpoints of the same shapes and values, and a two-process run resumes where it stopped.
 
 Every process draws the same global batch from the same random stream and DDP averages the
-gradients of the halves (viik.training_loop), so a two-process step is the one-process step;
+gradients of the halves (viik.training.loop), so a two-process step is the one-process step;
 the tolerance covers only the order in which gloo sums."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from viik.field_data import FieldDataSpec, generate_field_data
+from viik.training.field_data import FieldDataSpec, generate_field_data
 
 TINY = json.dumps({"width": 8, "view_features": 8, "hidden": 32, "frequencies": 2})
 #: relative difference allowed between the one- and two-process losses of a step
@@ -76,7 +76,7 @@ def test_two_processes_train_as_one_process_does_at_the_same_global_batch(data, 
 
 
 def test_a_global_batch_that_does_not_split_is_refused(data, tmp_path):
-    from viik.training_loop import Shard
+    from viik.training.loop import Shard
 
     with pytest.raises(ValueError, match="does not split"):
         Shard(rank=0, world=3).take(torch.zeros(4))

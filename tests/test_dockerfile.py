@@ -146,7 +146,7 @@ def test_the_image_check_applies_dockerignore():
     for excluded in (".venv/bin/python", "client/build/lib/viik_client/client.py", "viik/__pycache__/x.pyc",
                      "client/viik_client.egg-info/PKG-INFO", "models/viik-panda-default/field-checkpoint.pt"):
         assert check.dockerignored(excluded, patterns), excluded
-    for kept in ("viik/robot.py", "models/viik-panda-default/encoder.onnx", "client/viik_client/client.py"):
+    for kept in ("viik/robot/description.py", "models/viik-panda-default/encoder.onnx", "client/viik_client/client.py"):
         assert not check.dockerignored(kept, patterns), kept
 
 

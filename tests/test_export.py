@@ -15,8 +15,8 @@ from viik.export.cli import export_checkpoint
 
 @pytest.mark.parametrize("pathway", ["field", "mbconv"])
 def test_parity_within_1e4(tmp_path, pathway):
-    from viik.field_data import FIELD_BOX
-    from viik.scene_field import GridSpec
+    from viik.training.field_data import FIELD_BOX
+    from viik.vision.scene_field import GridSpec
 
     model = tiny_model(seed=3, pathway=pathway)
     field = tiny_field(seed=3) if pathway == "field" else None
@@ -37,7 +37,7 @@ def test_dynamic_batch(tiny_model_dir):
     card = load_model_card(tiny_model_dir).to_json()
     sampler = ort.InferenceSession(str(tiny_model_dir / card["files"]["sampler"]["path"]))
     encoder = ort.InferenceSession(str(tiny_model_dir / card["files"]["encoder"]["path"]))
-    from viik.rig import DEFAULT_RIG
+    from viik.vision.rig import DEFAULT_RIG
 
     # any number of image sets and of views: three sets of two views, then one of five
     K, T = DEFAULT_RIG.arrays()
@@ -66,8 +66,8 @@ def test_model_card_contents(tiny_model_dir):
 
 def test_export_checkpoint_cli_and_bad_checkpoints(tmp_path):
     from viik.cli import main
-    from viik.render import DEFAULT_RIG
-    from viik.train import CheckpointError
+    from viik.training.train import CheckpointError
+    from viik.vision.render import DEFAULT_RIG
 
     model = tiny_model(pathway="mbconv")
     ckpt = tmp_path / "checkpoint.pt"

@@ -3,9 +3,9 @@
 import torch
 
 from tests.conftest import tiny_model
-from viik.dequantize import FLOW_DIM, build_targets, split_samples
-from viik.flow import ConditionalFlow
-from viik.model import pose_features
+from viik.sampler.dequantize import FLOW_DIM, build_targets, split_samples
+from viik.sampler.flow import ConditionalFlow
+from viik.sampler.model import pose_features
 
 
 def _perturbed_flow(dim=10, cond=6, blocks=3, hidden=16):
@@ -66,7 +66,7 @@ def test_seeded_sampling_is_reproducible():
 
 def test_scene_code_reads_the_grid():
     """The flow's scene code must move with the obstacles, by a margin, not by round-off."""
-    from viik.finetune import blank_grid
+    from viik.training.finetune import blank_grid
 
     model = tiny_model().eval()
     empty = torch.from_numpy(blank_grid())[None]

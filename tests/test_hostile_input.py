@@ -18,8 +18,8 @@ from PIL import Image
 from viik_client import Client, ViikError
 
 from tests.test_service import POSE, body, call
-from viik.geometry import pose_matrix
-from viik.scenes import MAX_MESH_FACES, Scene, load_scene
+from viik.robot.geometry import pose_matrix
+from viik.scenes.scene import MAX_MESH_FACES, Scene, load_scene
 from viik.service.deps import Gate
 from viik.service.errors import ServiceError
 from viik.service.settings import Settings, SettingsError, load_settings, unknown_variables
@@ -261,7 +261,7 @@ def test_a_stalled_body_times_out_with_408(tiny_model_dir, engine):
 
 def test_checker_cache_is_bounded_by_weight(monkeypatch):
     from viik.inference import verify
-    from viik.lru import WeightedLRU
+    from viik.inference.lru import WeightedLRU
 
     monkeypatch.setattr(verify, "_cache", WeightedLRU(verify.CHECKER_CACHE_ENTRIES, 25_000))
     mesh = {"type": "mesh", "vertices": [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], "faces": [[0, 1, 2]] * 5_000}
@@ -331,7 +331,7 @@ def test_map_mode_stops_at_once_where_no_solution_is_inside_the_margin(engine, i
     """A target whose whole solution set lies within 0.4 rad of some joint limit: map mode with
     that margin draws nothing for it (the sweep's cells inside the margin are empty) instead of
     spending its rounds, and says partial."""
-    from viik.analytic_ik import feasible_q7
+    from viik.ik.analytic_ik import feasible_q7
     from viik.robot import PANDA
 
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
@@ -394,7 +394,7 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
     """Two closed-form draws can be the same configuration (a narrow band's grid point, where
     every jitter leaves the band). Drawn here as every solution twice: map mode keeps one of
     each, still finds every goal, and no two returned configurations are equal."""
-    import viik.analytic_ik as analytic_ik
+    import viik.ik.analytic_ik as analytic_ik
     from viik.collision import free_configurations
     from viik.robot import PANDA
 
@@ -488,8 +488,8 @@ def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeyp
 def _target_with_colliding_stretches(scene, checker):
     """(T, sweep solutions, valid) of the first of ``scene``'s free-configuration TCP targets
     (seed 4) whose solution set (every fifth sweep point) is 20-70 % free."""
-    from viik.analytic_ik import feasible_q7
     from viik.collision import free_configurations
+    from viik.ik.analytic_ik import feasible_q7
     from viik.robot import PANDA
 
     for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):

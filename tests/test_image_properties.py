@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from viik.rig import DEFAULT_RIG
 from viik.service.images import ImageError, decode_views
+from viik.vision.rig import DEFAULT_RIG
 
 RIG = DEFAULT_RIG
 MODES = ["1", "L", "LA", "P", "RGB", "RGBA", "CMYK", "I;16", "I", "F"]

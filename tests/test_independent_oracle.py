@@ -23,7 +23,7 @@ import torch
 import trimesh
 
 from tests.test_service import call
-from viik.robot import PANDA, URDF_PATH
+from viik.robot.description import PANDA, URDF_PATH
 
 SCENES = 4
 POSITION_TOLERANCE_M, ANGLE_TOLERANCE_RAD = 1e-3, math.radians(0.5)
@@ -167,7 +167,7 @@ MODES = {
 
 @pytest.mark.parametrize("mode", MODES)
 def test_every_returned_configuration_is_what_an_independent_oracle_says(engine, images, oracle, mode):
-    from viik.analytic_ik import analytic_ik
+    from viik.ik.analytic_ik import analytic_ik
 
     rng = np.random.default_rng(sorted(MODES).index(mode))
     margin = MODES[mode].get("joint_limit_margin", 0.0)

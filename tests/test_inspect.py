@@ -11,9 +11,9 @@ import pytest
 from PIL import Image
 
 from tests.test_service import call
-from viik.render import render_views
-from viik.rig import DEFAULT_RIG, perturb_rig
 from viik.scenes import load_scene
+from viik.vision.render import render_views
+from viik.vision.rig import DEFAULT_RIG, perturb_rig
 
 Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 

@@ -3,8 +3,8 @@
 import numpy as np
 import torch
 
-from viik.photometric import PHOTOMETRIC, Photometric, degrade, resample
-from viik.rig import look_at
+from viik.vision.photometric import PHOTOMETRIC, Photometric, degrade, resample
+from viik.vision.rig import look_at
 
 
 def test_degrade_keeps_the_picture_and_is_seeded():
@@ -32,7 +32,7 @@ def test_resampling_moves_no_ray():
 
 
 def test_colour_jitter_spans_the_stated_gains():
-    from viik.train_field import colour_jitter
+    from viik.training.train_field import colour_jitter
 
     images = torch.full((64, 2, 3, 4, 4), 100, dtype=torch.uint8)
     out = colour_jitter(images, torch.Generator().manual_seed(0))

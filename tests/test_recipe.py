@@ -47,7 +47,7 @@ def test_make_field_train_is_the_shipped_fields_recipe():
     assert _flags(data_line)["out"] == config["data"]
     assert f"--field-checkpoint {config['out']}/field-checkpoint.pt" in _dry_run("export")
     # the margin's calibration workcells stayed out of training
-    from viik.field_data import CALIBRATION_SEEDS
+    from viik.training.field_data import CALIBRATION_SEEDS
 
     assert not set(ckpt["trained_workcells"]) & set(CALIBRATION_SEEDS)
 

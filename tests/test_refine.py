@@ -4,10 +4,10 @@ import numpy as np
 import torch
 
 from tests.test_robot import reference_tcp
-from viik.analytic_ik import analytic_ik, feasible_q7, nearest_analytic_solution, sweep_cells
-from viik.refine import refine_configurations, refine_samples
+from viik.ik.analytic_ik import analytic_ik, feasible_q7, nearest_analytic_solution, sweep_cells
+from viik.ik.refine import refine_configurations, refine_samples
 from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, pose_errors, sample_configurations
-from viik.torch_kinematics import panda
+from viik.robot.torch_kinematics import panda
 
 
 def _targets(q):
@@ -139,7 +139,7 @@ def _hard_reachable_configurations(n: int, seed: int) -> np.ndarray:
 def test_every_reachable_pose_is_projected_exactly():
     """Issue 9's target: 100 % of samples within 1 mm / 0.5 deg for every reachable pose, even
     from seeds drawn uniformly (most with a q7 at which the pose is unreachable)."""
-    from viik.refine import refine_samples
+    from viik.ik.refine import refine_samples
 
     q = _hard_reachable_configurations(120, 4)
     targets = _targets(q)
@@ -153,7 +153,7 @@ def test_every_reachable_pose_is_projected_exactly():
 
 
 def test_narrow_q7_band_is_found():
-    from viik.analytic_ik import feasible_q7
+    from viik.ik.analytic_ik import feasible_q7
 
     q = _hard_reachable_configurations(200, 6)
     bands = []
@@ -192,7 +192,7 @@ def test_refine_samples_uses_analytic_then_lm():
 def test_sweep_cells_tile_every_feasible_run_in_pieces_of_at_most_the_width():
     """The compiled cell tiling against its definition, on random feasibility grids with runs of
     every length (one point, exactly a cell, a cell and one, the whole range) and on a sweep."""
-    from viik.analytic_ik import Q7_SWEEP_STEP, _cell_runs
+    from viik.ik.analytic_ik import Q7_SWEEP_STEP, _cell_runs
 
     def by_definition(valid, per_cell):
         cells = []

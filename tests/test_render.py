@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from viik.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
 from viik.scenes import load_scene
+from viik.vision.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
 
 Q = np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
 
@@ -54,8 +54,8 @@ def _blob_centre(image: np.ndarray) -> np.ndarray:
 def test_any_intrinsics_render_where_the_rig_projects():
     """Off-centre principal points, fx != fy and another size: a small red ball is drawn at the
     pixel the calibration projects it to (within a pixel; the lit side biases the centroid)."""
-    from viik.rig import CameraView, look_at
     from viik.scenes import Scene, Sphere
+    from viik.vision.rig import CameraView, look_at
 
     base = look_at("c", (1.5, 0.3, 0.8), (0.3, 0.0, 0.3), width=200, height=150, fovy_deg=55)
     for dx, dy, sx in [(23, -11, 1.1), (-15, 20, 0.9)]:
@@ -72,8 +72,8 @@ def test_any_intrinsics_render_where_the_rig_projects():
 
 
 def test_textures_change_the_pixels_not_the_geometry():
+    from viik.collision.sdf import scene_distance
     from viik.scenes import Scene
-    from viik.sdf import scene_distance
 
     plain = {"type": "box", "size": [0.4, 0.4, 0.4], "position": [0.5, 0.0, 0.2], "color": [0.8, 0.2, 0.2]}
     textured = {**plain, "texture": {"builtin": "checker", "color2": [0.1, 0.1, 0.9], "repeat": 10}}

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from viik.rig import (
+from viik.vision.rig import (
     DEFAULT_RIG,
     ENVELOPE,
     WORKSPACE_CENTRE,
@@ -131,7 +131,7 @@ def test_viik_rig_builds_a_rig_from_camera_info_and_scenes_render_uses_it(tmp_pa
     from PIL import Image
 
     from viik.cli import main
-    from viik.geometry import matrix_to_quaternion
+    from viik.robot.geometry import matrix_to_quaternion
 
     info = tmp_path / "camera_info.yaml"
     info.write_text("image_width: 320\nimage_height: 240\ncamera_name: cam\n"

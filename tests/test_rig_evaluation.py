@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from viik.rig_evaluation import CONDITIONS, colour_response, evaluate_rigs, evaluation_workcells, markdown_table
+from viik.evaluation.rig_evaluation import CONDITIONS, colour_response, evaluate_rigs, evaluation_workcells, markdown_table
 
 
 def test_colour_response_is_a_gain_and_a_gamma():

@@ -11,9 +11,9 @@ import pytest
 from PIL import Image
 
 from tests.test_service import POSE, call
-from viik.render import render_views
-from viik.rig import DEFAULT_RIG, CameraRig, look_at, sample_rig
 from viik.scenes import load_scene
+from viik.vision.render import render_views
+from viik.vision.rig import DEFAULT_RIG, CameraRig, look_at, sample_rig
 
 
 def _png(image: np.ndarray) -> str:
@@ -159,7 +159,7 @@ def test_a_server_rig_is_the_default_of_requests_without_one(engine, other_rig, 
     """`viik serve --rig FILE` (VIIK_RIG): requests without a rig get it, GET /v1/model shows it,
     and a bad file stops the server with its reason."""
     from viik.inference import Engine
-    from viik.rig import RigError
+    from viik.vision.rig import RigError
 
     path = tmp_path / "rig.json"
     path.write_text(json.dumps(other_rig.to_json()))

@@ -15,7 +15,7 @@ from viik.robot import (
     quaternion_to_matrix,
     sample_configurations,
 )
-from viik.torch_kinematics import TorchKinematics as PandaKinematics
+from viik.robot.torch_kinematics import TorchKinematics as PandaKinematics
 
 # Franka's published modified (Craig) DH parameters: a_{i-1}, d_i, alpha_{i-1}.
 DH = [(0, 0.333, 0), (0, 0, -np.pi / 2), (0, 0.316, np.pi / 2), (0.0825, 0, np.pi / 2),
@@ -113,7 +113,7 @@ def test_joint_normalisation_round_trip_and_range():
 def test_pose_matrices_of_many_poses_equal_each_pose_alone():
     """The request's targets, converted in one vectorised call, are bit for bit each pose's own
     matrix, for quaternions of every scale (normalised either way)."""
-    from viik.geometry import Orientation, Pose, pose_matrices
+    from viik.robot.geometry import Orientation, Pose, pose_matrices
 
     rng = np.random.default_rng(0)
     poses = [Pose(position=tuple(rng.uniform(-1, 1, 3)),

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from tests.conftest import tiny_field
-from viik.field_data import FIELD_BOX, FieldDataSpec, generate_field_data, load_field_data, sample_query_points
-from viik.render import DEFAULT_RIG, render_views
-from viik.scene_field import GridSpec, SceneField
+from viik.collision.sdf import scene_distance
 from viik.scenes import Scene, generate_workcell
-from viik.sdf import scene_distance
+from viik.training.field_data import FIELD_BOX, FieldDataSpec, generate_field_data, load_field_data, sample_query_points
+from viik.vision.render import DEFAULT_RIG, render_views
+from viik.vision.scene_field import GridSpec, SceneField
 
 FOLDED = np.array([0.0, -1.5, 0.0, -2.9, 0.0, 1.5, 0.8])
 
@@ -64,7 +64,7 @@ def test_the_field_ignores_view_order_and_padding():
 
 
 def test_given_calibration_has_the_asked_size():
-    from viik.train_field import given_calibration
+    from viik.training.train_field import given_calibration
 
     T = np.stack([v.extrinsics for v in DEFAULT_RIG.views])
     rng = np.random.default_rng(0)
@@ -138,7 +138,7 @@ def test_a_dataset_from_a_later_workcell_has_the_whole_datasets_shards(field_dat
 def test_a_lower_quantile_predicts_nearer_obstacles(field_data, tmp_path):
     """The pinball loss at tau = 0.2 against the median's (tau = 0.5) from the same start and
     draws predicts lower distances (the median's loss is the weighted L1: pinball's doctest)."""
-    from viik.train_field import FieldTrainConfig, load_field_checkpoint, train_field
+    from viik.training.train_field import FieldTrainConfig, load_field_checkpoint, train_field
 
     out, _ = field_data
     data = load_field_data(out)
@@ -150,7 +150,7 @@ def test_a_lower_quantile_predicts_nearer_obstacles(field_data, tmp_path):
                                model={"width": 8, "view_features": 8, "hidden": 32, "frequencies": 2})
         train_field(cfg, log=lambda *_: None)
         model, _ = load_field_checkpoint(tmp_path / f"q{tau}" / "field-checkpoint.pt")
-        from viik.train_field import true_rig
+        from viik.training.train_field import true_rig
 
         with torch.no_grad():
             means[tau] = float(np.mean([model(*true_rig(data, i), points[i:i + 1])[0].mean() for i in range(2)]))
@@ -161,7 +161,7 @@ def test_a_lower_quantile_predicts_nearer_obstacles(field_data, tmp_path):
 
 
 def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
-    from viik.train_field import FieldTrainConfig, load_field_checkpoint, train_field
+    from viik.training.train_field import FieldTrainConfig, load_field_checkpoint, train_field
 
     out, _ = field_data
     cfg = FieldTrainConfig(data=str(out), out=str(tmp_path / "run"), total_steps=60, sets=2, points=256, threads=1,
@@ -180,7 +180,7 @@ def test_field_training_lowers_the_error_and_resumes(field_data, tmp_path):
     assert train_field(cfg, log=lambda *_: None)["step"] == 70
     assert load_field_checkpoint(tmp_path / "run" / "field-checkpoint.pt")[1]["trained_workcells"] == [0, 1, 7]
     # `viik field validate` reports what train_field.validate computes on the validation workcells
-    from viik.train_field import split_image_sets, validate
+    from viik.training.train_field import split_image_sets, validate
 
     path = tmp_path / "run" / "field-checkpoint.pt"
     r = subprocess.run([sys.executable, "-m", "viik.cli", "field", "validate", "--checkpoint", str(path), "--data",
@@ -197,8 +197,8 @@ def test_validation_holds_out_the_calibration_workcells_in_a_larger_dataset():
     trains on) the calibration workcells; a dataset without them holds out its last ones."""
     from types import SimpleNamespace
 
-    from viik.field_data import CALIBRATION_SEEDS
-    from viik.train_field import split_image_sets, workcell_seeds
+    from viik.training.field_data import CALIBRATION_SEEDS
+    from viik.training.train_field import split_image_sets, workcell_seeds
 
     def dataset(seeds):
         scenes = [json.dumps({"name": f"workcell-{s}"}, separators=(",", ":")) for s in seeds]
@@ -220,8 +220,8 @@ def test_conditioning_starts_exactly_at_the_old_flow(field_data, tmp_path):
     """Warm start: the scene code is initialised to the old constant feature, so every grid
     gives the old model's likelihood before training; training then moves it."""
     from tests.conftest import tiny_model
-    from viik.finetune import FinetuneConfig, _warm_start, blank_grid, condition_on_field
-    from viik.train import load_checkpoint
+    from viik.training.finetune import FinetuneConfig, _warm_start, blank_grid, condition_on_field
+    from viik.training.train import load_checkpoint
 
     out, _ = field_data
     old = tiny_model(pathway="mbconv")

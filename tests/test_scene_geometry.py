@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from viik.chain import UrdfChain
 from viik.collision import CollisionChecker
-from viik.env_score import environment_scores, interpolate_grid
-from viik.field_data import FIELD_BOX
-from viik.robot import LINK_NAMES, PANDA, URDF_PATH, sample_configurations
-from viik.scene_field import GridSpec, grid_points
+from viik.collision.sdf import obstacle_distance, scene_distance
+from viik.robot.chain import UrdfChain
+from viik.robot.description import LINK_NAMES, PANDA, URDF_PATH, sample_configurations
+from viik.robot.spheres import fit_sphere_model, load_sphere_model
+from viik.robot.torch_kinematics import panda
 from viik.scenes import Scene, load_scene
-from viik.sdf import obstacle_distance, scene_distance
-from viik.spheres import fit_sphere_model, load_sphere_model
-from viik.torch_kinematics import panda
+from viik.training.field_data import FIELD_BOX
+from viik.vision.env_score import environment_scores, interpolate_grid
+from viik.vision.scene_field import GridSpec, grid_points
 
 ROTATED = {"w": 0.8535534, "x": 0.1464466, "y": 0.3535534, "z": 0.3535534}   # 45° about z then x
 
@@ -32,7 +32,7 @@ def test_signed_distance_matches_fcl(index):
     """Against FCL's own distance for points as tiny spheres: an independent implementation."""
     import fcl
 
-    from viik.collision import _obstacle_geometry
+    from viik.collision.checker import _obstacle_geometry
 
     obstacle = _shapes()[index]
     geom, _ = _obstacle_geometry(obstacle)
@@ -73,8 +73,8 @@ def test_spheres_cover_the_link_meshes(scoring):
     few mm on samples the fit never saw: far inside the broad phase's inflation."""
     import trimesh
 
-    from viik.collision import BROAD_PHASE_INFLATION_M, link_mesh
-    from viik.spheres import SCORING_SPHERE_MODEL_PATH
+    from viik.collision.checker import BROAD_PHASE_INFLATION_M, link_mesh
+    from viik.robot.spheres import SCORING_SPHERE_MODEL_PATH
 
     model = load_sphere_model(SCORING_SPHERE_MODEL_PATH) if scoring else load_sphere_model()
     for li, name in enumerate(LINK_NAMES):
@@ -86,7 +86,7 @@ def test_spheres_cover_the_link_meshes(scoring):
 
 
 def test_frozen_sphere_models_are_what_the_fit_gives():
-    from viik.spheres import SCORING_SPHERE_MODEL_PATH
+    from viik.robot.spheres import SCORING_SPHERE_MODEL_PATH
 
     for fitted, frozen in ((fit_sphere_model(PANDA), load_sphere_model()),
                            (fit_sphere_model(PANDA, multiplier=2, minimax=True),
@@ -100,7 +100,7 @@ def test_frozen_sphere_models_are_what_the_fit_gives():
 
 def test_broad_phase_keeps_checks_exact_with_rotated_primitives():
     """The sphere broad phase prunes FCL calls, never their verdicts: compare with all pairs."""
-    from viik.collision import ENV_LINKS, SELF_COLLISION_PAIRS
+    from viik.collision.checker import ENV_LINKS, SELF_COLLISION_PAIRS
 
     scene = Scene(obstacles=_shapes())
     checker = CollisionChecker(scene)
@@ -154,7 +154,7 @@ def test_scores_from_the_exact_grid_rank_fcl_collisions():
 def test_wrist_table_never_hides_a_collision():
     """Configurations anywhere inside clear cells: FCL finds no contact of the wrist pairs, and
     self-collision verdicts with the table equal those without it."""
-    from viik.wrist_table import WRIST_PAIRS, load_wrist_table
+    from viik.collision.wrist_table import WRIST_PAIRS, load_wrist_table
 
     table = load_wrist_table()
     assert table is not None and 0.3 < table.clear_cells.mean() < 1.0
@@ -193,8 +193,8 @@ def test_free_mask_and_witnesses_give_the_verdicts_of_all_pairs(scene_name, dist
     hulls and the narrow phase) equals FCL on every pair, in the built-in scenes and with rotated
     primitives of every kind; the witnesses decide a good share of the colliding configurations
     by themselves, and the distance bound, once built, clears most links of most configurations."""
-    import viik.collision as collision
-    from viik.collision import ENV_LINKS, SELF_COLLISION_PAIRS
+    import viik.collision.checker as collision
+    from viik.collision.checker import ENV_LINKS, SELF_COLLISION_PAIRS
 
     monkeypatch.setattr(collision, "DISTANCE_BOUND_AFTER", 0 if distance_bound else 10**9)
     scene = {"rotated": lambda: Scene(obstacles=_shapes()), "mesh": _with_mesh}.get(scene_name,

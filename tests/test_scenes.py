@@ -101,7 +101,7 @@ def test_scene_json_is_pydantics_text_and_keys_do_not_change():
     (scene_cache_key) of a scene are what they were."""
     import hashlib
 
-    from viik.scenes import SCENE_CACHE_KEY_PREFIX, scene_cache_key, scene_json
+    from viik.scenes.scene import SCENE_CACHE_KEY_PREFIX, scene_cache_key, scene_json
 
     box = trimesh.creation.box((0.1, 0.2, 0.3))
     scene = Scene(obstacles=[

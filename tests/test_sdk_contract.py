@@ -89,7 +89,7 @@ def test_sdk_is_typed_and_versioned():
 def test_pose_conveniences():
     import numpy as np
 
-    from viik.geometry import pose_matrix
+    from viik.robot.geometry import pose_matrix
 
     ros = Pose.from_xyzw((0.4, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0))      # x, y, z, w: 180 deg about x
     assert ros.orientation == (0.0, 1.0, 0.0, 0.0)

@@ -15,10 +15,10 @@ import pytest
 from PIL import Image
 
 from tests.test_robot import reference_tcp
-from viik.geometry import pose_errors
 from viik.inference.engine import Engine, pose_matrix
 from viik.inference.verify import verify_configurations
 from viik.robot import PANDA
+from viik.robot.geometry import pose_errors
 from viik.scenes import load_scene
 from viik.service import Settings, create_app
 
@@ -155,9 +155,9 @@ def test_multipart_with_image_parts_and_an_image_key_is_refused(engine, images):
 def test_fields_leave_out_what_the_request_does_not_want_and_change_no_goal(engine, images, monkeypatch):
     """``fields`` names the per-result fields returned besides the always-returned ones; in map
     mode leaving the scores out skips scoring the closed-form goals and changes none of them."""
-    from viik.env_score import FieldScorer
     from viik.inference.check_pool import CheckPool
     from viik.service.schemas import ALWAYS_RETURNED, RESULT_FIELDS
+    from viik.vision.env_score import FieldScorer
 
     request = body(images, num_solutions=40, collision_free_only=True, refine=True, verify=True, scene_id="env-1")
     scored_here = []
@@ -394,7 +394,7 @@ def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pos
     """Map mode with a need the probe alone meets (<= the policy's ``probe_size``) draws q7 directly, with no
     sweep first; every goal is exact and free; an unreachable target still ends at once as
     unreachable (the sweep behind the direct draws finds nothing), not after every round."""
-    import viik.analytic_ik as closed_form
+    import viik.ik.analytic_ik as closed_form
     PROBE_SIZE = engine.policy.probe_size
 
     scene = load_scene("env-1")
@@ -423,7 +423,7 @@ def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pos
 def test_target_score_is_the_hand_of_every_refined_solution(engine):
     """Link 7, the hand and the fingers are rigid with the TCP: for refined solutions their score is
     the target's, which the response states once."""
-    from viik.env_score import HAND_LINKS
+    from viik.vision.env_score import HAND_LINKS
 
     code = engine.encode_images(np.random.default_rng(0).integers(0, 256, (4, 3, 128, 128), dtype=np.uint8))
     T = pose_matrix([0.45, 0.1, 0.35], (0.0, 1.0, 0.0, 0.0))
@@ -626,7 +626,7 @@ def test_env_margin_needs_a_model_with_a_scene_field(tmp_path, images):
 
     from tests.conftest import tiny_model
     from viik.export import export_model, parity_check, write_model_card
-    from viik.render import DEFAULT_RIG
+    from viik.vision.render import DEFAULT_RIG
 
     model = tiny_model(pathway="mbconv")
     with warnings.catch_warnings():
@@ -761,7 +761,7 @@ def test_map_mode_does_not_idle_rounds_waiting_for_an_untried_flow(engine, image
     R = np.array([[-0.528739791676485, -0.39973266943000235, 0.7487643325428047],
                   [0.5115538693882047, -0.8540179011878483, -0.09468929804713219],
                   [0.6773085496373591, 0.33296729184871476, 0.6560380409298455]])
-    from viik.geometry import matrix_to_quaternion
+    from viik.robot.geometry import matrix_to_quaternion
 
     w, x, y, z = matrix_to_quaternion(R[None])[0].tolist()
     pose = {"position": [-0.1788026718672864, -0.20645779311129359, 0.2081001148171095],

@@ -53,8 +53,8 @@ def shipped():
 @pytest.fixture(scope="module")
 def codes(shipped):
     """Image codes of env-1, env-5 and env-1 with its obstacles removed (table only)."""
-    from viik.render import render_views, stack_views
     from viik.scenes import Scene, load_scene
+    from viik.vision.render import render_views, stack_views
 
     q_robot = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     scenes = {"env-1": load_scene("env-1"), "env-5": load_scene("env-5")}
@@ -68,8 +68,8 @@ def codes(shipped):
 def test_shipped_field_puts_obstacles_where_they_are(shipped, codes):
     """Grid nodes inside env-1's obstacles read near or inside in the field from env-1's images, and
     far from them in the field from the table-only images: a blind pathway cannot do both."""
-    from viik.scene_field import grid_points
-    from viik.sdf import scene_distance
+    from viik.collision.sdf import scene_distance
+    from viik.vision.scene_field import grid_points
 
     code, scenes = codes
     nodes = grid_points(shipped.field_spec)
@@ -119,8 +119,8 @@ def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
     table-only images' field. A constant or ignored field would tie them."""
     from dataclasses import replace
 
-    from viik.analytic_ik import cell_solutions
     from viik.collision import CollisionChecker
+    from viik.ik.analytic_ik import cell_solutions
 
     code, scenes = codes
     checker = CollisionChecker(scenes["env-1"])
@@ -173,8 +173,8 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
 def _partly_free_targets(scene, checker, candidates: int) -> list:
     """Up to six TCP targets of free configurations of ``scene`` whose solution sets (every
     seventh point of the closed form's sweep) are 10-50 % free; at least four."""
-    from viik.analytic_ik import feasible_q7
     from viik.collision import free_configurations
+    from viik.ik.analytic_ik import feasible_q7
     from viik.robot import PANDA
 
     targets = []
@@ -197,8 +197,8 @@ def test_shipped_field_skips_the_probe_only_where_the_set_is_nearly_free(shipped
     images."""
     from dataclasses import replace
 
-    from viik.analytic_ik import feasible_q7
     from viik.collision import CollisionChecker, free_configurations
+    from viik.ik.analytic_ik import feasible_q7
     from viik.inference.map_policy import MapModePolicy
 
     PROBE_SKIP_PREDICTED = MapModePolicy().probe_skip_predicted
@@ -257,9 +257,9 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
     ``env_margin`` returns goals for some of those targets, and they are exactly free (FCL):
     the field still sees the boards at the lower margin, it only demands less clearance."""
     from viik.collision import CollisionChecker, free_configurations
-    from viik.render import render_views, stack_views
     from viik.robot import PANDA
     from viik.scenes import load_scene
+    from viik.vision.render import render_views, stack_views
 
     scene = load_scene("env-2")
     code = shipped.encode_images(stack_views(render_views(scene, np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]),
@@ -314,9 +314,9 @@ def test_shipped_model_needs_the_images_own_calibration(shipped):
     workcells. With the wrong calibration the image-only goals collide at least twice as often,
     and by a margin: a field that ignored the calibration would tie them."""
     from viik.collision import free_configurations
-    from viik.render import render_views
-    from viik.rig import CameraRig, CameraView, sample_rig
     from viik.scenes import generate_workcell
+    from viik.vision.render import render_views
+    from viik.vision.rig import CameraRig, CameraView, sample_rig
 
     rng = np.random.default_rng(8)
     rates = {"own": [0, 0], "other": [0, 0]}

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from viik.collision import DISTANCE_BOUND_BOX, DISTANCE_BOUND_STEP_M, CollisionChecker
+from viik.collision.checker import DISTANCE_BOUND_BOX, DISTANCE_BOUND_STEP_M, CollisionChecker
 from viik.robot import PANDA
+from viik.robot.sphere_kernels import bound_clear, max_penetrations, pairs_near, place_spheres, trilinear
 from viik.scenes import load_scene
-from viik.sphere_kernels import bound_clear, max_penetrations, pairs_near, place_spheres, trilinear
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +101,8 @@ def test_bound_clear_equals_the_grid_lookup(frames):
 
 
 def test_primitive_table_distances_equal_obstacle_distance():
+    from viik.collision.sdf import PrimitiveTable, obstacle_distance
     from viik.scenes import Scene, generate_workcell
-    from viik.sdf import PrimitiveTable, obstacle_distance
 
     rotated = {"orientation": {"w": 0.8, "x": 0.2, "y": -0.4, "z": 0.4}}
     scene = Scene(obstacles=[{"type": "box", "size": [0.3, 0.1, 0.2], "position": [0.4, 0.1, 0.3], **rotated},
@@ -129,9 +129,9 @@ def test_box_face_axes_never_separate_a_hull_that_fcl_finds_touching_the_box():
     the pairs that are apart."""
     import fcl
 
-    from viik.collision import _link_hull_vertices, _link_hulls
+    from viik.collision.checker import _link_hull_vertices, _link_hulls
+    from viik.collision.sdf import PrimitiveTable
     from viik.scenes import Scene
-    from viik.sdf import PrimitiveTable
 
     rotated = {"orientation": {"w": 0.9, "x": 0.1, "y": 0.3, "z": -0.3}}
     scene = Scene(obstacles=[{"type": "box", "size": [0.4, 0.2, 0.3], "position": [0.4, 0.0, 0.4], **rotated},
@@ -160,7 +160,7 @@ def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
     touch, the centroid-axis test must not call them apart; it clears most that are apart."""
     import fcl
 
-    from viik.collision import _hulls_apart, _link_hulls
+    from viik.collision.checker import _hulls_apart, _link_hulls
 
     checker = CollisionChecker(None)
     frames = PANDA.frames(PANDA.sample_configurations(300, 21))[:, :len(PANDA.link_names)]
@@ -182,9 +182,9 @@ def test_box_face_axes_verdicts_equal_the_full_projection_of_every_vertex():
     """The compiled test (bounding sphere first, the vertex loop stopped once no axis can
     separate) against the plain expression: every vertex of the hull projected onto the
     box's three face axes, separated where one axis's interval lies beyond the box's."""
-    from viik.collision import _link_hull_vertices
+    from viik.collision.checker import _link_hull_vertices
+    from viik.collision.sdf import PrimitiveTable
     from viik.scenes import Scene
-    from viik.sdf import PrimitiveTable
 
     rotated = {"orientation": {"w": 0.9, "x": 0.1, "y": 0.3, "z": -0.3}}
     scene = Scene(obstacles=[{"type": "box", "size": [0.4, 0.2, 0.3], "position": [0.4, 0.0, 0.4], **rotated},
@@ -212,7 +212,7 @@ def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
     """The compiled test (the smaller hull projected whole, the other until the intervals
     overlap) against the plain expression: both hulls' vertices projected onto the axis through
     their centroids, apart where the two intervals are disjoint."""
-    from viik.collision import _hulls_apart
+    from viik.collision.checker import _hulls_apart
 
     checker = CollisionChecker(None)
     frames = PANDA.frames(PANDA.sample_configurations(200, 5))[:, :len(PANDA.link_names)]
@@ -236,11 +236,11 @@ def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
 
 def test_distance_bound_grid_is_the_clipped_exact_distance_at_every_node():
     """Every node of the distance bound, against a brute force over every node and obstacle with
-    viik.sdf.obstacle_distance (the bound is built from the compiled distances, one block per
+    viik.collision.sdf.obstacle_distance (the bound is built from the compiled distances, one block per
     obstacle's clipped box): rotated primitives of every kind, and env-5's 37 obstacles."""
-    from viik.collision import DISTANCE_BOUND_CLIP_M
+    from viik.collision.checker import DISTANCE_BOUND_CLIP_M
+    from viik.collision.sdf import obstacle_distance
     from viik.scenes import Scene
-    from viik.sdf import obstacle_distance
 
     rotated = {"orientation": {"w": 0.8, "x": 0.2, "y": -0.4, "z": 0.4}}
     mixed = Scene(obstacles=[{"type": "box", "size": [0.3, 0.1, 0.2], "position": [0.4, 0.1, 0.3], **rotated},

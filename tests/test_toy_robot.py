@@ -8,9 +8,9 @@ import torch
 
 from tests.conftest import REPO
 from viik.collision import CollisionChecker
-from viik.geometry import pose_errors
-from viik.refine import refine_samples
+from viik.ik.refine import refine_samples
 from viik.robot import Robot
+from viik.robot.geometry import pose_errors
 from viik.scenes import Scene
 
 URDF = REPO / "tests" / "assets" / "toy_arm.urdf"
@@ -100,8 +100,8 @@ def test_refinement_is_lm_alone_and_reaches_reachable_targets(toy):
 
 
 def test_flow_dimensions_follow_the_robot(toy):
-    from viik.dequantize import build_targets, flow_dim, split_samples
-    from viik.model import ModelConfig, VisionFlow
+    from viik.sampler.dequantize import build_targets, flow_dim, split_samples
+    from viik.sampler.model import ModelConfig, VisionFlow
 
     model = VisionFlow(ModelConfig(blocks=2, hidden=16, latent_blocks=1, latent_hidden=16, latent_dim=4,
                                    feature_dim=8, robot=toy.name, dof=toy.dof))
@@ -117,7 +117,7 @@ def test_flow_dimensions_follow_the_robot(toy):
 
 
 def test_rendering_draws_the_toy_robot(toy):
-    from viik.render import SceneRenderer
+    from viik.vision.render import SceneRenderer
 
     table = Scene.model_validate({"name": "table", "obstacles": [
         {"type": "box", "position": [0.0, 0.0, -0.02], "size": [1.6, 1.6, 0.04]}]})

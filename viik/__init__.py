@@ -1,11 +1,10 @@
 """viik: vision inverse kinematics for the Franka Panda (the ViIK method).
 
-One import root. The core (numpy, no web framework): robot (the Robot description),
-chain (URDF FK and Jacobians), geometry, collision (FCL), spheres, sdf, scenes, rig, grid,
-env_score, analytic_ik, refine. The runtime: viik.inference (model card, engine, verify).
-The web layer: viik.service (the repository's service/ folder). Training and export:
-render (MuJoCo), dataset, field_data, scene_field, train_field, encoder, flow, dequantize,
-model, train, finetune, torch_kinematics, viik.export (export/). viik.cli imports them all.
+One import root, one package per layer (README, "Layout"): viik.robot, viik.collision,
+viik.ik and viik.scenes (numpy and FCL), viik.vision (the rig, the scene field and what it
+scores), viik.inference (the runtime: no torch, no MuJoCo), viik.sampler, viik.training and
+viik.evaluation (torch), and the web layer viik.service (the repository's service/ folder)
+with viik.export (export/). viik.cli imports them all.
 """
 
 import os

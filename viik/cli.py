@@ -73,7 +73,7 @@ def _parse_config(text: str | None, scene=None) -> np.ndarray:
     from viik.robot import JOINT_LOWER, JOINT_UPPER
 
     if text is None:
-        from viik.free_state import free_configuration
+        from viik.collision.free_state import free_configuration
         from viik.robot import PANDA
 
         q = free_configuration(scene)
@@ -107,7 +107,7 @@ def _scene_arg(name: str):
 
 def _rig_arg(path: str | None):
     """The rig of ``--rig FILE``, or the default rig."""
-    from viik.rig import DEFAULT_RIG, CameraRig
+    from viik.vision.rig import DEFAULT_RIG, CameraRig
 
     return DEFAULT_RIG if path is None else CameraRig.from_json(_rig_file(path))
 
@@ -116,8 +116,8 @@ def cmd_rig(args) -> int:
     """Add (or replace) one camera in a rig file from a ROS camera_info YAML and the camera's pose."""
     import yaml
 
-    from viik.geometry import pose_matrix
-    from viik.rig import CameraRig, RigError, rig_from_camera_info
+    from viik.robot.geometry import pose_matrix
+    from viik.vision.rig import CameraRig, RigError, rig_from_camera_info
 
     out = Path(args.out)
     try:
@@ -140,7 +140,7 @@ def cmd_rig(args) -> int:
 def cmd_scenes_show(args) -> int:
     from PIL import Image
 
-    from viik.render import contact_sheet, render_views
+    from viik.vision.render import contact_sheet, render_views
 
     scene = _scene_arg(args.scene)
     rig = _rig_arg(args.rig)
@@ -158,7 +158,7 @@ def cmd_scenes_show(args) -> int:
 def cmd_scenes_render(args) -> int:
     from PIL import Image
 
-    from viik.render import render_views
+    from viik.vision.render import render_views
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -178,7 +178,7 @@ def cmd_scenes_render(args) -> int:
 
 
 def cmd_data_generate(args) -> int:
-    from viik.dataset import DatasetSpec, generate_dataset
+    from viik.training.dataset import DatasetSpec, generate_dataset
 
     if args.scenes == "default":
         from viik.scenes import default_training_scenes
@@ -193,8 +193,8 @@ def cmd_data_generate(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from viik.dataset import DatasetError
-    from viik.train import CheckpointError, TrainConfig, train
+    from viik.training.dataset import DatasetError
+    from viik.training.train import CheckpointError, TrainConfig, train
 
     model = json.loads(args.model) if args.model else {}
     cfg = TrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
@@ -208,7 +208,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_field_data(args) -> int:
-    from viik.field_data import FieldDataSpec, generate_field_data
+    from viik.training.field_data import FieldDataSpec, generate_field_data
 
     spec = FieldDataSpec(scenes=args.scenes, builtin_image_sets=args.builtin_image_sets, image_sets=args.image_sets,
                          points=args.points, n_labels=args.labels, seed=args.seed, processes=args.processes,
@@ -222,7 +222,7 @@ def cmd_field_data(args) -> int:
 
 
 def cmd_field_train(args) -> int:
-    from viik.train_field import FieldTrainConfig, train_field
+    from viik.training.train_field import FieldTrainConfig, train_field
 
     cfg = FieldTrainConfig(data=args.data, out=args.out, minutes=args.minutes, total_steps=args.total_steps,
                            sets=args.sets, points=args.points, lr=args.lr, seed=args.seed, threads=args.threads,
@@ -243,8 +243,8 @@ def cmd_field_train(args) -> int:
 def cmd_field_validate(args) -> int:
     import torch
 
-    from viik.field_data import load_field_data
-    from viik.train_field import load_field_checkpoint, split_image_sets, validate
+    from viik.training.field_data import load_field_data
+    from viik.training.train_field import load_field_checkpoint, split_image_sets, validate
 
     torch.set_num_threads(args.threads)
     try:
@@ -261,8 +261,8 @@ def cmd_field_validate(args) -> int:
 
 
 def cmd_field_condition(args) -> int:
-    from viik.finetune import FinetuneConfig, condition_on_field
-    from viik.train import CheckpointError
+    from viik.training.finetune import FinetuneConfig, condition_on_field
+    from viik.training.train import CheckpointError
 
     cfg = FinetuneConfig(flow_checkpoint=args.flow_checkpoint, field_checkpoint=args.field_checkpoint, data=args.data,
                          out=args.out, minutes=args.minutes, total_steps=args.total_steps, batch=args.batch, lr=args.lr,
@@ -276,7 +276,7 @@ def cmd_field_condition(args) -> int:
 
 def cmd_export(args) -> int:
     from viik.export.cli import export_checkpoint
-    from viik.train import CheckpointError
+    from viik.training.train import CheckpointError
 
     try:
         card = export_checkpoint(Path(args.checkpoint), Path(args.out), args.model_id, args.evaluation,
@@ -289,7 +289,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_evaluate_rigs(args) -> int:
-    from viik.rig_evaluation import evaluate_rigs, markdown_table
+    from viik.evaluation.rig_evaluation import evaluate_rigs, markdown_table
 
     result = evaluate_rigs(Path(args.model), Path(args.out), args.scenes, args.targets, args.samples, args.seed,
                            threads=args.threads, margin=args.env_margin_m)
@@ -298,7 +298,7 @@ def cmd_evaluate_rigs(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from viik.evaluate import EvaluationError, evaluate_model
+    from viik.evaluation.evaluate import EvaluationError, evaluate_model
 
     try:
         evaluate_model(Path(args.model), Path(args.out), poses=args.poses, samples=args.samples, seed=args.seed,
@@ -310,7 +310,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from viik.evaluate import EvaluationError, calibrate_margin
+    from viik.evaluation.evaluate import EvaluationError, calibrate_margin
     from viik.inference.model_card import ModelCardError
 
     try:
@@ -353,12 +353,12 @@ def cmd_inspect(args) -> int:
     """Draw what the model sees in a folder of views (in-process: the model, no server)."""
     from PIL import Image
 
-    from viik.geometry import pose_matrix
     from viik.inference import Engine
     from viik.inference.images import ImageError, decode_views
     from viik.inference.inspect import inspect_images
-    from viik.rig import RigError
+    from viik.robot.geometry import pose_matrix
     from viik.shipped_models import DEFAULT_MODEL_DIR
+    from viik.vision.rig import RigError
 
     folder = Path(args.images)
     files = _read_views(folder)
@@ -401,7 +401,7 @@ def _position_wxyz(values, xyzw: bool) -> tuple[tuple, tuple]:
 
 def _rig_file(path: str) -> dict:
     """A rig file's JSON, checked here so that a bad file fails before any request."""
-    from viik.rig import CameraRig, RigError
+    from viik.vision.rig import CameraRig, RigError
 
     try:
         data = json.loads(Path(path).read_text())
@@ -782,7 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("evaluate-rigs", help="image-only goals under random rigs, calibration error, colour response "
-                                             "and mesh obstacles, judged with FCL (viik.rig_evaluation)")
+                                             "and mesh obstacles, judged with FCL (viik.evaluation.rig_evaluation)")
     p.add_argument("--model", required=True, help="model directory (model.json + ONNX)")
     p.add_argument("--out", required=True, help="directory for rigs.json and rigs.md")
     p.add_argument("--scenes", type=int, default=12, help="held-out workcells per condition")

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.free_state import free_configuration, is_free
+from viik.collision.free_state import free_configuration, is_free
 from viik.robot import PANDA
 from viik.scenes import BUILTIN_SCENES, Scene, load_scene
 
@@ -42,8 +42,8 @@ CANDIDATE_TARGETS = [(x, y, z, 0.0, 1.0, 0.0, 0.0) for z in (0.35, 0.45, 0.25, 0
 
 def free_goal_count(scene: Scene, target: list[float]) -> int:
     """Free configurations among the closed form's dense q7 sweep of ``target`` (0: unreachable or blocked)."""
-    from viik.analytic_ik import feasible_q7
-    from viik.geometry import Pose
+    from viik.ik.analytic_ik import feasible_q7
+    from viik.robot.geometry import Pose
 
     T = Pose(position=list(target[:3]), orientation=dict(zip("wxyz", target[3:]))).matrix()
     _, solutions, valid = feasible_q7(T)
@@ -172,7 +172,7 @@ def write_path_picture(scene: Scene, path: np.ndarray, out: Path, frames: int = 
     """The front (top row) and left (bottom row) views at ``frames`` waypoints, start to goal."""
     from PIL import Image
 
-    from viik.render import DEFAULT_RIG, SceneRenderer
+    from viik.vision.render import DEFAULT_RIG, SceneRenderer
 
     rig = DEFAULT_RIG.subset(["front", "left"]).resampled(size, size)
     renderer = SceneRenderer(scene, rig)

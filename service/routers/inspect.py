@@ -11,8 +11,8 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from viik.geometry import pose_matrices
 from viik.inference.inspect import inspect_images
+from viik.robot.geometry import pose_matrices
 from viik.scenes import load_scene
 from viik.service.deps import decode_request_images, get_engine, get_settings, read_body, request_rig
 from viik.service.errors import ServiceError, validation_detail

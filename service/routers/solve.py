@@ -14,7 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
 from viik.inference.engine import PROPOSALS
-from viik.scenes import SCENE_CACHE_KEY_PREFIX
+from viik.scenes.scene import SCENE_CACHE_KEY_PREFIX
 from viik.service.deps import SolveInput, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse
 

@@ -1,9 +1,9 @@
 <?xml version="1.0"?>
 <!--
   Franka Emika Panda arm + hand, kinematics only (collision meshes are attached in
-  viik/collision.py). Joint origins, axes and limits are the manufacturer's published
+  viik/collision/checker.py). Joint origins, axes and limits are the manufacturer's published
   kinematic parameters (the same numbers as the franka_description package). The fingers
-  are fixed joints at the opening named in viik/robot.py (FINGER_OPENING_M = 0.04 per finger,
+  are fixed joints at the opening named in viik/robot/description.py (FINGER_OPENING_M = 0.04 per finger,
   i.e. a fully open 80 mm gripper); panda_hand_tcp is the TCP 103.4 mm along the hand's z.
 -->
 <robot name="panda">

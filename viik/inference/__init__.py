@@ -1,6 +1,6 @@
 """The runtime: a model card, the engine, refinement and verification.
 
-Shared by the web service (:mod:`viik.service`), evaluation (:mod:`viik.evaluate`), the
+Shared by the web service (:mod:`viik.service`), evaluation (:mod:`viik.evaluation.evaluate`), the
 benchmarks and the planner example; it imports neither the web layer nor torch, MuJoCo or
 the training code.
 
@@ -10,6 +10,7 @@ Example:
     True
 """
 
+from viik.ik.refine import RefineResult, refine_samples
 from viik.inference.engine import (
     SOLUTION_ANGULAR_TOLERANCE_RAD,
     SOLUTION_POSITION_TOLERANCE_M,
@@ -20,7 +21,6 @@ from viik.inference.engine import (
 )
 from viik.inference.model_card import MODEL_CARD, ModelCard, ModelCardError, load_model_card, write_model_card
 from viik.inference.verify import Verification, checker_for, checker_lock, verify_configurations
-from viik.refine import RefineResult, refine_samples
 
 __all__ = [
     "Engine",

@@ -18,7 +18,7 @@ Three kinds of task: labels (self- and environment-collision flags, :meth:`Check
 a free mask (:meth:`CheckPool.submit_free`, :meth:`CollisionChecker.free`'s short cuts), and
 map mode's no-learning pool (:meth:`CheckPool.submit_uniform`): closed-form solutions at
 uniform q7 drawn, checked and, the free ones, scored by the image field
-(:class:`viik.env_score.FieldScorer`) and FK-checked for their pose error, all in the
+(:class:`viik.vision.env_score.FieldScorer`) and FK-checked for their pose error, all in the
 worker, so that only what is kept comes back and the serving process is free meanwhile.
 
 Example:
@@ -41,11 +41,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from viik.collision import CollisionChecker
-from viik.env_score import FieldScorer
-from viik.geometry import pose_errors
-from viik.lru import WeightedLRU
+from viik.inference.lru import WeightedLRU
 from viik.robot import PANDA, Robot, robot_by_name
+from viik.robot.geometry import pose_errors
 from viik.scenes import Scene, scene_cache_key, scene_json
+from viik.vision.env_score import FieldScorer
 
 __all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "uniform_batches", "shared_pool",
            "MIN_POOL_BATCH", "MIN_POOL_UNIFORM"]
@@ -108,17 +108,20 @@ def warm_up_scene() -> Scene:
 
 
 def warm_paths() -> None:
-    """Load every compiled kernel (:func:`viik.sphere_kernels.warm_up`) and run every stage of
+    """Load every compiled kernel (:func:`viik.robot.sphere_kernels.warm_up`, the distance loops'
+    :func:`viik.collision.sdf.warm_up`) and run every stage of
     the exact checks once, in this process: the free mask and the labels of random
     configurations (some in contact with each obstacle kind, some with the robot itself) in
     :func:`warm_up_scene`, with and without the scene, and a batch of map mode's cell draws.
     Each process pays its first call of a code path (numba loading a kernel from its cache,
     FCL's first narrow phase of a shape pair): measured, the first map-mode request on a new
     target took up to 2-3x its later ones; after this a server's first requests do not."""
-    from viik import convex_separation, sphere_kernels
-    from viik.analytic_ik import nearest_analytic_solution, sweep_cells
+    from viik.collision import convex_separation, sdf
+    from viik.ik.analytic_ik import nearest_analytic_solution, sweep_cells
+    from viik.robot import sphere_kernels
 
     sphere_kernels.warm_up()
+    sdf.warm_up()
     convex_separation.warm_up()
     checker = CollisionChecker(warm_up_scene())
     q = PANDA.sample_configurations(256, 0)
@@ -320,11 +323,11 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
                   deadline: float | None = None) -> UniformBatch:
     """m exact solutions of T drawn uniformly over its solution set (the robot's
     ``uniform_solutions``, else uniform seeds projected by its closed form) or, with
-    ``cells`` (first, last, branch, weight; :func:`viik.analytic_ik.sweep_cells`), from those
+    ``cells`` (first, last, branch, weight; :func:`viik.ik.analytic_ik.sweep_cells`), from those
     cells by weight; those inside the joint-limit ``margin`` checked by
     :meth:`CollisionChecker.free`, and the free ones FK-checked and scored: one task of map
     mode's closed-form pool. Drawn from cells, the batch also counts per cell the draws
-    checked and found free (what :class:`viik.cell_posterior.CellPosterior` learns from).
+    checked and found free (what :class:`viik.inference.cell_posterior.CellPosterior` learns from).
 
     ``want``: the draws and checks stop once that many are free (a caller asks for up to m
     and pays only for the draws and checks it needs, with no second round trip where the free
@@ -420,7 +423,7 @@ class _Draws:
         # k more candidates (fewer outside the margin), drawn only when a stage checks them.
         cell = None
         if self.cells is not None:
-            from viik.analytic_ik import cell_solutions
+            from viik.ik.analytic_ik import cell_solutions
 
             q, cell = cell_solutions(self.T, k, self.rng, *self.cells, return_cells=True)
         elif self.sampler is not None:

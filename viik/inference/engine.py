@@ -12,7 +12,7 @@ hash of the image bytes. Per target pose the engine then
 2. refines on request (closed-form projection, LM fallback),
 3. computes every returned configuration's link frames once (numpy FK) and from them
    - ``env_score``: the predicted environment score of *that* configuration (the refined
-     one when refined), from the distance grid and the link spheres (:mod:`viik.env_score`),
+     one when refined), from the distance grid and the link spheres (:mod:`viik.vision.env_score`),
    - ``self_collision``: exact FCL self-collision, in every mode (it needs no map),
 4. with a scene and ``verify``: FK pose errors and exact FCL environment collisions.
 
@@ -39,20 +39,20 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from viik.analytic_ik import Q7_SWEEP_STEP, feasible_q7, reflect_into, sweep_cells
-from viik.cell_posterior import CellPosterior
-from viik.env_score import FieldScorer, environment_scores
-from viik.geometry import pose7, pose_errors, pose_matrix
-from viik.grid import MIN_VIEWS_OBSERVED
+from viik.ik.analytic_ik import Q7_SWEEP_STEP, feasible_q7, reflect_into, sweep_cells
+from viik.ik.refine import refine_samples
+from viik.inference.cell_posterior import CellPosterior
 from viik.inference.check_pool import PreparedScene, SceneCache, UniformBatch, shared_pool
+from viik.inference.lru import WeightedLRU
 from viik.inference.map_policy import MapModePolicy
 from viik.inference.model_card import load_model_card
-from viik.lru import WeightedLRU
-from viik.photometric import resample
-from viik.refine import refine_samples
-from viik.rig import CameraRig, RigError
+from viik.robot.geometry import pose7, pose_errors, pose_matrix
+from viik.robot.spheres import SphereModel
 from viik.scenes import Scene
-from viik.spheres import SphereModel
+from viik.vision.env_score import FieldScorer, environment_scores
+from viik.vision.grid import MIN_VIEWS_OBSERVED
+from viik.vision.photometric import resample
+from viik.vision.rig import CameraRig, RigError
 
 __all__ = ["Engine", "PoseSolution", "FeatureCache", "ImageCode", "SOLUTION_POSITION_TOLERANCE_M",
            "SOLUTION_ANGULAR_TOLERANCE_RAD", "pose_matrix"]
@@ -70,13 +70,13 @@ def _nbytes(value) -> int:
 
 
 class FeatureCache(WeightedLRU):
-    """Image codes by key (:class:`viik.lru.WeightedLRU`), bounded both by entries (``size``)
+    """Image codes by key (:class:`viik.inference.lru.WeightedLRU`), bounded both by entries (``size``)
     and by the bytes of the arrays they hold (``max_bytes``).
 
     Example:
         >>> cache = FeatureCache(size=8, max_bytes=1000)
         >>> for k in "abc":
-        ...     cache.put(k, np.zeros(100, np.float32))        # 400 bytes each
+        ...     _ = cache.put(k, np.zeros(100, np.float32))    # 400 bytes each
         >>> len(cache), cache.get("a") is None, cache.nbytes
         (2, True, 800)
     """
@@ -200,7 +200,7 @@ class Engine:
     @property
     def has_sweep(self) -> bool:
         """Whether the robot's closed form is the Panda's, with its q7 sweep and cells."""
-        return self.robot.closed_form_sampler == "viik.analytic_ik:uniform_solutions"
+        return self.robot.closed_form_sampler == "viik.ik.analytic_ik:uniform_solutions"
 
     @property
     def has_scene_field(self) -> bool:
@@ -230,7 +230,7 @@ class Engine:
         uint8 array or a list of (3, H_v, W_v) — -> :class:`ImageCode` (no cache).
 
         Each view is resampled to the field's working resolution with its intrinsics scaled to
-        match (:meth:`viik.rig.CameraView.resampled`), so the rig's views may differ in size."""
+        match (:meth:`viik.vision.rig.CameraView.resampled`), so the rig's views may differ in size."""
         rig = self.rig if rig is None else rig
         if not self._takes_calibration:   # a model of one fixed rig: its images as they are
             outputs = self._encoder.run(None, {"images": np.stack(list(images))[None]})
@@ -270,8 +270,8 @@ class Engine:
         return int(self.rig_envelope["views"][1]) if self.rig_envelope else len(self.rig.views)
 
     def accept_rig(self, data: dict) -> CameraRig:
-        """A request's rig, checked (:meth:`viik.rig.CameraRig.from_json`); raises
-        :class:`viik.rig.RigError`. A model trained on one rig only takes that rig."""
+        """A request's rig, checked (:meth:`viik.vision.rig.CameraRig.from_json`); raises
+        :class:`viik.vision.rig.RigError`. A model trained on one rig only takes that rig."""
         rig = CameraRig.from_json(data, self.max_views)
         if self.rig_envelope is None and rig != self.rig:
             raise RigError("rig", f"model {self.model_id} was trained on one rig only and takes no other; leave rig "
@@ -460,7 +460,7 @@ class Engine:
     def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, margin: float = 0.0,
                       field_free: np.ndarray | None = None, started_screen=None) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
-        (:func:`viik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
+        (:func:`viik.ik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
 
             w = width x (sigmoid(-arm_score / T_g) + f_g) x (1 if self-free else s_g)
@@ -472,7 +472,7 @@ class Engine:
         keep every cell drawable, so a wrong prediction costs checks, never solutions; and
         where the guided pool proves less than half as often free as the probe's uniform
         draws, map mode goes back to uniform ones (with the cells re-weighted by the checks,
-        :mod:`viik.cell_posterior`, a misleading prior is mostly corrected before that). (A
+        :mod:`viik.inference.cell_posterior`, a misleading prior is mostly corrected before that). (A
         defensive mixture, 10 % of the draws uniform, was measured and not kept: 15-62 %
         slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's
         closed-form sweep or an unreachable target. The policy's ``guide_field`` and
@@ -580,7 +580,7 @@ class Engine:
             return checker.self_free_proven(q)
 
     def _uniform_cells(self, T: np.ndarray, margin: float = 0.0) -> tuple | None:
-        """The sweep's cells weighted by width: :func:`viik.analytic_ik.cell_solutions` then draws
+        """The sweep's cells weighted by width: :func:`viik.ik.analytic_ik.cell_solutions` then draws
         uniformly over the feasible (q7, branch) set (inside the joint-limit ``margin``); None
         without the Panda's sweep, or where no sweep point is feasible."""
         if not self.has_sweep:
@@ -849,7 +849,7 @@ class Engine:
         guided: dict[int, tuple | None] = {}
         plain: dict[int, tuple | None] = {}
         # Per target: what the exact checks showed of each cell, re-weighting the closed-form
-        # pool's next draws (viik.cell_posterior).
+        # pool's next draws (viik.inference.cell_posterior).
         posterior: dict[int, CellPosterior] = {}
         predicted: dict[int, np.ndarray | None] = {}     # per target, the field's per-cell free chance
 
@@ -1270,7 +1270,7 @@ def _guide_weight(width: np.ndarray, field_free: np.ndarray | None, self_free: n
 
 def _cell_centres(T: np.ndarray, cells: tuple) -> np.ndarray:
     """(C, dof): each cell's centre configuration, the sweep point midway along it (cells of
-    :func:`viik.analytic_ik.sweep_cells`: first, last, branch, ...), from the target's cached sweep."""
+    :func:`viik.ik.analytic_ik.sweep_cells`: first, last, branch, ...), from the target's cached sweep."""
     first, last, branch = cells[:3]
     _, solutions, _ = feasible_q7(T)
     return solutions[(first + last) // 2, branch]

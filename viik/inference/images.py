@@ -17,7 +17,7 @@ import io
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from viik.rig import CameraRig
+from viik.vision.rig import CameraRig
 
 __all__ = ["ImageError", "decode_base64_views", "decode_views", "cache_key", "rig_digest"]
 

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from viik.grid import grid_points
-from viik.photometric import resample
-from viik.rig import CameraRig, CameraView
+from viik.vision.grid import grid_points
+from viik.vision.photometric import resample
+from viik.vision.rig import CameraRig, CameraView
 
 __all__ = ["Inspection", "inspect_images", "colour_by_depth", "DISPLAY_WIDTH"]
 
@@ -263,7 +263,7 @@ def _maps(engine, code, scene) -> tuple[np.ndarray, dict]:
 
 def _exact_occupancy(scene, nodes: np.ndarray) -> np.ndarray:
     """(N,) bool: inside some obstacle of ``scene`` (primitives in one compiled loop, meshes exactly)."""
-    from viik.sdf import PrimitiveTable, obstacle_distance
+    from viik.collision.sdf import PrimitiveTable, obstacle_distance
 
     table = PrimitiveTable.from_scene(scene)
     inside = np.zeros(len(nodes), bool)

@@ -99,7 +99,7 @@ class MapModePolicy:
     #: A guided pool whose checked candidates are less than this share as often free as the
     #: probe's uniform ones misleads: back to uniform draws.
     guide_mislead_ratio: float = 0.5
-    #: Re-weight the closed-form cells by what the exact checks found (:mod:`viik.cell_posterior`;
+    #: Re-weight the closed-form cells by what the exact checks found (:mod:`viik.inference.cell_posterior`;
     #: ``bench.adaptive_cells`` measures it off).
     adaptive_cells: bool = True
     #: A round ends when the pool in use is less than this share as often free (per cost) as

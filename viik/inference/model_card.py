@@ -22,10 +22,10 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from viik.files import atomic_write_text, sha256_file
-from viik.grid import GridSpec
-from viik.pose_normalisation import POSITION_CENTRE_M, POSITION_SCALE_M
-from viik.rig import DEFAULT_RIG, CameraRig
+from viik.inference.pose_normalisation import POSITION_CENTRE_M, POSITION_SCALE_M
 from viik.robot import PANDA, Robot, robot_by_name
+from viik.vision.grid import GridSpec
+from viik.vision.rig import DEFAULT_RIG, CameraRig
 
 __all__ = ["MODEL_CARD", "ModelCard", "ModelCardError", "load_model_card", "write_model_card", "sha256_file"]
 
@@ -83,7 +83,7 @@ class SceneFieldCard(_Open):
     score: ScoreCard = ScoreCard()
     spheres: dict[str, Any] | None = None
     architecture: dict[str, Any] = {}
-    #: the rigs the field was trained for (:meth:`viik.rig.RigEnvelope.to_json`)
+    #: the rigs the field was trained for (:meth:`viik.vision.rig.RigEnvelope.to_json`)
     rig_envelope: dict[str, Any] | None = None
 
 

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from viik.collision import CollisionChecker
-from viik.geometry import pose_errors
-from viik.lru import WeightedLRU
+from viik.inference.lru import WeightedLRU
 from viik.robot import PANDA, Robot
+from viik.robot.geometry import pose_errors
 from viik.scenes import Mesh, Scene, scene_cache_key
 
 __all__ = ["Verification", "verify_configurations", "checker_for", "checker_lock", "scene_weight"]

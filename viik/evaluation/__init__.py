@@ -1,0 +1,1 @@
+"""Evaluation against exact checks: the paper-style protocol, the rig protocol, metrics."""

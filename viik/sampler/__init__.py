@@ -1,0 +1,1 @@
+"""The learned sampler: the conditional normalising flow, its encoders and its targets."""

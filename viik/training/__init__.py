@@ -1,0 +1,1 @@
+"""Data generation and training: datasets, the one training loop and its three users."""
