@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
-    from viik.collision import CollisionChecker, LabelPool, sdf
+    from viik.collision import CollisionChecker, sdf
+    from viik.inference.check_pool import CheckPool
     from viik.robot import sphere_kernels
     from viik.robot.description import sample_configurations
     from viik.scenes import Box, Scene, load_scene
@@ -84,11 +85,14 @@ def main(argv: list[str] | None = None) -> int:
         rows[label] = {"targets": len(targets), "solutions_per_target": 1000,
                        "free_mask_ms_per_1000": 1000 * float(np.median(times))}
     q_big = sample_configurations(args.label_n, 2)
-    with LabelPool(load_scene(args.scene), processes=2) as pool:
-        pool.label(q_big[:4000])  # start-up outside the timing
+    pool, scene = CheckPool(processes=2), load_scene(args.scene)
+    try:
+        pool.check(q_big[:4000], scene, env=True)  # start-up outside the timing
         t0 = time.perf_counter()
-        pool.label(q_big)
+        pool.check(q_big, scene, env=True)
         t_label = time.perf_counter() - t0
+    finally:
+        pool.close()
     rows["labelling"] = {"configurations": args.label_n, "processes": 2, "scene": args.scene,
                          "seconds": t_label, "labels_per_second": args.label_n / t_label}
     print(f"{'scene':14} {'obst':>4} {'FK ms':>7} {'self ms':>8} {'env ms':>8} {'self+env ms':>12} {'free ms':>8}"

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from viik.collision import SELF_COLLISION_PAIRS, CollisionChecker, compute_allowed_collisions, label_configurations
+from viik.collision import SELF_COLLISION_PAIRS, CollisionChecker, compute_allowed_collisions
 from viik.robot import PANDA
 from viik.scenes import Box, Scene, Sphere
 
@@ -72,9 +72,15 @@ def test_parallel_labels_equal_serial_labels():
     q = sample_configurations(600, rng)
     scene = Scene(obstacles=[Box(size=(0.4, 0.4, 0.4), position=(0.5, 0.0, 0.3))])
     serial = CollisionChecker(scene).check(q)
-    parallel = label_configurations(q, scene, processes=2)
-    assert (serial.self_collision == parallel.self_collision).all()
-    assert (serial.env_collision == parallel.env_collision).all()
+    from viik.inference.check_pool import CheckPool
+
+    pool = CheckPool(processes=2)
+    try:
+        self_flags, env_flags = pool.check(q, scene, env=True)
+    finally:
+        pool.close()
+    assert (serial.self_collision == self_flags).all()
+    assert (serial.env_collision == env_flags).all()
     assert 0 < serial.env_collision.mean() < 1
 
 

@@ -38,8 +38,6 @@ bolted to the table) are excluded from environment checks.
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,8 +57,6 @@ __all__ = [
     "SELF_COLLISION_PAIRS",
     "CollisionChecker",
     "CollisionLabels",
-    "label_configurations",
-    "LabelPool",
     "compute_allowed_collisions",
     "farthest_points",
     "free_configurations",
@@ -712,64 +708,6 @@ class CollisionChecker:
             rows = rows[near[rows].any((1, 2))]
             out[rows] = ~self._env_narrow(transforms, near, rows)
         return out
-
-
-# ---------------------------------------------------------------------------------------
-# Parallel labelling for data generation.
-
-_WORKER: dict = {}
-
-
-def _init_worker(scene_json: str | None) -> None:
-    scene = Scene.model_validate_json(scene_json) if scene_json else None
-    _WORKER["checker"] = CollisionChecker(scene)
-
-
-def _label_chunk(q: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    labels = _WORKER["checker"].check(q)
-    return labels.self_collision, labels.env_collision
-
-
-class LabelPool:
-    """Worker processes that label configurations against one scene (reused across calls).
-
-    FK and the broad phase run in each worker on its chunk, so the parent only splits the
-    array and joins the flags. ``processes=1`` labels in this process.
-    """
-
-    def __init__(self, scene: Scene | None, processes: int | None = None) -> None:
-        self.scene = scene
-        self.processes = processes or min(2, os.cpu_count() or 1)
-        scene_json = scene.model_dump_json() if scene is not None else None
-        if self.processes == 1:
-            _init_worker(scene_json)
-            self._pool = None
-        else:
-            self._pool = mp.get_context("spawn").Pool(self.processes, _init_worker, (scene_json,))
-
-    def label(self, q: np.ndarray, chunk: int = 2000) -> CollisionLabels:
-        chunks = [q[i:i + chunk] for i in range(0, len(q), chunk)]
-        results = self._pool.map(_label_chunk, chunks) if self._pool else [_label_chunk(c) for c in chunks]
-        self_flags = np.concatenate([r[0] for r in results]) if results else np.zeros(0, bool)
-        env_flags = np.concatenate([r[1] for r in results]) if self.scene is not None and results else None
-        return CollisionLabels(self_flags, env_flags)
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.close()
-            self._pool.join()
-
-    def __enter__(self) -> LabelPool:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def label_configurations(q: np.ndarray, scene: Scene | None, processes: int | None = None) -> CollisionLabels:
-    """Collision labels of many configurations, in parallel over ``processes`` workers."""
-    with LabelPool(scene, processes) as pool:
-        return pool.label(q)
 
 
 def _aabb_d2(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

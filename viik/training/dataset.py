@@ -65,7 +65,8 @@ def _progress(total: int, desc: str):
 
 def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG) -> dict:
     """Generate (or resume) a dataset; returns the manifest. See the module docstring."""
-    from viik.collision import LabelPool
+    from viik.collision import CollisionLabels
+    from viik.inference.check_pool import CheckPool
 
     out = Path(out)
     for sub in ("labels", "images", "scenes"):
@@ -102,8 +103,8 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
                 continue
             rng = np.random.default_rng([spec.seed, si, k])
             q = sample_configurations(n, rng)
-            pool = pool or LabelPool(scene, spec.processes)
-            labels = pool.label(q)
+            pool = pool or CheckPool(spec.processes)        # the runtime's pool, labelling here
+            labels = CollisionLabels(*pool.check(q, scene, env=True))
             pose = tcp_poses(q)
             _atomic_save(out / rel, q=q.astype(np.float32), pose=pose.astype(np.float32),
                          self=labels.self_collision, env=labels.env_collision)
