@@ -18,6 +18,7 @@ from PIL import Image
 from viik_client import Client, ViikError
 
 from tests.test_service import POSE, body, call
+from viik.ik.analytic_ik import feasible_q7
 from viik.robot.geometry import pose_matrix
 from viik.scenes.scene import MAX_MESH_FACES, Scene, load_scene
 from viik.service.deps import Gate
@@ -368,7 +369,7 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
 
     def misleading(self, code, T, timings, **kwargs):
         first, last, branch, _ = real(self, code, T, timings, **kwargs)
-        _, solutions, _ = engine_module.feasible_q7(T)
+        _, solutions, _ = feasible_q7(T)
         # every sweep point of a cell checked: weight only the cells with no free point at all
         free = np.array([checker.free(solutions[a:b + 1, k]).any() for a, b, k in zip(first, last, branch)])
         assert free.any() and (~free).any()
@@ -427,7 +428,7 @@ def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
     checker = CollisionChecker(scene)
     shares = []
     for T in PANDA.tcp_transform(free_configurations(scene, 60, 4)):
-        _, solutions, valid = engine_module.feasible_q7(T)
+        _, solutions, valid = feasible_q7(T)
         shares.append((checker.free(solutions[valid][::3]).mean(), T))
     free_T = max(shares, key=lambda s: s[0])[1]
     partly_T = next(T for share, T in shares if 0.2 < share < 0.6)
