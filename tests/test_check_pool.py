@@ -148,7 +148,7 @@ def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
     solution's own cell, and equal what this process counts for the same seed."""
     from viik.collision import free_configurations
     from viik.ik.analytic_ik import feasible_q7, sweep_cells
-    from viik.inference.check_pool import uniform_batch
+    from viik.inference.uniform_draws import uniform_batch
 
     scene = load_scene("env-5")
     T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
@@ -183,7 +183,7 @@ def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
 def test_pinned_workers_each_run_on_their_own_cpu():
     """With ``pin``, each worker's affinity is one CPU of this process's set, a different one
     per worker; without, the workers keep the whole set."""
-    from viik.inference.check_pool import _worker_affinity
+    from viik.inference.check_worker import _worker_affinity
 
     allowed = sorted(os.sched_getaffinity(0))
     for pin in (True, False):
@@ -205,7 +205,7 @@ def test_pinned_parts_go_to_the_worker_on_this_cpu_last(monkeypatch):
     after the others (a pipe write lets its reader take the writer's CPU at once), and the
     results still come back in part order; unpinned, parts go out in order."""
     import viik.inference.check_pool as check_pool
-    from viik.inference.check_pool import _current_cpu, _worker_affinity
+    from viik.inference.check_worker import _current_cpu, _worker_affinity
 
     if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) < 2:
         pytest.skip("pinning two workers to different CPUs needs two")
@@ -274,7 +274,7 @@ def test_a_dead_worker_is_replaced_and_an_error_in_a_worker_is_raised_here():
     time is given up with an error that says so, and the pool goes on working."""
     import signal
 
-    from viik.inference.check_pool import _worker_affinity
+    from viik.inference.check_worker import _worker_affinity
 
     scene = load_scene("env-1")
     q = PANDA.sample_configurations(2 * MIN_POOL_BATCH, 3)
@@ -301,7 +301,7 @@ def test_staged_checks_stop_at_the_need():
     short); over the workers each part checks to its share of ``want``."""
     from viik.collision import free_configurations
     from viik.ik.analytic_ik import sweep_cells
-    from viik.inference.check_pool import uniform_batch
+    from viik.inference.uniform_draws import uniform_batch
 
     scene = load_scene("env-5")
     checker = CollisionChecker(scene)
@@ -341,7 +341,7 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
     from viik.collision import free_configurations
     from viik.collision.sdf import scene_distance
     from viik.ik.analytic_ik import sweep_cells
-    from viik.inference.check_pool import uniform_batch, uniform_batches
+    from viik.inference.uniform_draws import uniform_batch, uniform_batches
     from viik.training.field_data import FIELD_BOX
     from viik.vision.env_score import FieldScorer
     from viik.vision.scene_field import GridSpec, grid_points
@@ -390,7 +390,7 @@ def test_a_closed_form_task_stops_at_its_deadline_here_and_in_the_workers():
     early, keeping what it found (every one exact and free); given a deadline already past it
     comes back empty (drawn 0), from this process and from each worker's part."""
     from viik.collision import free_configurations
-    from viik.inference.check_pool import STAGE_ROWS, uniform_batch
+    from viik.inference.uniform_draws import STAGE_ROWS, uniform_batch
 
     scene = load_scene("env-5")
     checker = CollisionChecker(scene)
@@ -416,7 +416,7 @@ def test_a_closed_form_task_stops_at_its_deadline_here_and_in_the_workers():
         assert len(batch.q) and not labels.self_collision.any() and not labels.env_collision.any()
         assert np.abs(PANDA.tcp_transform(batch.q) - T).max() < 1e-6
     # Without a deadline a stage is still at most STAGE_ROWS draws (where a deadline is looked at).
-    from viik.inference.check_pool import _Draws
+    from viik.inference.uniform_draws import _Draws
 
     draws = _Draws(PANDA, T, m, 0, 0.0, None, None)
     q, _ = draws.next_stage()

@@ -99,7 +99,8 @@ def test_warm_up_compiles_every_variant_the_checks_call():
     """After the workers' warm-up, map mode's checks (free masks on frames sliced from FK's,
     labels, self-only masks) compile nothing more: no request pays for numba."""
     import viik.collision.convex_separation as convex_separation
-    from viik.inference.check_pool import uniform_batch, warm_paths
+    from viik.inference.check_worker import warm_paths
+    from viik.inference.uniform_draws import uniform_batch
 
     warm_paths()
     count = {name: len(getattr(convex_separation, name).signatures) for name in ("hulls_apart", "hull_primitive_apart")}

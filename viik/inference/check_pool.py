@@ -34,17 +34,27 @@ import logging
 import multiprocessing as mp
 import os
 import threading
-import time
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
-from viik.collision import CollisionChecker
+from viik.inference.check_worker import (  # noqa: F401  (warm_paths, warm_up_scene: also for the tests)
+    _WORKER_SCORERS,
+    _current_cpu,
+    _worker_affinity,
+    _worker_check,
+    _worker_free,
+    _worker_main,
+    _worker_uniform,
+    _worker_uniform_many,
+    warm_paths,
+    warm_up_scene,
+)
 from viik.inference.lru import WeightedLRU
+from viik.inference.prepared_scene import PreparedScene, SceneCache, _scene_of  # noqa: F401
+from viik.inference.uniform_draws import UniformBatch, uniform_batch, uniform_batches  # noqa: F401
 from viik.robot import PANDA, Robot, robot_by_name
-from viik.robot.geometry import pose_errors
-from viik.scenes import Scene, scene_cache_key, scene_json
+from viik.scenes import Scene
 from viik.vision.env_score import FieldScorer
 
 __all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "uniform_batches", "shared_pool",
@@ -58,481 +68,55 @@ MIN_POOL_BATCH = 256
 #: Uniform draws (map mode) from this many on go to the workers; fewer (the 64-candidate probe)
 #: are drawn, checked and scored here: a worker round trip costs a few milliseconds.
 MIN_POOL_UNIFORM = 256
-_WORKER_CHECKERS = 8
-#: :func:`uniform_batches` checks about this many candidates of several jobs in one call, and
-#: no job's stage is larger: the deadline is looked at between calls (near contact a candidate
-#: costs 35-40 us: about 40 ms).
-STAGE_ROWS = 1024
-#: With a deadline, a call is cut to what fits before it at this many seconds a candidate (a
-#: hard target's near-contact checks, the slow end), and to no fewer than STAGE_MIN_ROWS.
-STAGE_ROW_S = 50e-6
-STAGE_MIN_ROWS = 32
-
-_checkers = WeightedLRU(_WORKER_CHECKERS)       # bounded by weight too, once the limit is known
-
-
-def _worker_init(cpu: int | None = None) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    if cpu is not None and hasattr(os, "sched_setaffinity"):
-        try:
-            os.sched_setaffinity(0, {cpu})
-        except OSError:
-            pass    # the platform refuses: nothing changes
-    # A worker must not outlive its parent: a server killed by a signal runs no atexit hooks,
-    # so each worker watches its parent and exits when it is gone (reparented).
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(1.0)
-            if os.getppid() != parent:
-                os._exit(0)
-
-    threading.Thread(target=watch, name="viik-parent-watch", daemon=True).start()
-    warm_paths()
-
-
-def warm_up_scene() -> Scene:
-    """A small workcell with one obstacle of every kind, rotated, in reach of the Panda: what
-    :func:`warm_paths` checks against."""
-    turned = {"w": 0.9238795, "x": 0.0, "y": 0.0, "z": 0.3826834}       # 45 deg about z
-    tipped = {"w": 0.9238795, "x": 0.3826834, "y": 0.0, "z": 0.0}       # 45 deg about x
-    return Scene(obstacles=[
-        {"type": "box", "size": [0.3, 0.2, 0.3], "position": [0.45, 0.0, 0.2], "orientation": turned},
-        {"type": "sphere", "radius": 0.12, "position": [0.3, 0.35, 0.45]},
-        {"type": "cylinder", "radius": 0.06, "length": 0.5, "position": [0.3, -0.35, 0.35], "orientation": tipped},
-        {"type": "capsule", "radius": 0.06, "length": 0.4, "position": [-0.3, 0.3, 0.5], "orientation": turned},
-        {"type": "mesh", "position": [0.5, 0.3, 0.65], "orientation": tipped,
-         "vertices": [[0, 0, 0], [0.2, 0, 0], [0, 0.2, 0], [0, 0, 0.2]], "faces": [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]},
-    ])
-
-
-def warm_paths() -> None:
-    """Load every compiled kernel (:func:`viik.robot.sphere_kernels.warm_up`, the distance loops'
-    :func:`viik.collision.sdf.warm_up`) and run every stage of
-    the exact checks once, in this process: the free mask and the labels of random
-    configurations (some in contact with each obstacle kind, some with the robot itself) in
-    :func:`warm_up_scene`, with and without the scene, and a batch of map mode's cell draws.
-    Each process pays its first call of a code path (numba loading a kernel from its cache,
-    FCL's first narrow phase of a shape pair): measured, the first map-mode request on a new
-    target took up to 2-3x its later ones; after this a server's first requests do not."""
-    from viik.collision import convex_separation, sdf
-    from viik.ik.analytic_ik import nearest_analytic_solution, sweep_cells
-    from viik.robot import sphere_kernels
-
-    sphere_kernels.warm_up()
-    sdf.warm_up()
-    convex_separation.warm_up()
-    checker = CollisionChecker(warm_up_scene())
-    q = PANDA.sample_configurations(256, 0)
-    checker.free(q)
-    checker.check(q)
-    checker.free(q, env=False)
-    T = PANDA.tcp_transform(PANDA.ready[None])[0]
-    first, last, branch = sweep_cells(T)
-    uniform_batch(checker, PANDA, T, 64, 0, 0.0, None, (first, last, branch, (last - first + 1.0)))
-    # A seed whose q7 has no solution for this target: the projection onto its sweep (its kernel).
-    outside = PANDA.ready.copy()
-    outside[6] = PANDA.upper[6] + 1.0
-    nearest_analytic_solution(T, outside[None])
-
-
-def _worker_main(conn, cpu: int | None) -> None:
-    """A check worker: run each ``(function, args)`` it is sent and send back ``("ok", result)``
-    or ``("error", exception)``, until it is sent None or its parent is gone."""
-    _worker_init(cpu)
-    while True:
-        try:
-            message = conn.recv()
-        except (EOFError, OSError):
-            return
-        if message is None:
-            return
-        function, args = message
-        try:
-            out = ("ok", function(*args))
-        except Exception as exc:    # the caller raises it
-            out = ("error", exc)
-        try:
-            conn.send(out)
-        except (EOFError, OSError):
-            return
-        except Exception as exc:    # a result or an exception that does not pickle
-            conn.send(("error", RuntimeError(f"check worker could not send its result: {exc!r}")))
 
 
-def _load_sched_getcpu():
-    try:
-        import ctypes
 
-        function = ctypes.CDLL(None, use_errno=True).sched_getcpu
-    except (OSError, AttributeError):     # not glibc / not Linux: no ordering, nothing else changes
-        return None
-    function.restype = ctypes.c_int
-    function.argtypes = []
-    return function
-
-
-_SCHED_GETCPU = _load_sched_getcpu()
 
 
-def _current_cpu() -> int | None:
-    """The CPU this thread runs on now (glibc's ``sched_getcpu``, about 0.3 us), or None."""
-    if _SCHED_GETCPU is None:
-        return None
-    cpu = _SCHED_GETCPU()
-    return cpu if cpu >= 0 else None
 
 
-def _worker_affinity() -> tuple[int, list[int]]:
-    """(pid, allowed CPUs) of the worker that runs it (tests)."""
-    return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
-def _worker_checker(robot_name: str, key: str, scene_json: str | None) -> CollisionChecker | None:
-    """This worker's checker for the scene ``key``, built from ``scene_json`` where it has none;
-    None where it has none and was sent no JSON (a large scene's JSON crosses once: the caller
-    sends it again, :meth:`CheckPool._scene_args`)."""
-    from viik.inference.verify import CHECKER_CACHE_WEIGHT, scene_weight
-
-    entry = (robot_name, key)
-    hit = _checkers.get(entry)
-    if hit is not None:
-        return hit
-    if scene_json is None and key != "none":
-        return None
-    scene = Scene.model_validate_json(scene_json) if scene_json else None
-    # Bounded by weight (obstacles + mesh faces) as the serving process's cache is.
-    _checkers.max_weight = CHECKER_CACHE_WEIGHT
-    return _checkers.keep(entry, CollisionChecker(scene, robot=robot_by_name(robot_name)), scene_weight(scene))
-
-
-def _worker_check(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool):
-    checker = _worker_checker(robot_name, key, scene_json)
-    if checker is None:
-        return None
-    labels = checker.check(q, env=env)
-    return labels.self_collision, labels.env_collision
-
-
-def _worker_free(robot_name: str, key: str, scene_json: str | None, q: np.ndarray, env: bool) -> np.ndarray:
-    checker = _worker_checker(robot_name, key, scene_json)
-    return None if checker is None else checker.free(q, env=env)
-
-
-@dataclass(frozen=True)
-class PreparedScene:
-    """A scene with what its worker tasks carry (its cache key, :func:`viik.scenes.scene_cache_key`,
-    and JSON), computed once: a caller that sends many tasks for one scene (map mode's chunks)
-    passes this instead of the scene (keying and dumping a workcell costs about 0.2 ms a task). The scene must not
-    change while it is in use."""
-
-    scene: Scene
-    key: str
-    json: str
-
-    @staticmethod
-    def of(scene: Scene | PreparedScene | None) -> PreparedScene | None:
-        if scene is None or isinstance(scene, PreparedScene):
-            return scene
-        dumped = scene_json(scene)
-        return PreparedScene(scene, scene_cache_key(scene, dumped), dumped)
-
-
-class SceneCache:
-    """The scenes of recent requests, prepared (:class:`PreparedScene`), by key, so that a client
-    can name a scene it sent before (``scene_key``) instead of sending, and the server
-    parsing, validating, dumping and hashing it again (a mesh of 80 000 faces: about 0.4 s a
-    request). Bounded as the checkers' caches are, by weight (obstacles + mesh faces) and count.
-
-    Example:
-        >>> from viik.scenes import load_scene
-        >>> cache = SceneCache()
-        >>> prepared = cache.prepare(load_scene("env-1"))
-        >>> cache.get(prepared.key) is prepared, cache.get("j" + "0" * 64)
-        (True, None)
-    """
-
-    def __init__(self, entries: int = 32, weight: int | None = None) -> None:
-        from viik.inference.verify import CHECKER_CACHE_WEIGHT
-
-        self._scenes = WeightedLRU(entries, CHECKER_CACHE_WEIGHT if weight is None else weight)
-
-    def prepare(self, scene: Scene | PreparedScene | None) -> PreparedScene | None:
-        """``scene`` prepared, and kept (the cached one where the same scene was prepared before)."""
-        from viik.inference.verify import scene_weight
-
-        prepared = PreparedScene.of(scene)
-        if prepared is None:
-            return None
-        hit = self.get(prepared.key)
-        if hit is not None:
-            return hit
-        # (a mesh's triangles counted only for a scene not kept yet)
-        return self._scenes.keep(prepared.key, prepared, scene_weight(prepared.scene))
-
-    def get(self, key: str) -> PreparedScene | None:
-        return self._scenes.get(key)
-
-
-def _scene_of(scene: Scene | PreparedScene | None) -> Scene | None:
-    return scene.scene if isinstance(scene, PreparedScene) else scene
-
-
-@dataclass
-class UniformBatch:
-    """Map mode's no-learning candidates for one target, after the exact checks: the free ones
-    (``q`` (k, dof)), their predicted scores (whole robot, arm; None without a field), pose
-    errors, and how many were checked and drawn (drawn >= checked: draws outside a joint-limit
-    margin are not checked)."""
-
-    q: np.ndarray
-    env_score: np.ndarray | None
-    arm_env_score: np.ndarray | None
-    position_error_m: np.ndarray
-    angular_error_rad: np.ndarray
-    checked: int
-    #: Drawn from cells: per cell, how many were checked and how many of them were free.
-    cell_checked: np.ndarray | None = None
-    cell_free: np.ndarray | None = None
-    drawn: int = 0
-
-    def select(self, rows: np.ndarray) -> UniformBatch:
-        """The batch with only the free solutions ``rows``; what was checked is unchanged."""
-        def pick(values):
-            return None if values is None else values[rows]
-        return UniformBatch(self.q[rows], pick(self.env_score), pick(self.arm_env_score), self.position_error_m[rows],
-                            self.angular_error_rad[rows], self.checked, self.cell_checked, self.cell_free, self.drawn)
-
-    @staticmethod
-    def concat(parts: list[UniformBatch]) -> UniformBatch:
-        def cat(name):
-            values = [getattr(p, name) for p in parts]
-            return None if values[0] is None else np.concatenate(values)
-
-        def total(name):
-            values = [getattr(p, name) for p in parts]
-            return None if any(v is None for v in values) else np.sum(values, axis=0)
-        return UniformBatch(cat("q"), cat("env_score"), cat("arm_env_score"), cat("position_error_m"),
-                            cat("angular_error_rad"), sum(p.checked for p in parts), total("cell_checked"),
-                            total("cell_free"), sum(p.drawn for p in parts))
-
-
-def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float,
-                  scorer: FieldScorer | None, cells: tuple | None = None, want: int | None = None,
-                  deadline: float | None = None) -> UniformBatch:
-    """m exact solutions of T drawn uniformly over its solution set (the robot's
-    ``uniform_solutions``, else uniform seeds projected by its closed form) or, with
-    ``cells`` (first, last, branch, weight; :func:`viik.ik.analytic_ik.sweep_cells`), from those
-    cells by weight; those inside the joint-limit ``margin`` checked by
-    :meth:`CollisionChecker.free`, and the free ones FK-checked and scored: one task of map
-    mode's closed-form pool. Drawn from cells, the batch also counts per cell the draws
-    checked and found free (what :class:`viik.inference.cell_posterior.CellPosterior` learns from).
-
-    ``want``: the draws and checks stop once that many are free (a caller asks for up to m
-    and pays only for the draws and checks it needs, with no second round trip where the free
-    rate is a little lower than it guessed). Drawn and checked in stages: about 1.1 ``want``
-    first, then each next stage sized to the shortfall at the rate seen so far,
-    ``1.1 (want - free) / rate + 8``; no stage larger than STAGE_ROWS. ``deadline`` (a
-    ``time.monotonic()`` instant): no stage starts after it; a batch stopped there keeps what
-    it found, and one stopped before its first stage is empty (``drawn`` 0).
-
-    Example:
-        >>> from viik.collision import CollisionChecker
-        >>> from viik.robot import PANDA
-        >>> T = PANDA.tcp_transform(PANDA.ready[None])[0]
-        >>> batch = uniform_batch(CollisionChecker(None), PANDA, T, 400, 0, 0.0, None, want=50)
-        >>> bool(50 <= len(batch.q) <= batch.checked < 400)
-        True
-    """
-    batch = uniform_batches(checker, robot, [(T, m, seed, cells, want)], margin, scorer, deadline)[0]
-    return batch if batch is not None else _unstarted(robot, T, cells, scorer)
-
-
-def _unstarted(robot: Robot, T: np.ndarray, cells: tuple | None, scorer: FieldScorer | None) -> UniformBatch:
-    """The empty batch of a job the deadline stopped before its first stage (drawn 0; per-cell
-    counts, and scores where scored, of the same layout as a batch that ran)."""
-    return _Draws(robot, T, 0, 0, 0.0, cells, None).batch(scorer)
-
-
-def uniform_batches(checker: CollisionChecker, robot: Robot, jobs: list[tuple], margin: float,
-                    scorer: FieldScorer | None, deadline: float | None = None) -> list[UniformBatch | None]:
-    """:func:`uniform_batch` for each job (T, m, seed, cells, want), the same batches, with each
-    stage's FK and checks of several jobs in one call (about STAGE_ROWS candidates): several
-    targets' small stages (a probe of 10 goals: about 20 draws) cost the checks' fixed part
-    once, not once per target. ``deadline`` (a ``time.monotonic()`` instant, one clock for
-    every process): no call starts after it; a job stopped between its stages keeps what it
-    found, one that never started is None. A call is also cut to what fits before the deadline
-    at STAGE_ROW_S a candidate (at least STAGE_MIN_ROWS), so that none runs far past it."""
-    draws = [_Draws(robot, T, m, seed, margin, cells, want) for T, m, seed, cells, want in jobs]
-    n_links = len(robot.link_names)
-    started = [False] * len(draws)
-    cap = STAGE_ROWS
-    while True:
-        active = [j for j, d in enumerate(draws) if not d.done]
-        if not active:
-            break
-        pending, rows = [], 0
-        for j in active:
-            if rows >= cap:
-                _check_stage(checker, robot, pending, n_links)
-                pending, rows = [], 0
-            if rows == 0 and deadline is not None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return [d.batch(scorer) if started[k] else None for k, d in enumerate(draws)]
-                cap = max(STAGE_MIN_ROWS, min(STAGE_ROWS, int(left / STAGE_ROW_S)))
-            q, cell = draws[j].next_stage(cap - rows)
-            started[j] = True
-            if q is not None:
-                pending.append((draws[j], q, cell))
-                rows += len(q)
-        if pending:
-            _check_stage(checker, robot, pending, n_links)
-    return [d.batch(scorer) for d in draws]
-
-
-def _check_stage(checker: CollisionChecker, robot: Robot, pending: list, n_links: int) -> None:
-    """FK and the exact checks of several jobs' stage candidates in one call, the verdicts back to each job."""
-    q = np.concatenate([q for _, q, _ in pending])
-    frames = robot.frames(q)
-    free = checker.free(q, transforms=frames[:, :n_links])
-    start = 0
-    for d, q_d, cell in pending:
-        rows = slice(start, start + len(q_d))
-        d.checked_stage(q_d, cell, frames[rows], free[rows])
-        start += len(q_d)
-
-
-class _Draws:
-    """One job of :func:`uniform_batches`: its draws in stages (:func:`uniform_batch`'s), each
-    stage's candidates handed out by :meth:`next_stage` and their verdicts taken back by
-    :meth:`checked_stage`."""
-
-    def __init__(self, robot: Robot, T: np.ndarray, m: int, seed: int, margin: float, cells: tuple | None,
-                 want: int | None) -> None:
-        self.robot, self.T, self.m, self.margin, self.cells, self.want = robot, T, m, margin, cells, want
-        self.rng = np.random.default_rng(seed)
-        self.sampler = robot.uniform_solutions()
-        self.free_q, self.free_frames, self.drawn_cells, self.drawn_free = [], [], [], []
-        self.drawn = self.checked = self.have = 0
-        self.size = m if want is None else int(1.1 * want) + 8
-        self.done = m <= 0
-
-    def _draw(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
-        # k more candidates (fewer outside the margin), drawn only when a stage checks them.
-        cell = None
-        if self.cells is not None:
-            from viik.ik.analytic_ik import cell_solutions
-
-            q, cell = cell_solutions(self.T, k, self.rng, *self.cells, return_cells=True)
-        elif self.sampler is not None:
-            q = self.sampler(self.T, k, self.rng)
-        else:
-            seeds = self.rng.uniform(self.robot.lower, self.robot.upper, (k, self.robot.dof))
-            q, found = self.robot.closed_form()(self.T, seeds)
-            q = q[found]
-        if self.margin > 0:
-            inside = ((q >= self.robot.lower + self.margin) & (q <= self.robot.upper - self.margin)).all(axis=1)
-            q, cell = q[inside], None if cell is None else cell[inside]
-        return q, cell
-
-    def next_stage(self, limit: int = STAGE_ROWS) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The next stage's candidates (q, cell), at most ``limit`` (at least one), or (None,
-        None) where a stage drew none (its verdicts are then already taken); ``done`` once the
-        draws are over."""
-        # Bounded: a stage is where a deadline is looked at (near contact a check costs
-        # 35-60 us; a 5000-goal chunk's first stage was 5500 rows, 0.2-0.3 s).
-        k = min(max(self.size, 1), self.m - self.drawn, max(limit, 1))
-        q, cell = self._draw(k)
-        self.drawn += k
-        if not len(q):
-            self._after_stage()
-            return None, None
-        return q, cell
-
-    def checked_stage(self, q: np.ndarray, cell: np.ndarray | None, frames: np.ndarray, free: np.ndarray) -> None:
-        self.free_q.append(q[free])
-        self.free_frames.append(frames[free])
-        self.checked += len(q)
-        self.have += int(free.sum())
-        if cell is not None:
-            self.drawn_cells.append(cell)
-            self.drawn_free.append(free)
-        self._after_stage()
-
-    def _after_stage(self) -> None:
-        if self.drawn >= self.m:
-            self.done = True
-        elif self.want is not None:
-            if self.have >= self.want:
-                self.done = True
-            else:
-                self.size = int(1.1 * (self.want - self.have) / max(self.have / max(self.checked, 1), 0.05)) + 8
-
-    def batch(self, scorer: FieldScorer | None) -> UniformBatch:
-        robot, n_links = self.robot, len(self.robot.link_names)
-        q = np.concatenate(self.free_q) if self.free_q else np.zeros((0, robot.dof))
-        frames = np.concatenate(self.free_frames) if self.free_frames else np.zeros((0, n_links + 1, 4, 4))
-        cell_checked = cell_free = None
-        if self.cells is not None:
-            n_cells = len(self.cells[0])
-            cell = np.concatenate(self.drawn_cells) if self.drawn_cells else np.zeros(0, int)
-            free = np.concatenate(self.drawn_free) if self.drawn_free else np.zeros(0, bool)
-            cell_checked = np.bincount(cell, minlength=n_cells)
-            cell_free = np.bincount(cell[free], minlength=n_cells)
-        pos, ang = pose_errors(frames[:, n_links], np.broadcast_to(self.T, (len(q), 4, 4)))
-        env = arm = None
-        if scorer is not None:
-            # All are solutions of T: the links rigid with the TCP are scored once.
-            env, arm = scorer.scores_at_one_pose(frames[:, :n_links], robot.tcp_rigid_links) if len(q) else \
-                (np.zeros(0), np.zeros(0))
-        return UniformBatch(q, env, arm, pos, ang, self.checked, cell_checked, cell_free, self.drawn)
-
-
-_WORKER_SCORERS = 8
-_scorers = WeightedLRU(_WORKER_SCORERS)
-
-
-def _worker_scorer(scorer: FieldScorer | str | None) -> FieldScorer | None | bool:
-    """The scorer a task names: itself (kept by its token), the one kept under its token, or
-    False where this worker has not kept it (the caller resends it)."""
-    if isinstance(scorer, str):
-        kept = _scorers.get(scorer)
-        return False if kept is None else kept
-    if scorer is not None and scorer.token:
-        _scorers.put(scorer.token, scorer)
-    return scorer
-
-
-def _worker_uniform(robot_name: str, key: str, scene_json: str | None, T: np.ndarray, m: int, seed: int,
-                    margin: float, scorer: FieldScorer | str | None, cells: tuple | None,
-                    want: int | None = None, deadline: float | None = None) -> UniformBatch | None:
-    """:func:`uniform_batch` in a worker. ``scorer`` is a FieldScorer (kept by its token) or the
-    token of one sent before; None back when this worker has not kept it (the caller resends).
-    A batch the deadline stopped before its first stage comes back empty, not None."""
-    batches = _worker_uniform_many(robot_name, key, scene_json, [(T, m, seed, cells, want)], margin, scorer,
-                                   deadline)
-    if batches is None:
-        return None
-    if batches[0] is None:
-        return _unstarted(robot_by_name(robot_name), T, cells, _worker_scorer(scorer))
-    return batches[0]
-
-
-def _worker_uniform_many(robot_name: str, key: str, scene_json: str | None, jobs: list[tuple], margin: float,
-                         scorer: FieldScorer | str | None, deadline: float | None = None) -> list | None:
-    """:func:`uniform_batch` for each job (T, m, seed, cells, want), in order, in a worker (several
-    targets' closed-form pools in one task); None back when this worker lacks the scorer or the
-    scene's JSON (the caller resends)."""
-    scorer = _worker_scorer(scorer)
-    if scorer is False:
-        return None
-    robot = robot_by_name(robot_name)
-    checker = _worker_checker(robot_name, key, scene_json)
-    if checker is None:
-        return None
-    return uniform_batches(checker, robot, jobs, margin, scorer, deadline)
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
 
 
 class _Task:

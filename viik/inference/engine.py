@@ -415,7 +415,7 @@ class Engine(MapSearch):
         is checked first (:meth:`_probe`): at ``policy.probe_all_free`` or more free, the closed-form pool
         stays uniform and the flow is not run for that target (a prior has nothing to save);
         closed-form chunks are drawn generously and checked only until the need is met
-        (:func:`viik.inference.check_pool.uniform_batch`). Otherwise the
+        (:func:`viik.inference.uniform_draws.uniform_batch`). Otherwise the
         closed-form pool is guided (:meth:`_guided_cells`) and, after each chunk, its cells
         are re-weighted by what their exact checks found (:class:`CellPosterior`, the
         probe's checks included; chunks of at most ``cell_posterior.FIRST_CHUNK`` draws until
@@ -434,7 +434,7 @@ class Engine(MapSearch):
         ``deadline`` (a ``time.monotonic()`` instant) and ``cancel`` (set when the client has
         gone) stop the search at the next batch boundary (a round, a chunk of checks, and in
         map mode a stage of a closed-form chunk's checks, each cut to what fits before the
-        deadline: :func:`viik.inference.check_pool.uniform_batches`): what was found is
+        deadline: :func:`viik.inference.uniform_draws.uniform_batches`): what was found is
         returned, and the targets left short get ``status = "deadline"``. (Measured, one hard
         pose, 1000 and 5000 goals, env-5 and an unseen workcell: deadlines of 20 / 50 / 100 ms
         answered in 21-62 / 36-151 / 39-357 ms before the chunks' stages looked at the

@@ -46,7 +46,7 @@ class MapSearch:
         """Start one closed-form pool task (drawn, checked and, with ``scored``, the free ones
         scored in the workers): uniform, or from :meth:`_guided_cells` when given; checked until
         ``want`` are free, no stage started after ``deadline``
-        (:func:`viik.inference.check_pool.uniform_batch`: a task stopped before its first stage
+        (:func:`viik.inference.uniform_draws.uniform_batch`: a task stopped before its first stage
         is empty, ``drawn`` 0)."""
         seed = int(rng.integers(2**62))
         t0 = time.perf_counter()
