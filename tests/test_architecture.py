@@ -28,7 +28,7 @@ def _imports(path) -> set[str]:
     return out
 
 
-@pytest.mark.parametrize("path", sorted(p for p in (REPO / "viik").rglob("*.py") if p.name != "cli.py"),
+@pytest.mark.parametrize("path", sorted(p for p in (REPO / "viik").rglob("*.py") if "cli" not in p.relative_to(REPO).parts),
                          ids=lambda p: str(p.relative_to(REPO)))
 def test_core_never_imports_the_web_layer(path):
     bad = {m for m in _imports(path) if m.startswith(WEB)}
@@ -140,7 +140,7 @@ def test_no_module_defines_a_module_getattr():
 
 def test_the_import_graph_has_no_cycle():
     graph = _graph()
-    cycles = sorted(m for m in graph if m != "viik.cli" and m in _reach(graph, m))
+    cycles = sorted(m for m in graph if not m.startswith("viik.cli") and m in _reach(graph, m))
     assert not cycles, f"modules on an import cycle: {cycles}"
 
 
@@ -170,7 +170,7 @@ def test_the_layer_packages_depend_on_each_other_without_a_cycle():
 
     packages: dict[str, set[str]] = {}
     for module, deps in graph.items():
-        if module.startswith("viik.") and module != "viik.cli":
+        if module.startswith("viik.") and not module.startswith("viik.cli"):
             packages.setdefault(package(module), set()).update(
                 package(d) for d in deps if d.startswith("viik.") and package(d) != package(module))
     cycles = sorted(p for p in packages if p in _reach(packages, p))

@@ -1,0 +1,5 @@
+"""``python -m viik.cli``: the ``viik`` command."""
+
+from viik.cli import main
+
+raise SystemExit(main())
