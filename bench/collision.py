@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from viik.collision import CollisionChecker, sdf
     from viik.inference.check_pool import CheckPool
-    from viik.robot import sphere_kernels
+    from viik.robot import PANDA, sphere_kernels
     from viik.robot.description import sample_configurations
     from viik.scenes import Box, Scene, load_scene
 
@@ -87,9 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     q_big = sample_configurations(args.label_n, 2)
     pool, scene = CheckPool(processes=2), load_scene(args.scene)
     try:
-        pool.check(q_big[:4000], scene, env=True)  # start-up outside the timing
+        pool.check(q_big[:4000], scene, env=True, robot=PANDA)  # start-up outside the timing
         t0 = time.perf_counter()
-        pool.check(q_big, scene, env=True)
+        pool.check(q_big, scene, env=True, robot=PANDA)
         t_label = time.perf_counter() - t0
     finally:
         pool.close()

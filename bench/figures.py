@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     h, _ = engine.encode(stack_views(views, engine.rig), "figure")
     q, s_self, s_env = engine.sample(h, T, 1000, rng)
     refined = refine_samples(q, T)
-    verified = verify_configurations(refined.q, T, scene)
+    verified = verify_configurations(refined.q, T, scene, robot=PANDA)
     tcp = PANDA.tcp_transform(q)[:, :3, 3]
     elbow = PANDA.link_transforms(refined.q)[:, 4, :3, 3]
     view = next(v for v in engine.rig.views if v.name == args.view)

@@ -239,13 +239,13 @@ def main(argv: list[str] | None = None) -> int:
 
             def self_free(q):
                 # The screen over the two check processes, as viik's guided pool runs it.
-                return pool.submit_free(q, None, env=False, min_batch=64).result()
+                return pool.submit_free(q, None, env=False, robot=PANDA, min_batch=64).result()
 
             def check_one(q, checker=checker):
                 return checker.free(q)
 
             def check_pool(q, scene=scene):
-                return pool.submit_free(q, scene, env=True).result()
+                return pool.submit_free(q, scene, env=True, robot=PANDA).result()
 
             scene_json = scene.model_dump(mode="json")
             check_pool(PANDA.sample_configurations(600, 0))          # warm: the workers build this scene's checker

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                 found.append(r[1:])
         t_ik = time.perf_counter() - t0
         t0 = time.perf_counter()
-        verify_configurations(np.array(found), T, scene)
+        verify_configurations(np.array(found), T, scene, robot=PANDA)
         t_check = time.perf_counter() - t0
         t0 = time.perf_counter()
         q, _, _ = engine.sample(h, T, args.solutions, rng)
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         refined = refine_samples(q, T)
         t_refine = time.perf_counter() - t0
         t0 = time.perf_counter()
-        verify_configurations(refined.q, T, scene)
+        verify_configurations(refined.q, T, scene, robot=PANDA)
         t_verify = time.perf_counter() - t0
         rows.append({"trac_ik_s": t_ik, "trac_ik_found": len(found), "fcl_s": t_check,
                      "classical_total_s": t_ik + t_check, "viik_sample_s": t_sample, "viik_refine_s": t_refine,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from viik.export.onnx_export import export_model, parity_check
 from viik.inference.model_card import write_model_card
+from viik.robot import PANDA
 from viik.sampler.model import count_parameters
 from viik.training.train import CheckpointError, load_checkpoint
 
@@ -96,4 +97,4 @@ def export_checkpoint(checkpoint: Path, out: Path, model_id: str | None = None,
     # A field model takes any rig of its envelope; the card's rig is the default a request without one gets.
     rig = DEFAULT_RIG.to_json() if field is not None else ckpt["rig"]
     return write_model_card(out, model_id or Path(out).name, files, model.config.to_dict(), rig, training,
-                            eval_summary, parity, temperature, field_section)
+                            eval_summary, parity, temperature, field_section, robot=PANDA)

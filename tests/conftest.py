@@ -43,6 +43,7 @@ def tiny_model(seed: int = 0, **overrides):
 def tiny_model_dir(tmp_path_factory) -> Path:
     from viik.export import export_model, parity_check, write_model_card
     from viik.export.cli import field_card_section
+    from viik.robot import PANDA
     from viik.training.field_data import FIELD_BOX
     from viik.training.train_field import GRID_STEP
     from viik.vision.render import DEFAULT_RIG
@@ -56,7 +57,7 @@ def tiny_model_dir(tmp_path_factory) -> Path:
         files = export_model(model, out, field, spec)
     write_model_card(out, "tiny-test-model", files, model.config.to_dict(), DEFAULT_RIG.to_json(),
                      {"steps": 0}, None, parity_check(model, out, field=field, spec=spec),
-                     scene_field=field_card_section(field, spec, {"steps": 0}, 0.0))
+                     scene_field=field_card_section(field, spec, {"steps": 0}, 0.0), robot=PANDA)
     return out
 
 

@@ -18,8 +18,8 @@ def test_pool_verdicts_equal_inline_ones():
     reference = CollisionChecker(scene).check(q)
     pool = CheckPool(processes=2)
     try:
-        self_hit, env_hit = pool.check(q, scene, env=True)
-        again_self, none = pool.check(q, None, env=False)          # a second scene in the same workers
+        self_hit, env_hit = pool.check(q, scene, env=True, robot=PANDA)
+        again_self, none = pool.check(q, None, env=False, robot=PANDA)          # a second scene in the same workers
     finally:
         pool.close()
     np.testing.assert_array_equal(self_hit, reference.self_collision)
@@ -49,7 +49,7 @@ def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
     T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
     pool = CheckPool(processes=2)
     try:
-        free = pool.submit_free(q, scene, env=True).result()
+        free = pool.submit_free(q, scene, env=True, robot=PANDA).result()
         batch = pool.submit_uniform(T, 600, scene, PANDA, seed=3, scorer=scorer).result()
     finally:
         pool.close()
@@ -120,18 +120,18 @@ def test_a_large_scene_crosses_to_the_workers_once_and_a_worker_without_it_gets_
     pool = CheckPool(processes=2)
     try:
         for _ in range(2 * pool.processes):
-            np.testing.assert_array_equal(pool.submit_free(q, prepared, env=True).result(),
+            np.testing.assert_array_equal(pool.submit_free(q, prepared, env=True, robot=PANDA).result(),
                                           ~reference.self_collision & ~reference.env_collision)
         assert pool._scene_args(prepared)[1] is None                # the workers have it: the key alone
         for restart in (False, True):
             if restart:
                 pool.close()                                         # fresh workers: none has the checker
-            self_hit, env_hit = pool.submit(q, prepared, env=True).result()
+            self_hit, env_hit = pool.submit(q, prepared, env=True, robot=PANDA).result()
             np.testing.assert_array_equal(env_hit, reference.env_collision)
             np.testing.assert_array_equal(self_hit, reference.self_collision)
             if restart:
                 pool.close()
-            free = pool.submit_free(q, prepared, env=True, one_worker=True).result()
+            free = pool.submit_free(q, prepared, env=True, robot=PANDA, one_worker=True).result()
             np.testing.assert_array_equal(free, ~reference.self_collision & ~reference.env_collision)
             if restart:
                 pool.close()
@@ -248,7 +248,7 @@ def test_many_tasks_in_flight_from_many_threads_each_get_their_own_answer():
 
     def client(first: int) -> None:
         try:
-            pending = [(i, pool.submit_free(batches[i], scene, env=True)) for i in range(first, first + 3)]
+            pending = [(i, pool.submit_free(batches[i], scene, env=True, robot=PANDA)) for i in range(first, first + 3)]
             for i, p in reversed(pending):          # collected in another order than started
                 got[i] = p.result()
         except Exception as exc:   # noqa: BLE001 - reported below
@@ -283,14 +283,14 @@ def test_a_dead_worker_is_replaced_and_an_error_in_a_worker_is_raised_here():
     try:
         before = [pid for pid, _ in pool.run_on_each(_worker_affinity)]
         os.kill(before[0], signal.SIGKILL)
-        np.testing.assert_array_equal(pool.submit_free(q, scene, env=True).result(), want)
+        np.testing.assert_array_equal(pool.submit_free(q, scene, env=True, robot=PANDA).result(), want)
         after = [pid for pid, _ in pool.run_on_each(_worker_affinity)]
         assert after[0] != before[0] and after[1] == before[1]
         with pytest.raises(ZeroDivisionError):
             pool.run_on_each(divmod, 1, 0)
         with pytest.raises(RuntimeError, match="died on this task"):
             pool.run_on_each(os._exit, 3)
-        np.testing.assert_array_equal(pool.submit_free(q, scene, env=True).result(), want)
+        np.testing.assert_array_equal(pool.submit_free(q, scene, env=True, robot=PANDA).result(), want)
     finally:
         pool.close()
 

@@ -76,7 +76,7 @@ def test_parallel_labels_equal_serial_labels():
 
     pool = CheckPool(processes=2)
     try:
-        self_flags, env_flags = pool.check(q, scene, env=True)
+        self_flags, env_flags = pool.check(q, scene, env=True, robot=PANDA)
     finally:
         pool.close()
     assert (serial.self_collision == self_flags).all()

@@ -19,6 +19,7 @@ from viik_client import Client, ViikError
 
 from tests.test_service import POSE, body, call
 from viik.ik.analytic_ik import feasible_q7
+from viik.robot import PANDA
 from viik.robot.geometry import pose_matrix
 from viik.scenes.scene import MAX_MESH_FACES, Scene, load_scene
 from viik.service.deps import Gate
@@ -269,9 +270,9 @@ def test_checker_cache_is_bounded_by_weight(monkeypatch):
     scenes = [Scene.model_validate({"name": f"s{i}", "obstacles": [dict(mesh, position=[0.5 + i * 0.01, 0, 0])]})
               for i in range(12)]
     for scene in scenes:
-        verify.checker_for(scene)
+        verify.checker_for(scene, PANDA)
     assert verify._cache.weight <= 25_000
-    assert len(verify._cache) <= 5 and verify.checker_for(scenes[-1]) is verify.checker_for(scenes[-1])
+    assert len(verify._cache) <= 5 and verify.checker_for(scenes[-1], PANDA) is verify.checker_for(scenes[-1], PANDA)
 
 
 def test_serve_with_a_bad_setting_exits_with_one_line():

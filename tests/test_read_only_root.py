@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import subprocess
 import sys
+from pathlib import Path
 
 import httpx
 from viik_client import Client, Pose
@@ -16,20 +17,33 @@ from viik.inference import load_model_card
 from viik.server_process import ServerProcess
 from viik.shipped_models import DEFAULT_MODEL_DIR
 
-READ_ONLY = ["bwrap", "--ro-bind", "/", "/", "--dev", "/dev", "--proc", "/proc", "--tmpfs", "/tmp"]
+
+def _scratch_mount() -> str:
+    """The writable directory of the sandbox (the pod's emptyDir): /tmp, unless this checkout or
+    its Python lives there (a CI clone under /tmp), then another existing directory."""
+    used = (Path(__file__).resolve().parents[1], Path(sys.executable), Path(sys.executable).resolve())
+    for candidate in ("/tmp", "/var/tmp", "/mnt", "/srv", "/opt"):
+        if Path(candidate).is_dir() and not any(str(p).startswith(candidate + "/") for p in used):
+            return candidate
+    raise RuntimeError("no directory to mount the sandbox's tmpfs on")
+
+
+SCRATCH = _scratch_mount()
+READ_ONLY = ["bwrap", "--ro-bind", "/", "/", "--dev", "/dev", "--proc", "/proc", "--tmpfs", SCRATCH,
+             "--setenv", "TMPDIR", SCRATCH]
 
 
 def test_the_sandbox_is_read_only_outside_tmp(tmp_path):
     target = DEFAULT_MODEL_DIR / "written-by-test"
     denied = subprocess.run(READ_ONLY + ["touch", str(target)], capture_output=True, text=True)
     assert denied.returncode != 0 and "Read-only" in denied.stderr and not target.exists()
-    assert subprocess.run(READ_ONLY + ["touch", "/tmp/x"]).returncode == 0
+    assert subprocess.run(READ_ONLY + ["touch", f"{SCRATCH}/x"]).returncode == 0
 
 
 def test_the_service_serves_solve_verify_and_inspect_on_a_read_only_root():
     names = [v.name for v in load_model_card(DEFAULT_MODEL_DIR).camera_rig().views]
     env = {"VIIK_THREADS": "1", "VIIK_CHECK_PROCESSES": "1", "NUMBA_CACHE_DIR": None}
-    # numba compiles into /tmp here (nothing to seed from): slower to start than usual.
+    # numba compiles into the scratch directory here (nothing to seed from): slower to start than usual.
     with ServerProcess(env=env, command=READ_ONLY + [sys.executable, "-m", "viik.cli"], timeout_s=240) as server:
         images = workcell_images(3, names)
         pose = Pose(position=(0.45, 0.1, 0.35), orientation=(0.0, 1.0, 0.0, 0.0))

@@ -220,7 +220,7 @@ def test_verify_flags_planted_colliding_configurations():
     folded = np.array([0.0, 0.2, 0.0, -3.0, 0.0, 0.2, 0.0])          # hand in the base: self-collision
     into_table = np.array([0.0, 1.7, 0.0, -0.1, 0.0, 1.5, 0.0])       # arm through the table top
     target = reference_tcp(ready)
-    v = verify_configurations(np.stack([ready, folded, into_table]), target, load_scene("env-1"))
+    v = verify_configurations(np.stack([ready, folded, into_table]), target, load_scene("env-1"), robot=PANDA)
     assert v.self_collision.tolist() == [False, True, False]
     assert v.env_collision[2] and not v.env_collision[0]
     assert v.position_error_m[0] < 1e-6 and v.position_error_m[1] > 0.1
@@ -406,7 +406,7 @@ def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pos
     monkeypatch.setattr(closed_form, "_sweep", lambda *a: sweeps.append(1) or sweep(*a))
     [result], _ = engine.solve(code, [T], 10, refine=True, verify=True, scene=scene, seed=3, collision_free_only=True)
     assert result.status == "ok" and result.found == 10 and not sweeps
-    verdict = verify_configurations(result.configurations, T, scene)
+    verdict = verify_configurations(result.configurations, T, scene, robot=PANDA)
     assert (verdict.position_error_m < 1e-3).all() and not verdict.self_collision.any()
     assert not verdict.env_collision.any()
     far = pose_matrix([3.0, 0.0, 0.5], (1.0, 0.0, 0.0, 0.0))
@@ -484,7 +484,7 @@ def test_status_and_validity_of_every_solution(engine, images):
     assert res["status"] == "ok" and res["found"] == 40 and all(res["valid"]) and len(res["valid"]) == 40
     # the flags agree with an independent check of the returned configurations
     v = verify_configurations(np.asarray(res["configurations"]), pose_matrix(reachable["position"], (0, 1, 0, 0)),
-                              load_scene("env-3"))
+                              load_scene("env-3"), robot=PANDA)
     assert not v.self_collision.any() and not v.env_collision.any() and (v.position_error_m <= 1e-3).all()
 
 
@@ -633,7 +633,7 @@ def test_env_margin_needs_a_model_with_a_scene_field(tmp_path, images):
         warnings.simplefilter("ignore")
         files = export_model(model, tmp_path)
     write_model_card(tmp_path, "tiny-flag-model", files, model.config.to_dict(), DEFAULT_RIG.to_json(), {"steps": 0},
-                     None, parity_check(model, tmp_path))
+                     None, parity_check(model, tmp_path), robot=PANDA)
     flags = Engine(tmp_path, threads=1, cache_size=2)
     flags.warm_up()
     assert not flags.has_scene_field
@@ -860,7 +860,7 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     finally:
         engine.policy = saved
     assert some.status == "ok" and some.found == 8000
-    verdict = verify_configurations(some.configurations, sparse_T, env5)
+    verdict = verify_configurations(some.configurations, sparse_T, env5, robot=PANDA)
     assert not (verdict.env_collision | verdict.self_collision).any()
 
 
@@ -895,7 +895,7 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     assert results[-1].status == "unreachable" and results[-1].found == 0
     for T, r in zip(targets, results):
         assert r.status == "ok" and r.found == n and r.valid.all()
-        verdict = verify_configurations(r.configurations, T, scene)
+        verdict = verify_configurations(r.configurations, T, scene, robot=PANDA)
         assert not (verdict.env_collision | verdict.self_collision).any()
         assert verdict.position_error_m.max() <= 1e-3 and verdict.angular_error_rad.max() <= np.radians(0.5)
         assert len(set(map(tuple, np.round(r.configurations, 9)))) == n

@@ -23,7 +23,7 @@ worker, so that only what is kept comes back and the serving process is free mea
 
 Example:
     >>> pool = CheckPool(processes=1)          # one process: checks run inline
-    >>> self_hit, env_hit = pool.check(np.stack([PANDA.ready, PANDA.ready]), None, env=False)
+    >>> self_hit, env_hit = pool.check(np.stack([PANDA.ready, PANDA.ready]), None, env=False, robot=PANDA)
     >>> self_hit.tolist(), env_hit
     ([False, False], None)
 """
@@ -303,14 +303,14 @@ class CheckPool:
     def warm_up(self, scene: Scene | None = None) -> None:
         """Start the workers and build the no-scene checker in each (the first request pays nothing)."""
         if self.processes > 1:
-            self.check(np.tile(PANDA.ready, (MIN_POOL_BATCH * self.processes, 1)), scene, env=scene is not None)
+            self.check(np.tile(PANDA.ready, (MIN_POOL_BATCH * self.processes, 1)), scene, scene is not None, PANDA)
 
-    def check(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot = PANDA,
+    def check(self, q: np.ndarray, scene: Scene | None, env: bool, robot: Robot,
               lock: threading.Lock | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """(self-collision (m,), env collision (m,) or None) of configurations (m, dof)."""
         return self.submit(q, scene, env, robot).result()
 
-    def submit(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA) -> _Pending:
+    def submit(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot) -> _Pending:
         """Start the checks and return at once; ``.result()`` waits for them. Large batches run in
         the workers meanwhile, so the caller can score while they check; small ones run here, now."""
         q = np.asarray(q, float)
@@ -323,7 +323,7 @@ class CheckPool:
         return _Pending(parts=self._start_parts(_worker_check, parts), env=env,
                         retry=self._resend(_worker_check, scene, robot.name, rests))
 
-    def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot = PANDA,
+    def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot,
                     min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> _Pending:
         """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
         configuration's checks stop at its first contact). ``min_batch``: the smallest batch

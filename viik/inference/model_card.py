@@ -7,6 +7,7 @@ and its calibrated score, and the training and evaluation summaries. The section
 runtime reads are typed; the descriptive ones (training, evaluation, ...) are free-form.
 
 Example:
+    >>> from viik.robot import PANDA
     >>> card = ModelCard.model_validate({"model_id": "m", "robot": PANDA.to_json(),
     ...     "rig": DEFAULT_RIG.to_json(), "files": {}, "onnx": {"latent_dim": 8, "feature_dim": 16}})
     >>> card.robot_description().name, card.flow_dim
@@ -23,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from viik.files import atomic_write_text, sha256_file
 from viik.inference.pose_normalisation import POSITION_CENTRE_M, POSITION_SCALE_M
-from viik.robot import PANDA, Robot, robot_by_name
+from viik.robot import Robot, robot_by_name
 from viik.vision.grid import GridSpec
 from viik.vision.rig import DEFAULT_RIG, CameraRig
 
@@ -144,7 +145,7 @@ class ModelCard(_Open):
 
 def write_model_card(out_dir: Path, model_id: str, files: dict[str, Path], model_config: dict, rig: dict,
                      training: dict, evaluation: dict | None = None, parity: dict | None = None,
-                     temperature: float = 1.0, scene_field: dict | None = None, robot: Robot = PANDA) -> dict:
+                     temperature: float = 1.0, scene_field: dict | None = None, *, robot: Robot) -> dict:
     """Write ``model.json`` for exported files; returns the card as a dict."""
     out_dir = Path(out_dir)
     dof = robot.dof

@@ -15,7 +15,7 @@ import numpy as np
 
 from viik.collision import CollisionChecker
 from viik.inference.lru import WeightedLRU
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 from viik.robot.geometry import pose_errors
 from viik.scenes import Mesh, Scene, scene_cache_key
 
@@ -44,7 +44,7 @@ def scene_weight(scene: Scene | None) -> int:
     return len(scene.obstacles) + sum(len(o.triangles()[1]) for o in scene.obstacles if isinstance(o, Mesh))
 
 
-def checker_for(scene: Scene | None, robot: Robot = PANDA, scene_key: str | None = None) -> CollisionChecker:
+def checker_for(scene: Scene | None, robot: Robot, scene_key: str | None = None) -> CollisionChecker:
     """A cached checker per scene and robot (building the link BVHs costs tens of milliseconds).
     ``scene_key``: the scene's :func:`viik.scenes.scene_cache_key`, where the caller has it."""
     key = (scene_key or (scene_cache_key(scene) if scene is not None else "none"), id(robot))
@@ -66,7 +66,7 @@ def checker_lock(checker: CollisionChecker) -> threading.Lock:
 
 def verify_configurations(q: np.ndarray, target: np.ndarray, scene: Scene | None,
                           only: np.ndarray | None = None, frames: np.ndarray | None = None,
-                          self_collision: np.ndarray | None = None, robot: Robot = PANDA) -> Verification:
+                          self_collision: np.ndarray | None = None, *, robot: Robot) -> Verification:
     """FK errors of (N, dof) configurations against a (4, 4) target, and FCL collision flags.
 
     ``only`` restricts the collision checks to a subset (the others read False); errors

@@ -104,7 +104,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
             rng = np.random.default_rng([spec.seed, si, k])
             q = sample_configurations(n, rng)
             pool = pool or CheckPool(spec.processes)        # the runtime's pool, labelling here
-            labels = CollisionLabels(*pool.check(q, scene, env=True))
+            labels = CollisionLabels(*pool.check(q, scene, env=True, robot=PANDA))
             pose = tcp_poses(q)
             _atomic_save(out / rel, q=q.astype(np.float32), pose=pose.astype(np.float32),
                          self=labels.self_collision, env=labels.env_collision)
