@@ -31,7 +31,8 @@ from bench.map_mode import _cells, _reference_cells, _targets
 from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
 from viik.ik import analytic_ik
-from viik.inference import Engine, cell_posterior
+from viik.inference import Engine
+from viik.inference.map_policy import MapModePolicy
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 from viik.vision.render import render_views
@@ -47,14 +48,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", default=str(DEFAULT_MODEL_DIR), help="model folder (default: the shipped one)")
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--sharpness", type=float, default=None,
-                        help="viik.inference.cell_posterior.SHARPNESS for this run (the draw weights' power of r)")
-    parser.add_argument("--first-chunk", type=int, default=None, help="viik.inference.cell_posterior.FIRST_CHUNK for this run")
+                        help="the policy's posterior_sharpness for this run (the draw weights' power of r)")
+    parser.add_argument("--first-chunk", type=int, default=None, help="the policy's posterior_first_chunk for this run")
     args = parser.parse_args(argv)
+    policy = MapModePolicy()
     if args.sharpness is not None:
-        cell_posterior.SHARPNESS = args.sharpness
+        policy = replace(policy, posterior_sharpness=args.sharpness)
     if args.first_chunk is not None:
-        cell_posterior.FIRST_CHUNK = args.first_chunk
-    engine = Engine(args.model, threads=2, check_processes=2)
+        policy = replace(policy, posterior_first_chunk=args.first_chunk)
+    engine = Engine(args.model, threads=2, check_processes=2, policy=policy)
     engine.warm_up()
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
               ("unseen workcell", generate_workcell(WORKCELL_TEST_SEEDS[0] + 7)))

@@ -3,8 +3,13 @@
 import numpy as np
 
 from viik.ik.analytic_ik import cell_solutions, sweep_cells
-from viik.inference.cell_posterior import FIRST_CHUNK, NEIGHBOUR_WEIGHT, PRIOR_FLOOR, PRIOR_WEIGHT, SHARPNESS, CellPosterior
+from viik.inference.cell_posterior import CellPosterior
+from viik.inference.map_policy import MapModePolicy
 from viik.robot import PANDA
+
+_P = MapModePolicy()
+FIRST_CHUNK, NEIGHBOUR_WEIGHT, PRIOR_FLOOR = _P.posterior_first_chunk, _P.posterior_neighbour_weight, _P.posterior_prior_floor
+PRIOR_WEIGHT, SHARPNESS = _P.posterior_prior_weight, _P.posterior_sharpness
 
 
 def test_rates_follow_the_formula_with_neighbours_on_the_same_branch_only():

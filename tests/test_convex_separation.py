@@ -5,7 +5,6 @@ import fcl
 import numpy as np
 import pytest
 
-import viik.collision.checker as collision
 from tests.test_scene_geometry import _shapes
 from viik.collision import CollisionChecker
 from viik.collision.convex_separation import hull_graph, hull_primitive_apart, hulls_apart
@@ -67,14 +66,13 @@ def test_link_primitive_pairs_are_certified_apart_only_where_fcl_finds_them_apar
         assert set(np.unique(kinds)) == {0, 1, 2, 3}, "every kind of primitive tried"
 
 
-def test_the_checker_gives_the_same_verdicts_with_and_without_it(monkeypatch):
+def test_the_checker_gives_the_same_verdicts_with_and_without_it():
     """Free masks and labels with the separation on and off, env-5 and rotated primitives."""
     for scene in (load_scene("env-5"), Scene(obstacles=_shapes())):
         q = PANDA.sample_configurations(3000, 9)
         out = {}
         for on in (True, False):
-            monkeypatch.setattr(collision, "CONVEX_SEPARATION", on)
-            checker = CollisionChecker(scene)
+            checker = CollisionChecker(scene, convex_separation=on)
             labels = checker.check(q)
             out[on] = (checker.free(q), checker.free(q, env=False), labels.self_collision, labels.env_collision)
         for with_it, without in zip(out[True], out[False]):

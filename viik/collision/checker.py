@@ -85,11 +85,6 @@ DISTANCE_BOUND_BOX = (np.array([-1.2, -1.2, -0.4]), np.array([1.2, 1.2, 1.5]))
 #: Added to every sphere radius in the broad phase: the spheres cover the surface samples
 #: they were fitted to, and this covers the surface between samples with room to spare.
 BROAD_PHASE_INFLATION_M = 0.01
-#: Hull pairs FCL would test are first tried by a certified separating direction
-#: (:mod:`viik.collision.convex_separation`); off, FCL's hull test decides every one (tests, benchmarks).
-CONVEX_SEPARATION = True
-
-
 def mesh_path(link: str, robot: Robot = PANDA) -> Path:
     """Path of a link's mesh file (the Panda's: inside the installed rtb-data package)."""
     return robot.mesh_file(link)
@@ -291,8 +286,13 @@ class CollisionChecker:
         >>> labels = checker.check(np.zeros((3, 7)))
     """
 
-    def __init__(self, scene: Scene | None = None, self_pairs=None, robot: Robot = PANDA) -> None:
+    def __init__(self, scene: Scene | None = None, self_pairs=None, robot: Robot = PANDA,
+                 convex_separation: bool = True) -> None:
         self.robot = robot
+        #: Hull pairs FCL would test are first tried by a certified separating direction
+        #: (:mod:`viik.collision.convex_separation`); False: FCL's hull test decides every one
+        #: (the verdicts are the same, tested; only the time differs).
+        self.convex_separation = convex_separation
         pairs = self_pairs if self_pairs is not None else robot.self_collision_pairs
         self.self_pairs = np.array(pairs, dtype=int).reshape(-1, 2)
         # The link BVHs are built once per robot and shared; each checker only owns the
@@ -391,19 +391,19 @@ class CollisionChecker:
                        obstacle: fcl.CollisionObject | None = None) -> bool:
         """Exact verdict of link ``a`` at ``ta`` against link ``b`` at ``tb`` or against
         ``obstacle``: the convex hulls first (clear hulls prove clear meshes), the meshes only
-        where they touch. With CONVEX_SEPARATION the hulls were tried already (every pair that
+        where they touch. With ``convex_separation`` the hulls were tried already (every pair that
         gets here is one that :mod:`viik.collision.convex_separation` could not prove apart: its hulls
         touch, as far as measured), so FCL goes to the meshes at once."""
         if obstacle is None:
             mesh_b = self._link_objects[b]
-            if not CONVEX_SEPARATION:
+            if not self.convex_separation:
                 hull_a, hull_b = self._hull_objects[a], self._hull_objects[b]
                 hull_a.setTransform(ta)
                 hull_b.setTransform(tb)
                 if not self._collide(hull_a, hull_b):
                     return False
             mesh_b.setTransform(tb)
-        elif not CONVEX_SEPARATION or obstacle not in self._primitive_objects:
+        elif not self.convex_separation or obstacle not in self._primitive_objects:
             # A mesh obstacle was not tried: its hull test still saves most mesh tests.
             hull_a = self._hull_objects[a]
             hull_a.setTransform(ta)
@@ -490,7 +490,7 @@ class CollisionChecker:
         apart = _hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_centroids, a, b, transforms, k)
         near[k[apart], p[apart]] = False
         k, p, a, b = k[~apart], p[~apart], a[~apart], b[~apart]
-        if len(k) and CONVEX_SEPARATION:
+        if len(k) and self.convex_separation:
             apart = hulls_apart(self._hull_vertices, self._hull_offsets, self._hull_adj_offsets, self._hull_adj,
                                 transforms, np.ascontiguousarray(k), np.ascontiguousarray(a), np.ascontiguousarray(b))
             near[k[apart], p[apart]] = False
@@ -500,7 +500,7 @@ class CollisionChecker:
         link hull a certified separating direction proves apart from its primitive obstacle
         (:func:`viik.collision.convex_separation.hull_primitive_apart`: about 1 us against 5 for FCL's
         hull test with the link placed; every primitive kind; a mesh obstacle is left to FCL)."""
-        if not CONVEX_SEPARATION or not len(rows):
+        if not self.convex_separation or not len(rows):
             return
         sub = near[rows]
         k, li, o = np.unravel_index(np.flatnonzero(sub), sub.shape)

@@ -14,7 +14,7 @@ with ``p_c`` the prior free probability of cell c (the image field and the self 
 constant), ``N`` and ``F`` the draws checked and found free in each cell, ``a`` the prior's
 weight in draws, and ``k_0 = 1``, ``k_(+-1) = 1/2`` for the adjacent cells of the same branch
 (contiguous in q7). The next draws take cell c with probability proportional to
-``width_c * r_c ** beta`` (beta = SHARPNESS). Every ``r_c`` stays above zero (``p_c`` is
+``width_c * r_c ** beta`` (beta: the policy's ``posterior_sharpness``). Every ``r_c`` stays above zero (``p_c`` is
 floored), so a cell that a wrong prediction or an unlucky draw marks down costs checks,
 never solutions.
 
@@ -40,37 +40,21 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CellPosterior", "PRIOR_WEIGHT", "NEIGHBOUR_WEIGHT", "SHARPNESS", "PRIOR_FLOOR", "FIRST_CHUNK"]
+from viik.inference.map_policy import MapModePolicy
 
-#: ``a``: the prior counts as this many draws of the cell.
-PRIOR_WEIGHT = 1.0
-#: ``k_(+-1)``: an adjacent cell's draws count this much.
-NEIGHBOUR_WEIGHT = 0.5
-#: ``beta``: the draw weights' power of the posterior free rate (1: proportional; 2
-#: concentrates on cells shown free, but starves the cells the prior marks down: the worst
-#: hard target's coverage 70 % against 94 %, ``bench.adaptive_cells --sharpness 2``).
-SHARPNESS = 1.0
-#: The prior free probabilities are clipped to [PRIOR_FLOOR, 1 - PRIOR_FLOOR].
-PRIOR_FLOOR = 0.02
-#: A guided pool's draws come in chunks of at most this many until that many have been
-#: checked, so that the re-weighting starts early on large needs. Each chunk is one round trip
-#: to the check workers and is checked only until its need is met, so a cap below what a
-#: 1000-goal need draws (about 1.25 x 1.05 x 1000 / rate: ~1500 at the hard targets' 85-90 %)
-#: splits that need into two round trips for a re-weighting it barely uses (free 87 % before,
-#: 90 % after, env-1). ``bench.adaptive_cells --first-chunk N`` (two runs, 2 repeats each,
-#: 2026-12-14): 512: 18 599 checked, 536 ms, worst coverage 92 %; 1600: 19 452, 478 ms, 92 %;
-#: in-process A/B, 8 hard targets a scene, 1000 goals, alternated in one process: summed
-#: 217 -> 204, 268 -> 240, 208 -> 198 ms (env-1, env-5, unseen); 4000 goals, 4 targets: 258 ->
-#: 265, 357 -> 352, 181 -> 171 ms (no cap at all: 287 -> 295, 366 -> 376, 204 -> 213: the
-#: re-weighting pays there). Earlier, 256: 19 627 checked, worst coverage 85 %.
-FIRST_CHUNK = 1600
+__all__ = ["CellPosterior"]
+
+#: The weights (a, k, beta), the prior's floor and the first-chunk cap are map mode's policy
+#: (:class:`viik.inference.map_policy.MapModePolicy`, ``posterior_*``), each with its reason.
 
 
 class CellPosterior:
     """The posterior free rate of each cell (first, last, branch: :func:`viik.ik.analytic_ik.sweep_cells`)
     of one target, from a prior and the exact checks of earlier draws (module docstring)."""
 
-    def __init__(self, first: np.ndarray, last: np.ndarray, branch: np.ndarray, prior: np.ndarray | float) -> None:
+    def __init__(self, first: np.ndarray, last: np.ndarray, branch: np.ndarray, prior: np.ndarray | float,
+                 policy: MapModePolicy | None = None) -> None:
+        self.policy = policy or MapModePolicy()
         self.first, self.last, self.branch = (np.asarray(a, int) for a in (first, last, branch))
         self.width = (self.last - self.first + 1).astype(float)
         n = len(self.first)
@@ -85,7 +69,8 @@ class CellPosterior:
     def set_prior(self, prior: np.ndarray | float) -> None:
         """Replace the prior free probabilities (per cell, or one for all); the counts stay."""
         p = np.broadcast_to(np.asarray(prior, float), self.width.shape)
-        self.prior = np.clip(p, PRIOR_FLOOR, 1 - PRIOR_FLOOR)
+        floor = self.policy.posterior_prior_floor
+        self.prior = np.clip(p, floor, 1 - floor)
 
     @property
     def observed(self) -> int:
@@ -99,22 +84,24 @@ class CellPosterior:
 
     def _smoothed(self, counts: np.ndarray) -> np.ndarray:
         out = counts.copy()
-        out[self._left] += NEIGHBOUR_WEIGHT * counts[self._right]
-        out[self._right] += NEIGHBOUR_WEIGHT * counts[self._left]
+        k = self.policy.posterior_neighbour_weight
+        out[self._left] += k * counts[self._right]
+        out[self._right] += k * counts[self._left]
         return out
 
     def rates(self) -> np.ndarray:
         """``r_c`` (module docstring): each cell's posterior free rate."""
-        return (PRIOR_WEIGHT * self.prior + self._smoothed(self.free)) / (PRIOR_WEIGHT + self._smoothed(self.checked))
+        a = self.policy.posterior_prior_weight
+        return (a * self.prior + self._smoothed(self.free)) / (a + self._smoothed(self.checked))
 
     def weights(self) -> np.ndarray:
-        """The next draws' cell weights: ``width_c * r_c ** SHARPNESS``."""
-        return self.width * self.rates() ** SHARPNESS
+        """The next draws' cell weights: ``width_c * r_c ** beta``."""
+        return self.width * self.rates() ** self.policy.posterior_sharpness
 
     def expected_rate(self) -> float:
         """The free rate the next draws should have: ``sum w r / sum w``."""
         r = self.rates()
-        w = self.width * r ** SHARPNESS
+        w = self.width * r ** self.policy.posterior_sharpness
         return float((w * r).sum() / w.sum()) if w.sum() > 0 else 0.0
 
     def cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -122,5 +109,6 @@ class CellPosterior:
         return self.first, self.last, self.branch, self.weights()
 
     def chunk(self, size: int) -> int:
-        """``size`` capped at FIRST_CHUNK while fewer than FIRST_CHUNK draws were checked."""
-        return min(size, FIRST_CHUNK) if self.observed < FIRST_CHUNK else size
+        """``size`` capped at the policy's ``posterior_first_chunk`` while fewer draws than that were checked."""
+        cap = self.policy.posterior_first_chunk
+        return min(size, cap) if self.observed < cap else size

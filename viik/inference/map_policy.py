@@ -122,3 +122,18 @@ class MapModePolicy:
     round_max: int = 10_000
     closed_form_base: int = 256
     closed_form_slack: float = 2.5
+    #: The cells' re-weighting (:mod:`viik.inference.cell_posterior`): the prior counts as
+    #: ``posterior_prior_weight`` draws of its cell (a), an adjacent cell's draws count
+    #: ``posterior_neighbour_weight`` (k), priors are clipped to [floor, 1 - floor].
+    posterior_prior_weight: float = 1.0
+    posterior_neighbour_weight: float = 0.5
+    posterior_prior_floor: float = 0.02
+    #: beta, the draw weights' power of the posterior free rate: 2 concentrates on cells shown
+    #: free but starves those the prior marks down (worst hard target's coverage 70 % against
+    #: 94 %, ``bench.adaptive_cells --sharpness 2``).
+    posterior_sharpness: float = 1.0
+    #: A guided pool's draws come in chunks of at most this many until that many were checked,
+    #: so that the re-weighting starts early (``bench.adaptive_cells --first-chunk``: 512: 18 599
+    #: checked, 536 ms; 1600: 19 452, 478 ms; in-process, 1000 goals, summed 217 -> 204, 268 -> 240,
+    #: 208 -> 198 ms on env-1, env-5, unseen against no cap).
+    posterior_first_chunk: int = 1600

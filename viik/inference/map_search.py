@@ -306,7 +306,7 @@ class MapSearch:
         P = self.policy
         if P.adaptive_cells and batch.cell_checked is not None and len(batch.q) < P.probe_all_free * batch.checked:
             # Not where the set is (nearly) all free: nothing to learn, and small chunks would cost round trips.
-            posterior[i] = CellPosterior(*plain[i][:3], prior=(len(batch.q) + 1) / (batch.checked + 2))
+            posterior[i] = CellPosterior(*plain[i][:3], prior=(len(batch.q) + 1) / (batch.checked + 2), policy=P)
             posterior[i].update(batch.cell_checked, batch.cell_free)
         drawn[i] += batch.checked
         accepted[i] += len(batch.q)
