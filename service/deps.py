@@ -23,7 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from viik.inference import Engine, ImageCode
-from viik.inference.check_pool import PreparedScene
+from viik.inference.prepared_scene import PreparedScene
 from viik.robot.geometry import pose_matrices
 from viik.scenes.scene import SCENE_CACHE_KEY_PREFIX, Scene, load_scene
 from viik.service.errors import ServiceError, validation_detail

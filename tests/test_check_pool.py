@@ -105,7 +105,8 @@ def test_a_large_scene_crosses_to_the_workers_once_and_a_worker_without_it_gets_
     import trimesh
 
     from viik.collision import free_configurations
-    from viik.inference.check_pool import SCENE_JSON_ONCE_BYTES, PreparedScene
+    from viik.inference.check_pool import SCENE_JSON_ONCE_BYTES
+    from viik.inference.prepared_scene import PreparedScene
     from viik.scenes import Scene
 
     ball = trimesh.creation.icosphere(subdivisions=4, radius=0.15)

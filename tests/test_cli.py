@@ -49,7 +49,7 @@ def test_bad_arguments_name_the_value(argv, message, tmp_path, monkeypatch):
 
 
 def test_scenes_list_reads_the_stored_rates_and_they_are_current(capsys):
-    from viik.cli import _scene_rates, stored_scene_rates
+    from viik.cli.scenes_cmd import _scene_rates, stored_scene_rates
 
     stored = stored_scene_rates()
     assert main(["scenes", "list", "--json"]) == 0

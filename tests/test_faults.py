@@ -171,7 +171,7 @@ def test_a_model_that_fails_to_load_stops_the_server_with_its_reason(tiny_model_
 def test_served_connections_have_nagle_off():
     # With Nagle on, a response whose headers and body go out as two writes waited ~40 ms for
     # the client's delayed ACK (measured: gzipped 1000-solution bodies, 87 ms instead of 42).
-    from viik.cli import _listen_or_exit
+    from viik.cli.serve_cmd import _listen_or_exit
 
     listener = _listen_or_exit("127.0.0.1", 0)
     try:

@@ -19,6 +19,7 @@ from viik_client import Client, ViikError
 
 from tests.test_service import POSE, body, call
 from viik.ik.analytic_ik import feasible_q7
+from viik.inference.solutions import PROPOSALS
 from viik.robot import PANDA
 from viik.robot.geometry import pose_matrix
 from viik.scenes.scene import MAX_MESH_FACES, Scene, load_scene
@@ -383,7 +384,7 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
     assert res.status == "ok" and res.valid.all()
-    kinds = [engine_module.PROPOSALS[k] for k in res.proposal]
+    kinds = [PROPOSALS[k] for k in res.proposal]
     if adaptive:
         # measured: 405 draws for a set 62 % free (uniform draws: about 480); 6581 without
         uniform_need = 300 / checker.free(solutions[valid][::5]).mean()

@@ -13,7 +13,7 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
-from viik.inference.engine import PROPOSALS
+from viik.inference.solutions import PROPOSALS
 from viik.scenes.scene import SCENE_CACHE_KEY_PREFIX
 from viik.service.deps import SolveInput, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse

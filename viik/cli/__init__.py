@@ -4,32 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-# The commands, one module per group; build_parser below names them. Tests and tools read
-# the helpers from here too.
-from viik.cli.arguments import (  # noqa: F401
-    _port,
-    _position_wxyz,
-    _quantile,
-    _read_views,
-    _rendered_rig,
-    _rig_arg,
-    _rig_file,
-    _scene_arg,
-    _seed,
-)
-from viik.cli.scenes_cmd import (  # noqa: F401
-    RATES_FILE,
-    _parse_config,
-    _scene_rates,
+# The commands, one module per group; build_parser below names them.
+from viik.cli.arguments import _port, _quantile, _seed
+from viik.cli.scenes_cmd import (
     cmd_rig,
     cmd_scenes_list,
     cmd_scenes_render,
     cmd_scenes_show,
-    stored_scene_rates,
 )
-from viik.cli.serve_cmd import _listen_or_exit, _version, cmd_serve  # noqa: F401
-from viik.cli.solve_cmd import _solve_call, cmd_inspect, cmd_solve, solve_summary  # noqa: F401
-from viik.cli.training_cmd import (  # noqa: F401
+from viik.cli.serve_cmd import _version, cmd_serve
+from viik.cli.solve_cmd import cmd_inspect, cmd_solve
+from viik.cli.training_cmd import (
     cmd_calibrate,
     cmd_data_generate,
     cmd_evaluate,

@@ -8,17 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.cli.arguments import (  # noqa: F401
-    _port,
-    _position_wxyz,
-    _quantile,
-    _read_views,
-    _rendered_rig,
-    _rig_arg,
-    _rig_file,
-    _scene_arg,
-    _seed,
-)
+from viik.cli.arguments import _position_wxyz, _rig_arg, _scene_arg
 
 
 def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:

@@ -5,18 +5,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from viik.cli.arguments import (  # noqa: F401
-    _port,
-    _position_wxyz,
-    _quantile,
-    _read_views,
-    _rendered_rig,
-    _rig_arg,
-    _rig_file,
-    _scene_arg,
-    _seed,
-)
-
 
 def _listen_or_exit(host: str, port: int):
     """A listening socket on host:port, bound before anything slow happens, or one error line."""

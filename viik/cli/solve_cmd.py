@@ -8,17 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.cli.arguments import (  # noqa: F401
-    _port,
-    _position_wxyz,
-    _quantile,
-    _read_views,
-    _rendered_rig,
-    _rig_arg,
-    _rig_file,
-    _scene_arg,
-    _seed,
-)
+from viik.cli.arguments import _position_wxyz, _read_views, _rendered_rig, _rig_file, _scene_arg
 
 
 def cmd_inspect(args) -> int:

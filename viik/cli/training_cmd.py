@@ -6,17 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from viik.cli.arguments import (  # noqa: F401
-    _port,
-    _position_wxyz,
-    _quantile,
-    _read_views,
-    _rendered_rig,
-    _rig_arg,
-    _rig_file,
-    _scene_arg,
-    _seed,
-)
+from viik.cli.arguments import _scene_arg
 
 
 def cmd_data_generate(args) -> int:

@@ -38,26 +38,23 @@ from collections import deque
 
 import numpy as np
 
-from viik.inference.check_worker import (  # noqa: F401  (warm_paths, warm_up_scene: also for the tests)
+from viik.inference.check_worker import (
     _WORKER_SCORERS,
     _current_cpu,
-    _worker_affinity,
     _worker_check,
     _worker_free,
     _worker_main,
     _worker_uniform,
     _worker_uniform_many,
-    warm_paths,
-    warm_up_scene,
 )
 from viik.inference.lru import WeightedLRU
-from viik.inference.prepared_scene import PreparedScene, SceneCache, _scene_of  # noqa: F401
-from viik.inference.uniform_draws import UniformBatch, uniform_batch, uniform_batches  # noqa: F401
+from viik.inference.prepared_scene import PreparedScene, _scene_of
+from viik.inference.uniform_draws import UniformBatch, uniform_batch, uniform_batches
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene
 from viik.vision.env_score import FieldScorer
 
-__all__ = ["CheckPool", "PreparedScene", "SceneCache", "UniformBatch", "uniform_batch", "uniform_batches", "shared_pool",
+__all__ = ["CheckPool", "shared_pool",
            "MIN_POOL_BATCH", "MIN_POOL_UNIFORM"]
 
 #: A scene's JSON longer than this goes to each worker once (:meth:`CheckPool._scene_args`).

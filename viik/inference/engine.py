@@ -41,13 +41,13 @@ import onnxruntime as ort
 from viik.ik.analytic_ik import Q7_SWEEP_STEP, reflect_into
 from viik.ik.refine import refine_samples
 from viik.inference.cell_posterior import CellPosterior
-from viik.inference.check_pool import PreparedScene, SceneCache, UniformBatch, shared_pool
-from viik.inference.image_code import _CODE_SERIALS, FeatureCache, ImageCode, _nbytes  # noqa: F401
+from viik.inference.check_pool import shared_pool
+from viik.inference.image_code import _CODE_SERIALS, FeatureCache, ImageCode
 from viik.inference.map_policy import MapModePolicy
 from viik.inference.map_search import MapSearch, _collect, _Picked
 from viik.inference.model_card import load_model_card
-from viik.inference.solutions import (  # noqa: F401  (the engine's public names)
-    PROPOSALS,
+from viik.inference.prepared_scene import PreparedScene, SceneCache
+from viik.inference.solutions import (
     SOLUTION_ANGULAR_TOLERANCE_RAD,
     SOLUTION_POSITION_TOLERANCE_M,
     PoseSolution,
@@ -56,6 +56,7 @@ from viik.inference.solutions import (  # noqa: F401  (the engine's public names
     _order_by_seed,
     _select,
 )
+from viik.inference.uniform_draws import UniformBatch
 from viik.robot.geometry import pose7, pose_errors, pose_matrix
 from viik.robot.spheres import SphereModel
 from viik.scenes import Scene
@@ -150,7 +151,7 @@ class Engine(MapSearch):
 
     def warm_up(self) -> None:
         """One encode and one full solve, so the first request pays no lazy initialisation."""
-        from viik.inference.check_pool import warm_paths
+        from viik.inference.check_worker import warm_paths
 
         warm_paths()       # the kernels and every check path, in this process (the workers do their own)
         code = self.encode_images([np.zeros((3, v.height, v.width), np.uint8) for v in self.rig.views])

@@ -11,10 +11,11 @@ import numpy as np
 
 from viik.ik.analytic_ik import feasible_q7, sweep_cells
 from viik.inference.cell_posterior import CellPosterior
-from viik.inference.check_pool import PreparedScene, UniformBatch
 from viik.inference.image_code import ImageCode
 from viik.inference.map_policy import MapModePolicy
+from viik.inference.prepared_scene import PreparedScene
 from viik.inference.solutions import SOLUTION_ANGULAR_TOLERANCE_RAD, SOLUTION_POSITION_TOLERANCE_M, PoseSolution, _select
+from viik.inference.uniform_draws import UniformBatch
 from viik.scenes import Scene
 
 __all__ = ["MapSearch"]
