@@ -55,13 +55,21 @@ def main():
                                                   collision_free_only=True)),
         "map mode 64x100 env-3": (targets, dict(n=100, refine=True, verify=True, scene=env3, collision_free_only=True)),
     }
+    try:
+        from viik.inference import SolveOptions
+
+        def solve(T, **kw):
+            return engine.solve(code, T, SolveOptions(**kw))
+    except ImportError:     # a tree from before the options value
+        def solve(T, **kw):
+            return engine.solve(code, T, **kw)
     out = {}
     for name, (T, kw) in rows.items():
-        engine.solve(code, T, seed=0, scores=False, **kw)
+        solve(T, seed=0, scores=False, **kw)
         times = []
         for r in range(int(sys.argv[2])):
             t0 = time.perf_counter()
-            engine.solve(code, T, seed=r, scores=False, **kw)
+            solve(T, seed=r, scores=False, **kw)
             times.append(1000 * (time.perf_counter() - t0))
         out[name] = times
     engine.checks.close()

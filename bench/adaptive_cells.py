@@ -33,6 +33,7 @@ from viik.files import atomic_write_text
 from viik.ik import analytic_ik
 from viik.inference import Engine
 from viik.inference.map_policy import MapModePolicy
+from viik.inference.solve_options import SolveOptions
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 from viik.vision.render import render_views
@@ -65,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
         views = render_views(scene, robot_q)
         code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
-        engine.solve(code, [targets[0]], 1000, True, True, scene, 0, True)     # warm: the workers' checkers
+        engine.solve(code, [targets[0]], SolveOptions(n=1000, refine=True, verify=True, scene=scene, seed=0,
+                                                      collision_free_only=True))     # warm: the workers' checkers
         checker = CollisionChecker(scene)
         jobs += [(label, j, code, T, scene, _reference_cells(T, checker)) for j, T in enumerate(targets)]
     runs: dict[str, dict[tuple[str, int], list]] = {name: {} for name in SETTINGS}
@@ -81,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                 for label, j, code, T, scene, reference in jobs:
                     analytic_ik.clear_caches()        # each call pays for its own sweep and cells
                     t0 = time.perf_counter()
-                    [res], _ = engine.solve(code, [T], 1000, True, True, scene, r, True)
+                    [res], _ = engine.solve(code, [T], SolveOptions(n=1000, refine=True, verify=True, scene=scene,
+                                                                    seed=r, collision_free_only=True))
                     seconds = time.perf_counter() - t0
                     coverage = len(_cells(T, res.configurations) & reference) / len(reference)
                     runs[name].setdefault((label, j), []).append((seconds, res.drawn, coverage, res.status))

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from viik.inference.solve_options import SolveOptions
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -114,9 +116,12 @@ def main(argv: list[str] | None = None) -> int:
         margin = 0.0 if args.many else float(rng.choice([0.0, 0.0, 0.1]))
         deadline = None if rng.random() < 0.6 else time.monotonic() + float(rng.choice([0.005, 0.015, 0.04, 0.08]))
         cfo = not args.verify_every_sample
-        results, _ = engine.solve(code, targets, k, True, True, Scene.model_validate(scene), int(rng.integers(1000)),
-                                  cfo, deadline=deadline if cfo else None, joint_limit_margin=margin,
-                                  scores=bool(rng.random() < 0.5) if cfo else True)
+        results, _ = engine.solve(code, targets, SolveOptions(n=k, refine=True, verify=True,
+                                                              scene=Scene.model_validate(scene),
+                                                              seed=int(rng.integers(1000)), collision_free_only=cfo,
+                                                              deadline=deadline if cfo else None,
+                                                              joint_limit_margin=margin,
+                                                              scores=bool(rng.random() < 0.5) if cfo else True))
         requests += 1
         if not cfo:
             for target, res in zip(targets, results):

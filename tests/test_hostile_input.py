@@ -20,6 +20,7 @@ from viik_client import Client, ViikError
 from tests.test_service import POSE, body, call
 from viik.ik.analytic_ik import feasible_q7
 from viik.inference.solutions import PROPOSALS
+from viik.inference.solve_options import SolveOptions
 from viik.robot import PANDA
 from viik.robot.geometry import pose_matrix
 from viik.scenes.scene import MAX_MESH_FACES, Scene, load_scene
@@ -170,7 +171,8 @@ def test_deadline_and_cancel_stop_at_a_batch_boundary(engine, images):
     gone = threading.Event()
     gone.set()
     t0 = time.perf_counter()
-    [res], _ = engine.solve(code, [T], 5000, True, True, None, 0, collision_free_only=True, cancel=gone)
+    [res], _ = engine.solve(code, [T], SolveOptions(n=5000, refine=True, verify=True, seed=0, collision_free_only=True,
+                                                    cancel=gone))
     assert res.status == "deadline" and len(res.configurations) == 0 and time.perf_counter() - t0 < 1.0
 
 
@@ -297,8 +299,9 @@ def test_map_mode_deadline_bounds_a_request_of_many_poses(engine, images):
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     targets = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 64, 9)))
     t0 = time.perf_counter()
-    results, _ = engine.solve(code, targets, 2000, True, True, load_scene("env-5"), 0, collision_free_only=True,
-                              deadline=time.monotonic() + 0.3)
+    results, _ = engine.solve(code, targets, SolveOptions(n=2000, refine=True, verify=True, scene=load_scene("env-5"),
+                                                          seed=0, collision_free_only=True,
+                                                          deadline=time.monotonic() + 0.3))
     assert time.perf_counter() - t0 < 0.3 + 0.5
     assert {r.status for r in results} <= {"deadline", "ok"} and "deadline" in {r.status for r in results}
     assert all(r.valid.all() for r in results if len(r.configurations))
@@ -325,7 +328,8 @@ def test_map_mode_deadline_reaches_every_closed_form_task_of_one_pose(engine, im
 
     monkeypatch.setattr(engine.checks, "submit_uniform", spy)
     deadline = time.monotonic() + 0.05
-    [res], _ = engine.solve(code, [T], 2000, True, True, slab, 0, collision_free_only=True, deadline=deadline)
+    [res], _ = engine.solve(code, [T], SolveOptions(n=2000, refine=True, verify=True, scene=slab, seed=0,
+                                                    collision_free_only=True, deadline=deadline))
     assert len(seen) >= 2 and all(d == deadline for d in seen), seen
     assert res.status in ("deadline", "partial") and res.found == 0 and not res.valid.any()
 
@@ -348,8 +352,8 @@ def test_map_mode_stops_at_once_where_no_solution_is_inside_the_margin(engine, i
     else:
         pytest.fail("no target without solutions inside the margin among 400")
     t0 = time.perf_counter()
-    [res], _ = engine.solve(code, [T], 500, True, True, load_scene("env-1"), 0, collision_free_only=True,
-                            joint_limit_margin=margin)
+    [res], _ = engine.solve(code, [T], SolveOptions(n=500, refine=True, verify=True, scene=load_scene("env-1"), seed=0,
+                                                    collision_free_only=True, joint_limit_margin=margin))
     assert res.status == "partial" and res.found == 0 and res.drawn == 0
     assert time.perf_counter() - t0 < 1.0
 
@@ -382,7 +386,8 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
     monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=1.01))
     monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=0.0))       # no flow to fall back on
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-    [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+    [res], _ = engine.solve(code, [T], SolveOptions(n=300, refine=True, verify=True, scene=scene, seed=0,
+                                                    collision_free_only=True))
     assert res.status == "ok" and res.valid.all()
     kinds = [PROPOSALS[k] for k in res.proposal]
     if adaptive:
@@ -412,7 +417,8 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
     scene = load_scene("env-1")
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     T = PANDA.tcp_transform(free_configurations(scene, 1, 3))[0]
-    [res], _ = engine.solve(code, [T], 200, True, True, scene, 0, collision_free_only=True)
+    [res], _ = engine.solve(code, [T], SolveOptions(n=200, refine=True, verify=True, scene=scene, seed=0,
+                                                    collision_free_only=True))
     assert res.status == "ok" and res.valid.all()
     assert len(np.unique(res.configurations, axis=0)) == len(res.configurations) == 200
 
@@ -446,7 +452,8 @@ def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     for T, n in ((free_T, 10), (free_T, 300), (partly_T, 300)):
         tasks.clear()
-        [res], _ = engine.solve(code, [T], n, True, True, scene, 0, collision_free_only=True)
+        [res], _ = engine.solve(code, [T], SolveOptions(n=n, refine=True, verify=True, scene=scene, seed=0,
+                                                        collision_free_only=True))
         assert res.status == "ok" and res.found == n and res.valid.all()
         labels = checker.check(res.configurations)
         assert not labels.self_collision.any() and not labels.env_collision.any()
@@ -480,7 +487,8 @@ def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeyp
 
     monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-    [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+    [res], _ = engine.solve(code, [T], SolveOptions(n=300, refine=True, verify=True, scene=scene, seed=0,
+                                                    collision_free_only=True))
     assert sizes[0] == int(engine.policy.chunk_draw_slack * engine.policy.probe_skip_slack * 300 + engine.policy.round_extra)
     assert res.status == "ok" and res.found == 300 and res.valid.all()
     labels = checker.check(res.configurations)
@@ -553,7 +561,8 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
         guided.clear()
         queued.clear()
         monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=0.0 if all_free else 1.01))
-        [res], _ = engine.solve(code, [T], 300, True, True, scene, 0, collision_free_only=True)
+        [res], _ = engine.solve(code, [T], SolveOptions(n=300, refine=True, verify=True, scene=scene, seed=0,
+                                                        collision_free_only=True))
         assert res.status == "ok" and res.found == 300 and res.valid.all()
         labels = checker.check(res.configurations)
         assert not labels.self_collision.any() and not labels.env_collision.any()

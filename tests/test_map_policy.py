@@ -12,6 +12,7 @@ import pytest
 
 from viik.inference import Engine
 from viik.inference.map_policy import MapModePolicy
+from viik.inference.solve_options import SolveOptions
 from viik.robot import PANDA
 from viik.scenes import load_scene
 
@@ -39,8 +40,8 @@ def test_the_policy_is_frozen_and_an_engine_searches_by_the_one_it_is_given(tiny
         engine = Engine(tiny_model_dir, threads=1, check_processes=1, policy=policy)
         assert engine.policy is policy
         code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-        [res], _ = engine.solve(code, [T], 30, refine=True, verify=True, scene=scene, seed=0,
-                                collision_free_only=True)
+        [res], _ = engine.solve(code, [T], SolveOptions(n=30, refine=True, verify=True, scene=scene, seed=0,
+                                                        collision_free_only=True))
         assert res.status == "ok" and res.valid.all()
         results[name] = res
     # the same seed, another policy, another search: the 8-draw probe leaves the need to chunks

@@ -16,6 +16,7 @@ from PIL import Image
 
 from tests.test_robot import reference_tcp
 from viik.inference.engine import Engine, pose_matrix
+from viik.inference.solve_options import SolveOptions
 from viik.inference.verify import verify_configurations
 from viik.robot import PANDA
 from viik.robot.geometry import pose_errors
@@ -379,13 +380,13 @@ def test_collision_free_only_gives_up_at_once_on_an_unreachable_pose(engine, ima
     assert r["results"][0]["found"] == 0 and r["results"][0]["status"] == "unreachable"
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     T_far = pose_matrix(far["position"], (1.0, 0.0, 0.0, 0.0))
-    [result], timings = engine.solve(code, [T_far], 50, refine=True, verify=False, scene=None, seed=0,
-                                     collision_free_only=True)
+    [result], timings = engine.solve(code, [T_far], SolveOptions(n=50, refine=True, verify=False, seed=0,
+                                                                 collision_free_only=True))
     # proved unreachable by the closed form's sweep before any sampling: no round at all
     assert len(result.configurations) == 0 and result.drawn == 0 and result.status == "unreachable"
     assert timings["sample"] == timings["refine"] == 0
     # without collision_free_only the samples come back, all invalid, and none is refined
-    [result], timings = engine.solve(code, [T_far], 50, refine=True, verify=True, scene=None, seed=0)
+    [result], timings = engine.solve(code, [T_far], SolveOptions(n=50, refine=True, verify=True, seed=0))
     assert len(result.configurations) == 50 and not result.valid.any() and result.status == "unreachable"
     assert timings["refine"] == 0 and (result.position_error_m > 1.0).all()
 
@@ -404,19 +405,20 @@ def test_a_small_map_mode_need_draws_directly_and_still_finds_an_unreachable_pos
     sweeps = []
     sweep = closed_form._sweep
     monkeypatch.setattr(closed_form, "_sweep", lambda *a: sweeps.append(1) or sweep(*a))
-    [result], _ = engine.solve(code, [T], 10, refine=True, verify=True, scene=scene, seed=3, collision_free_only=True)
+    [result], _ = engine.solve(code, [T], SolveOptions(n=10, refine=True, verify=True, scene=scene, seed=3,
+                                                       collision_free_only=True))
     assert result.status == "ok" and result.found == 10 and not sweeps
     verdict = verify_configurations(result.configurations, T, scene, robot=PANDA)
     assert (verdict.position_error_m < 1e-3).all() and not verdict.self_collision.any()
     assert not verdict.env_collision.any()
     far = pose_matrix([3.0, 0.0, 0.5], (1.0, 0.0, 0.0, 0.0))
-    [lost], _ = engine.solve(code, [far], PROBE_SIZE, refine=True, verify=True, scene=scene, seed=3,
-                             collision_free_only=True)
+    [lost], _ = engine.solve(code, [far], SolveOptions(n=PROBE_SIZE, refine=True, verify=True, scene=scene, seed=3,
+                                                       collision_free_only=True))
     assert lost.status == "unreachable" and lost.found == 0 and len(lost.configurations) == 0
     assert lost.drawn == 0 and len(sweeps) == 1           # one sweep, one round
     # A deadline that stops a reachable target before its probe leaves it "deadline", not unreachable.
-    [late], _ = engine.solve(code, [T], 10, refine=True, verify=True, scene=scene, seed=3, collision_free_only=True,
-                             deadline=time.monotonic() - 1.0)
+    [late], _ = engine.solve(code, [T], SolveOptions(n=10, refine=True, verify=True, scene=scene, seed=3,
+                                                     collision_free_only=True, deadline=time.monotonic() - 1.0))
     assert late.status == "deadline" and late.found == 0
 
 
@@ -427,7 +429,7 @@ def test_target_score_is_the_hand_of_every_refined_solution(engine):
 
     code = engine.encode_images(np.random.default_rng(0).integers(0, 256, (4, 3, 128, 128), dtype=np.uint8))
     T = pose_matrix([0.45, 0.1, 0.35], (0.0, 1.0, 0.0, 0.0))
-    [s], _ = engine.solve(code, [T], 80, refine=True, verify=False, scene=None, seed=1)
+    [s], _ = engine.solve(code, [T], SolveOptions(n=80, refine=True, verify=False, seed=1))
     on_target = s.position_error_m < 1e-4
     hand = engine.env_scores(code, s.configurations[on_target], links=HAND_LINKS)
     assert on_target.sum() > 40
@@ -493,7 +495,7 @@ def test_poses_are_batched_and_answered_in_order(engine):
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     q = PANDA.sample_configurations(6, 7)
     targets = list(PANDA.tcp_transform(q))
-    results, _ = engine.solve(code, targets, 30, refine=True, verify=False, scene=None, seed=2)
+    results, _ = engine.solve(code, targets, SolveOptions(n=30, refine=True, verify=False, seed=2))
     for T, res in zip(targets, results):
         pos, _ = pose_errors(PANDA.tcp_transform(res.configurations), np.broadcast_to(T, (30, 4, 4)))
         assert (pos <= 1e-3).all() and len(res.configurations) == 30
@@ -583,8 +585,8 @@ def test_best_env_score_is_how_much_lower_the_margin_must_be(engine, images):
     code, T = engine.cached_code(data["image_key"]), pose_matrix(POSE["position"], [0.0, 1.0, 0.0, 0.0])
 
     def solve(margin):
-        (r,), _ = engine.solve(code, [T], 20, refine=True, verify=False, scene=None, seed=5,
-                               collision_free_only=True, env_margin=margin)
+        (r,), _ = engine.solve(code, [T], SolveOptions(n=20, refine=True, verify=False, seed=5,
+                                                       collision_free_only=True, env_margin=margin))
         return r
 
     best = solve(0.2).best_env_score
@@ -643,7 +645,9 @@ def test_env_margin_needs_a_model_with_a_scene_field(tmp_path, images):
     assert call(flags, "POST", "/v1/solve", json=body(images)).status_code == 200
     with pytest.raises(ValueError, match="env_margin"):
         T = pose_matrix([0.45, 0.1, 0.35], (0.0, 1.0, 0.0, 0.0))
-        flags.solve(np.zeros((1, model.config.feature_dim), np.float32), [T], 5, False, False, None, 0, env_margin=0.0)
+        flags.solve(np.zeros((1, model.config.feature_dim), np.float32), [T], SolveOptions(n=5, refine=False,
+                                                                                           verify=False, seed=0,
+                                                                                           env_margin=0.0))
 
 
 def test_large_responses_are_gzipped_for_remote_clients_that_accept_it(engine, images):
@@ -681,7 +685,6 @@ def test_head_on_the_health_routes(engine):
 
 
 def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, images, monkeypatch):
-    import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker
 
     # Never skip the flow (the probe's threshold and the closed-form pool's "poor" rate above any
@@ -690,7 +693,7 @@ def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, 
     monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=1.01))
     monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=1.01))
     monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_after=32))
-    monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
+    monkeypatch.setattr(engine, "row_chunk", 64)
     monkeypatch.setattr(engine, "policy", replace(engine.policy, uniform_chunk=64))
     r = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=200, collision_free_only=True, refine=True,
                                                     verify=True, scene_id="env-8", seed=4)).json()["results"][0]
@@ -710,12 +713,11 @@ def test_map_mode_returns_no_configuration_twice_even_where_flow_samples_project
     band's grid point, where every jitter leaves it); map mode keeps the first only, as it does
     for closed-form draws. Forced here: the flow always tried, and every refined sample's odd
     row made a copy of the row before it."""
-    import viik.inference.engine as engine_module
 
     monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=1.01))
     monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=1.01))
     monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_after=32))
-    monkeypatch.setattr(engine_module, "ROW_CHUNK", 64)
+    monkeypatch.setattr(engine, "row_chunk", 64)
     monkeypatch.setattr(engine, "policy", replace(engine.policy, uniform_chunk=64))
     cheap = engine._cheap_stage
 
@@ -750,14 +752,16 @@ def test_map_mode_does_not_idle_rounds_waiting_for_an_untried_flow(engine, image
     at once and the request came back partial or used all 8 rounds.)"""
 
     monkeypatch.setattr(engine, "policy", replace(engine.policy, flow_try_rate=0.0))
+    import viik.inference.map_search as map_search
+
     rounds = []
-    probe = Engine._probe
+    start = map_search.MapModeSearch.start_round
 
     def counting(self, *args, **kwargs):
         rounds.append(1)
-        return probe(self, *args, **kwargs)
+        return start(self, *args, **kwargs)
 
-    monkeypatch.setattr(Engine, "_probe", counting)
+    monkeypatch.setattr(map_search.MapModeSearch, "start_round", counting)
     R = np.array([[-0.528739791676485, -0.39973266943000235, 0.7487643325428047],
                   [0.5115538693882047, -0.8540179011878483, -0.09468929804713219],
                   [0.6773085496373591, 0.33296729184871476, 0.6560380409298455]])
@@ -834,13 +838,14 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     T = PANDA.tcp_transform(PANDA.ready[None])[0]
     boxed = Scene(obstacles=[{"type": "box", "size": [5.0, 5.0, 5.0]}])
-    [blocked], _ = engine.solve(code, [T], 1000, refine=True, verify=True, scene=boxed, seed=0, collision_free_only=True)
+    [blocked], _ = engine.solve(code, [T], SolveOptions(n=1000, refine=True, verify=True, scene=boxed, seed=0,
+                                                        collision_free_only=True))
     assert blocked.status == "partial" and blocked.found == 0
     saved = engine.policy
     try:
         engine.policy = replace(saved, blocked_draws_per_rad=float("inf"))   # the rule off: every round is spent
-        [spent], _ = engine.solve(code, [T], 1000, refine=True, verify=True, scene=boxed, seed=0,
-                                  collision_free_only=True)
+        [spent], _ = engine.solve(code, [T], SolveOptions(n=1000, refine=True, verify=True, scene=boxed, seed=0,
+                                                          collision_free_only=True))
     finally:
         engine.policy = saved
     assert spent.status == "partial" and spent.drawn > 2 * blocked.drawn
@@ -855,8 +860,8 @@ def test_map_mode_stops_on_a_blocked_solution_set_once_it_is_covered(engine):
     env5 = load_scene("env-5")
     engine.policy = replace(saved, blocked_draws_per_rad=0.0)
     try:
-        [some], _ = engine.solve(code, [sparse_T], 8000, refine=True, verify=True, scene=env5, seed=0,
-                                 collision_free_only=True)
+        [some], _ = engine.solve(code, [sparse_T], SolveOptions(n=8000, refine=True, verify=True, scene=env5, seed=0,
+                                                                collision_free_only=True))
     finally:
         engine.policy = saved
     assert some.status == "ok" and some.found == 8000
@@ -889,8 +894,8 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     n = 100
     assert n <= engine.policy.many_probes_need
-    results, _ = engine.solve(code, targets + [far], n, refine=True, verify=True, scene=scene, seed=3,
-                              collision_free_only=True)
+    results, _ = engine.solve(code, targets + [far], SolveOptions(n=n, refine=True, verify=True, scene=scene, seed=3,
+                                                                  collision_free_only=True))
     assert calls[:1] == [7], "the seven probes in one call (later rounds' chunks may make more)"
     assert results[-1].status == "unreachable" and results[-1].found == 0
     for T, r in zip(targets, results):
@@ -900,18 +905,18 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
         assert verdict.position_error_m.max() <= 1e-3 and verdict.angular_error_rad.max() <= np.radians(0.5)
         assert len(set(map(tuple, np.round(r.configurations, 9)))) == n
     calls.clear()
-    small, _ = engine.solve(code, targets[:3], 10, refine=True, verify=True, scene=scene, seed=4,
-                            collision_free_only=True)
+    small, _ = engine.solve(code, targets[:3], SolveOptions(n=10, refine=True, verify=True, scene=scene, seed=4,
+                                                            collision_free_only=True))
     assert calls[:1] == [3] and all(r.status == "ok" and r.found == 10 for r in small)
     calls.clear()
-    [one], _ = engine.solve(code, targets[:1], n, refine=True, verify=True, scene=scene, seed=3,
-                            collision_free_only=True)
+    [one], _ = engine.solve(code, targets[:1], SolveOptions(n=n, refine=True, verify=True, scene=scene, seed=3,
+                                                            collision_free_only=True))
     assert calls == [] and one.status == "ok"
     # A deadline that comes while the workers probe: the probes it leaves unstarted are not
     # taken for targets without solutions; every pose is ok or deadline, every goal valid.
     many = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 48, 5)))
-    cut, _ = engine.solve(code, many, 256, refine=True, verify=True, scene=load_scene("env-5"), seed=5,
-                          collision_free_only=True, deadline=time.monotonic() + 0.01)
+    cut, _ = engine.solve(code, many, SolveOptions(n=256, refine=True, verify=True, scene=load_scene("env-5"), seed=5,
+                                                   collision_free_only=True, deadline=time.monotonic() + 0.01))
     assert {r.status for r in cut} <= {"ok", "deadline"} and "deadline" in {r.status for r in cut}
     assert all(r.valid.all() for r in cut if len(r.configurations))
 

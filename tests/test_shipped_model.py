@@ -8,6 +8,7 @@ import pytest
 from tests.conftest import SHIPPED_MODEL
 from tests.test_robot import reference_tcp
 from viik.export import load_model_card
+from viik.inference.solve_options import SolveOptions
 
 pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL / "model.json").exists(), reason="no shipped model yet")
 
@@ -35,7 +36,7 @@ def test_rendered_request_gets_1000_refined_solutions(rendered_views):
     from viik.robot import matrix_to_quaternion
 
     target = pose_matrix(position, matrix_to_quaternion(T[None, :3, :3])[0])
-    [result], _ = engine.solve(h, [target], 1000, refine=True, verify=True, scene=None, seed=0)
+    [result], _ = engine.solve(h, [target], SolveOptions(n=1000, refine=True, verify=True, seed=0))
     assert len(result.configurations) == 1000
     fk_error = np.array([np.linalg.norm(reference_tcp(q)[:3, 3] - position) for q in result.configurations])
     assert (fk_error <= 1e-3).mean() >= 0.95
@@ -161,7 +162,9 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
     for name, image, field in (("own", "env-5", True), ("self only", "env-5", False), ("blank images", "blank", True)):
         shipped.policy = replace(default, guide_field=field)
         try:
-            results = [shipped.solve(code[image], [T], 1000, True, True, env5, 0, True)[0][0] for T in targets]
+            results = [shipped.solve(code[image], [T], SolveOptions(n=1000, refine=True, verify=True, scene=env5,
+                                                                    seed=0,
+                                                                    collision_free_only=True))[0][0] for T in targets]
         finally:
             shipped.policy = default
         assert all(r.status == "ok" and r.valid.all() for r in results)
@@ -243,7 +246,7 @@ def test_refined_samples_of_hard_poses_are_exact_and_never_repeat():
     targets = list(PANDA.tcp_transform(_hard_reachable_configurations(120, 102)))
     projected = 0
     for k in range(0, len(targets), 8):
-        results, _ = engine.solve(code, targets[k:k + 8], 500, refine=True, verify=False, scene=None, seed=k)
+        results, _ = engine.solve(code, targets[k:k + 8], SolveOptions(n=500, refine=True, verify=False, seed=k))
         for r in results:
             assert ((r.position_error_m <= 1e-3) & (r.angular_error_rad <= np.radians(0.5))).all()
             assert len({row.tobytes() for row in r.configurations}) == len(r.configurations), "a repeat"
@@ -269,8 +272,8 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
     assert shipped.env_margin >= 0.02
 
     def solve(T, k, margin):
-        (r,), _ = shipped.solve(code, [T], 100, refine=True, verify=False, scene=None, seed=k,
-                                collision_free_only=True, env_margin=margin)
+        (r,), _ = shipped.solve(code, [T], SolveOptions(n=100, refine=True, verify=False, seed=k,
+                                                        collision_free_only=True, env_margin=margin))
         return r
 
     results = [solve(T, k, None) for k, T in enumerate(targets)]
@@ -300,8 +303,8 @@ def _image_only_collisions(shipped, scene, images, rig, targets) -> tuple[int, i
     code = shipped.encode_images(images, rig)
     colliding = returned = 0
     for k, T in enumerate(targets):
-        (r,), _ = shipped.solve(code, [T], 100, refine=True, verify=False, scene=None, seed=k,
-                                collision_free_only=True)
+        (r,), _ = shipped.solve(code, [T], SolveOptions(n=100, refine=True, verify=False, seed=k,
+                                                        collision_free_only=True))
         if len(r.configurations):
             colliding += int(checker.check(r.configurations).env_collision.sum())
             returned += len(r.configurations)

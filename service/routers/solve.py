@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from viik.inference import Engine
 from viik.inference.solutions import PROPOSALS
+from viik.inference.solve_options import SolveOptions
 from viik.scenes.scene import SCENE_CACHE_KEY_PREFIX
 from viik.service.deps import SolveInput, solve_input
 from viik.service.schemas import ErrorResponse, SolveResponse
@@ -137,11 +138,13 @@ def _solve(engine: Engine, code, inputs: SolveInput, cancel: threading.Event):
     scene = engine.scenes.prepare(inputs.scene)
     if options.unobserved == "free":
         code = engine.trusting_unobserved(code)
-    solutions, timings = engine.solve(
-        code, inputs.targets, options.num_solutions, options.refine, options.verify, scene, options.seed,
-        options.collision_free_only, options.temperature, inputs.deadline, cancel, options.joint_limit_margin,
-        inputs.seed_configuration, options.wants("env_collision_score") or options.wants("env_collision_probability"),
-        options.wants("target_env_score"), options.env_margin_m)
+    asked = SolveOptions(
+        n=options.num_solutions, refine=options.refine, verify=options.verify, scene=scene, seed=options.seed,
+        collision_free_only=options.collision_free_only, temperature=options.temperature, deadline=inputs.deadline,
+        cancel=cancel, joint_limit_margin=options.joint_limit_margin, seed_configuration=inputs.seed_configuration,
+        scores=options.wants("env_collision_score") or options.wants("env_collision_probability"),
+        target_scores=options.wants("target_env_score"), env_margin=options.env_margin_m)
+    solutions, timings = engine.solve(code, inputs.targets, asked)
     if options.wants("unobserved_fraction"):
         for s in solutions:
             s.unobserved_fraction = engine.unobserved_fraction(code, s.configurations)

@@ -34,6 +34,7 @@ import numpy as np
 
 from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
+from viik.inference.solve_options import SolveOptions
 from viik.metrics import free_set_figures, roc_auc
 from viik.robot import PANDA, sample_configurations
 from viik.scenes import Scene, builtin_scene_ids, generate_workcell, load_scene
@@ -114,8 +115,8 @@ def _image_only_goals(engine, code, targets: np.ndarray, samples: int, seed: int
     counts, env, seconds, best = [], [], [], []
     for k, T in enumerate(targets):
         t0 = time.perf_counter()
-        (s,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
-                               collision_free_only=True, env_margin=margin)
+        (s,), _ = engine.solve(code, [T], SolveOptions(n=samples, refine=True, verify=False, seed=seed + k,
+                                                       collision_free_only=True, env_margin=margin))
         seconds.append(time.perf_counter() - t0)
         counts.append(len(s.configurations))
         best.append(s.best_env_score)
@@ -155,7 +156,7 @@ def _variant(engine, code, scene: Scene, targets: np.ndarray, samples: int, seed
     """Solve every target with one image code; judge the returned configurations exactly."""
     aucs, flow_aucs, env_scores, env, self_c, flow_env, ok, free_share, divs = [], [], [], [], [], [], [], [], []
     for k, T in enumerate(targets):
-        (s,), _ = engine.solve(code, [T], samples, refine=True, verify=True, scene=scene, seed=seed + k)
+        (s,), _ = engine.solve(code, [T], SolveOptions(n=samples, refine=True, verify=True, scene=scene, seed=seed + k))
         aucs.append(roc_auc(s.env_score, s.env_collision))
         flow_aucs.append(roc_auc(s.flow_env_score, s.env_collision))
         env_scores.append(s.env_score)
@@ -416,7 +417,8 @@ def calibrate_margin(model_dir: Path, poses: int = 10, samples: int = 500, seed:
         code = engine.encode_images(_image_set(scene, rig, rng, robot_q), rig)
         targets = PANDA.tcp_transform(targets_q)
         for k, T in enumerate(targets):
-            (sol,), _ = engine.solve(code, [T], samples, refine=True, verify=True, scene=scene, seed=seed + k)
+            (sol,), _ = engine.solve(code, [T], SolveOptions(n=samples, refine=True, verify=True, scene=scene,
+                                                             seed=seed + k))
             scores.append(engine.env_scores(code, sol.configurations, margin=0.0))
             colliding.append(sol.env_collision)
         log(f"calibration {scene.name}: {len(targets)} targets")

@@ -32,6 +32,7 @@ import numpy as np
 
 from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
+from viik.inference.solve_options import SolveOptions
 from viik.metrics import roc_auc
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell
 from viik.vision.render import SceneRenderer
@@ -119,12 +120,12 @@ def _scene_figures(engine, scene: Scene, condition: Condition, targets: int, sam
     T_targets = engine.robot.tcp_transform(target_q)
     counts, collide, aucs = [], [], []
     for k, T in enumerate(T_targets):
-        (goals,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k,
-                                   collision_free_only=True, env_margin=margin)
+        (goals,), _ = engine.solve(code, [T], SolveOptions(n=samples, refine=True, verify=False, seed=seed + k,
+                                                           collision_free_only=True, env_margin=margin))
         counts.append(len(goals.configurations))
         if len(goals.configurations):
             collide.append(checker.check(goals.configurations).env_collision)
-        (everything,), _ = engine.solve(code, [T], samples, refine=True, verify=False, scene=None, seed=seed + k)
+        (everything,), _ = engine.solve(code, [T], SolveOptions(n=samples, refine=True, verify=False, seed=seed + k))
         env = checker.check(everything.configurations).env_collision
         if 0.1 <= 1 - env.mean() <= 0.9:
             aucs.append(roc_auc(everything.env_score, env))

@@ -20,10 +20,12 @@ from viik.inference.engine import (
     PoseSolution,
 )
 from viik.inference.model_card import MODEL_CARD, ModelCard, ModelCardError, load_model_card, write_model_card
+from viik.inference.solve_options import SolveOptions
 from viik.inference.verify import Verification, checker_for, checker_lock, verify_configurations
 
 __all__ = [
     "Engine",
+    "SolveOptions",
     "FeatureCache",
     "ImageCode",
     "PoseSolution",

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from viik.inference.solve_options import SolveOptions
 from viik.vision.grid import grid_points
 from viik.vision.photometric import resample
 from viik.vision.rig import CameraRig, CameraView
@@ -300,8 +301,8 @@ def inspect_images(engine, code, rig: CameraRig, images: list[np.ndarray], joint
     drawn: list[dict] = []
     if target is not None:
         prepared = engine.scenes.prepare(scene) if scene is not None else None
-        (solution,), _ = engine.solve(code, [target], 200, refine=True, verify=scene is not None, scene=prepared,
-                                      seed=seed)
+        (solution,), _ = engine.solve(code, [target], SolveOptions(n=200, refine=True, verify=scene is not None,
+                                                                   scene=prepared, seed=seed))
         predicted_free = (solution.env_score < 0) & ~solution.self_collision
         order = np.concatenate([np.flatnonzero(predicted_free)[:(goals + 1) // 2],
                                 np.flatnonzero(~predicted_free)[:goals // 2]])
