@@ -9,12 +9,15 @@ shipped model, two check processes, the workcell's own rendered views):
   configurations), and K = 1000 for hard ones (solution sets 2-50 % free),
 - a batch of poses x 100 goals each,
 
-in env-1, env-5 and an unseen workcell. Per repeat every setting runs once on every row, the
-order of the settings reversed every other repeat; a row's figure is the median over
-repeats of the time summed over its targets, and the candidates checked (``drawn``). A
-heuristic earns its place where switching it off makes some row at least 5 % slower.
+in env-1, env-5 and an unseen workcell. After one untimed pass (each workcell's first solves
+build the workers' checkers), every setting runs once on every row per repeat, the order of
+the settings reversed every other repeat; a row's figure is the median over repeats of the
+time summed over its targets, and the candidates checked (``drawn``). The shipped policy runs
+twice, as itself and as a control: how far the two differ on a row is its noise. A heuristic
+earns its place where switching it off makes some row at least 5 % slower and slower by more
+than the control differs there.
 
-Run: ``python -m bench.heuristics [--repeats 3] [--json docs/bench/heuristics.json]``.
+Run: ``python -m bench.heuristics [--repeats 4] [--json docs/bench/heuristics.json]``.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from viik.vision.render import render_views
 
 ROOT = Path(__file__).resolve().parent.parent
 NEVER = 10**9
+CONTROL = "as shipped (control)"
 
 #: Setting -> the policy fields that switch one heuristic off.
 OFF = {
@@ -57,13 +61,16 @@ OFF = {
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--targets", type=int, default=3, help="targets per row and workcell")
+    parser.add_argument("--targets", type=int, default=4, help="targets per row and workcell")
     parser.add_argument("--batch", type=int, default=16, help="poses of the batch row")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--json", default=str(ROOT / "docs" / "bench" / "heuristics.json"))
     args = parser.parse_args(argv)
     shipped = MapModePolicy()
-    settings = {"as shipped": shipped} | {name: replace(shipped, **off) for name, off in OFF.items()}
+    # The control is the shipped policy again, timed as a setting of its own: how far two runs
+    # of the same policy differ on a row is the noise a heuristic's figure must clear.
+    settings = {"as shipped": shipped, CONTROL: replace(shipped)} | \
+        {name: replace(shipped, **off) for name, off in OFF.items()}
     engine = Engine(DEFAULT_MODEL_DIR, threads=2, check_processes=2)
     engine.warm_up()
     rows = []    # (label, code, scene, targets, k)
@@ -81,31 +88,41 @@ def main(argv: list[str] | None = None) -> int:
     times = {s: {r[0]: [] for r in rows} for s in settings}
     drawn = {s: {r[0]: [] for r in rows} for s in settings}
     names = list(settings)
+
+    def run_row(label, code, scene, targets, k, seed) -> tuple[float, int]:
+        calls = [list(targets)] if "poses" in label else [[T] for T in targets]
+        t0, spent = time.perf_counter(), 0
+        for c, T in enumerate(calls):
+            results, _ = engine.solve(code, T, SolveOptions(n=k, refine=True, verify=True, scene=scene, seed=seed + c,
+                                                            collision_free_only=True, scores=False))
+            spent += sum(r.drawn for r in results)
+        return 1000 * (time.perf_counter() - t0), spent
+
+    # Untimed first: each workcell's first solves build the workers' checkers and distance bounds.
+    for row in rows:
+        run_row(*row, seed=10**6)
     for repeat in range(args.repeats):
         for name in (names if repeat % 2 == 0 else names[::-1]):
             engine.policy = settings[name]
-            for label, code, scene, targets, k in rows:
-                batched = "poses" in label
-                calls = [list(targets)] if batched else [[T] for T in targets]
-                t0, spent = time.perf_counter(), 0
-                for c, T in enumerate(calls):
-                    results, _ = engine.solve(code, T, SolveOptions(n=k, refine=True, verify=True, scene=scene,
-                                                                    seed=100 * repeat + c, collision_free_only=True,
-                                                                    scores=False))
-                    spent += sum(r.drawn for r in results)
-                times[name][label].append(1000 * (time.perf_counter() - t0))
-                drawn[name][label].append(spent)
+            for row in rows:
+                ms, spent = run_row(*row, seed=100 * repeat)
+                times[name][row[0]].append(ms)
+                drawn[name][row[0]].append(spent)
         print(f"repeat {repeat + 1}/{args.repeats} done", flush=True)
     engine.checks.close()
     table = {name: {label: {"ms": float(np.median(times[name][label])), "drawn": float(np.median(drawn[name][label]))}
                     for label in times[name]} for name in names}
     base = table["as shipped"]
+    noise = {label: abs(table[CONTROL][label]["ms"] / base[label]["ms"] - 1) for label in base}
     verdict = {}
     for name in OFF:
+        # Slower by 5 % or more, and by more than the control differs from the shipped run.
         slower = {label: table[name][label]["ms"] / base[label]["ms"] - 1 for label in base}
+        earned = [label for label in base if slower[label] >= max(0.05, noise[label])]
         worst = max(slower, key=slower.get)
-        verdict[name] = {"largest slowdown when off": round(100 * slower[worst], 1), "on row": worst,
-                         "earns its place (>= 5 %)": slower[worst] >= 0.05}
+        verdict[name] = {"largest slowdown when off %": round(100 * slower[worst], 1), "on row": worst,
+                         "control's difference there %": round(100 * noise[worst], 1),
+                         "rows it earns (>= 5 % and beyond the control)": earned, "earns its place": bool(earned)}
     report = {"command": "python -m bench.heuristics " + " ".join(argv or []), "repeats": args.repeats,
               "off": {k: {f: v for f, v in o.items()} for k, o in OFF.items()}, "table": table, "verdict": verdict}
     print(f"{'heuristic off':45s} " + " ".join(f"{label:>20s}" for label in base))

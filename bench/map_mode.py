@@ -52,8 +52,8 @@ import numpy as np
 
 from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
-from viik.ik import analytic_ik as closed_form
-from viik.ik.analytic_ik import analytic_ik, cell_solutions, feasible_q7, sweep_cells
+from viik.ik.analytic_ik import cell_solutions, clear_caches, feasible_q7, sweep_cells
+from viik.ik.closed_form import analytic_ik
 from viik.inference.cell_posterior import CellPosterior
 from viik.inference.check_pool import CheckPool
 from viik.inference.map_policy import MapModePolicy
@@ -292,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
                         route_b = _timed(times["b"], _closed_form_route, T, k, check_one, rng_r)
                         rng_r = np.random.default_rng(t + 1000 * r)
                         _timed(times["b2"], _closed_form_route, T, k, check_pool, rng_r)
-                        closed_form.clear_caches()           # (b3) pays for its own sweep and cells, as viik does
+                        clear_caches()           # (b3) pays for its own sweep and cells, as viik does
                         route_b3 = _timed(times["b3"], _screened_route, T, k, check_pool, self_free,
                                           np.random.default_rng(t + 1000 * r))
                         route_c = _timed(times["c"], _trac_ik_route, T, k, check_one, solver,

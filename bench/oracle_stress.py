@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from tests.test_independent_oracle import Oracle, _random_scene, _target
-    from viik.ik.analytic_ik import analytic_ik
+    from viik.ik.closed_form import analytic_ik
     from viik.inference import Engine
     from viik.robot import PANDA
     from viik.scenes import Scene

@@ -27,7 +27,8 @@ import numpy as np
 
 from bench.map_mode import _targets
 from viik.collision.free_state import is_free
-from viik.ik.analytic_ik import analytic_ik, cell_solutions
+from viik.ik.analytic_ik import cell_solutions
+from viik.ik.closed_form import analytic_ik
 from viik.ik.refine import refine_samples
 from viik.inference import Engine
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene

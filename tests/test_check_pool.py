@@ -206,6 +206,7 @@ def test_pinned_parts_go_to_the_worker_on_this_cpu_last(monkeypatch):
     after the others (a pipe write lets its reader take the writer's CPU at once), and the
     results still come back in part order; unpinned, parts go out in order."""
     import viik.inference.check_pool as check_pool
+    import viik.inference.worker_process as worker_process
     from viik.inference.check_worker import _current_cpu, _worker_affinity
 
     if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) < 2:
@@ -216,12 +217,12 @@ def test_pinned_parts_go_to_the_worker_on_this_cpu_last(monkeypatch):
         try:
             workers = pool._pool()
             sent = []
-            original = check_pool._Worker._send
+            original = worker_process.WorkerProcess._send
 
             def recording(self, task, original=original, sent=sent, workers=workers):
                 sent.append(workers.index(self))
                 return original(self, task)
-            monkeypatch.setattr(check_pool._Worker, "_send", recording)
+            monkeypatch.setattr(worker_process.WorkerProcess, "_send", recording)
             for here in (0, 1):
                 sent.clear()
                 # The thread's CPU, as the pool sees it: that of worker `here` when pinned.

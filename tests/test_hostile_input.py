@@ -541,10 +541,10 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
         guided.append((kwargs.get("started_screen") is not None, out))
         return out
 
-    import viik.inference.check_pool as check_pool
+    import viik.inference.worker_process as worker_process
 
     queued = []
-    real_submit = check_pool._Worker.submit
+    real_submit = worker_process.WorkerProcess.submit
 
     def submit(self, function, args):
         task = real_submit(self, function, args)
@@ -553,7 +553,7 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
 
     monkeypatch.setattr(engine_module.Engine, "_start_self_screen", start)
     monkeypatch.setattr(engine_module.Engine, "_guided_cells", guide)
-    monkeypatch.setattr(check_pool._Worker, "submit", submit)
+    monkeypatch.setattr(worker_process.WorkerProcess, "submit", submit)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     workers = engine.checks._pool()
     for all_free in (False, True):

@@ -167,7 +167,7 @@ MODES = {
 
 @pytest.mark.parametrize("mode", MODES)
 def test_every_returned_configuration_is_what_an_independent_oracle_says(engine, images, oracle, mode):
-    from viik.ik.analytic_ik import analytic_ik
+    from viik.ik.closed_form import analytic_ik
 
     rng = np.random.default_rng(sorted(MODES).index(mode))
     margin = MODES[mode].get("joint_limit_margin", 0.0)

@@ -4,7 +4,8 @@ import numpy as np
 import torch
 
 from tests.test_robot import reference_tcp
-from viik.ik.analytic_ik import analytic_ik, feasible_q7, nearest_analytic_solution, sweep_cells
+from viik.ik.analytic_ik import feasible_q7, nearest_analytic_solution, sweep_cells
+from viik.ik.closed_form import analytic_ik
 from viik.ik.refine import refine_configurations, refine_samples
 from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, pose_errors, sample_configurations
 from viik.robot.torch_kinematics import panda

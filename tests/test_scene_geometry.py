@@ -32,10 +32,10 @@ def test_signed_distance_matches_fcl(index):
     """Against FCL's own distance for points as tiny spheres: an independent implementation."""
     import fcl
 
-    from viik.collision.checker import _obstacle_geometry
+    from viik.collision.link_geometry import obstacle_geometry
 
     obstacle = _shapes()[index]
-    geom, _ = _obstacle_geometry(obstacle)
+    geom, _ = obstacle_geometry(obstacle)
     T = obstacle.transform()
     target = fcl.CollisionObject(geom, fcl.Transform(T[:3, :3], T[:3, 3]))
     rng = np.random.default_rng(index)
@@ -73,13 +73,14 @@ def test_spheres_cover_the_link_meshes(scoring):
     few mm on samples the fit never saw: far inside the broad phase's inflation."""
     import trimesh
 
-    from viik.collision.checker import BROAD_PHASE_INFLATION_M, link_mesh
+    from viik.collision.self_collision import BROAD_PHASE_INFLATION_M
+    from viik.robot import PANDA
     from viik.robot.spheres import SCORING_SPHERE_MODEL_PATH
 
     model = load_sphere_model(SCORING_SPHERE_MODEL_PATH) if scoring else load_sphere_model()
     for li, name in enumerate(LINK_NAMES):
         # other samples than the fit's
-        surface, _ = trimesh.sample.sample_surface(link_mesh(name), 3000, seed=123)
+        surface, _ = trimesh.sample.sample_surface(PANDA.link_mesh(name), 3000, seed=123)
         idx = np.flatnonzero(model.link == li)
         gap = (np.linalg.norm(surface[:, None] - model.centre[idx][None], axis=-1) - model.radii[idx]).min(1)
         assert gap.max() < BROAD_PHASE_INFLATION_M / 3, f"{name}: a point is {gap.max() * 1000:.1f} mm outside"

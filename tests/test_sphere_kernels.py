@@ -129,7 +129,7 @@ def test_box_face_axes_never_separate_a_hull_that_fcl_finds_touching_the_box():
     the pairs that are apart."""
     import fcl
 
-    from viik.collision.checker import _link_hull_vertices, _link_hulls
+    from viik.collision.link_geometry import link_hull_vertices, link_hulls
     from viik.collision.sdf import PrimitiveTable
     from viik.scenes import Scene
 
@@ -137,8 +137,8 @@ def test_box_face_axes_never_separate_a_hull_that_fcl_finds_touching_the_box():
     scene = Scene(obstacles=[{"type": "box", "size": [0.4, 0.2, 0.3], "position": [0.4, 0.0, 0.4], **rotated},
                              {"type": "box", "size": [1.0, 1.0, 0.05], "position": [0.3, 0.0, -0.03]}])
     table = PrimitiveTable.from_scene(scene)
-    vertices, offsets, _ = _link_hull_vertices(PANDA)
-    hulls = _link_hulls(PANDA)
+    vertices, offsets, _ = link_hull_vertices(PANDA)
+    hulls = link_hulls(PANDA)
     frames = PANDA.frames(PANDA.sample_configurations(400, 9))[:, :len(PANDA.link_names)]
     k, link, o = np.meshgrid(np.arange(len(frames)), np.arange(1, len(PANDA.link_names)), [0, 1], indexing="ij")
     k, link, o = k.ravel(), link.ravel(), o.ravel()
@@ -160,7 +160,7 @@ def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
     touch, the centroid-axis test must not call them apart; it clears most that are apart."""
     import fcl
 
-    from viik.collision.checker import _hulls_apart, _link_hulls
+    from viik.collision.link_geometry import centroid_axis_apart, link_hulls
 
     checker = CollisionChecker(None)
     frames = PANDA.frames(PANDA.sample_configurations(300, 21))[:, :len(PANDA.link_names)]
@@ -168,8 +168,8 @@ def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
     k, p = k.ravel(), p.ravel()
     a, b = checker.self_pairs[p, 0], checker.self_pairs[p, 1]
     vertices, offsets = checker._hull_vertices, checker._hull_offsets
-    apart = _hulls_apart(vertices, offsets, checker._hull_centroids, a, b, frames, k)
-    hulls, request = _link_hulls(PANDA), fcl.CollisionRequest()
+    apart = centroid_axis_apart(vertices, offsets, checker._hull_centroids, a, b, frames, k)
+    hulls, request = link_hulls(PANDA), fcl.CollisionRequest()
     touching = np.array([fcl.collide(
         fcl.CollisionObject(hulls[a[i]], fcl.Transform(frames[k[i], a[i], :3, :3], frames[k[i], a[i], :3, 3])),
         fcl.CollisionObject(hulls[b[i]], fcl.Transform(frames[k[i], b[i], :3, :3], frames[k[i], b[i], :3, 3])),
@@ -182,7 +182,7 @@ def test_box_face_axes_verdicts_equal_the_full_projection_of_every_vertex():
     """The compiled test (bounding sphere first, the vertex loop stopped once no axis can
     separate) against the plain expression: every vertex of the hull projected onto the
     box's three face axes, separated where one axis's interval lies beyond the box's."""
-    from viik.collision.checker import _link_hull_vertices
+    from viik.collision.link_geometry import link_hull_vertices
     from viik.collision.sdf import PrimitiveTable
     from viik.scenes import Scene
 
@@ -191,7 +191,7 @@ def test_box_face_axes_verdicts_equal_the_full_projection_of_every_vertex():
                              {"type": "box", "size": [1.0, 1.0, 0.05], "position": [0.3, 0.0, -0.03]},
                              {"type": "box", "size": [0.05, 0.6, 0.5], "position": [0.55, 0.2, 0.3]}])
     table = PrimitiveTable.from_scene(scene)
-    vertices, offsets, _ = _link_hull_vertices(PANDA)
+    vertices, offsets, _ = link_hull_vertices(PANDA)
     frames = PANDA.frames(PANDA.sample_configurations(300, 4))[:, :len(PANDA.link_names)]
     k, link, o = np.meshgrid(np.arange(len(frames)), np.arange(1, len(PANDA.link_names)), [0, 1, 2], indexing="ij")
     k, link, o = k.ravel(), link.ravel(), o.ravel()
@@ -212,7 +212,7 @@ def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
     """The compiled test (the smaller hull projected whole, the other until the intervals
     overlap) against the plain expression: both hulls' vertices projected onto the axis through
     their centroids, apart where the two intervals are disjoint."""
-    from viik.collision.checker import _hulls_apart
+    from viik.collision.link_geometry import centroid_axis_apart
 
     checker = CollisionChecker(None)
     frames = PANDA.frames(PANDA.sample_configurations(200, 5))[:, :len(PANDA.link_names)]
@@ -220,7 +220,7 @@ def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
     k, p = k.ravel(), p.ravel()
     a, b = checker.self_pairs[p, 0], checker.self_pairs[p, 1]
     vertices, offsets, centroids = checker._hull_vertices, checker._hull_offsets, checker._hull_centroids
-    apart = _hulls_apart(vertices, offsets, centroids, a, b, frames, k)
+    apart = centroid_axis_apart(vertices, offsets, centroids, a, b, frames, k)
 
     def world(link, T):
         return vertices[offsets[link]:offsets[link + 1]] @ T[:3, :3].T + T[:3, 3]

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from viik.collision.checker import CollisionChecker, link_mesh
+from viik.collision.checker import CollisionChecker
 from viik.collision.wrist_table import WRIST_PAIRS, WRIST_TABLE_PATH, WristTable
-from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES
+from viik.robot import JOINT_LOWER, JOINT_UPPER, LINK_NAMES, PANDA
 
 __all__ = ["build_wrist_table"]
 
@@ -43,7 +43,7 @@ def build_wrist_table(cells: tuple[int, int] = (151, 232), log=print) -> WristTa
     r6 = r7 = 0.0
     for k in range(0, n7):
         for link in (8, 9, 10):
-            mesh = link_mesh(LINK_NAMES[link])
+            mesh = PANDA.link_mesh(LINK_NAMES[link])
             points = mesh.vertices @ T[k, link, :3, :3].T + T[k, link, :3, 3]
             r6 = max(r6, _axis_radius(points, T[k, 6]))
             r7 = max(r7, _axis_radius(points, T[k, 7]))

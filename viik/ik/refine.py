@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from viik.ik.analytic_ik import reflect_into
+from viik.ik.closed_form import reflect_into
 from viik.robot import PANDA, Robot
 from viik.robot.geometry import pose_errors
 

@@ -6,13 +6,9 @@ hash, builds a scene's BVHs once, and checks the configurations it is sent (it d
 itself: configurations are far smaller to send than link frames). Small batches are checked
 in the caller's process: below :data:`MIN_POOL_BATCH` the hand-off costs more than it saves.
 
-Each worker is one process with one pipe, written and read by the threads that submit and
-wait (no manager or feeder thread between them, as ``ProcessPoolExecutor`` has): a round trip
-wakes two threads instead of five, which after an idle spell is what a round trip costs
-(two parts to two workers after 0.5 s idle: 1.0 ms against 1.8 ms with the executor,
-``scratch`` study 2026-12-14). A worker holds at most one task; the others wait here, in
-order, so neither end of a pipe ever blocks writing while the other writes. A worker that
-dies is started again and its task sent once more.
+Each worker is one process with one pipe (:mod:`viik.inference.worker_process`): a worker
+holds at most one task, the others wait in order, and a worker that dies is started again
+and its task sent once more.
 
 Three kinds of task: labels (self- and environment-collision flags, :meth:`CheckPool.submit`),
 a free mask (:meth:`CheckPool.submit_free`, :meth:`CollisionChecker.free`'s short cuts), and
@@ -30,11 +26,9 @@ Example:
 
 from __future__ import annotations
 
-import logging
 import multiprocessing as mp
 import os
 import threading
-from collections import deque
 
 import numpy as np
 
@@ -43,13 +37,13 @@ from viik.inference.check_worker import (
     _current_cpu,
     _worker_check,
     _worker_free,
-    _worker_main,
     _worker_uniform,
     _worker_uniform_many,
 )
 from viik.inference.lru import WeightedLRU
 from viik.inference.prepared_scene import PreparedScene, _scene_of
 from viik.inference.uniform_draws import UniformBatch, uniform_batch, uniform_batches
+from viik.inference.worker_process import Pending, Task, WorkerProcess
 from viik.robot import PANDA, Robot, robot_by_name
 from viik.scenes import Scene
 from viik.vision.env_score import FieldScorer
@@ -67,185 +61,6 @@ MIN_POOL_BATCH = 256
 MIN_POOL_UNIFORM = 256
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-class _Task:
-    """One function call sent to a worker; ``tries``: how many times it was sent."""
-
-    __slots__ = ("function", "args", "done", "status", "value", "tries")
-
-    def __init__(self, function, args: tuple) -> None:
-        self.function, self.args = function, args
-        self.done, self.status, self.value, self.tries = False, None, None, 0
-
-    def finish(self, status: str, value) -> None:
-        self.status, self.value, self.done = status, value, True
-
-    def outcome(self):
-        if self.status == "ok":
-            return self.value
-        raise self.value
-
-
-class _Worker:
-    """One check process and its pipe. At most one task is in the process at a time; the
-    others wait in ``waiting``, in order. The thread that wants a result reads the pipe for
-    whichever task is in the process (another thread's, or its own), keeps that result on
-    its task, and sends the next waiting one: no thread of this process only relays."""
-
-    #: A task whose worker died this many times is given up (the task itself kills it).
-    MAX_TRIES = 2
-
-    def __init__(self, context, cpu: int | None) -> None:
-        self._context = context
-        self.cpu = cpu          # the CPU it is pinned to, or None
-        self.lock = threading.Lock()
-        self.busy: _Task | None = None
-        self.waiting: deque[_Task] = deque()
-        self.closed = False
-        self._start()
-
-    def _start(self) -> None:
-        self.conn, child = self._context.Pipe()
-        self.proc = self._context.Process(target=_worker_main, args=(child, self.cpu), daemon=True,
-                                          name="viik-check-worker")
-        self.proc.start()
-        child.close()
-
-    def submit(self, function, args: tuple) -> _Task:
-        task = _Task(function, args)
-        with self.lock:
-            if self.closed:
-                task.finish("error", RuntimeError("the check pool is closed"))
-            elif self.busy is None:
-                self._send(task)
-            else:
-                self.waiting.append(task)
-        return task
-
-    def _send(self, task: _Task) -> None:
-        # Under self.lock, with no task in the process (it is reading its pipe).
-        task.tries += 1
-        self.busy = task
-        try:
-            self.conn.send((task.function, task.args))
-        except (EOFError, OSError):
-            pass    # the process is gone: the next read sees it and restarts it
-        except Exception as exc:   # arguments that do not pickle: the caller's error
-            self.busy = None
-            task.finish("error", exc)
-
-    def wait(self, task: _Task):
-        """``task``'s result (its exception raised), reading the pipe as long as it takes."""
-        while True:
-            with self.lock:
-                if task.done:
-                    break
-                if self.busy is None:    # a task failed to send above: start the next one
-                    if not self.waiting:
-                        raise RuntimeError("check task lost")   # a bug, not bad input
-                    self._send(self.waiting.popleft())
-                    continue
-                busy = self.busy
-                try:
-                    status, value = self.conn.recv()
-                except (EOFError, OSError):
-                    status, value = self._died(busy)
-                if status is not None:
-                    busy.finish(status, value)
-                    self.busy = None
-                    if self.waiting and not self.closed:
-                        self._send(self.waiting.popleft())
-        return task.outcome()
-
-    def _died(self, busy: _Task) -> tuple[str | None, object]:
-        """The process died with ``busy`` in it: start a new one and send ``busy`` again, or
-        give it up after MAX_TRIES (then the next waiting task goes to the new process)."""
-        if self.closed:
-            return "error", RuntimeError("the check pool is closed")
-        self.proc.join(timeout=1.0)
-        code = self.proc.exitcode
-        logging.getLogger("viik").warning("a check worker exited (code %s) with a task in it: starting another", code)
-        self._start()
-        if busy.tries >= self.MAX_TRIES:
-            return "error", RuntimeError(f"a check worker died on this task {busy.tries} times (exit code {code})")
-        self.busy = None
-        self._send(busy)
-        return None, None
-
-    def close(self) -> None:
-        with self.lock:
-            self.closed = True
-            for task in self.waiting:
-                task.finish("error", RuntimeError("the check pool is closed"))
-            self.waiting.clear()
-        # The task in the process, if any, finishes first: the stop message waits behind it.
-        try:
-            with self.lock:
-                if self.busy is not None and not self.busy.done:
-                    try:
-                        status, value = self.conn.recv()
-                    except (EOFError, OSError):
-                        status, value = "error", RuntimeError("the check pool is closed")
-                    self.busy.finish(status, value)
-                    self.busy = None
-                self.conn.send(None)
-        except (EOFError, OSError):
-            pass
-        self.proc.join(timeout=5.0)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(timeout=5.0)
-        self.conn.close()
-
-
 class CheckPool:
     """Self- and environment-collision checks of configuration batches over ``processes`` workers.
 
@@ -258,22 +73,22 @@ class CheckPool:
     def __init__(self, processes: int | None = None, pin: bool = False) -> None:
         self.processes = processes or min(2, os.cpu_count() or 1)
         self.pin = pin
-        self._workers: list[_Worker] | None = None
+        self._workers: list[WorkerProcess] | None = None
         self._lock = threading.Lock()
         self._scorers_sent = WeightedLRU(4 * _WORKER_SCORERS)   # scorer token -> tasks that carried it
         self._scenes_sent = WeightedLRU(64)                      # large scene's key -> tasks that carried its JSON
 
-    def _pool(self) -> list[_Worker]:
+    def _pool(self) -> list[WorkerProcess]:
         """The workers, started on first use (spawned: a fork of a threaded server is unsafe)."""
         with self._lock:
             if self._workers is None:
                 context = mp.get_context("spawn")
                 cpus = sorted(os.sched_getaffinity(0)) if self.pin and hasattr(os, "sched_getaffinity") else None
-                self._workers = [_Worker(context, cpus[i % len(cpus)] if cpus else None)
+                self._workers = [WorkerProcess(context, cpus[i % len(cpus)] if cpus else None)
                                  for i in range(self.processes)]
             return self._workers
 
-    def _start_parts(self, function, parts: list[tuple]) -> list[tuple[_Worker, _Task]]:
+    def _start_parts(self, function, parts: list[tuple]) -> list[tuple[WorkerProcess, Task]]:
         """Part p to worker p (a part and its retry, or a scorer's first tasks, meet the same one).
 
         With pinned workers, the part of the worker pinned to this thread's CPU is sent last.
@@ -295,7 +110,7 @@ class CheckPool:
 
     def run_on_each(self, function, *args) -> list:
         """``function(*args)`` once in every worker (tests, warm-ups): their results, in worker order."""
-        return _Pending(parts=self._start_parts(function, [args] * self.processes), combine=list).result()
+        return Pending(parts=self._start_parts(function, [args] * self.processes), combine=list).result()
 
     def warm_up(self, scene: Scene | None = None) -> None:
         """Start the workers and build the no-scene checker in each (the first request pays nothing)."""
@@ -307,21 +122,21 @@ class CheckPool:
         """(self-collision (m,), env collision (m,) or None) of configurations (m, dof)."""
         return self.submit(q, scene, env, robot).result()
 
-    def submit(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot) -> _Pending:
+    def submit(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot) -> Pending:
         """Start the checks and return at once; ``.result()`` waits for them. Large batches run in
         the workers meanwhile, so the caller can score while they check; small ones run here, now."""
         q = np.asarray(q, float)
         if self.processes <= 1 or len(q) < MIN_POOL_BATCH or not _known(robot):
             labels = self._here(scene if env else None, robot, lambda checker: checker.check(q, env=env))
-            return _Pending(done=(labels.self_collision, labels.env_collision))
+            return Pending(done=(labels.self_collision, labels.env_collision))
         key, scene_json = self._scene_args(scene)
         rests = [(part, env) for part in np.array_split(q, self.processes)]
         parts = [(robot.name, key, scene_json, *rest) for rest in rests]
-        return _Pending(parts=self._start_parts(_worker_check, parts), env=env,
+        return Pending(parts=self._start_parts(_worker_check, parts), env=env,
                         retry=self._resend(_worker_check, scene, robot.name, rests))
 
     def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot,
-                    min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> _Pending:
+                    min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> Pending:
         """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
         configuration's checks stop at its first contact). ``min_batch``: the smallest batch
         sent to the workers (smaller for configurations known to be costly to check).
@@ -329,17 +144,17 @@ class CheckPool:
         CPU (:meth:`other_worker`), so that this thread can go on working meanwhile."""
         q = np.asarray(q, float)
         if self.processes <= 1 or len(q) < max(min_batch, 1 if one_worker else 2) or not _known(robot):
-            return _Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
+            return Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
         if one_worker:
             index = self.other_worker()
             worker = self._pool()[index]
-            return _Pending(parts=[(worker, worker.submit(_worker_free, (robot.name, key, scene_json, q, env)))],
+            return Pending(parts=[(worker, worker.submit(_worker_free, (robot.name, key, scene_json, q, env)))],
                             combine=np.concatenate,
                             retry=self._resend(_worker_free, scene, robot.name, [(q, env)], first=index))
         rests = [(part, env) for part in np.array_split(q, self.processes)]
         parts = [(robot.name, key, scene_json, *rest) for rest in rests]
-        return _Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate,
+        return Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate,
                         retry=self._resend(_worker_free, scene, robot.name, rests))
 
     def other_worker(self) -> int:
@@ -354,14 +169,14 @@ class CheckPool:
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,
                        scorer: FieldScorer | None = None, cells: tuple | None = None,
-                       want: int | None = None, deadline: float | None = None) -> _Pending:
+                       want: int | None = None, deadline: float | None = None) -> Pending:
         """Start :func:`uniform_batch` for m draws (split over the workers from
         :data:`MIN_POOL_UNIFORM` draws on, each part seeded from ``seed``, with its share of
         ``want``, each stopping at ``deadline`` between its stages); ``.result()`` is the
         :class:`UniformBatch` of them all."""
         T = np.asarray(T, float)
         if self.processes <= 1 or m < MIN_POOL_UNIFORM or not _known(robot):
-            return _Pending(done=self._here(scene, robot, lambda checker: uniform_batch(
+            return Pending(done=self._here(scene, robot, lambda checker: uniform_batch(
                 checker, robot, T, m, seed, margin, scorer, cells, want, deadline)))
         key, scene_json = self._scene_args(scene)
         sizes = [len(part) for part in np.array_split(np.arange(m), self.processes)]
@@ -373,14 +188,14 @@ class CheckPool:
             return (robot.name, *(self._scene_args(scene, full=True) if full else (key, scene_json)), T, sizes[p],
                     seed + p, margin, scorer if full else self._scorer_arg(scorer), cells, share(want, p), deadline)
 
-        def retry(p: int) -> tuple[_Worker, _Task]:
+        def retry(p: int) -> tuple[WorkerProcess, Task]:
             worker = self._pool()[p % self.processes]
             return worker, worker.submit(_worker_uniform, args(p, full=True))
-        return _Pending(parts=self._start_parts(_worker_uniform, [args(p) for p in range(len(sizes))]),
+        return Pending(parts=self._start_parts(_worker_uniform, [args(p) for p in range(len(sizes))]),
                         combine=UniformBatch.concat, retry=retry)
 
     def submit_uniform_many(self, jobs: list[tuple], scene: Scene | PreparedScene, robot: Robot, margin: float = 0.0,
-                            scorer: FieldScorer | None = None, deadline: float | None = None) -> _Pending:
+                            scorer: FieldScorer | None = None, deadline: float | None = None) -> Pending:
         """Start :func:`uniform_batch` for several targets at once, jobs (T, m, seed, cells, want):
         each job whole in one worker, the jobs dealt to the workers by their draws (the largest
         first, each to the least loaded), one task per worker; ``.result()`` is their
@@ -389,7 +204,7 @@ class CheckPool:
         draws a target) would each cost a round trip, or run here one by one while the workers
         idle."""
         if self.processes <= 1 or len(jobs) < 2 or not _known(robot):
-            return _Pending(done=self._here(scene, robot, lambda checker: uniform_batches(
+            return Pending(done=self._here(scene, robot, lambda checker: uniform_batches(
                 checker, robot, jobs, margin, scorer, deadline)))
         load = [0] * self.processes
         dealt: list[list[int]] = [[] for _ in range(self.processes)]
@@ -404,7 +219,7 @@ class CheckPool:
             return (robot.name, *(self._scene_args(scene, full=True) if full else (key, scene_json)),
                     [jobs[j] for j in dealt[p]], margin, scorer if full else self._scorer_arg(scorer), deadline)
 
-        def retry(p: int) -> tuple[_Worker, _Task]:
+        def retry(p: int) -> tuple[WorkerProcess, Task]:
             worker = self._pool()[p % self.processes]
             return worker, worker.submit(_worker_uniform_many, args(p, full=True))
 
@@ -414,7 +229,7 @@ class CheckPool:
                 for j, batch in zip(d, batches):
                     out[j] = batch
             return out
-        return _Pending(parts=self._start_parts(_worker_uniform_many, [args(p) for p in range(len(dealt))]),
+        return Pending(parts=self._start_parts(_worker_uniform_many, [args(p) for p in range(len(dealt))]),
                         combine=combine, retry=retry)
 
     def _scorer_arg(self, scorer: FieldScorer | None) -> FieldScorer | str | None:
@@ -452,9 +267,9 @@ class CheckPool:
 
     def _resend(self, function, scene: Scene | PreparedScene | None, robot_name: str, rests: list[tuple],
                 first: int = 0):
-        """``retry(p)`` for :class:`_Pending`: part p (the task's arguments after the scene's,
+        """``retry(p)`` for :class:`Pending`: part p (the task's arguments after the scene's,
         ``rests[p]``) sent again to the same worker with the scene's JSON."""
-        def retry(p: int) -> tuple[_Worker, _Task]:
+        def retry(p: int) -> tuple[WorkerProcess, Task]:
             worker = self._pool()[(first + p) % self.processes]
             return worker, worker.submit(function, (robot_name, *self._scene_args(scene, full=True), *rests[p]))
         return retry
@@ -476,31 +291,6 @@ class CheckPool:
             workers, self._workers = self._workers, None
         for worker in workers or []:
             worker.close()
-
-
-class _Pending:
-    """Checks under way in the workers (or already done inline): ``combine`` joins the parts'
-    results; by default they are (self flags, env flags or None) pairs. ``retry(p)`` resubmits
-    part p where it came back None."""
-
-    def __init__(self, done=None, parts=None, env: bool = False, combine=None, retry=None) -> None:
-        self._done, self._parts, self._env, self._combine, self._retry = done, parts, env, combine, retry
-
-    def result(self):
-        if self._done is None:
-            results = [worker.wait(task) for worker, task in self._parts]
-            # A part that came back None lacked something its worker had not kept: ``retry(p)``
-            # sends it again in full.
-            for p, r in enumerate(results):
-                if r is None and self._retry is not None:
-                    worker, task = self._retry(p)
-                    results[p] = worker.wait(task)
-            if self._combine is not None:
-                self._done = self._combine(results)
-            else:
-                self._done = (np.concatenate([r[0] for r in results]),
-                              np.concatenate([r[1] for r in results]) if self._env else None)
-        return self._done
 
 
 def _known(robot: Robot) -> bool:

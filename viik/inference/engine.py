@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from viik.ik.analytic_ik import reflect_into
+from viik.ik.closed_form import reflect_into
 from viik.ik.refine import refine_samples
 from viik.inference.check_pool import shared_pool
 from viik.inference.closed_form_pool import ClosedFormPool
