@@ -60,6 +60,7 @@ bench: install
 	$(BIN)/python -m bench.map_mode_poses --json docs/bench/map_mode_poses.json
 	$(BIN)/python -m bench.prior_free_rate --json docs/bench/prior_free_rate.json
 	$(BIN)/python -m bench.adaptive_cells --json docs/bench/adaptive_cells.json
+	$(BIN)/python -m bench.heuristics --json docs/bench/heuristics.json
 	$(BIN)/python -m bench.idle_latency --json docs/bench/idle_latency.json
 	$(BIN)/python -m bench.request_forms --json docs/bench/request_forms.json
 	$(BIN)/python -m bench.image_only_margin --json docs/bench/image-only-margin.json

@@ -14,7 +14,7 @@ candidates checked (``drawn``) and coverage of the free (q7, branch) cells (the 
 ``bench.map_mode``).
 
 Run: ``python -m bench.adaptive_cells [--repeats 4] [--json docs/bench/adaptive_cells.json]`` (``make bench``);
-``--sharpness`` and ``--first-chunk`` set :mod:`viik.inference.cell_posterior`'s constants for the run.
+``--sharpness`` sets the policy's ``posterior_sharpness`` for the run.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from viik.ik import analytic_ik
 from viik.inference import Engine
 from viik.inference.map_policy import MapModePolicy
 from viik.inference.solve_options import SolveOptions
+from viik.robot import PANDA
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 from viik.vision.render import render_views
@@ -50,13 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--sharpness", type=float, default=None,
                         help="the policy's posterior_sharpness for this run (the draw weights' power of r)")
-    parser.add_argument("--first-chunk", type=int, default=None, help="the policy's posterior_first_chunk for this run")
     args = parser.parse_args(argv)
     policy = MapModePolicy()
     if args.sharpness is not None:
         policy = replace(policy, posterior_sharpness=args.sharpness)
-    if args.first_chunk is not None:
-        policy = replace(policy, posterior_first_chunk=args.first_chunk)
     engine = Engine(args.model, threads=2, check_processes=2, policy=policy)
     engine.warm_up()
     scenes = (("env-1", load_scene("env-1")), ("env-5", load_scene("env-5")),
@@ -68,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
         engine.solve(code, [targets[0]], SolveOptions(n=1000, refine=True, verify=True, scene=scene, seed=0,
                                                       collision_free_only=True))     # warm: the workers' checkers
-        checker = CollisionChecker(scene)
+        checker = CollisionChecker(scene, robot=PANDA)
         jobs += [(label, j, code, T, scene, _reference_cells(T, checker)) for j, T in enumerate(targets)]
     runs: dict[str, dict[tuple[str, int], list]] = {name: {} for name in SETTINGS}
     names = list(SETTINGS)

@@ -26,21 +26,20 @@ def main(argv: list[str] | None = None) -> int:
     from viik.collision import CollisionChecker, sdf
     from viik.inference.check_pool import CheckPool
     from viik.robot import PANDA, sphere_kernels
-    from viik.robot.description import sample_configurations
     from viik.scenes import Box, Scene, load_scene
 
-    q = sample_configurations(args.n, 0)
+    q = PANDA.sample_configurations(args.n, 0)
     # Compiled (or loaded from numba's cache) before any timing, as the service's warm-up does.
     sphere_kernels.warm_up()
     sdf.warm_up()
-    CollisionChecker(None).link_transforms(q[:2])
+    CollisionChecker(None, robot=PANDA).link_transforms(q[:2])
     rng = np.random.default_rng(1)
     # Ten obstacles: the table top and nine boxes in the workspace.
     table = Box(size=(1.8, 1.8, 0.05), position=(0.3, 0.0, -0.025))
     ten = Scene(name="ten-obstacles", obstacles=[table] + [_box(rng) for _ in range(9)])
     rows = {}
     for name, scene in (("ten_obstacles", ten), (args.scene, load_scene(args.scene))):
-        checker = CollisionChecker(scene)
+        checker = CollisionChecker(scene, robot=PANDA)
         t0 = time.perf_counter()
         transforms = checker.link_transforms(q)
         t_fk = time.perf_counter() - t0
@@ -70,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     from viik.ik.analytic_ik import uniform_solutions
 
     env5 = load_scene("env-5")
-    checker = CollisionChecker(env5)
+    checker = CollisionChecker(env5, robot=PANDA)
     for label, hard in (("env-5 random targets", False), ("env-5 hard targets", True)):
         _, targets = _targets(env5, 5, hard, np.random.default_rng(0))
         solutions = [uniform_solutions(T, 1000, np.random.default_rng(1)) for T in targets]
@@ -84,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             times.append((time.perf_counter() - t0) / len(solutions))
         rows[label] = {"targets": len(targets), "solutions_per_target": 1000,
                        "free_mask_ms_per_1000": 1000 * float(np.median(times))}
-    q_big = sample_configurations(args.label_n, 2)
+    q_big = PANDA.sample_configurations(args.label_n, 2)
     pool, scene = CheckPool(processes=2), load_scene(args.scene)
     try:
         pool.check(q_big[:4000], scene, env=True, robot=PANDA)  # start-up outside the timing

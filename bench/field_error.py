@@ -43,9 +43,10 @@ import numpy as np
 
 from viik.collision import CollisionChecker
 from viik.collision.sdf import scene_distance
-from viik.evaluation.evaluate import evaluation_inputs, evaluation_seed, held_out_workcells
+from viik.evaluation.protocol import evaluation_inputs, evaluation_seed, held_out_workcells
 from viik.ik.analytic_ik import uniform_solutions
 from viik.inference import Engine
+from viik.robot import PANDA
 from viik.scenes import builtin_scene_ids, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 from viik.vision.env_score import FieldScorer, interpolate_grid
@@ -91,7 +92,7 @@ def scene_rows(engines: dict[str, Engine], scene, group: str, index: int, poses:
     targets = any_engine.robot.tcp_transform(targets_q)
     q = np.concatenate([uniform_solutions(T, per_target, np.random.default_rng([index, k, 7]))
                         for k, T in enumerate(targets)])
-    labels = CollisionChecker(scene).check(q)
+    labels = CollisionChecker(scene, robot=PANDA).check(q)
     q, env = q[~labels.self_collision], labels.env_collision[~labels.self_collision]
     frames = any_engine.link_frames(q)
     spec, T = any_engine.field_spec, any_engine.field_truncation

@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
 
     from viik.collision.sdf import scene_distance
-    from viik.evaluation.evaluate import held_out_workcells
+    from viik.evaluation.protocol import held_out_workcells
     from viik.inference.engine import Engine
     from viik.vision.render import render_views, stack_views
     from viik.vision.scene_field import grid_points

@@ -53,15 +53,15 @@ def main(argv: list[str] | None = None) -> int:
     scene = load_scene(args.scene)
     engine = Engine(Path(args.model) if args.model else DEFAULT_MODEL_DIR, threads=2, cache_size=2)
     rng = np.random.default_rng(args.seed)
-    q_goal = free_configurations(scene, 1, rng, accept=lambda q, T: T[:, 2, 3] > 0.15)
+    q_goal = free_configurations(scene, 1, rng, accept=lambda q, T: T[:, 2, 3] > 0.15, robot=PANDA)
     T = PANDA.tcp_transform(q_goal)[0]
-    renderer = SceneRenderer(scene, engine.rig)
+    renderer = SceneRenderer(scene, engine.rig, robot=PANDA)
     home = PANDA.ready
     views = renderer.render(home)
     renderer.close()
     h, _ = engine.encode(stack_views(views, engine.rig), "figure")
     q, s_self, s_env = engine.sample(h, T, 1000, rng)
-    refined = refine_samples(q, T)
+    refined = refine_samples(q, T, robot=PANDA)
     verified = verify_configurations(refined.q, T, scene, robot=PANDA)
     tcp = PANDA.tcp_transform(q)[:, :3, 3]
     elbow = PANDA.link_transforms(refined.q)[:, 4, :3, 3]

@@ -69,7 +69,7 @@ def _poses(n: int):
     from viik.robot.geometry import matrix_to_quaternion
     from viik.scenes import load_scene
 
-    q = free_configurations(load_scene("env-3"), n, np.random.default_rng(0))
+    q = free_configurations(load_scene("env-3"), n, np.random.default_rng(0), robot=PANDA)
     T = PANDA.tcp_transform(q)
     wxyz = matrix_to_quaternion(T[:, :3, :3])
     return [Pose(tuple(T[i, :3, 3].tolist()), tuple(wxyz[i].tolist())) for i in range(n)]

@@ -13,11 +13,11 @@ in env-1, env-5 and an unseen workcell. After one untimed pass (each workcell's 
 build the workers' checkers), every setting runs once on every row per repeat, the order of
 the settings reversed every other repeat; a row's figure is the median over repeats of the
 time summed over its targets, and the candidates checked (``drawn``). The shipped policy runs
-twice, as itself and as a control: how far the two differ on a row is its noise. A heuristic
-earns its place where switching it off makes some row at least 5 % slower and slower by more
-than the control differs there.
+twice, as itself and as a control (which must earn nothing). A heuristic earns its place on
+a row where, paired repeat by repeat, the time with it off over the time with it on has a
+median of 1.05 or more and exceeds 1 in at least 80 % of the repeats.
 
-Run: ``python -m bench.heuristics [--repeats 4] [--json docs/bench/heuristics.json]``.
+Run: ``python -m bench.heuristics [--repeats 10] [--json docs/bench/heuristics.json]``.
 """
 
 from __future__ import annotations
@@ -46,24 +46,19 @@ CONTROL = "as shipped (control)"
 OFF = {
     "direct draws for small needs": dict(small_direct=False, many_probes=NEVER),
     "probes of several targets batched": dict(many_probes=NEVER),
-    "probe = whole need where predicted free": dict(probe_skip_predicted=2.0),
-    "self screen started with the probe": dict(early_screen_below=0.0),
-    "closed-form chunk while the flow samples": dict(min_prefetch=NEVER),
     "guided pool: image field": dict(guide_field=False),
     "guided pool: self screen": dict(guide_self_screen=False),
     "cells re-weighted by the checks": dict(adaptive_cells=False),
-    "small first chunks of the re-weighting": dict(posterior_first_chunk=NEVER),
     "back to uniform where guidance misleads": dict(guide_mislead_ratio=0.0),
     "flow pool": dict(flow_try_rate=0.0),
-    "round ends when the better pool is used up": dict(round_end_ratio=0.0),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--targets", type=int, default=4, help="targets per row and workcell")
+    parser.add_argument("--targets", type=int, default=5, help="targets per row and workcell")
     parser.add_argument("--batch", type=int, default=16, help="poses of the batch row")
-    parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--json", default=str(ROOT / "docs" / "bench" / "heuristics.json"))
     args = parser.parse_args(argv)
     shipped = MapModePolicy()
@@ -112,22 +107,27 @@ def main(argv: list[str] | None = None) -> int:
     engine.checks.close()
     table = {name: {label: {"ms": float(np.median(times[name][label])), "drawn": float(np.median(drawn[name][label]))}
                     for label in times[name]} for name in names}
-    base = table["as shipped"]
-    noise = {label: abs(table[CONTROL][label]["ms"] / base[label]["ms"] - 1) for label in base}
     verdict = {}
-    for name in OFF:
-        # Slower by 5 % or more, and by more than the control differs from the shipped run.
-        slower = {label: table[name][label]["ms"] / base[label]["ms"] - 1 for label in base}
-        earned = [label for label in base if slower[label] >= max(0.05, noise[label])]
-        worst = max(slower, key=slower.get)
-        verdict[name] = {"largest slowdown when off %": round(100 * slower[worst], 1), "on row": worst,
-                         "control's difference there %": round(100 * noise[worst], 1),
-                         "rows it earns (>= 5 % and beyond the control)": earned, "earns its place": bool(earned)}
+    for name in [CONTROL, *OFF]:
+        # Paired by repeat (same seeds, neighbouring in time): the ratio of each repeat's time
+        # off to the shipped policy's. A row is earned where the median ratio is 1.05 or more and
+        # the heuristic's absence was slower in at least 80 % of the repeats.
+        rows_earned, worst, worst_ratio = [], None, 0.0
+        for label in times[name]:
+            ratio = np.array(times[name][label]) / np.array(times["as shipped"][label])
+            median = float(np.median(ratio))
+            if median >= 1.05 and (ratio > 1).mean() >= 0.8:
+                rows_earned.append(label)
+            if median > worst_ratio:
+                worst, worst_ratio = label, median
+        verdict[name] = {"largest median slowdown when off %": round(100 * (worst_ratio - 1), 1), "on row": worst,
+                         "rows it earns": rows_earned, "earns its place": bool(rows_earned)}
     report = {"command": "python -m bench.heuristics " + " ".join(argv or []), "repeats": args.repeats,
-              "off": {k: {f: v for f, v in o.items()} for k, o in OFF.items()}, "table": table, "verdict": verdict}
-    print(f"{'heuristic off':45s} " + " ".join(f"{label:>20s}" for label in base))
+              "off": {k: {f: v for f, v in o.items()} for k, o in OFF.items()}, "table": table, "verdict": verdict,
+              "ms_per_repeat": times, "drawn_per_repeat": drawn}
+    print(f"{'heuristic off':45s} " + " ".join(f"{label:>20s}" for label in table["as shipped"]))
     for name in names:
-        print(f"{name:45s} " + " ".join(f"{table[name][label]['ms']:14.0f} ms" for label in base))
+        print(f"{name:45s} " + " ".join(f"{table[name][label]['ms']:14.0f} ms" for label in table["as shipped"]))
     for name, v in verdict.items():
         print(f"{name:45s} {v}")
     if args.json:

@@ -3,8 +3,9 @@ and what pinning the check workers (VIIK_PIN_CHECK_WORKERS) buys.
 
 A planner calls viik between its own computations, so a request often arrives at idle
 processes. This starts two ``viik serve`` (VIIK_THREADS=2, VIIK_CHECK_PROCESSES=2; one with
-VIIK_PIN_CHECK_WORKERS=true), renders env-1's views, and sends each the same map-mode request
-(``collision_free_only``, ``refine``, ``verify``, the scene inline, 1000 goals, one random
+VIIK_PIN_CHECK_WORKERS=true), renders env-1's views, and sends each, through the SDK (the
+images by their key after the first, as a planner's client sends them), the same map-mode
+request (``collision_free_only``, ``refine``, ``verify``, the scene inline, 1000 goals, one random
 target of ``bench.map_mode``) ``--requests`` times in each of three ways, alternated (and
 alternated between the servers): back to back, after ``--gap-s`` of sleep in the client, and
 after ``--gap-s`` of CPU work in the client (numpy on one core). Each figure is the median
@@ -18,17 +19,18 @@ Run: ``python -m bench.idle_latency [--requests 12] [--gap-s 0.3] [--json docs/b
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
+from viik_client import Client, Pose
 
 from bench.map_mode import _closed_form_route, _png_views, _targets
 from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
-from viik.robot.geometry import matrix_to_quaternion
+from viik.robot import PANDA
 from viik.scenes import load_scene
 from viik.server_process import ServerProcess
 
@@ -55,11 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     scene = load_scene("env-1")
     robot_q, targets = _targets(scene, 1, False, np.random.default_rng(0))
     T = targets[0]
-    w, x, y, z = matrix_to_quaternion(T[None, :3, :3])[0].tolist()
-    body = {"images": _png_views(scene, robot_q),
-            "poses": [{"position": T[:3, 3].tolist(), "orientation": {"w": w, "x": x, "y": y, "z": z}}],
-            "num_solutions": 1000, "collision_free_only": True, "refine": True, "verify": True,
-            "scene": scene.model_dump(mode="json"), "seed": 0}
+    request = {"images": {name: base64.b64decode(text) for name, text in _png_views(scene, robot_q).items()},
+               "poses": [Pose.from_matrix(T)], "num_solutions": 1000, "collision_free_only": True, "refine": True,
+               "verify": True, "scene": scene.model_dump(mode="json"), "seed": 0}
     servers = {}
     for pin in PINNING:
         env = {"VIIK_THREADS": "2", "VIIK_CHECK_PROCESSES": "2", "VIIK_LOG_REQUESTS": "false", "VIIK_API_KEY": None,
@@ -67,26 +67,26 @@ def main(argv: list[str] | None = None) -> int:
         servers[pin] = ServerProcess(args.model, env=env).start()
     times: dict[tuple[bool, str], list[tuple[float, float]]] = {(pin, way): [] for pin in PINNING for way in WAYS}
     try:
-        clients = {pin: httpx.Client(base_url=server.url, timeout=60) for pin, server in servers.items()}
-        for http in clients.values():
+        # Through the SDK, as a planner calls it (the images go by their key after the first).
+        clients = {pin: Client(server.url, timeout=60) for pin, server in servers.items()}
+        for client in clients.values():
             for _ in range(3):
-                http.post("/v1/solve", json=body).raise_for_status()     # warm: image code, checkers, sweep
+                client.solve(**request)     # warm: image code, checkers, sweep
         for i in range(args.requests):
             for pin in PINNING if i % 2 == 0 else PINNING[::-1]:
                 for way in WAYS if i % 2 == 0 else WAYS[::-1]:
                     _gap(way, args.gap_s)
                     t0 = time.perf_counter()
-                    r = clients[pin].post("/v1/solve", json=body)
+                    result = clients[pin].solve(**request)
                     seconds = time.perf_counter() - t0
-                    r.raise_for_status()
-                    times[pin, way].append((1000 * seconds, r.json()["timings_ms"]["total"]))
-        for http in clients.values():
-            http.close()
+                    times[pin, way].append((1000 * seconds, result.timings_ms.total))
+        for client in clients.values():
+            client.close()
     finally:
         for server in servers.values():
             server.stop()
     # Route (b) of bench.map_mode for the same target, in this process, for comparison.
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     b_times: dict[str, list[float]] = {way: [] for way in WAYS}
     for i in range(3):
         _closed_form_route(T, 1000, checker.free, np.random.default_rng(i))

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from viik.evaluation.evaluate import evaluation_seed, held_out_workcells, image_only_margins
+from viik.evaluation.margin_calibration import image_only_margins
+from viik.evaluation.protocol import evaluation_seed, held_out_workcells
 from viik.inference import Engine
 from viik.scenes import builtin_scene_ids, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR

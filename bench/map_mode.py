@@ -57,7 +57,7 @@ from viik.ik.closed_form import analytic_ik
 from viik.inference.cell_posterior import CellPosterior
 from viik.inference.check_pool import CheckPool
 from viik.inference.map_policy import MapModePolicy
-from viik.robot.description import PANDA, URDF_PATH
+from viik.robot import PANDA, URDF_PATH
 from viik.robot.geometry import matrix_to_quaternion
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell, load_scene
 from viik.server_process import ServerProcess
@@ -72,7 +72,7 @@ def _png_views(scene: Scene, q: np.ndarray) -> dict[str, str]:
 
     from viik.vision.render import SceneRenderer
 
-    renderer = SceneRenderer(scene)
+    renderer = SceneRenderer(scene, robot=PANDA)
     try:
         views = renderer.render(q)
     finally:
@@ -131,7 +131,7 @@ def _screened_route(T: np.ndarray, k: int, check, self_free, rng: np.random.Gene
     free, checked, rate = [], 0, 0.95
     while sum(len(f) for f in free) < k and checked < 100 * k:
         need = k - sum(len(f) for f in free)
-        m = posterior.chunk(max(64, int(1.05 * need / max(rate, 0.05))))
+        m = max(64, int(1.05 * need / max(rate, 0.05)))
         chunk, cell = cell_solutions(T, m, rng, *posterior.cells(), return_cells=True)
         mask = check(chunk)
         checked += len(chunk)
@@ -193,12 +193,12 @@ def _free_share(T: np.ndarray, checker: CollisionChecker) -> float:
 def _targets(scene: Scene, n: int, hard: bool, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(robot configuration for the images, (n, 4, 4) targets): TCP poses of free uniform
     configurations; ``hard`` keeps those whose free share of the solution set is 2-50 %."""
-    robot_q = free_configurations(scene, 1, rng)[0]
+    robot_q = free_configurations(scene, 1, rng, robot=PANDA)[0]
     if not hard:
-        return robot_q, PANDA.tcp_transform(free_configurations(scene, n, rng))
-    checker, chosen = CollisionChecker(scene), []
+        return robot_q, PANDA.tcp_transform(free_configurations(scene, n, rng, robot=PANDA))
+    checker, chosen = CollisionChecker(scene, robot=PANDA), []
     while len(chosen) < n:
-        for T in PANDA.tcp_transform(free_configurations(scene, 20, rng)):
+        for T in PANDA.tcp_transform(free_configurations(scene, 20, rng, robot=PANDA)):
             if 0.02 <= _free_share(T, checker) <= 0.5:
                 chosen.append(T)
     return robot_q, np.stack(chosen[:n])
@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             views = {name: base64.b64decode(text) for name, text in _png_views(scene, robot_q).items()}
             if args.hard:
                 label = f"{label}, hard"
-            checker = CollisionChecker(scene)
+            checker = CollisionChecker(scene, robot=PANDA)
 
             def self_free(q):
                 # The screen over the two check processes, as viik's guided pool runs it.

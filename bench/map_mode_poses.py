@@ -30,6 +30,7 @@ import numpy as np
 from bench.map_mode import _closed_form_route, _png_views, _targets, _timed
 from viik.collision import CollisionChecker
 from viik.files import atomic_write_text
+from viik.robot import PANDA
 from viik.robot.geometry import matrix_to_quaternion
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.server_process import ServerProcess
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         for label, scene in scenes:
             robot_q, targets = _targets(scene, max(p for p, _ in SHAPES), False, np.random.default_rng(5))
             views = {name: base64.b64decode(text) for name, text in _png_views(scene, robot_q).items()}
-            checker = CollisionChecker(scene)
+            checker = CollisionChecker(scene, robot=PANDA)
             keys: dict = {"scene": scene.model_dump(mode="json")}
 
             def solve(T_all, k, seed, keys=keys, views=views):

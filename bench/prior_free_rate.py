@@ -31,6 +31,7 @@ from viik.ik.analytic_ik import cell_solutions
 from viik.ik.closed_form import analytic_ik
 from viik.ik.refine import refine_samples
 from viik.inference import Engine
+from viik.robot import PANDA
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 from viik.vision.render import render_views
@@ -56,19 +57,19 @@ def main(argv: list[str] | None = None) -> int:
         for j, T in enumerate(targets):
             rows = np.broadcast_to(T, (2000, 4, 4))
             q, _, _ = engine._sample_rows(code, rows, np.random.default_rng(1), None)
-            flow = refine_samples(q, rows).q
-            flow_free = is_free(scene, flow)
+            flow = refine_samples(q, rows, robot=PANDA).q
+            flow_free = is_free(scene, flow, robot=PANDA)
             best = np.argsort(engine.env_scores(code, flow))[:1000]
             q7 = np.random.default_rng(2).uniform(engine.robot.lower[6], engine.robot.upper[6], 4000)
             solutions, valid = analytic_ik(np.broadcast_to(T, (4000, 4, 4)), q7)
-            uniform_free = is_free(scene, solutions[valid][:2000])
+            uniform_free = is_free(scene, solutions[valid][:2000], robot=PANDA)
             variants = []
             default = engine.policy
             for f, sc in ((False, True), (True, True), (True, False)):
                 engine.policy = replace(default, guide_field=f, guide_self_screen=sc)
                 variants.append(engine._guided_cells(code, T, {"score": 0.0}))
             engine.policy = default
-            rates = [is_free(scene, cell_solutions(T, 2000, np.random.default_rng(3), *cells)).mean()
+            rates = [is_free(scene, cell_solutions(T, 2000, np.random.default_rng(3), *cells), robot=PANDA).mean()
                      for cells in variants]
             print(f"{label:16} {j:>6} {uniform_free.mean():>11.2f} {rates[0]:>14.2f} {rates[1]:>7.2f} {rates[2]:>11.2f} "
                   f"{flow_free.mean():>6.2f} {flow_free[best].mean():>16.2f}", flush=True)

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     from viik.ik.refine import refine_samples
     from viik.inference.engine import Engine
     from viik.inference.verify import verify_configurations
-    from viik.robot.description import PANDA, URDF_PATH
+    from viik.robot import PANDA, URDF_PATH
     from viik.robot.geometry import matrix_to_quaternion
     from viik.scenes import load_scene
     from viik.shipped_models import DEFAULT_MODEL_DIR
@@ -41,12 +41,12 @@ def main(argv: list[str] | None = None) -> int:
 
     scene = load_scene(args.scene)
     rng = np.random.default_rng(0)
-    targets = PANDA.tcp_transform(free_configurations(scene, args.poses, rng))
+    targets = PANDA.tcp_transform(free_configurations(scene, args.poses, rng, robot=PANDA))
 
     solver = pytracik.TRAC_IK("panda_link0", "panda_hand_tcp", URDF_PATH.read_text(), 0.005, 1e-3,
                               pytracik.SolveType.Speed)
     engine = Engine(Path(args.model) if args.model else DEFAULT_MODEL_DIR, threads=1, cache_size=4)
-    renderer = SceneRenderer(scene, engine.rig)
+    renderer = SceneRenderer(scene, engine.rig, robot=PANDA)
     images = stack_views(renderer.render(PANDA.sample_configurations(1, rng)[0]), engine.rig)
     renderer.close()
     h, _ = engine.encode(images, hashlib.sha256(images.tobytes()).hexdigest())
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         q, _, _ = engine.sample(h, T, args.solutions, rng)
         t_sample = time.perf_counter() - t0
         t0 = time.perf_counter()
-        refined = refine_samples(q, T)
+        refined = refine_samples(q, T, robot=PANDA)
         t_refine = time.perf_counter() - t0
         t0 = time.perf_counter()
         verify_configurations(refined.q, T, scene, robot=PANDA)

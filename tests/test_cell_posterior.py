@@ -8,7 +8,7 @@ from viik.inference.map_policy import MapModePolicy
 from viik.robot import PANDA
 
 _P = MapModePolicy()
-FIRST_CHUNK, NEIGHBOUR_WEIGHT, PRIOR_FLOOR = _P.posterior_first_chunk, _P.posterior_neighbour_weight, _P.posterior_prior_floor
+NEIGHBOUR_WEIGHT, PRIOR_FLOOR = _P.posterior_neighbour_weight, _P.posterior_prior_floor
 PRIOR_WEIGHT, SHARPNESS = _P.posterior_prior_weight, _P.posterior_sharpness
 
 
@@ -39,14 +39,7 @@ def test_no_cell_is_ever_ruled_out_and_the_prior_is_clipped():
     post.update(np.array([1000, 0]), np.array([0, 0]))
     assert (post.weights() > 0).all()
     post.set_prior(0.5)     # the back-off: a new prior, the counts kept
-    assert post.observed == 1000 and post.rates()[1] == 0.5
-
-
-def test_chunks_are_small_until_enough_was_seen():
-    post = CellPosterior(np.array([0]), np.array([4]), np.array([0]), 0.5)
-    assert post.chunk(5000) == FIRST_CHUNK and post.chunk(100) == 100
-    post.update(np.array([FIRST_CHUNK]), np.array([1]))
-    assert post.chunk(5000) == 5000
+    assert post.checked.sum() == 1000 and post.rates()[1] == 0.5
 
 
 def test_draws_concentrate_where_the_checks_found_free_cells():

@@ -15,7 +15,7 @@ from viik.scenes import load_scene
 def test_pool_verdicts_equal_inline_ones():
     scene = load_scene("env-5")
     q = PANDA.sample_configurations(2 * MIN_POOL_BATCH + 7, 11)
-    reference = CollisionChecker(scene).check(q)
+    reference = CollisionChecker(scene, robot=PANDA).check(q)
     pool = CheckPool(processes=2)
     try:
         self_hit, env_hit = pool.check(q, scene, env=True, robot=PANDA)
@@ -38,7 +38,7 @@ def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
     from viik.vision.scene_field import GridSpec, grid_points
 
     scene = load_scene("env-5")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     spec = GridSpec.over_box(*FIELD_BOX, 0.05)
     grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape).astype(np.float32)
     scorer = FieldScorer(grid, spec, 0.02, PANDA.sphere_model(scoring=True), 0.15, PANDA.env_links, PANDA.arm_links)
@@ -46,7 +46,7 @@ def test_free_masks_and_uniform_batches_from_the_workers_equal_inline_ones():
     labels = checker.check(q)
     from viik.collision import free_configurations
 
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 5, robot=PANDA))[0]
     pool = CheckPool(processes=2)
     try:
         free = pool.submit_free(q, scene, env=True, robot=PANDA).result()
@@ -80,7 +80,7 @@ def test_a_scorer_crosses_to_the_workers_once_and_a_worker_without_it_gets_it_ag
                          token="test:1")
     from viik.collision import free_configurations
 
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 8))[0]
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 8, robot=PANDA))[0]
     pool = CheckPool(processes=2)
     try:
         first = pool.submit_uniform(T, 400, scene, PANDA, seed=5, scorer=scorer).result()
@@ -114,10 +114,10 @@ def test_a_large_scene_crosses_to_the_workers_once_and_a_worker_without_it_gets_
         {"type": "mesh", "vertices": ball.vertices.tolist(), "faces": ball.faces.tolist(), "position": [0.4, 0.0, 0.4]}])
     prepared = PreparedScene.of(scene)
     assert len(prepared.json) > SCENE_JSON_ONCE_BYTES
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     q = PANDA.sample_configurations(2 * MIN_POOL_BATCH + 5, 3)
     reference = checker.check(q)
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 4))[0]
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 4, robot=PANDA))[0]
     pool = CheckPool(processes=2)
     try:
         for _ in range(2 * pool.processes):
@@ -132,7 +132,7 @@ def test_a_large_scene_crosses_to_the_workers_once_and_a_worker_without_it_gets_
             np.testing.assert_array_equal(self_hit, reference.self_collision)
             if restart:
                 pool.close()
-            free = pool.submit_free(q, prepared, env=True, robot=PANDA, one_worker=True).result()
+            free = pool.submit_free(q, prepared, env=True, robot=PANDA).result()
             np.testing.assert_array_equal(free, ~reference.self_collision & ~reference.env_collision)
             if restart:
                 pool.close()
@@ -152,10 +152,10 @@ def test_cell_draws_report_per_cell_counts_from_the_workers_as_inline():
     from viik.inference.uniform_draws import uniform_batch
 
     scene = load_scene("env-5")
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 5, robot=PANDA))[0]
     first, last, branch = sweep_cells(T)
     cells = (first, last, branch, (last - first + 1).astype(float))
-    inline = uniform_batch(CollisionChecker(scene), PANDA, T, 300, 3, 0.0, None, cells)
+    inline = uniform_batch(CollisionChecker(scene, robot=PANDA), PANDA, T, 300, 3, 0.0, None, cells)
     pool = CheckPool(processes=2)
     try:
         batch = pool.submit_uniform(T, 600, scene, PANDA, seed=3, cells=cells).result()
@@ -237,12 +237,12 @@ def test_pinned_parts_go_to_the_worker_on_this_cpu_last(monkeypatch):
 
 
 def test_many_tasks_in_flight_from_many_threads_each_get_their_own_answer():
-    """Threads that each start several batches before waiting for any (map mode's prefetch
-    does) get each batch's own verdicts, equal to this process's, with no deadlock."""
+    """Threads that each start several batches before waiting for any (map mode's batched
+    first chunks do) get each batch's own verdicts, equal to this process's, with no deadlock."""
     import threading
 
     scene = load_scene("env-5")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     batches = [PANDA.sample_configurations(MIN_POOL_BATCH + 40 * i, 100 + i) for i in range(12)]
     reference = [checker.free(q) for q in batches]
     pool = CheckPool(processes=2)
@@ -280,7 +280,7 @@ def test_a_dead_worker_is_replaced_and_an_error_in_a_worker_is_raised_here():
 
     scene = load_scene("env-1")
     q = PANDA.sample_configurations(2 * MIN_POOL_BATCH, 3)
-    want = CollisionChecker(scene).free(q)
+    want = CollisionChecker(scene, robot=PANDA).free(q)
     pool = CheckPool(processes=2)
     try:
         before = [pid for pid, _ in pool.run_on_each(_worker_affinity)]
@@ -306,8 +306,8 @@ def test_staged_checks_stop_at_the_need():
     from viik.inference.uniform_draws import uniform_batch
 
     scene = load_scene("env-5")
-    checker = CollisionChecker(scene)
-    for T in PANDA.tcp_transform(free_configurations(scene, 30, 5)):   # a target 30-80 % free
+    checker = CollisionChecker(scene, robot=PANDA)
+    for T in PANDA.tcp_transform(free_configurations(scene, 30, 5, robot=PANDA)):   # a target 30-80 % free
         first, last, branch = sweep_cells(T)
         cells = (first, last, branch, (last - first + 1).astype(float))
         full = uniform_batch(checker, PANDA, T, 800, 3, 0.0, None, cells)
@@ -349,12 +349,12 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
     from viik.vision.scene_field import GridSpec, grid_points
 
     scene = load_scene("env-1")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     spec = GridSpec.over_box(*FIELD_BOX, 0.05)
     grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape).astype(np.float32)
     scorer = FieldScorer(grid, spec, 0.02, PANDA.sphere_model(scoring=True), 0.15, PANDA.env_links, PANDA.arm_links,
                          token="test:many")
-    targets = PANDA.tcp_transform(free_configurations(scene, 5, 9))
+    targets = PANDA.tcp_transform(free_configurations(scene, 5, 9, robot=PANDA))
     jobs = []
     for j, T in enumerate(targets):
         first, last, branch = sweep_cells(T)
@@ -362,7 +362,7 @@ def test_many_targets_in_one_task_per_worker_equal_their_batches_one_by_one():
         jobs.append((T, 60 + 40 * j, 100 + j, cells, None if j == 2 else 50))
     inline = [uniform_batch(checker, PANDA, T, m, seed, 0.0, scorer, cells, want) for T, m, seed, cells, want in jobs]
     # The jobs' stages checked together (one FK and one check call per stage for all of them).
-    together = uniform_batches(CollisionChecker(scene), PANDA, jobs, 0.0, scorer)
+    together = uniform_batches(CollisionChecker(scene, robot=PANDA), PANDA, jobs, 0.0, scorer)
     pool = CheckPool(processes=2)
     try:
         batches = pool.submit_uniform_many(jobs, scene, PANDA, scorer=scorer).result()
@@ -395,8 +395,8 @@ def test_a_closed_form_task_stops_at_its_deadline_here_and_in_the_workers():
     from viik.inference.uniform_draws import STAGE_ROWS, uniform_batch
 
     scene = load_scene("env-5")
-    checker = CollisionChecker(scene)
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 5))[0]
+    checker = CollisionChecker(scene, robot=PANDA)
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 5, robot=PANDA))[0]
     m = 20_000
     uniform_batch(checker, PANDA, T, 64, 0, 0.0, None)     # warm
     t0 = time.monotonic()

@@ -62,7 +62,7 @@ def test_scenes_list_reads_the_stored_rates_and_they_are_current(capsys):
 def test_every_option_has_help_and_serve_names_the_environment(capsys):
     import argparse
 
-    from viik.cli import _every_parser, build_parser
+    from viik.cli.parser import _every_parser, build_parser
 
     for parser in _every_parser(build_parser()):
         for action in parser._actions:
@@ -88,10 +88,10 @@ def test_render_default_is_a_free_state_even_where_the_ready_pose_collides(tmp_p
     from viik.scenes import load_scene
 
     scene = load_scene("env-5")
-    assert not is_free(scene, PANDA.ready)[0], "env-5's obstacles reach the ready pose (why this exists)"
+    assert not is_free(scene, PANDA.ready, robot=PANDA)[0], "env-5's obstacles reach the ready pose (why this exists)"
     assert main(["scenes", "render", "env-5", "--out", str(tmp_path)]) == 0
     q = np.asarray(json.loads((tmp_path / "views.json").read_text())["robot_configuration"])
-    assert is_free(scene, q)[0] and np.linalg.norm(q - PANDA.ready) < 0.5
+    assert is_free(scene, q, robot=PANDA)[0] and np.linalg.norm(q - PANDA.ready) < 0.5
     assert "nearest free state" in capsys.readouterr().err
 
 

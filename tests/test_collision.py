@@ -12,19 +12,19 @@ FOLDED = np.array([0.0, 0.2, 0.0, -3.0, 0.0, 0.2, 0.0])
 
 
 def test_ready_pose_is_free_of_self_collision():
-    labels = CollisionChecker().check(READY[None])
+    labels = CollisionChecker(robot=PANDA).check(READY[None])
     assert not labels.self_collision[0]
     assert labels.env_collision is None
 
 
 def test_folded_arm_self_collides():
-    assert CollisionChecker().check(FOLDED[None]).self_collision[0]
+    assert CollisionChecker(robot=PANDA).check(FOLDED[None]).self_collision[0]
 
 
 def test_self_free_proofs_are_never_wrong_and_prove_most_free_configurations():
     """The cheap self-collision proof (no narrow phase) never calls a colliding configuration
     free, and proves most of the free ones free (map mode's probe skip relies on both)."""
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     q = PANDA.sample_configurations(3000, 21)
     colliding = checker.check(q, env=False).self_collision
     proven = checker.self_free_proven(q)
@@ -33,15 +33,15 @@ def test_self_free_proofs_are_never_wrong_and_prove_most_free_configurations():
 
 
 def test_box_around_the_hand_collides_and_far_box_does_not():
-    checker = CollisionChecker(Scene(obstacles=[Box(size=(0.1, 0.1, 0.1), position=(0.0, 0.0, 0.0))]))
+    checker = CollisionChecker(Scene(obstacles=[Box(size=(0.1, 0.1, 0.1), position=(0.0, 0.0, 0.0))]), robot=PANDA)
     # The ready pose's TCP is at (0.307, 0, 0.487), between the open fingers; the hand body
     # spans z 0.52 .. 0.62 above it.
     near = Scene(obstacles=[Sphere(radius=0.03, position=(0.307, 0.0, 0.56))])
     between_fingers = Scene(obstacles=[Sphere(radius=0.01, position=(0.307, 0.0, 0.487))])
-    assert not CollisionChecker(between_fingers).check(READY[None]).env_collision[0]
+    assert not CollisionChecker(between_fingers, robot=PANDA).check(READY[None]).env_collision[0]
     far = Scene(obstacles=[Sphere(radius=0.03, position=(-0.6, 0.6, 1.2))])
-    assert CollisionChecker(near).check(READY[None]).env_collision[0]
-    assert not CollisionChecker(far).check(READY[None]).env_collision[0]
+    assert CollisionChecker(near, robot=PANDA).check(READY[None]).env_collision[0]
+    assert not CollisionChecker(far, robot=PANDA).check(READY[None]).env_collision[0]
     # A box overlapping only the fixed base link is ignored: link0 never moves.
     assert not checker.check(READY[None]).env_collision[0]
 
@@ -51,27 +51,27 @@ def test_table_plane_catches_configurations_below_it():
     down = READY.copy()
     down[1] = 1.7   # shoulder pitched fully forward: the hand goes below the table top
     down[3] = -0.1
-    labels = CollisionChecker(table).check(np.stack([READY, down]))
+    labels = CollisionChecker(table, robot=PANDA).check(np.stack([READY, down]))
     assert labels.env_collision.tolist() == [False, True]
 
 
 def test_env_distance_is_positive_when_free_and_zero_in_contact():
     scene = Scene(obstacles=[Sphere(radius=0.05, position=(0.307, 0.3, 0.56))])
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     d_free = checker.env_distance_from_transforms(checker.link_transforms(READY[None]))[0]
     assert 0.0 < d_free < 0.3
     touching = Scene(obstacles=[Sphere(radius=0.05, position=(0.307, 0.0, 0.56))])
-    c2 = CollisionChecker(touching)
+    c2 = CollisionChecker(touching, robot=PANDA)
     assert c2.env_distance_from_transforms(c2.link_transforms(READY[None]))[0] == 0.0
 
 
 def test_parallel_labels_equal_serial_labels():
     rng = np.random.default_rng(0)
-    from viik.robot import sample_configurations
+    from viik.robot import PANDA
 
-    q = sample_configurations(600, rng)
+    q = PANDA.sample_configurations(600, rng)
     scene = Scene(obstacles=[Box(size=(0.4, 0.4, 0.4), position=(0.5, 0.0, 0.3))])
-    serial = CollisionChecker(scene).check(q)
+    serial = CollisionChecker(scene, robot=PANDA).check(q)
     from viik.inference.check_pool import CheckPool
 
     pool = CheckPool(processes=2)
@@ -86,6 +86,6 @@ def test_parallel_labels_equal_serial_labels():
 
 def test_allowed_collision_list_is_reproduced_on_fewer_samples():
     # Fewer samples can only miss rare pairs, never invent one the frozen list lacks.
-    derived = set(compute_allowed_collisions(n=300, seed=0))
+    derived = set(compute_allowed_collisions(n=300, seed=0, robot=PANDA))
     assert derived <= set(SELF_COLLISION_PAIRS)
     assert len(derived) >= len(SELF_COLLISION_PAIRS) // 2

@@ -8,10 +8,12 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import yaml
 from PIL import Image
 
 from tests.conftest import REPO
+from viik.robot import PANDA
 from viik.server_process import ServerProcess
 
 
@@ -51,5 +53,6 @@ def test_the_planner_plans_in_every_builtin_scene():
             result = plan(server.url, scene_id, seconds=10, goals=100)
             assert result["solved"], (scene_id, result["reason"])
             scene = load_scene(scene_id)
-            assert is_free(scene, result["path"][0]).all() and is_free(scene, result["path"][-1]).all(), scene_id
+            ends = np.stack([result["path"][0], result["path"][-1]])
+            assert is_free(scene, ends, robot=PANDA).all(), scene_id
     assert views_dirs() == before, "the rendered views are not left behind"

@@ -26,7 +26,7 @@ def test_self_pairs_near_contact_are_certified_apart_only_where_fcl_finds_them_a
     """Self pairs whose inflated spheres overlap (the pairs that reach the hull test), from
     uniform configurations: every pair certified apart is apart for FCL, and at least 97 % of
     the pairs FCL finds apart are certified (measured: all of them)."""
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     q = PANDA.sample_configurations(4000, 3)
     T = checker.link_transforms(q)
     k, p = np.nonzero(checker.self_pair_candidates(T))
@@ -45,7 +45,7 @@ def test_link_primitive_pairs_are_certified_apart_only_where_fcl_finds_them_apar
     kind and env-5: every pair certified apart is apart for FCL, for every kind of primitive,
     and nearly every apart one is certified (measured: all of them)."""
     scene = Scene(obstacles=_shapes()) if scene_name == "rotated" else load_scene(scene_name)
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     q = PANDA.sample_configurations(4000, 5)
     T = checker.link_transforms(q)
     k, li, o = np.nonzero(checker._env_candidates(T))
@@ -72,7 +72,7 @@ def test_the_checker_gives_the_same_verdicts_with_and_without_it():
         q = PANDA.sample_configurations(3000, 9)
         out = {}
         for on in (True, False):
-            checker = CollisionChecker(scene, convex_separation=on)
+            checker = CollisionChecker(scene, convex_separation=on, robot=PANDA)
             labels = checker.check(q)
             out[on] = (checker.free(q), checker.free(q, env=False), labels.self_collision, labels.env_collision)
         for with_it, without in zip(out[True], out[False]):
@@ -102,7 +102,7 @@ def test_warm_up_compiles_every_variant_the_checks_call():
 
     warm_paths()
     count = {name: len(getattr(convex_separation, name).signatures) for name in ("hulls_apart", "hull_primitive_apart")}
-    checker = CollisionChecker(load_scene("env-5"))
+    checker = CollisionChecker(load_scene("env-5"), robot=PANDA)
     q = PANDA.sample_configurations(500, 2)
     frames = PANDA.frames(q)
     checker.free(q, transforms=frames[:, :len(PANDA.link_names)])

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from viik.evaluation.evaluate import diversity, evaluate_model, held_out_workcells
+from viik.evaluation.evaluate import diversity, evaluate_model
+from viik.evaluation.protocol import held_out_workcells
 from viik.metrics import free_set_figures, roc_auc
 
 
@@ -58,7 +59,7 @@ def test_evaluate_writes_json_and_markdown(tiny_model_dir, tmp_path):
     # bench.image_only_margin's sweep draws the evaluation's own targets and images: at the
     # card's margin it returns what the evaluation's "cfo no scene" column counted.
     from bench.image_only_margin import main as margin_bench
-    from viik.evaluation.evaluate import image_only_margins
+    from viik.evaluation.margin_calibration import image_only_margins
     from viik.inference.engine import Engine
     from viik.scenes import load_scene
 
@@ -81,7 +82,9 @@ def test_calibration_refuses_workcells_the_field_learnt_from(tmp_path):
     """A margin chosen on scenes the field was trained on would be optimistic (a second stage of
     2026-12-15 trained on the first stage's calibration workcells 960-971)."""
     from tests.conftest import SHIPPED_MODEL
-    from viik.evaluation.evaluate import CALIBRATION_SEEDS, EvaluationError, calibrate_margin
+    from viik.evaluation.margin_calibration import calibrate_margin
+    from viik.evaluation.protocol import EvaluationError
+    from viik.training.field_data import CALIBRATION_SEEDS
 
     card = json.loads((SHIPPED_MODEL / "model.json").read_text())
     card["scene_field"]["training"]["trained_workcells"] = [[0, CALIBRATION_SEEDS[3] + 1]]

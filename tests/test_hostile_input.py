@@ -297,7 +297,7 @@ def test_map_mode_deadline_bounds_a_request_of_many_poses(engine, images):
     from viik.robot import PANDA
 
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-    targets = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 64, 9)))
+    targets = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 64, 9, robot=PANDA)))
     t0 = time.perf_counter()
     results, _ = engine.solve(code, targets, SolveOptions(n=2000, refine=True, verify=True, scene=load_scene("env-5"),
                                                           seed=0, collision_free_only=True,
@@ -369,7 +369,7 @@ def test_map_mode_recovers_from_misleading_guidance(engine, images, monkeypatch,
     from viik.collision import CollisionChecker
 
     scene = load_scene("env-1")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     T, solutions, valid = _target_with_colliding_stretches(scene, checker)
     real = engine_module.Engine._guided_cells
 
@@ -416,7 +416,7 @@ def test_map_mode_returns_no_configuration_twice(engine, images, monkeypatch):
     monkeypatch.setattr(analytic_ik, "cell_solutions", twice)
     scene = load_scene("env-1")
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
-    T = PANDA.tcp_transform(free_configurations(scene, 1, 3))[0]
+    T = PANDA.tcp_transform(free_configurations(scene, 1, 3, robot=PANDA))[0]
     [res], _ = engine.solve(code, [T], SolveOptions(n=200, refine=True, verify=True, scene=scene, seed=0,
                                                     collision_free_only=True))
     assert res.status == "ok" and res.valid.all()
@@ -433,9 +433,9 @@ def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
     from viik.robot import PANDA
 
     scene = load_scene("env-1")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     shares = []
-    for T in PANDA.tcp_transform(free_configurations(scene, 60, 4)):
+    for T in PANDA.tcp_transform(free_configurations(scene, 60, 4, robot=PANDA)):
         _, solutions, valid = feasible_q7(T)
         shares.append((checker.free(solutions[valid][::3]).mean(), T))
     free_T = max(shares, key=lambda s: s[0])[1]
@@ -462,34 +462,24 @@ def test_map_mode_checks_only_what_the_need_takes(engine, monkeypatch):
         if T is free_T and n == 10:
             assert len(tasks) == 1 and tasks[0][1] < engine.policy.probe_size, tasks
         elif T is free_T:
-            # the probe and one chunk (or, where the field calls the set free, one task)
+            # the probe and one chunk
             assert len(tasks) <= 2 and tasks[-1][1] < tasks[-1][0], tasks
 
 
 def test_map_mode_survives_a_field_that_predicts_every_cell_free(engine, monkeypatch):
-    """A field that calls a partly free target all free makes the probe the whole need (one
-    task over the workers, drawn generously and checked until the need is met): that costs
-    checks, never goals. Every goal still comes back exact and verified free."""
+    """A field that calls a partly free target all free leaves the guided pool uniform: that
+    costs checks, never goals. Every goal still comes back exact and verified free."""
     import viik.inference.engine as engine_module
     from viik.collision import CollisionChecker
 
     scene = load_scene("env-1")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     T, solutions, valid = _target_with_colliding_stretches(scene, checker)
-    monkeypatch.setattr(engine_module.Engine, "_field_free", lambda self, code, T, cells: np.ones(len(cells[0])))
+    monkeypatch.setattr(engine_module.Engine, "_field_free_at", lambda self, code, q: np.ones(len(q)))
     monkeypatch.setattr(engine_module.Engine, "_self_free_proven", lambda self, q: np.ones(len(q), bool))
-    sizes = []
-    real = engine_module.Engine._uniform
-
-    def spy(self, code, T, m, *args, **kwargs):
-        sizes.append(m)
-        return real(self, code, T, m, *args, **kwargs)
-
-    monkeypatch.setattr(engine_module.Engine, "_uniform", spy)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     [res], _ = engine.solve(code, [T], SolveOptions(n=300, refine=True, verify=True, scene=scene, seed=0,
                                                     collision_free_only=True))
-    assert sizes[0] == int(engine.policy.chunk_draw_slack * engine.policy.probe_skip_slack * 300 + engine.policy.round_extra)
     assert res.status == "ok" and res.found == 300 and res.valid.all()
     labels = checker.check(res.configurations)
     assert not labels.self_collision.any() and not labels.env_collision.any()
@@ -503,47 +493,37 @@ def _target_with_colliding_stretches(scene, checker):
     from viik.ik.analytic_ik import feasible_q7
     from viik.robot import PANDA
 
-    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4)):
+    for T in PANDA.tcp_transform(free_configurations(scene, 40, 4, robot=PANDA)):
         _, solutions, valid = feasible_q7(T)
         if 0.2 < checker.free(solutions[valid][::5]).mean() < 0.7:
             return T, solutions, valid
     raise AssertionError("no target with colliding stretches")
 
 
-def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not(tiny_model_dir, monkeypatch):
-    """Where the field predicts a target's set far from free, the guided pool's self screen
-    starts in one worker before the probe runs in this process. Its verdicts are those of
-    the screen run after the probe (the same cell weights); where the probe then finds the
-    set all free and no guided pool follows, the screen is still read, so that no worker is
-    left holding a result nobody reads (its next task would wait for that)."""
+def test_map_mode_reads_every_worker_result_it_starts(tiny_model_dir, monkeypatch):
+    """The guided pool's self screen of the cell centres goes to the workers (here every centre:
+    none proven self-free by the cheap stages); every task's result is read, so that no worker
+    is left holding a result nobody reads (its next task would wait for that), with or without
+    a guided pool."""
     import viik.inference.engine as engine_module
+    import viik.inference.worker_process as worker_process
     from viik.collision import CollisionChecker
     from viik.inference import Engine
 
     scene = load_scene("env-1")
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     T, _, _ = _target_with_colliding_stretches(scene, checker)
     engine = Engine(tiny_model_dir, threads=1, cache_size=8, check_processes=2)
     engine.warm_up()
-    # Nothing predicted free (the screen starts early) and no centre proven self-free by the
-    # cheap stages (every centre goes to the worker's exact check).
-    monkeypatch.setattr(engine_module.Engine, "_field_free", lambda self, code, T, cells: np.zeros(len(cells[0])))
     monkeypatch.setattr(engine_module.Engine, "_self_free_proven", lambda self, q: np.zeros(len(q), bool))
-    started, guided = [], []
-    real_start, real_guided = engine_module.Engine._start_self_screen, engine_module.Engine._guided_cells
-
-    def start(self, centre, one_worker=False):
-        started.append(one_worker)
-        return real_start(self, centre, one_worker)
+    guided, queued = [], []
+    real_guided = engine_module.Engine._guided_cells
 
     def guide(self, code, T, timings, **kwargs):
         out = real_guided(self, code, T, timings, **kwargs)
-        guided.append((kwargs.get("started_screen") is not None, out))
+        guided.append(out)
         return out
 
-    import viik.inference.worker_process as worker_process
-
-    queued = []
     real_submit = worker_process.WorkerProcess.submit
 
     def submit(self, function, args):
@@ -551,13 +531,11 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
         queued.append(self.busy is not task)      # behind a task whose result nobody read yet
         return task
 
-    monkeypatch.setattr(engine_module.Engine, "_start_self_screen", start)
     monkeypatch.setattr(engine_module.Engine, "_guided_cells", guide)
     monkeypatch.setattr(worker_process.WorkerProcess, "submit", submit)
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
     workers = engine.checks._pool()
     for all_free in (False, True):
-        started.clear()
         guided.clear()
         queued.clear()
         monkeypatch.setattr(engine, "policy", replace(engine.policy, probe_all_free=0.0 if all_free else 1.01))
@@ -566,12 +544,6 @@ def test_map_mode_self_screen_started_with_the_probe_is_read_whether_used_or_not
         assert res.status == "ok" and res.found == 300 and res.valid.all()
         labels = checker.check(res.configurations)
         assert not labels.self_collision.any() and not labels.env_collision.any()
-        assert started[0] is True, started          # the early one, to one worker
         assert all(w.busy is None and not w.waiting for w in workers), "every worker's result read"
         assert queued and not any(queued), "every task went to its worker at once"
-        if all_free:
-            assert guided == [], "no guided pool where the probe finds the set all free"
-        else:
-            assert guided and guided[0][0], "the guided pool used the early screen"
-            later = real_guided(engine, code, T, {"score": 0.0}, field_free=np.zeros(len(guided[0][1][0])))
-            assert all(np.array_equal(a, b) for a, b in zip(guided[0][1], later)), "same weights as screened after"
+        assert (guided == []) if all_free else (len(guided) > 0 and guided[0] is not None), guided

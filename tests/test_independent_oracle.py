@@ -23,7 +23,7 @@ import torch
 import trimesh
 
 from tests.test_service import call
-from viik.robot.description import PANDA, URDF_PATH
+from viik.robot import PANDA, URDF_PATH
 
 SCENES = 4
 POSITION_TOLERANCE_M, ANGLE_TOLERANCE_RAD = 1e-3, math.radians(0.5)

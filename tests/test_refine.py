@@ -7,7 +7,7 @@ from tests.test_robot import reference_tcp
 from viik.ik.analytic_ik import feasible_q7, nearest_analytic_solution, sweep_cells
 from viik.ik.closed_form import analytic_ik
 from viik.ik.refine import refine_configurations, refine_samples
-from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, pose_errors, sample_configurations
+from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, pose_errors
 from viik.robot.torch_kinematics import panda
 
 
@@ -16,7 +16,7 @@ def _targets(q):
 
 
 def test_closed_form_recovers_the_configuration_and_every_branch_is_exact():
-    q = sample_configurations(300, 0)
+    q = PANDA.sample_configurations(300, 0)
     T = _targets(q)
     solutions, valid = analytic_ik(T, q[:, 6])
     assert valid.any(1).mean() > 0.99
@@ -29,7 +29,7 @@ def test_closed_form_recovers_the_configuration_and_every_branch_is_exact():
 
 
 def test_one_branch_solve_equals_that_branch_of_the_full_solve():
-    q = sample_configurations(500, 5)
+    q = PANDA.sample_configurations(500, 5)
     T, q7 = _targets(q), np.random.default_rng(0).uniform(JOINT_LOWER[6], JOINT_UPPER[6], 500)
     full, ok = analytic_ik(T, q7)
     branch = np.random.default_rng(1).integers(0, 8, 500)
@@ -40,7 +40,7 @@ def test_one_branch_solve_equals_that_branch_of_the_full_solve():
 
 
 def test_nearest_solution_keeps_q7_where_it_can():
-    q = sample_configurations(50, 1)
+    q = PANDA.sample_configurations(50, 1)
     noisy = q + np.random.default_rng(0).normal(0, 0.1, q.shape)
     noisy[:, 6] = np.clip(noisy[:, 6], JOINT_LOWER[6], JOINT_UPPER[6])
     out, found = nearest_analytic_solution(_targets(q), noisy)
@@ -56,7 +56,7 @@ def test_samples_sharing_q7_to_the_bit_stay_distinct():
     same q7 and branch would make them one configuration. Projected, they stay distinct (q7
     moved within its float32 rounding interval), and still exact; samples whose q7 has no
     solution, projected onto the sweep, stay distinct too."""
-    q = sample_configurations(40, 2)
+    q = PANDA.sample_configurations(40, 2)
     T = _targets(q[:1])[0]
     rng = np.random.default_rng(4)
     seeds = np.repeat(q[:1], 200, axis=0) + rng.normal(0, 0.2, (200, 7))
@@ -77,9 +77,9 @@ def test_seeds_outside_the_band_go_to_their_nearest_sweep_solution_not_its_edge(
     the nearest by far for most of these seeds."""
     rng = np.random.default_rng(11)
     gaps, edge_gaps = [], []
-    for T in _targets(sample_configurations(12, 12)):
+    for T in _targets(PANDA.sample_configurations(12, 12)):
         q7, solutions, valid = feasible_q7(T)
-        seeds = sample_configurations(400, rng)
+        seeds = PANDA.sample_configurations(400, rng)
         _, own = analytic_ik(np.broadcast_to(T, (len(seeds), 4, 4)), seeds[:, 6])
         seeds = seeds[~own.any(1)]                         # only seeds whose own q7 has no solution
         if len(seeds) < 10:
@@ -111,7 +111,7 @@ def test_seeds_projected_onto_joint_7s_limit_stay_distinct():
     outward became the same configuration: 1121 repeats in 360 hard poses x 500 samples)."""
     rng = np.random.default_rng(5)
     tried = 0
-    for T in _targets(sample_configurations(40, 21)):
+    for T in _targets(PANDA.sample_configurations(40, 21)):
         q7, solutions, valid = feasible_q7(T)
         for end, sign in ((len(q7) - 1, 1.0), (0, -1.0)):
             for b in np.flatnonzero(valid[end]):
@@ -129,7 +129,7 @@ def test_seeds_projected_onto_joint_7s_limit_stay_distinct():
 def _hard_reachable_configurations(n: int, seed: int) -> np.ndarray:
     """Uniform configurations plus stretched arms (workspace boundary), poses behind and above."""
     rng = np.random.default_rng(seed)
-    q = sample_configurations(n, rng)
+    q = PANDA.sample_configurations(n, rng)
     q[: n // 4, 3] = rng.uniform(JOINT_UPPER[3] - 0.15, JOINT_UPPER[3], n // 4)       # elbow straight: boundary
     q[n // 4: n // 2, 0] = rng.choice([-1, 1], n // 4) * rng.uniform(2.4, 2.89, n // 4)  # behind the robot
     q[n // 2: 3 * n // 4, 1] = rng.uniform(-0.3, 0.3, n // 4)                            # above the shoulder
@@ -146,8 +146,8 @@ def test_every_reachable_pose_is_projected_exactly():
     targets = _targets(q)
     rng = np.random.default_rng(5)
     for T in targets:
-        seeds = sample_configurations(60, rng)
-        r = refine_samples(seeds, T, lm_iterations=0)
+        seeds = PANDA.sample_configurations(60, rng)
+        r = refine_samples(seeds, T, lm_iterations=0, robot=PANDA)
         ok = (r.position_error_m <= 1e-3) & (r.angular_error_rad <= np.radians(0.5))
         assert ok.all(), f"{(~ok).sum()} of 60 seeds missed a reachable pose"
         assert len(np.unique(np.round(r.q, 6), axis=0)) >= 55      # distinct seeds stay distinct
@@ -168,10 +168,10 @@ def test_narrow_q7_band_is_found():
 
 
 def test_levenberg_marquardt_converges_from_nearby_seeds():
-    q = sample_configurations(200, 2)
+    q = PANDA.sample_configurations(200, 2)
     T = _targets(q)
     seeds = q + np.random.default_rng(1).normal(0, 0.05, q.shape)
-    result = refine_configurations(seeds, T, iterations=15)
+    result = refine_configurations(seeds, T, iterations=15, robot=PANDA)
     assert result.converged.mean() > 0.95
     pos, _ = pose_errors(np.stack([reference_tcp(s) for s in result.q[result.converged]]), T[result.converged])
     assert pos.max() < 2e-4
@@ -179,10 +179,10 @@ def test_levenberg_marquardt_converges_from_nearby_seeds():
 
 
 def test_refine_samples_uses_analytic_then_lm():
-    q = sample_configurations(200, 3)
+    q = PANDA.sample_configurations(200, 3)
     T = _targets(q)
     far = q + np.random.default_rng(2).normal(0, 0.3, q.shape)
-    result = refine_samples(far, T)
+    result = refine_samples(far, T, robot=PANDA)
     assert result.converged.mean() > 0.97
     with torch.no_grad():
         T_out = panda(torch.float64).tcp_transform(result.q).numpy()

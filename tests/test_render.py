@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from viik.robot import PANDA
 from viik.scenes import load_scene
 from viik.vision.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
 
@@ -9,7 +10,7 @@ Q = np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
 
 
 def test_views_shape_and_determinism():
-    renderer = SceneRenderer(load_scene("env-3"))
+    renderer = SceneRenderer(load_scene("env-3"), robot=PANDA)
     a = renderer.render(Q, TRAINING_AUGMENTATION, seed=3)
     b = renderer.render(Q, TRAINING_AUGMENTATION, seed=3)
     assert list(a) == DEFAULT_RIG.names
@@ -21,7 +22,7 @@ def test_views_shape_and_determinism():
 
 
 def test_robot_configuration_and_jitter_change_the_image():
-    renderer = SceneRenderer(load_scene("env-1"))
+    renderer = SceneRenderer(load_scene("env-1"), robot=PANDA)
     base = renderer.render(Q)
     moved = renderer.render(Q + np.array([1.0, 0, 0, 0, 0, 0, 0]))
     jittered = renderer.render(Q, TRAINING_AUGMENTATION, seed=1)
@@ -29,7 +30,7 @@ def test_robot_configuration_and_jitter_change_the_image():
     assert (base["front"] != moved["front"]).mean() > 0.01
     assert (base["front"] != jittered["front"]).mean() > 0.001
     # Without jitter the nominal rig is reproduced exactly.
-    assert all(np.array_equal(base[k], SceneRenderer(load_scene("env-1")).render(Q)[k]) for k in base)
+    assert all(np.array_equal(base[k], SceneRenderer(load_scene("env-1"), robot=PANDA).render(Q)[k]) for k in base)
 
 
 def test_rig_json_round_trip_and_intrinsics():
@@ -66,7 +67,7 @@ def test_any_intrinsics_render_where_the_rig_projects():
         view = CameraView("c", 200, 150, K, base.extrinsics)
         for point in ([0.5, -0.2, 0.6], [0.2, 0.3, 0.2]):
             scene = Scene(obstacles=[Sphere(position=point, radius=0.015, color=[1, 0, 0])])
-            image = SceneRenderer(scene, CameraRig((view,))).render(Q)["c"]
+            image = SceneRenderer(scene, CameraRig((view,)), robot=PANDA).render(Q)["c"]
             assert image.shape == (150, 200, 3)
             np.testing.assert_allclose(_blob_centre(image), view.project(np.array([point]))[0][0], atol=1.0)
 
@@ -77,8 +78,8 @@ def test_textures_change_the_pixels_not_the_geometry():
 
     plain = {"type": "box", "size": [0.4, 0.4, 0.4], "position": [0.5, 0.0, 0.2], "color": [0.8, 0.2, 0.2]}
     textured = {**plain, "texture": {"builtin": "checker", "color2": [0.1, 0.1, 0.9], "repeat": 10}}
-    a = SceneRenderer(Scene(obstacles=[plain])).render(Q)["front"]
-    b = SceneRenderer(Scene(obstacles=[textured])).render(Q)["front"]
+    a = SceneRenderer(Scene(obstacles=[plain]), robot=PANDA).render(Q)["front"]
+    b = SceneRenderer(Scene(obstacles=[textured]), robot=PANDA).render(Q)["front"]
     assert (a != b).any(axis=-1).mean() > 0.02
     points = np.random.default_rng(0).uniform(-1, 1, (100, 3))
     assert np.array_equal(scene_distance(Scene(obstacles=[plain]), points),
@@ -95,8 +96,8 @@ def test_flat_tiny_and_degenerate_meshes_render():
     triangle = {"type": "mesh", "vertices": [[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0]], "faces": [[0, 1, 2]],
                 "position": [-0.5, 0.2, 0.4], "color": [0, 1, 0]}
     point = {"type": "mesh", "vertices": [[0.1, 0.1, 0.1]] * 3, "faces": [[0, 1, 2]]}
-    empty = SceneRenderer(Scene(obstacles=[])).render(Q)
-    views = SceneRenderer(Scene(obstacles=[panel, triangle, point])).render(Q)
+    empty = SceneRenderer(Scene(obstacles=[]), robot=PANDA).render(Q)
+    views = SceneRenderer(Scene(obstacles=[panel, triangle, point]), robot=PANDA).render(Q)
     red = (views["top"][..., 0] > 150) & (views["top"][..., 1] < 80)
     assert red.sum() > 50 and not ((empty["top"][..., 0] > 150) & (empty["top"][..., 1] < 80)).any()
     assert any((views[k] != empty[k]).any() for k in views)

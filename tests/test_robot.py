@@ -7,13 +7,11 @@ import torch
 from viik.robot import (
     JOINT_LOWER,
     JOINT_UPPER,
+    PANDA,
     Pose,
-    denormalize_joints,
     matrix_to_quaternion,
-    normalize_joints,
     pose_errors,
     quaternion_to_matrix,
-    sample_configurations,
 )
 from viik.robot.torch_kinematics import TorchKinematics as PandaKinematics
 
@@ -44,7 +42,7 @@ def reference_tcp(q):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fk_matches_published_dh(dtype):
-    q = sample_configurations(200, 0)
+    q = PANDA.sample_configurations(200, 0)
     T = PandaKinematics(dtype).tcp_transform(q).numpy()
     ref = np.stack([reference_tcp(qi) for qi in q])
     # pytorch-kinematics parses URDF origins in float32, so float64 FK is exact to ~1e-7.
@@ -59,7 +57,7 @@ def test_zero_configuration_tcp():
 
 def test_jacobian_matches_finite_differences():
     kin = PandaKinematics(torch.float64)
-    q = sample_configurations(5, 1)
+    q = PANDA.sample_configurations(5, 1)
     J = kin.jacobian(q).numpy()
     h = 1e-6
     for n in range(len(q)):
@@ -79,7 +77,7 @@ def test_jacobian_matches_finite_differences():
 
 def test_link_transforms_shape_and_tcp_consistency():
     kin = PandaKinematics(torch.float64)
-    q = sample_configurations(4, 2)
+    q = PANDA.sample_configurations(4, 2)
     links = kin.link_transforms(q)
     assert links.shape == (4, 11, 4, 4)
     # panda_hand is link index 8; the TCP is 0.1034 m along its z axis.
@@ -102,12 +100,12 @@ def test_quaternion_round_trip_and_pose():
 
 
 def test_joint_normalisation_round_trip_and_range():
-    q = sample_configurations(1000, 3)
-    u = normalize_joints(q)
+    q = PANDA.sample_configurations(1000, 3)
+    u = PANDA.normalize(q)
     assert u.min() >= -1 and u.max() <= 1
-    np.testing.assert_allclose(denormalize_joints(u), q, atol=1e-12)
-    np.testing.assert_allclose(normalize_joints(JOINT_LOWER), -1)
-    np.testing.assert_allclose(normalize_joints(torch.tensor(JOINT_UPPER)).numpy(), 1)
+    np.testing.assert_allclose(PANDA.denormalize(u), q, atol=1e-12)
+    np.testing.assert_allclose(PANDA.normalize(JOINT_LOWER), -1)
+    np.testing.assert_allclose(PANDA.normalize(torch.tensor(JOINT_UPPER)).numpy(), 1)
 
 
 def test_pose_matrices_of_many_poses_equal_each_pose_alone():

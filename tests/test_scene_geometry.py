@@ -6,8 +6,8 @@ import torch
 
 from viik.collision import CollisionChecker
 from viik.collision.sdf import obstacle_distance, scene_distance
+from viik.robot import LINK_NAMES, PANDA, URDF_PATH
 from viik.robot.chain import UrdfChain
-from viik.robot.description import LINK_NAMES, PANDA, URDF_PATH, sample_configurations
 from viik.robot.spheres import fit_sphere_model, load_sphere_model
 from viik.robot.torch_kinematics import panda
 from viik.scenes import Scene, load_scene
@@ -59,7 +59,7 @@ def test_scene_distance_is_the_union():
 
 
 def test_numpy_chain_matches_pytorch_kinematics():
-    q = sample_configurations(300, 5)
+    q = PANDA.sample_configurations(300, 5)
     ours = UrdfChain.from_file(URDF_PATH).link_transforms(q, LINK_NAMES)
     ref = panda(torch.float64).link_transforms(q).numpy()
     np.testing.assert_allclose(ours, ref, atol=1e-6)
@@ -104,8 +104,8 @@ def test_broad_phase_keeps_checks_exact_with_rotated_primitives():
     from viik.collision.checker import ENV_LINKS, SELF_COLLISION_PAIRS
 
     scene = Scene(obstacles=_shapes())
-    checker = CollisionChecker(scene)
-    q = sample_configurations(600, 11)
+    checker = CollisionChecker(scene, robot=PANDA)
+    q = PANDA.sample_configurations(600, 11)
     T = checker.link_transforms(q)
     env = checker.env_collision_from_transforms(T)
     selfc = checker.self_collision_from_transforms(T)
@@ -119,12 +119,12 @@ def test_broad_phase_keeps_checks_exact_with_rotated_primitives():
 
 
 def test_rotated_sphere_collides_like_an_unrotated_one():
-    q = sample_configurations(2000, 2)
+    q = PANDA.sample_configurations(2000, 2)
     rates = []
     for orientation in ({"w": 1, "x": 0, "y": 0, "z": 0}, {"w": 0.9238795, "x": 0, "y": 0, "z": 0.3826834}):
         scene = Scene(obstacles=[{"type": "sphere", "radius": 0.2, "position": [0.4, 0.0, 0.4],
                                   "orientation": orientation}])
-        rates.append(CollisionChecker(scene).check(q).env_collision)
+        rates.append(CollisionChecker(scene, robot=PANDA).check(q).env_collision)
     np.testing.assert_array_equal(*rates)
 
 
@@ -145,9 +145,9 @@ def test_scores_from_the_exact_grid_rank_fcl_collisions():
     scene = load_scene("env-1")
     spec = GridSpec.over_box(*FIELD_BOX, 0.05)
     grid = np.clip(scene_distance(scene, grid_points(spec)), -0.15, 0.15).reshape(spec.shape)
-    q = sample_configurations(1500, 3)
-    scores = environment_scores(grid, spec, q)
-    env = CollisionChecker(scene).check(q).env_collision
+    q = PANDA.sample_configurations(1500, 3)
+    scores = environment_scores(grid, spec, q, robot=PANDA)
+    env = CollisionChecker(scene, robot=PANDA).check(q).env_collision
     assert roc_auc(scores, env) > 0.98
     assert env[scores < 0].mean() < 0.01 and (scores < 0)[~env].mean() > 0.7
 
@@ -159,9 +159,9 @@ def test_wrist_table_never_hides_a_collision():
 
     table = load_wrist_table()
     assert table is not None and 0.3 < table.clear_cells.mean() < 1.0
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     rng = np.random.default_rng(8)
-    q = sample_configurations(4000, rng)
+    q = PANDA.sample_configurations(4000, rng)
     # push half of them towards the wrist's contact region (q6 small or large)
     q[::2, 5] = rng.choice([-0.0175, 3.7525], 2000) + rng.normal(0, 0.3, 2000)
     q[:, 5] = np.clip(q[:, 5], -0.0175, 3.7525)
@@ -200,8 +200,8 @@ def test_free_mask_and_witnesses_give_the_verdicts_of_all_pairs(scene_name, dist
     monkeypatch.setattr(collision, "DISTANCE_BOUND_AFTER", 0 if distance_bound else 10**9)
     scene = {"rotated": lambda: Scene(obstacles=_shapes()), "mesh": _with_mesh}.get(scene_name,
                                                                                    lambda: load_scene(scene_name))()
-    checker = CollisionChecker(scene)
-    q = sample_configurations(500, 21)
+    checker = CollisionChecker(scene, robot=PANDA)
+    q = PANDA.sample_configurations(500, 21)
     T = checker.link_transforms(q)
     brute_env = np.array([any(checker._collide(checker._place(li, T[k, li]), o) for li in ENV_LINKS
                               for o in checker._obstacles) for k in range(len(q))])

@@ -40,7 +40,6 @@ def call(engine, method, path, settings=None, client_address=("127.0.0.1", 123),
     return asyncio.run(go())
 
 
-
 def body(images, **over):
     return {"images": images, "poses": [POSE], "num_solutions": 50, "seed": 1, **over}
 
@@ -700,7 +699,7 @@ def test_map_mode_mixes_flow_uniform_and_guided_candidates_all_verified(engine, 
     assert r["status"] == "ok" and r["found"] == 200
     assert {"flow", "uniform_q7", "guided_q7"} == set(r["proposal"])
     q = np.asarray(r["configurations"])
-    labels = CollisionChecker(load_scene("env-8")).check(q)
+    labels = CollisionChecker(load_scene("env-8"), robot=PANDA).check(q)
     assert not labels.self_collision.any() and not labels.env_collision.any()
     assert max(r["position_error_m"]) <= 1e-3 and max(r["angular_error_rad"]) <= np.radians(0.5)
     plain = call(engine, "POST", "/v1/solve", json=body(images, num_solutions=20, refine=True)).json()["results"][0]
@@ -888,7 +887,7 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
 
     monkeypatch.setattr(engine.checks, "submit_uniform_many", spy)
     scene = load_scene("env-1")
-    targets = list(PANDA.tcp_transform(free_configurations(scene, 6, 17)))
+    targets = list(PANDA.tcp_transform(free_configurations(scene, 6, 17, robot=PANDA)))
     far = np.eye(4)
     far[:3, 3] = [3.0, 0.0, 0.5]                               # 3 m away: out of reach
     code = engine.encode_images(np.zeros((4, 3, 128, 128), np.uint8))
@@ -914,7 +913,7 @@ def test_map_mode_probes_many_poses_in_one_task_per_worker(tiny_model_dir, monke
     assert calls == [] and one.status == "ok"
     # A deadline that comes while the workers probe: the probes it leaves unstarted are not
     # taken for targets without solutions; every pose is ok or deadline, every goal valid.
-    many = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 48, 5)))
+    many = list(PANDA.tcp_transform(free_configurations(load_scene("env-5"), 48, 5, robot=PANDA)))
     cut, _ = engine.solve(code, many, SolveOptions(n=256, refine=True, verify=True, scene=load_scene("env-5"), seed=5,
                                                    collision_free_only=True, deadline=time.monotonic() + 0.01))
     assert {r.status for r in cut} <= {"ok", "deadline"} and "deadline" in {r.status for r in cut}
@@ -927,10 +926,10 @@ def test_guiding_several_targets_at_once_weighs_their_cells_as_one_by_one(engine
     from viik.collision import free_configurations
 
     scene = load_scene("env-5")
-    targets = list(PANDA.tcp_transform(free_configurations(scene, 4, 23)))
+    targets = list(PANDA.tcp_transform(free_configurations(scene, 4, 23, robot=PANDA)))
     code = engine.encode_images(np.full((4, 3, 128, 128), 90, np.uint8))
     assert engine.scorer(code) is not None
-    together = engine._guided_cells_many(code, targets, {"score": 0.0}, 0.0, [None] * len(targets))
+    together = engine._guided_cells_many(code, targets, {"score": 0.0}, 0.0)
     for T, cells in zip(targets, together):
         alone = engine._guided_cells(code, T, {"score": 0.0})
         assert cells is not None and len(cells) == len(alone) == 4

@@ -9,6 +9,7 @@ from tests.conftest import SHIPPED_MODEL
 from tests.test_robot import reference_tcp
 from viik.export import load_model_card
 from viik.inference.solve_options import SolveOptions
+from viik.robot import PANDA
 
 pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL / "model.json").exists(), reason="no shipped model yet")
 
@@ -88,11 +89,11 @@ def test_shipped_field_puts_obstacles_where_they_are(shipped, codes):
 def test_shipped_scores_rank_exact_collisions_and_need_the_right_images(shipped, codes):
     from viik.collision import CollisionChecker
     from viik.metrics import roc_auc
-    from viik.robot import sample_configurations
+    from viik.robot import PANDA
 
     code, scenes = codes
-    q = sample_configurations(1500, 21)
-    env = CollisionChecker(scenes["env-1"]).check(q).env_collision
+    q = PANDA.sample_configurations(1500, 21)
+    env = CollisionChecker(scenes["env-1"], robot=PANDA).check(q).env_collision
     own = shipped.env_scores(code["env-1"], q)
     other = shipped.env_scores(code["env-5"], q)
     blank = shipped.env_scores(code["blank"], q)
@@ -124,7 +125,7 @@ def test_shipped_field_guides_map_mode_to_free_goals(shipped, codes):
     from viik.ik.analytic_ik import cell_solutions
 
     code, scenes = codes
-    checker = CollisionChecker(scenes["env-1"])
+    checker = CollisionChecker(scenes["env-1"], robot=PANDA)
     targets = _partly_free_targets(scenes["env-1"], checker, 200)
     rates = {"own": [], "self only": [], "blank images": []}
     default = shipped.policy
@@ -154,7 +155,7 @@ def test_shipped_field_saves_checks_in_map_mode_with_the_checks_re_weighting(shi
 
     code, scenes = codes
     env5 = scenes["env-5"]
-    targets = _partly_free_targets(env5, CollisionChecker(env5), 300)
+    targets = _partly_free_targets(env5, CollisionChecker(env5, robot=PANDA), 300)
     from dataclasses import replace
 
     default = shipped.policy
@@ -181,7 +182,7 @@ def _partly_free_targets(scene, checker, candidates: int) -> list:
     from viik.robot import PANDA
 
     targets = []
-    for T in PANDA.tcp_transform(free_configurations(scene, candidates, 3)):
+    for T in PANDA.tcp_transform(free_configurations(scene, candidates, 3, robot=PANDA)):
         _, solutions, valid = feasible_q7(T)
         if 0.1 <= checker.free(solutions[valid][::7]).mean() <= 0.5:
             targets.append(T)
@@ -189,47 +190,6 @@ def _partly_free_targets(scene, checker, candidates: int) -> list:
             break
     assert len(targets) >= 4
     return targets
-
-
-def test_shipped_field_skips_the_probe_only_where_the_set_is_nearly_free(shipped, codes):
-    """Map mode skips its probe where the image field predicts a target's solution set at
-    least PROBE_SKIP_PREDICTED free of the environment (and the cheap exact stages prove it
-    self-free). With env-1's own images that call is right: every target it is made for is
-    at least 80 % free by FCL and no 10-50 %-free target is called free. With the table-only
-    images' field (nothing predicted), hard targets are called free: the call depends on the
-    images."""
-    from dataclasses import replace
-
-    from viik.collision import CollisionChecker, free_configurations
-    from viik.ik.analytic_ik import feasible_q7
-    from viik.inference.map_policy import MapModePolicy
-
-    PROBE_SKIP_PREDICTED = MapModePolicy().probe_skip_predicted
-    from viik.robot import PANDA
-
-    code, scenes = codes
-    env1 = scenes["env-1"]
-    checker = CollisionChecker(env1)
-
-    def predicted(image, T):
-        cells = shipped._uniform_cells(T)
-        # map mode reads the field's own prediction (unobserved space as predicted: the checks decide)
-        # at a 0 mm request margin: the card's +40 mm (chosen for image-only goals) leaves the skip
-        # nearly never taken, which costs map mode its probe on nearly free sets, not correctness
-        trusted = replace(shipped.trusting_unobserved(code[image]), env_margin=0.0)
-        return shipped.predicted_free_share(T, cells, shipped._field_free(trusted, T, cells))
-
-    def free_share(T):
-        _, solutions, valid = feasible_q7(T)
-        return float(checker.free(solutions[valid][::3]).mean())
-
-    random_targets = PANDA.tcp_transform(free_configurations(env1, 40, 11))
-    called = [T for T in random_targets if predicted("env-1", T) >= PROBE_SKIP_PREDICTED]
-    assert len(called) >= 3, len(called)
-    assert min(free_share(T) for T in called) >= 0.8
-    hard = _partly_free_targets(env1, checker, 300)
-    assert max(predicted("env-1", T) for T in hard) < PROBE_SKIP_PREDICTED
-    assert max(predicted("blank", T) for T in hard) >= PROBE_SKIP_PREDICTED
 
 
 def test_refined_samples_of_hard_poses_are_exact_and_never_repeat():
@@ -267,8 +227,8 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
     scene = load_scene("env-2")
     code = shipped.encode_images(stack_views(render_views(scene, np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]),
                                                           shipped.rig, seed=7), shipped.rig))
-    checker = CollisionChecker(scene)
-    targets = PANDA.tcp_transform(free_configurations(scene, 28, 5))
+    checker = CollisionChecker(scene, robot=PANDA)
+    targets = PANDA.tcp_transform(free_configurations(scene, 28, 5, robot=PANDA))
     assert shipped.env_margin >= 0.02
 
     def solve(T, k, margin):
@@ -299,7 +259,7 @@ def _image_only_collisions(shipped, scene, images, rig, targets) -> tuple[int, i
     judged by FCL against ``scene``."""
     from viik.collision import CollisionChecker
 
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     code = shipped.encode_images(images, rig)
     colliding = returned = 0
     for k, T in enumerate(targets):
@@ -325,7 +285,7 @@ def test_shipped_model_needs_the_images_own_calibration(shipped):
     rates = {"own": [0, 0], "other": [0, 0]}
     for seed in (900_003, 900_007, 900_011):
         scene = generate_workcell(seed)
-        q = free_configurations(scene, 9, rng)
+        q = free_configurations(scene, 9, rng, robot=PANDA)
         targets = shipped.robot.tcp_transform(q[1:])
         rig = sample_rig(rng, 4)
         wrong = sample_rig(rng, 4)

@@ -64,7 +64,7 @@ def test_max_penetrations_equals_placing_reading_and_taking_the_maxima(frames):
 
 
 def test_pairs_near_equals_every_sphere_pair(frames):
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     centres = checker.sphere_centres(frames)
     got = checker.self_pair_candidates(frames, centres)
     radii, link = checker._radii, checker.spheres.link
@@ -84,7 +84,7 @@ def test_pairs_near_equals_every_sphere_pair(frames):
 
 
 def test_bound_clear_equals_the_grid_lookup(frames):
-    checker = CollisionChecker(load_scene("env-5"))
+    checker = CollisionChecker(load_scene("env-5"), robot=PANDA)
     checker.free(PANDA.sample_configurations(1200, 0))                  # builds the bound
     grid = checker._distance_bound()
     assert grid is not None
@@ -162,7 +162,7 @@ def test_the_centroid_axis_never_separates_hulls_that_fcl_finds_touching():
 
     from viik.collision.link_geometry import centroid_axis_apart, link_hulls
 
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     frames = PANDA.frames(PANDA.sample_configurations(300, 21))[:, :len(PANDA.link_names)]
     k, p = np.meshgrid(np.arange(len(frames)), np.arange(len(checker.self_pairs)), indexing="ij")
     k, p = k.ravel(), p.ravel()
@@ -214,7 +214,7 @@ def test_the_centroid_axis_verdicts_equal_the_full_projection_of_both_hulls():
     their centroids, apart where the two intervals are disjoint."""
     from viik.collision.link_geometry import centroid_axis_apart
 
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     frames = PANDA.frames(PANDA.sample_configurations(200, 5))[:, :len(PANDA.link_names)]
     k, p = np.meshgrid(np.arange(len(frames)), np.arange(len(checker.self_pairs)), indexing="ij")
     k, p = k.ravel(), p.ravel()
@@ -250,7 +250,7 @@ def test_distance_bound_grid_is_the_clipped_exact_distance_at_every_node():
                              {"type": "capsule", "radius": 0.04, "length": 0.3, "position": [0.1, 0.5, 0.6],
                               **rotated}])
     for scene in (mixed, load_scene("env-5")):
-        checker = CollisionChecker(scene)
+        checker = CollisionChecker(scene, robot=PANDA)
         checker._configurations_checked = 10**9          # past DISTANCE_BOUND_AFTER
         grid = checker._distance_bound()
         lo, step = DISTANCE_BOUND_BOX[0], DISTANCE_BOUND_STEP_M

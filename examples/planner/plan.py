@@ -48,7 +48,7 @@ def free_goal_count(scene: Scene, target: list[float]) -> int:
     T = Pose(position=list(target[:3]), orientation=dict(zip("wxyz", target[3:]))).matrix()
     _, solutions, valid = feasible_q7(T)
     q = solutions[valid]
-    return int(is_free(scene, q).sum()) if len(q) else 0
+    return int(is_free(scene, q, robot=PANDA).sum()) if len(q) else 0
 
 
 def pick_target(scene: Scene, min_free: int = 20) -> list[float] | None:
@@ -71,7 +71,7 @@ def plan(url: str, scene_id: str, target: list[float] | None = None, start: list
     scene = load_scene(scene_id)
     out: dict = {"scene": scene_id, "solved": False, "path": [], "reason": None}
     wanted = np.asarray(PANDA.ready if start is None else start, float)
-    q_start = free_configuration(scene, wanted)
+    q_start = free_configuration(scene, wanted, robot=PANDA)
     if q_start is None:
         out["reason"] = "the start state collides with the scene and no free state was found near it"
         return out
@@ -130,7 +130,7 @@ def _rrt_connect(scene: Scene, start: np.ndarray, goals: list[list[float]], seco
 
     ou.setLogLevel(ou.LOG_WARN)   # OMPL's info lines would bury the result
 
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     space = ob.RealVectorStateSpace(PANDA.dof)
     bounds = ob.RealVectorBounds(PANDA.dof)
     for i in range(PANDA.dof):
@@ -175,7 +175,7 @@ def write_path_picture(scene: Scene, path: np.ndarray, out: Path, frames: int = 
     from viik.vision.render import DEFAULT_RIG, SceneRenderer
 
     rig = DEFAULT_RIG.subset(["front", "left"]).resampled(size, size)
-    renderer = SceneRenderer(scene, rig)
+    renderer = SceneRenderer(scene, rig, robot=PANDA)
     try:
         picks = np.linspace(0, len(path) - 1, frames).round().astype(int)
         shots = [renderer.render(path[k]) for k in picks]

@@ -19,10 +19,10 @@ def _scene_rates(scene_ids: list[str], samples: int, seed: int) -> list[dict]:
     q = PANDA.sample_configurations(samples, seed)
     transforms = PANDA.link_transforms(q)
     rows = []
-    self_flags = CollisionChecker(None).self_collision_from_transforms(transforms, q)
+    self_flags = CollisionChecker(None, robot=PANDA).self_collision_from_transforms(transforms, q)
     for sid in scene_ids:
         scene = load_scene(sid)
-        env = CollisionChecker(scene).env_collision_from_transforms(transforms)
+        env = CollisionChecker(scene, robot=PANDA).env_collision_from_transforms(transforms)
         rows.append({"scene": sid, "family": scene.family, "clutter": scene.clutter,
                      "obstacles": len(scene.obstacles), "env_collision_rate": float(env.mean()),
                      "self_collision_rate": float(self_flags.mean())})
@@ -74,7 +74,7 @@ def _parse_config(text: str | None, scene=None) -> np.ndarray:
         from viik.collision.free_state import free_configuration
         from viik.robot import PANDA
 
-        q = free_configuration(scene)
+        q = free_configuration(scene, robot=PANDA)
         if q is None:
             raise SystemExit("error: the ready pose collides with this scene and no free state was found near it; "
                              "give --config")
@@ -92,10 +92,6 @@ def _parse_config(text: str | None, scene=None) -> np.ndarray:
         raise SystemExit(f"--config: {q.tolist()} is outside the joint limits {JOINT_LOWER.tolist()} .. "
                          f"{JOINT_UPPER.tolist()}")
     return q
-
-
-
-
 
 
 def cmd_rig(args) -> int:

@@ -51,12 +51,6 @@ def cmd_inspect(args) -> int:
     return 0
 
 
-
-
-
-
-
-
 def _solve_call(args) -> tuple[dict[str, bytes], list, dict]:
     """(images, poses, options) of the SDK's ``Client.solve`` for a ``viik solve`` command line."""
     from viik_client import Pose

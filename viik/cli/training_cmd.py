@@ -130,7 +130,8 @@ def cmd_evaluate_rigs(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from viik.evaluation.evaluate import EvaluationError, evaluate_model
+    from viik.evaluation.evaluate import evaluate_model
+    from viik.evaluation.protocol import EvaluationError
 
     try:
         evaluate_model(Path(args.model), Path(args.out), poses=args.poses, samples=args.samples, seed=args.seed,
@@ -142,7 +143,8 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from viik.evaluation.evaluate import EvaluationError, calibrate_margin
+    from viik.evaluation.margin_calibration import calibrate_margin
+    from viik.evaluation.protocol import EvaluationError
     from viik.inference.model_card import ModelCardError
 
     try:

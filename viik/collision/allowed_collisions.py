@@ -7,13 +7,13 @@ from __future__ import annotations
 import numpy as np
 
 from viik.collision.checker import CollisionChecker
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 
 __all__ = ["compute_allowed_collisions"]
 
 
 def compute_allowed_collisions(n: int = 20000, seed: int = 0, always: float = 0.95,
-                               robot: Robot = PANDA) -> list[tuple[int, int]]:
+                               *, robot: Robot) -> list[tuple[int, int]]:
     """The self-collision pairs to check, derived as MoveIt's setup assistant does.
 
     Samples ``n`` uniform configurations and drops a pair when the links are adjacent in

@@ -87,7 +87,7 @@ class CollisionChecker(SelfCollisionChecker):
         >>> labels = checker.check(np.zeros((3, 7)))
     """
 
-    def __init__(self, scene: Scene | None = None, self_pairs=None, robot: Robot = PANDA,
+    def __init__(self, scene: Scene | None = None, self_pairs=None, *, robot: Robot,
                  convex_separation: bool = True) -> None:
         super().__init__(robot, self_pairs, convex_separation)
         self._witnesses = link_witnesses(robot)

@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 from viik.collision.checker import CollisionChecker
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 from viik.scenes import Scene
 
 __all__ = ["free_configurations"]
 
 
-def free_configurations(scene: Scene | None, n: int, rng: np.random.Generator | int, robot: Robot = PANDA,
+def free_configurations(scene: Scene | None, n: int, rng: np.random.Generator | int, *, robot: Robot,
                         accept=None, max_draws: int = 1_000_000) -> np.ndarray:
     """(n, dof) uniformly drawn configurations free of self- and (with a scene) environment collision.
 
@@ -21,7 +21,8 @@ def free_configurations(scene: Scene | None, n: int, rng: np.random.Generator | 
     demand more (e.g. a TCP above the table). Raises ValueError after ``max_draws`` draws.
 
     Example:
-        >>> q = free_configurations(None, 3, 0)
+        >>> from viik.robot import PANDA
+        >>> q = free_configurations(None, 3, 0, robot=PANDA)
         >>> q.shape
         (3, 7)
     """

@@ -8,9 +8,10 @@ growing spread, then uniformly — or None when none of them is free.
 
 Example:
     >>> from viik.scenes import load_scene
-    >>> q = free_configuration(load_scene("env-5"))
     >>> from viik.collision import CollisionChecker
-    >>> labels = CollisionChecker(load_scene("env-5")).check(q[None])
+    >>> from viik.robot import PANDA
+    >>> q = free_configuration(load_scene("env-5"), robot=PANDA)
+    >>> labels = CollisionChecker(load_scene("env-5"), robot=PANDA).check(q[None])
     >>> bool(labels.self_collision[0] or labels.env_collision[0])
     False
 """
@@ -20,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from viik.collision import CollisionChecker
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 from viik.scenes import Scene
 
 __all__ = ["free_configuration", "is_free"]
@@ -29,7 +30,7 @@ __all__ = ["free_configuration", "is_free"]
 SPREADS = (0.05, 0.1, 0.2, 0.4, 0.8)
 
 
-def is_free(scene: Scene | None, q: np.ndarray, robot: Robot = PANDA) -> np.ndarray:
+def is_free(scene: Scene | None, q: np.ndarray, *, robot: Robot) -> np.ndarray:
     """(n,) True where a configuration is inside the limits and free of self- and environment collision (FCL)."""
     return _free(CollisionChecker(scene, robot=robot), q, robot)
 
@@ -44,7 +45,7 @@ def _free(checker: CollisionChecker, q: np.ndarray, robot: Robot) -> np.ndarray:
     return free
 
 
-def free_configuration(scene: Scene | None, preferred: np.ndarray | None = None, robot: Robot = PANDA,
+def free_configuration(scene: Scene | None, preferred: np.ndarray | None = None, *, robot: Robot,
                        samples: int = 256, seed: int = 0) -> np.ndarray | None:
     """``preferred`` (default: the robot's ready pose) if free, else the nearest free sample.
 

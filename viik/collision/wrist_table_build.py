@@ -26,7 +26,7 @@ def build_wrist_table(cells: tuple[int, int] = (151, 232), log=print) -> WristTa
     """Tabulate the clearance of :data:`WRIST_PAIRS` (see the module docstring)."""
     import fcl
 
-    checker = CollisionChecker(None)
+    checker = CollisionChecker(None, robot=PANDA)
     lo, hi = (JOINT_LOWER[5], JOINT_LOWER[6]), (JOINT_UPPER[5], JOINT_UPPER[6])
     n6, n7 = cells
     h6, h7 = (hi[0] - lo[0]) / n6 / 2, (hi[1] - lo[1]) / n7 / 2

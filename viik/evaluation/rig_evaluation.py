@@ -34,6 +34,7 @@ from viik.collision import CollisionChecker, free_configurations
 from viik.files import atomic_write_text
 from viik.inference.solve_options import SolveOptions
 from viik.metrics import roc_auc
+from viik.robot import PANDA
 from viik.scenes import WORKCELL_TEST_SEEDS, Scene, generate_workcell
 from viik.vision.render import SceneRenderer
 from viik.vision.rig import DEFAULT_RIG, ENVELOPE, CameraRig, RigEnvelope, perturb_rig, sample_rig
@@ -100,10 +101,10 @@ def _true_rig(condition: Condition, rng: np.random.Generator, envelope: RigEnvel
 def _scene_figures(engine, scene: Scene, condition: Condition, targets: int, samples: int, seed: int,
                    margin: float | None = None) -> dict:
     rng = np.random.default_rng(seed)
-    q = free_configurations(scene, targets + 1, rng)
+    q = free_configurations(scene, targets + 1, rng, robot=PANDA)
     robot_q, target_q = q[0], q[1:]
     rig = _true_rig(condition, rng, ENVELOPE)
-    renderer = SceneRenderer(scene, rig)
+    renderer = SceneRenderer(scene, rig, robot=PANDA)
     try:
         views = renderer.render(robot_q, seed=int(rng.integers(2**31)))
     finally:
@@ -116,7 +117,7 @@ def _scene_figures(engine, scene: Scene, condition: Condition, targets: int, sam
     t0 = time.perf_counter()
     code = engine.encode_images([image.transpose(2, 0, 1) for image in images], given)
     encode_ms = 1000 * (time.perf_counter() - t0)
-    checker = CollisionChecker(scene)
+    checker = CollisionChecker(scene, robot=PANDA)
     T_targets = engine.robot.tcp_transform(target_q)
     counts, collide, aucs = [], [], []
     for k, T in enumerate(T_targets):

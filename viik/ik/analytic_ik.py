@@ -20,7 +20,6 @@ __all__ = ["nearest_analytic_solution", "feasible_q7", "reachable", "uniform_sol
            "sweep_grid", "sweep_cells", "cell_solutions", "clear_caches", "Q7_SWEEP_STEP"]
 
 
-
 #: Spacing (rad) of the dense sweep over joint 7: a pose's feasible q7 set is a union of
 #: intervals, some only a few hundredths of a radian wide; this grid lands in each of them.
 Q7_SWEEP_STEP = 0.004

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from viik.ik.closed_form import reflect_into
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 from viik.robot.geometry import pose_errors
 
 __all__ = ["RefineResult", "refine_configurations", "refine_samples", "pose_error_vectors", "rotation_log"]
@@ -70,7 +70,7 @@ def pose_error_vectors(T: np.ndarray, T_target: np.ndarray) -> np.ndarray:
 
 def refine_configurations(q: np.ndarray, target: np.ndarray, iterations: int = 10,
                           position_tolerance: float = 1e-4, angular_tolerance: float = np.radians(0.05),
-                          rotation_weight: float = 0.1, damping: float = 1e-3, robot: Robot = PANDA) -> RefineResult:
+                          rotation_weight: float = 0.1, damping: float = 1e-3, *, robot: Robot) -> RefineResult:
     """Levenberg-Marquardt on configurations (N, dof) towards target TCP transforms (N, 4, 4) or one (4, 4).
 
     Returns the refined configurations with their final errors; ``converged`` uses the
@@ -114,7 +114,7 @@ def refine_configurations(q: np.ndarray, target: np.ndarray, iterations: int = 1
 
 def refine_samples(q: np.ndarray, target: np.ndarray, lm_iterations: int = 10, position_tolerance: float = 1e-4,
                    angular_tolerance: float = np.radians(0.05), use_analytic: bool = True,
-                   robot: Robot = PANDA) -> RefineResult:
+                   *, robot: Robot) -> RefineResult:
     """Refine flow samples (N, dof) to target TCP transforms (N, 4, 4) or one (4, 4).
 
     The robot's closed-form projection with each sample's redundant joint first (exact,

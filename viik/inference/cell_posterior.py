@@ -72,11 +72,6 @@ class CellPosterior:
         floor = self.policy.posterior_prior_floor
         self.prior = np.clip(p, floor, 1 - floor)
 
-    @property
-    def observed(self) -> int:
-        """Draws checked so far."""
-        return int(self.checked.sum())
-
     def update(self, checked: np.ndarray, free: np.ndarray) -> None:
         """Add per-cell counts of draws checked and found free."""
         self.checked += checked
@@ -108,7 +103,3 @@ class CellPosterior:
         """(first, last, branch, weight): what :func:`viik.ik.analytic_ik.cell_solutions` draws from."""
         return self.first, self.last, self.branch, self.weights()
 
-    def chunk(self, size: int) -> int:
-        """``size`` capped at the policy's ``posterior_first_chunk`` while fewer draws than that were checked."""
-        cap = self.policy.posterior_first_chunk
-        return min(size, cap) if self.observed < cap else size

@@ -136,35 +136,18 @@ class CheckPool:
                         retry=self._resend(_worker_check, scene, robot.name, rests))
 
     def submit_free(self, q: np.ndarray, scene: Scene | PreparedScene | None, env: bool, robot: Robot,
-                    min_batch: int = MIN_POOL_BATCH, one_worker: bool = False) -> Pending:
+                    min_batch: int = MIN_POOL_BATCH) -> Pending:
         """Like :meth:`submit`, but ``.result()`` is only the (m,) free mask (cheaper: each
         configuration's checks stop at its first contact). ``min_batch``: the smallest batch
-        sent to the workers (smaller for configurations known to be costly to check).
-        ``one_worker``: all of it to one worker, with pinned workers one not on this thread's
-        CPU (:meth:`other_worker`), so that this thread can go on working meanwhile."""
+        sent to the workers (smaller for configurations known to be costly to check)."""
         q = np.asarray(q, float)
-        if self.processes <= 1 or len(q) < max(min_batch, 1 if one_worker else 2) or not _known(robot):
+        if self.processes <= 1 or len(q) < max(min_batch, 2) or not _known(robot):
             return Pending(done=self._here(scene if env else None, robot, lambda checker: checker.free(q, env=env)))
         key, scene_json = self._scene_args(scene)
-        if one_worker:
-            index = self.other_worker()
-            worker = self._pool()[index]
-            return Pending(parts=[(worker, worker.submit(_worker_free, (robot.name, key, scene_json, q, env)))],
-                            combine=np.concatenate,
-                            retry=self._resend(_worker_free, scene, robot.name, [(q, env)], first=index))
         rests = [(part, env) for part in np.array_split(q, self.processes)]
         parts = [(robot.name, key, scene_json, *rest) for rest in rests]
         return Pending(parts=self._start_parts(_worker_free, parts), combine=np.concatenate,
                         retry=self._resend(_worker_free, scene, robot.name, rests))
-
-    def other_worker(self) -> int:
-        """The index of a worker not pinned to this thread's CPU (the last one if none or unpinned)."""
-        workers = self._pool()
-        here = _current_cpu() if self.pin else None
-        for index in range(len(workers) - 1, -1, -1):
-            if workers[index].cpu != here:
-                return index
-        return len(workers) - 1
 
     def submit_uniform(self, T: np.ndarray, m: int, scene: Scene | PreparedScene, robot: Robot, seed: int,
                        margin: float = 0.0,
@@ -265,12 +248,11 @@ class CheckPool:
         sent = self._sent_before(self._scenes_sent, prepared.key)
         return prepared.key, prepared.json if sent < 2 * self.processes else None
 
-    def _resend(self, function, scene: Scene | PreparedScene | None, robot_name: str, rests: list[tuple],
-                first: int = 0):
+    def _resend(self, function, scene: Scene | PreparedScene | None, robot_name: str, rests: list[tuple]):
         """``retry(p)`` for :class:`Pending`: part p (the task's arguments after the scene's,
         ``rests[p]``) sent again to the same worker with the scene's JSON."""
         def retry(p: int) -> tuple[WorkerProcess, Task]:
-            worker = self._pool()[(first + p) % self.processes]
+            worker = self._pool()[p % self.processes]
             return worker, worker.submit(function, (robot_name, *self._scene_args(scene, full=True), *rests[p]))
         return retry
 

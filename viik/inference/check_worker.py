@@ -77,7 +77,7 @@ def warm_paths() -> None:
     sphere_kernels.warm_up()
     sdf.warm_up()
     convex_separation.warm_up()
-    checker = CollisionChecker(warm_up_scene())
+    checker = CollisionChecker(warm_up_scene(), robot=PANDA)
     q = PANDA.sample_configurations(256, 0)
     checker.free(q)
     checker.check(q)

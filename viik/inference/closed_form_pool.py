@@ -18,7 +18,7 @@ from viik.inference.solutions import SOLUTION_ANGULAR_TOLERANCE_RAD, SOLUTION_PO
 from viik.inference.uniform_draws import UniformBatch
 from viik.scenes import Scene
 
-__all__ = ["ClosedFormPool", "Picked", "collect_screen", "cell_centres"]
+__all__ = ["ClosedFormPool", "Picked", "cell_centres"]
 
 
 class ClosedFormPool:
@@ -57,8 +57,7 @@ class ClosedFormPool:
         return pending
 
 
-    def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, margin: float = 0.0,
-                      field_free: np.ndarray | None = None, started_screen=None) -> tuple | None:
+    def _guided_cells(self, code: ImageCode, T: np.ndarray, timings: dict, margin: float = 0.0) -> tuple | None:
         """Map mode's guided pool for one target: the cells of its feasible (q7, branch) set
         (:func:`viik.ik.analytic_ik.sweep_cells`, at most 0.05 rad wide), each weighted by its width
         times what is known at its centre configuration before any map is used:
@@ -72,107 +71,49 @@ class ClosedFormPool:
         keep every cell drawable, so a wrong prediction costs checks, never solutions; and
         where the guided pool proves less than half as often free as the probe's uniform
         draws, map mode goes back to uniform ones (with the cells re-weighted by the checks,
-        :mod:`viik.inference.cell_posterior`, a misleading prior is mostly corrected before that). (A
-        defensive mixture, 10 % of the draws uniform, was measured and not kept: 15-62 %
-        slower on 7 of the 15 hard targets, in-process.) None for a robot without the Panda's
-        closed-form sweep or an unreachable target. The policy's ``guide_field`` and
-        ``guide_self_screen`` (ablations, :mod:`bench.prior_free_rate`) leave either factor out; ``field_free``: the field's
-        factor (:meth:`_field_free`) where the probe already computed it; ``started_screen``: the
-        self screen started early (:meth:`_start_self_screen`), collected here (and read even
-        where the self screen is off, so that its worker is free for its next task)."""
-        t0 = time.perf_counter()
-        field, self_screen = self.policy.guide_field, self.policy.guide_self_screen
-        cells = self._uniform_cells(T, margin)
-        if cells is None:
-            collect_screen(started_screen)
-            return None
-        first, last, branch, weight = cells
-        centre = cell_centres(T, cells)
-        if field and field_free is None:
-            field_free = self._field_free(code, T, cells)
-        self_free = None
-        if self_screen:
-            self_free, doubt, pending = started_screen if started_screen is not None else \
-                self._start_self_screen(centre)
-            if pending is not None:
-                self_free[doubt] = pending.result()
-        else:
-            collect_screen(started_screen)
-        timings["score"] += time.perf_counter() - t0
-        return first, last, branch, _guide_weight(weight, field_free if field else None, self_free, self.policy)
+        :mod:`viik.inference.cell_posterior`, a misleading prior is mostly corrected before that). None
+        for a robot without the Panda's closed-form sweep or an unreachable target. The policy's
+        ``guide_field`` and ``guide_self_screen`` leave either factor out (``bench.heuristics``)."""
+        return self._guided_cells_many(code, [T], timings, margin)[0]
 
 
-    def _guided_cells_many(self, code: ImageCode, targets: list[np.ndarray], timings: dict, margin: float,
-                           field_frees: list[np.ndarray | None]) -> list[tuple | None]:
-        """:meth:`_guided_cells` (field and self screen, nothing started early) of several targets,
-        the same weights, with the field evaluated and the self screen checked once for the cell
-        centres of all of them (each on its own: about 4 ms a target, mostly fixed costs)."""
+    def _guided_cells_many(self, code: ImageCode, targets: list[np.ndarray], timings: dict,
+                           margin: float) -> list[tuple | None]:
+        """:meth:`_guided_cells` of several targets, with the field evaluated and the self screen
+        checked once for the cell centres of all of them (each on its own: about 4 ms a target,
+        mostly fixed costs)."""
         t0 = time.perf_counter()
         cells = [self._uniform_cells(T, margin) for T in targets]
         live = [j for j, c in enumerate(cells) if c is not None]
-        centres = [cell_centres(targets[j], cells[j]) for j in live]
         out: list[tuple | None] = [None] * len(targets)
         if not live:
             return out
+        centres = [cell_centres(targets[j], cells[j]) for j in live]
         everything = np.concatenate(centres)
         splits = np.cumsum([len(c) for c in centres])[:-1]
-        fields = [field_frees[j] for j in live]
-        if self.scorer(code) is not None and any(f is None for f in fields):
-            computed = np.split(self._field_free_at(code, everything), splits)
-            fields = [f if f is not None else c for f, c in zip(fields, computed)]
-        self_free, doubt, pending = self._start_self_screen(everything)
-        if pending is not None:
-            self_free[doubt] = pending.result()
-        for j, predicted_free, free in zip(live, fields, np.split(self_free, splits)):
+        fields: list = [None] * len(live)
+        if self.policy.guide_field and self.scorer(code) is not None:
+            fields = np.split(self._field_free_at(code, everything), splits)
+        frees: list = [None] * len(live)
+        if self.policy.guide_self_screen:
+            self_free = self._self_free_proven(everything)
+            doubt = np.flatnonzero(~self_free)
+            if len(doubt):
+                # Centres near self-contact (one exact check 50-100 us): over the workers however few.
+                self_free[doubt] = self.checks.submit_free(everything[doubt], None, env=False, robot=self.robot,
+                                                           min_batch=2).result()
+            frees = np.split(self_free, splits)
+        for j, predicted_free, free in zip(live, fields, frees):
             first, last, branch, weight = cells[j]
             out[j] = (first, last, branch, _guide_weight(weight, predicted_free, free, self.policy))
         timings["score"] += time.perf_counter() - t0
         return out
 
 
-    def _start_self_screen(self, centre: np.ndarray, one_worker: bool = False) -> tuple:
-        """The guided pool's exact self screen of the cell centres, started: (proven, doubt,
-        pending). The centres the checks' cheap exact stages prove self-free (about 2 us each,
-        here) need no more; the rest (``doubt``) are near self-contact, where one exact check
-        takes 50-100 us: over the workers however few (``pending``, None if none), or with
-        ``one_worker`` to one worker off this CPU while this process goes on."""
-        self_free = self._self_free_proven(centre)
-        doubt = np.flatnonzero(~self_free)
-        pending = self.checks.submit_free(centre[doubt], None, env=False, robot=self.robot, min_batch=2,
-                                          one_worker=one_worker) if len(doubt) else None
-        return self_free, doubt, pending
-
-
-    def _field_free(self, code: ImageCode, T: np.ndarray, cells: tuple) -> np.ndarray | None:
-        """Per cell of ``cells`` (:meth:`_uniform_cells`), the image field's predicted chance that
-        its centre configuration is free of the environment, sigmoid(-arm_score /
-        ``policy.guide_temperature_m``) (links 1-6: the hand is the same in every solution); None without
-        a field."""
-        if self.scorer(code) is None:
-            return None
-        return self._field_free_at(code, cell_centres(T, cells))
-
-
     def _field_free_at(self, code: ImageCode, q: np.ndarray) -> np.ndarray:
         # sigmoid(-arm_score / policy.guide_temperature_m) of configurations q (links 1-6), a scorer given.
         arm = self.scorer(code).arm_scores(self.link_frames(q)[:, :self._n_links])
         return 1 / (1 + np.exp(np.clip(arm / self.policy.guide_temperature_m, -50, 50)))
-
-
-    def predicted_free_share(self, T: np.ndarray, cells: tuple, field_free: np.ndarray | None) -> float:
-        """The share of a target's solution set predicted free before any map is used: the
-        cells' widths w, the image field's per-cell env prediction f (:meth:`_field_free`) and
-        whether the cell's centre is proven self-free by the checks' cheap exact stages s
-        (the field cannot see self-collision), sum(w f s) / sum(w); 0 without a field. The
-        self proof runs only where sum(w f) / sum(w) already reaches ``policy.probe_skip_predicted``."""
-        if field_free is None:
-            return 0.0
-        width = cells[3]
-        share = float((width * field_free).sum() / width.sum())
-        if share < self.policy.probe_skip_predicted:
-            return share
-        proven = self._self_free_proven(cell_centres(T, cells))
-        return float((width * field_free * proven).sum() / width.sum())
 
 
     def _self_free_proven(self, q: np.ndarray) -> np.ndarray:
@@ -211,13 +152,6 @@ class Picked:
 
     def result(self) -> UniformBatch:
         return self.pending.result()[self.index]
-
-
-def collect_screen(screen: tuple | None) -> None:
-    """Read a started self screen's result (:meth:`Engine._start_self_screen`) and drop it: a
-    worker's next task is sent when its last one is read."""
-    if screen is not None and screen[2] is not None:
-        screen[2].result()
 
 
 def _guide_weight(width: np.ndarray, field_free: np.ndarray | None, self_free: np.ndarray | None,

@@ -29,7 +29,6 @@ together (in chunks of at most :data:`ROW_CHUNK` rows, ``Engine.row_chunk``).
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -46,6 +45,7 @@ from viik.inference.image_only_search import FlowRounds
 from viik.inference.map_policy import MapModePolicy
 from viik.inference.map_search import MapModeSearch
 from viik.inference.model_card import load_model_card
+from viik.inference.predicted_scores import PredictedScores
 from viik.inference.prepared_scene import PreparedScene, SceneCache
 from viik.inference.raw_search import raw_search
 from viik.inference.search_run import SearchRun
@@ -55,9 +55,8 @@ from viik.inference.solutions import (
     PoseSolution,
 )
 from viik.inference.solve_options import SolveOptions
-from viik.robot.geometry import pose7, pose_errors, pose_matrix
+from viik.robot.geometry import pose7, pose_matrix
 from viik.robot.spheres import SphereModel
-from viik.vision.env_score import FieldScorer, environment_scores
 from viik.vision.grid import MIN_VIEWS_OBSERVED
 from viik.vision.photometric import resample
 from viik.vision.rig import CameraRig, RigError
@@ -71,7 +70,7 @@ __all__ = ["Engine", "SolveOptions", "ROW_CHUNK", "PoseSolution", "FeatureCache"
 ROW_CHUNK = 2048
 
 
-class Engine(ClosedFormPool):
+class Engine(ClosedFormPool, PredictedScores):
     """A loaded model: ``encode`` images once, ``solve`` poses many times."""
 
     def __init__(self, model_dir: Path, threads: int = 2, cache_size: int = 64, max_rounds: int = 8,
@@ -230,51 +229,12 @@ class Engine(ClosedFormPool):
             return code
         return replace(code, grid=code.predicted_grid, serial=next(_CODE_SERIALS))
 
-    def unobserved_fraction(self, code: ImageCode, q: np.ndarray) -> np.ndarray | None:
-        """(N,) share of each configuration's link spheres (those scored against the environment)
-        whose centre lies in space no two views see; None where the model has no visibility."""
-        if code.observed is None or not len(q):
-            return None if code.observed is None else np.zeros(0)
-        frames = self.link_frames(q)[:, :self._n_links]
-        centres = self.spheres.world_centres_from_transforms(frames, self.robot.env_links)[:, self._env_spheres]
-        spec = self.field_spec
-        shape = np.asarray(spec.shape)
-        rel = (centres - np.asarray(spec.lo)) * (1.0 / spec.step) + 0.5      # nearest node: floor(rel)
-        inside = ((rel >= 0) & (rel < shape)).all(-1)
-        index = np.minimum(np.maximum(rel.astype(np.int32), 0), shape - 1)
-        flat = (index[..., 0] * shape[1] + index[..., 1]) * shape[2] + index[..., 2]
-        seen = code.observed.reshape(-1)[flat] & inside
-        return 1.0 - seen.mean(axis=1)
-
     # -- sampling ------------------------------------------------------------------------
     def sample(self, code: ImageCode | np.ndarray, T: np.ndarray, n: int, rng: np.random.Generator,
                temperature: float | None = None):
         """n flow samples for one target transform (4, 4): (q (n, dof), flow self score, flow env score)."""
         code = code if isinstance(code, ImageCode) else ImageCode(np.asarray(code))
         return self._sample_rows(code, np.broadcast_to(np.asarray(T, float), (n, 4, 4)), rng, temperature)
-
-    def link_frames(self, q: np.ndarray) -> np.ndarray:
-        """(N, L + 1, 4, 4): the robot's links, then the TCP."""
-        return self.robot.frames(q)
-
-    def env_scores(self, code: ImageCode, q: np.ndarray, frames: np.ndarray | None = None,
-                   margin: float | None = None, links: tuple[int, ...] | None = None) -> np.ndarray | None:
-        """Predicted environment scores (N,) of configurations (N, dof) from the code's grid; None without a field."""
-        if code.grid is None:
-            return None
-        frames = self.link_frames(q) if frames is None else frames
-        return environment_scores(code.grid, self.field_spec, q, self.margin_of(code) if margin is None else margin,
-                                  self.spheres, self.field_truncation, transforms=frames[:, :self._n_links],
-                                  links=self.robot.env_links if links is None else links, robot=self.robot)
-
-    def target_score(self, code: ImageCode, T: np.ndarray) -> float:
-        """Predicted env score (m) of the TCP-rigid links (the Panda's link 7, hand and fingers)
-        with the TCP at T: common to every solution."""
-        q0 = self.robot.ready[None]
-        frames = self.link_frames(q0)
-        # Those links are rigid with the TCP: move them from where the ready pose puts them to T.
-        frames[0] = T @ np.linalg.inv(frames[0, self._n_links]) @ frames[0]
-        return float(self.env_scores(code, q0, frames, links=self.robot.tcp_rigid_links)[0])
 
     def reachable(self, T: np.ndarray) -> bool | None:
         """Whether the TCP can reach T at all: the closed form's dense sweep of the redundant joint
@@ -326,42 +286,6 @@ class Engine(ClosedFormPool):
             on_final(part.configurations)
         self._score(code, part, T_rows, s_env, timings)
         return part
-
-    def margin_of(self, code: ImageCode) -> float:
-        """The clearance (m) ``code``'s scores demand: its request's own, else the model card's."""
-        return self.env_margin if code.env_margin is None else code.env_margin
-
-    def scorer(self, code: ImageCode) -> FieldScorer | None:
-        """The image set's field scorer (None for a model without a scene field)."""
-        if code.grid is None:
-            return None
-        margin = self.margin_of(code)
-        # The workers keep scorers by token: one per image code and margin.
-        return FieldScorer(code.grid, self.field_spec, margin, self.spheres, self.field_truncation,
-                           self.robot.env_links, self.robot.arm_links, token=f"{os.getpid()}:{code.serial}:{margin!r}")
-
-    def _score(self, code: ImageCode, part: PoseSolution, T_rows: np.ndarray, fallback_env: np.ndarray,
-               timings: dict) -> None:
-        """Pose errors and predicted environment scores (whole robot and arm) of ``part``'s
-        configurations against their targets; ``fallback_env`` where the model has no grid."""
-        t0 = time.perf_counter()
-        q = part.configurations
-        n_links = self._n_links
-        pos, ang = np.empty(len(q)), np.empty(len(q))
-        env, arm_env = np.array(fallback_env, float), np.array(fallback_env, float)
-        scorer = self.scorer(code)
-        for i in range(0, len(q), self.row_chunk):
-            frames = self.link_frames(q[i:i + self.row_chunk])
-            pos[i:i + self.row_chunk], ang[i:i + self.row_chunk] = pose_errors(frames[:, n_links], T_rows[i:i + self.row_chunk])
-            if scorer is not None:
-                env[i:i + self.row_chunk], arm_env[i:i + self.row_chunk] = scorer.scores(frames[:, :n_links])
-        part.env_score, part.arm_env_score = env, arm_env
-        part.position_error_m, part.angular_error_rad = pos, ang
-        part.env_probability = self._probability(env)
-        timings["score"] += time.perf_counter() - t0
-
-    def _probability(self, env: np.ndarray) -> np.ndarray:
-        return 1 / (1 + np.exp(-np.clip(env / self.env_probability_scale, -50, 50)))
 
 
     def solve(self, code: ImageCode | np.ndarray, targets: list[np.ndarray],

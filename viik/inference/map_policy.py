@@ -7,7 +7,8 @@ the flow, how it guides the closed form's draws and when it gives up is decided 
 numbers below and nothing else. Each field says why it has its value and, where a benchmark
 chose it, the figure (the full history: docs/experiments.md). An :class:`viik.inference.Engine`
 holds one (``Engine(..., policy=MapModePolicy(...))``); benchmarks and tests that switch a
-heuristic off build another with :func:`dataclasses.replace`.
+heuristic off build another with :func:`dataclasses.replace` (``bench.heuristics`` times each
+one off; every heuristic here earned its place there).
 
 Example:
     >>> from dataclasses import replace
@@ -43,15 +44,6 @@ class MapModePolicy:
     #: 124 / 151 / 97 ms (env-1 / env-5 / an unseen workcell).
     many_probes: int = 2
     many_probes_need: int = 256
-    #: Where the field predicts at least this share of the solution set free (and the cell
-    #: centres are proven self-free), the probe is the whole need: one round trip instead of
-    #: two. On 300 targets the field alone called 85 free, 82 of them >= 90 % free.
-    probe_skip_predicted: float = 0.98
-    #: ... drawn this much more than the need (the set is free but not entirely).
-    probe_skip_slack: float = 1.05
-    #: Below this predicted free share the guided pool's self screen starts before the probe
-    #: (a guided pool is then all but sure to follow).
-    early_screen_below: float = 0.8
     #: A target none of whose draws was ever free stops once its whole solution set has had
     #: this many draws per radian of q7: a free band 0.005 rad wide is then missed with chance
     #: about e^-6.4 = 0.2 % (a box around the robot: 110 344 draws and 2.0 s before).
@@ -66,11 +58,6 @@ class MapModePolicy:
     #: The largest chunk of closed-form draws: about 0.1 s of checks on hard targets (5 % less
     #: time over the 15 hard targets than at 2048).
     uniform_chunk: int = 8192
-    #: The smallest closed-form chunk started while the flow samples (smaller: not worth a task).
-    min_prefetch: int = 64
-    #: ... sized to this share of the need the closed form is expected to meet (it fills the
-    #: workers' idle time, it does not take a core from the flow).
-    prefetch_share: float = 0.5
     #: The flow's share of the first round's need where the probe found the set not all free.
     flow_first_share: float = 0.25
     #: A flow candidate's cost relative to a closed-form one's (sampling, refinement and scores
@@ -102,9 +89,6 @@ class MapModePolicy:
     #: Re-weight the closed-form cells by what the exact checks found (:mod:`viik.inference.cell_posterior`;
     #: ``bench.adaptive_cells`` measures it off).
     adaptive_cells: bool = True
-    #: A round ends when the pool in use is less than this share as often free (per cost) as
-    #: the better one: the next round draws more of the better.
-    round_end_ratio: float = 0.5
     #: Chunk sizing: ``need_slack`` x need / rate, the rate floored at ``chunk_rate_floor``, at
     #: least ``min_chunk``; a pool not yet checked is taken as ``unseen_rate`` free.
     need_slack: float = 1.05
@@ -132,8 +116,3 @@ class MapModePolicy:
     #: free but starves those the prior marks down (worst hard target's coverage 70 % against
     #: 94 %, ``bench.adaptive_cells --sharpness 2``).
     posterior_sharpness: float = 1.0
-    #: A guided pool's draws come in chunks of at most this many until that many were checked,
-    #: so that the re-weighting starts early (``bench.adaptive_cells --first-chunk``: 512: 18 599
-    #: checked, 536 ms; 1600: 19 452, 478 ms; in-process, 1000 goals, summed 217 -> 204, 268 -> 240,
-    #: 208 -> 198 ms on env-1, env-5, unseen against no cap).
-    posterior_first_chunk: int = 1600

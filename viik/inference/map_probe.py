@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from viik.inference.cell_posterior import CellPosterior
-from viik.inference.closed_form_pool import cell_centres
 from viik.inference.solutions import _select
 from viik.inference.target_state import CLOSED_FORM, TargetState
 from viik.inference.uniform_draws import UniformBatch
@@ -29,14 +28,7 @@ def probe_targets(search: MapModeSearch, probe: list[int]) -> list[int]:
     """Probe the targets ``probe`` (indices into the run's states); returns those whose sweep
     has no feasible point inside the joint-limit margin: nothing can be found for them.
 
-    Where more than ``policy.probe_size`` goals are needed and the image field predicts the
-    target's solution set all but free (at least ``policy.probe_skip_predicted`` of it,
-    width-weighted over its cells, the cell centres proven self-free), the probe is the whole
-    need instead, drawn generously over the workers and checked only until the need is met:
-    one round trip where the probe and the first chunk would take two, its rate serving as
-    the probe's. Where the field predicts less than ``policy.early_screen_below`` of the set
-    free (a guided pool is then all but sure to follow), the guided pool's self screen starts
-    in one worker before the probe runs here. The deadline stops before the next target's probe.
+    The deadline stops before the next target's probe.
 
     With ``search.direct`` a target whose need is at most ``policy.probe_size`` (and no
     joint-limit margin) draws its probe's q7 directly (``robot.uniform_solutions``, no cells, no
@@ -44,8 +36,7 @@ def probe_targets(search: MapModeSearch, probe: list[int]) -> list[int]:
     summed: random 21 -> 14, 29 -> 19, 23 -> 15 ms; hard 54 -> 50, 50 -> 33, 43 -> 34 ms; K = 64
     random 38 -> 28, 57 -> 48, 29 -> 22 ms. Nothing found at all means unreachable. With
     ``search.many`` (several targets needing at most ``policy.many_probes_need`` goals each)
-    every target is probed for its whole need, drawn directly, all in one task per worker (no
-    sweep, field prediction or early screen here).
+    every target is probed for its whole need, drawn directly, all in one task per worker.
     """
     run, engine, P = search.run, search.engine, search.policy
     n, margin, states = run.options.n, run.margin, run.states
@@ -73,22 +64,10 @@ def probe_targets(search: MapModeSearch, probe: list[int]) -> list[int]:
         need, size = n - s.have, P.probe_size
         if search.many:
             # With many probes in the workers' tasks, a probe of the whole need costs no round
-            # trip of its own, and a set all but free is then done in one: no field needed to
-            # decide that (0.5 ms a target: the field at ~80 cell centres each). Checked only
-            # until the need is met, so the slack costs nothing where the set is free.
-            size = max(P.probe_size, int(min(P.round_max, P.chunk_draw_slack * P.probe_skip_slack * need +
+            # trip of its own, and a set all but free is then done in one. Checked only until
+            # the need is met, so the slack costs nothing where the set is free.
+            size = max(P.probe_size, int(min(P.round_max, P.chunk_draw_slack * P.need_slack * need +
                                              P.round_extra)))
-        elif s.plain is not None and need > P.probe_size:
-            t0 = time.perf_counter()
-            s.predicted = engine._field_free(run.code, s.T, s.plain)
-            run.timings["score"] += time.perf_counter() - t0
-            share = engine.predicted_free_share(s.T, s.plain, s.predicted)
-            if share >= P.probe_skip_predicted:
-                size = int(min(P.round_max, P.chunk_draw_slack * P.probe_skip_slack * need + P.round_extra))
-            elif share < P.early_screen_below:
-                t0 = time.perf_counter()
-                s.screen = engine._start_self_screen(cell_centres(s.T, s.plain), one_worker=True)
-                run.timings["score"] += time.perf_counter() - t0
         if search.many:
             jobs.append((i, (s.T, size, int(run.rng.integers(2**62)), s.plain, need)))
             continue

@@ -5,8 +5,7 @@ Two pools of candidates per target: the flow's samples (best predicted first) an
 closed form's draws over the target's feasible (q7, branch) set (the robot's
 ``uniform_solutions``), at about 1.5 us each to draw against about 45 us for a flow candidate
 (sampling, refinement, scores). Closed-form candidates are drawn, checked and, the free ones,
-scored in the check workers, a chunk at a time as the checks ask for them; one chunk starts
-before the flow samples, so the workers check while this process samples.
+scored in the check workers, a chunk at a time as the checks ask for them.
 
 A probe (:func:`viik.inference.map_probe.probe_targets`) looks first: at
 ``policy.probe_all_free`` or more free, the closed-form pool stays uniform and the flow is not
@@ -17,7 +16,7 @@ run (a prior has nothing to save). Otherwise the closed-form pool is guided
 checked candidates are the more often free per cost (Laplace-smoothed ``(free + 1) / (checked
 + 2)``, a flow candidate costing ``policy.flow_cost_ratio`` closed-form ones), a tenth when they
 are not. Each chunk of exact checks is taken from the pool more often free so far (each pool
-once first), and a round ends when the better pool is used up, so the next draws more of it.
+once first).
 A kept closed-form candidate has no raw flow sample: its flow-flag fields hold -1, its exact
 label, and ``proposal`` says which pool it came from. A target none of whose draws was ever
 free stops (``partial``) once its whole solution set has been drawn
@@ -31,7 +30,7 @@ import time
 import numpy as np
 
 from viik.ik.analytic_ik import Q7_SWEEP_STEP
-from viik.inference.closed_form_pool import Picked, collect_screen
+from viik.inference.closed_form_pool import Picked
 from viik.inference.image_only_search import FlowRounds
 from viik.inference.map_probe import probe_targets
 from viik.inference.search_run import SearchRun
@@ -57,12 +56,7 @@ class MapModeSearch(FlowRounds):
         #: The closed-form candidates' scorer (None: the caller returns no scores, so none are computed).
         self.scorer: FieldScorer | None = self.engine.scorer(run.code) if run.options.scores else None
         self._uniform_sizes: dict[int, int] = {}
-        self._prefetch: dict = {}
-
-    def search(self) -> None:
-        super().search()
-        for s in self.run.states:    # started but not used (a deadline): read, so its worker is free
-            collect_screen(s.screen)
+        self._started: dict = {}
 
     def uniform(self, s: TargetState, m: int, cells: tuple | None, want: int | None = None):
         """Start one closed-form pool task of ``m`` draws for ``s`` (:meth:`Engine._uniform`)."""
@@ -104,21 +98,16 @@ class MapModeSearch(FlowRounds):
                 to_guide.append(i)    # below, all of them at once
             elif s.probe_rate() < P.probe_all_free:
                 # Not all free: the closed-form pool is guided from now on, measured afresh.
-                screen, s.screen = s.screen, None
-                s.guide(engine._guided_cells(run.code, s.T, run.timings, margin=run.margin,
-                                             field_free=s.predicted, started_screen=screen))
+                s.guide(engine._guided_cells(run.code, s.T, run.timings, margin=run.margin))
             else:
                 s.guide_decided, s.guided = True, None
-                collect_screen(s.screen)   # unused: read, so that its worker takes the next task at once
-                s.screen = None
         if to_guide:
-            guided = engine._guided_cells_many(run.code, [states[i].T for i in to_guide], run.timings, run.margin,
-                                               [states[i].predicted for i in to_guide])
+            guided = engine._guided_cells_many(run.code, [states[i].T for i in to_guide], run.timings, run.margin)
             for i, cells in zip(to_guide, guided):
                 states[i].guide(cells)
         return todo
 
-    # -- the round's sizes and the closed-form chunks started before the flow --------------
+    # -- the round's sizes ------------------------------------------------------------------
     def flow_size(self, s: TargetState) -> int:
         """The flow's share of the round: none until the closed-form pool proves poor, most of
         the need while the flow is the better pool per cost, a tenth to explore once not."""
@@ -149,25 +138,10 @@ class MapModeSearch(FlowRounds):
                        P.closed_form_slack * shortfall / max(self._seen(s)[CLOSED_FORM], P.round_rate_floor)))
 
     def round(self, todo: list[int]) -> None:
-        run, P, states = self.run, self.policy, self.run.states
-        n = run.options.n
+        run, states = self.run, self.run.states
         sizes = [self.flow_size(states[i]) for i in todo]
         self._uniform_sizes = {i: self.closed_form_budget(states[i]) for i in todo}
-        self._prefetch = {}
-        # While this process samples the flow, the workers would idle: start a closed-form chunk
-        # for each target the flow runs for (its free ones are kept like any other), about as
-        # long for the workers as the flow's candidates take here (~40 us each), so that it
-        # fills idle time rather than taking a core from the flow.
-        for j, i in enumerate(todo):
-            s = states[i]
-            rate_u = s.free[CLOSED_FORM] / max(s.checked[CLOSED_FORM], 1)
-            m = int(min(self._uniform_sizes[i], self.engine.row_chunk, sizes[j],
-                        P.prefetch_share * P.need_slack * (n - s.have) / max(rate_u, P.chunk_rate_floor)))
-            rates = s.rates(self.cost)
-            # Not where the flow has already shown itself the better pool: the chunk would be wasted.
-            if sizes[j] > 0 and m >= P.min_prefetch and (s.checked[FLOW] == 0 or rates[CLOSED_FORM] >= rates[FLOW]):
-                self._prefetch[i] = self.uniform(s, m, s.pool_cells())
-                self._uniform_sizes[i] -= m
+        self._started = {}
         if self.many:
             self._start_many(todo, sizes)
         part, owner, _ = run.flow_rows(todo, sizes, check=False)
@@ -181,7 +155,7 @@ class MapModeSearch(FlowRounds):
         run, P, engine = self.run, self.policy, self.engine
         jobs = []
         for j, i in enumerate(todo):
-            if sizes[j] > 0 or i in self._prefetch:
+            if sizes[j] > 0:
                 continue
             s = run.states[i]
             need = run.options.n - s.have
@@ -196,7 +170,7 @@ class MapModeSearch(FlowRounds):
              for i, m, need in jobs], run.scene, engine.robot, run.margin, self.scorer, run.options.deadline)
         run.timings["verify"] += time.perf_counter() - t0
         for index, (i, m, _) in enumerate(jobs):
-            self._prefetch[i] = Picked(batched, index)
+            self._started[i] = Picked(batched, index)
             self._uniform_sizes[i] -= m
 
     # -- one target's candidates: exact checks from the better pool until the need is met ----
@@ -210,7 +184,7 @@ class MapModeSearch(FlowRounds):
         flow_free: list[int] = []
         uniform_kept: list[UniformBatch] = []
         used = checked = n_uniform = uniform_drawn = 0
-        batch = engine._wait(self._prefetch.pop(i), run.timings) if i in self._prefetch else None
+        batch = engine._wait(self._started.pop(i), run.timings) if i in self._started else None
         if batch is not None:    # None: a batched chunk the deadline left unstarted
             s.learn(batch)
             s.free[CLOSED_FORM] += len(batch.q)
@@ -232,11 +206,6 @@ class MapModeSearch(FlowRounds):
             rates = s.rates(self.cost)
             unseen = [k for k in left if s.checked[k] == 0]
             k = unseen[0] if unseen else max(left, key=lambda a: rates[a])
-            if not unseen and rates[k] < P.round_end_ratio * rates[s.checked > 0].max() and not last_round:
-                # The better pool is used up: end the round, the next one draws more of it. (Only
-                # a pool already drawn from counts: an untried flow's prior rate is no reason to
-                # end a round that will not try it.)
-                break
             if k == CLOSED_FORM and s.checked[FLOW] == 0 and s.checked[CLOSED_FORM] >= P.flow_try_after \
                     and s.free[CLOSED_FORM] < P.flow_try_rate * s.checked[CLOSED_FORM] and not last_round:
                 break   # the closed form's pool is poor here and the flow untried: the next round tries it

@@ -61,10 +61,6 @@ class TargetState:
     plain: tuple | None = None
     #: Map mode: the cells re-weighted by their exact checks (:class:`CellPosterior`).
     posterior: CellPosterior | None = None
-    #: Map mode: the image field's per-cell free chance, where the probe computed it.
-    predicted: np.ndarray | None = None
-    #: Map mode: the guided pool's self screen, started with the probe (collected once).
-    screen: tuple | None = None
     #: The bytes of every configuration found free so far (no goal is returned twice).
     found: set[bytes] = field(default_factory=set)
 
@@ -124,10 +120,7 @@ class TargetState:
 
     def uniform_draws(self, size: int, budget: int, policy: MapModePolicy) -> int:
         """Closed-form draws of the next chunk of ``size`` checks, within ``budget``."""
-        m = min(budget, policy.uniform_chunk, int(policy.chunk_draw_slack * size))
-        if self.guided is not None and self.posterior is not None:
-            m = self.posterior.chunk(m)   # small first chunks: the re-weighting starts sooner
-        return m
+        return min(budget, policy.uniform_chunk, int(policy.chunk_draw_slack * size))
 
     def guide(self, cells: tuple | None) -> None:
         """Guide the closed-form pool by ``cells`` from now on (None: uniform), measured afresh."""

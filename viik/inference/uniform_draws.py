@@ -92,7 +92,7 @@ def uniform_batch(checker: CollisionChecker, robot: Robot, T: np.ndarray, m: int
         >>> from viik.collision import CollisionChecker
         >>> from viik.robot import PANDA
         >>> T = PANDA.tcp_transform(PANDA.ready[None])[0]
-        >>> batch = uniform_batch(CollisionChecker(None), PANDA, T, 400, 0, 0.0, None, want=50)
+        >>> batch = uniform_batch(CollisionChecker(None, robot=PANDA), PANDA, T, 400, 0, 0.0, None, want=50)
         >>> bool(50 <= len(batch.q) <= batch.checked < 400)
         True
     """

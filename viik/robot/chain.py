@@ -11,7 +11,7 @@ The geometric Jacobian of a link follows from the same frames: for each revolute
 its path with world axis a_i through p_i, column i is [a_i x (p - p_i); a_i].
 
 Example:
-    >>> from viik.robot.description import URDF_PATH, LINK_NAMES
+    >>> from viik.robot.panda import URDF_PATH, LINK_NAMES
     >>> chain = UrdfChain.from_file(URDF_PATH)
     >>> chain.link_transforms(np.zeros((2, 7)), LINK_NAMES).shape
     (2, 11, 4, 4)

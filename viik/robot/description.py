@@ -9,22 +9,7 @@ closed-form IK solver and precomputed collision assets (sphere models, a wrist t
 Kinematics (:mod:`viik.robot.chain`, numpy), collision (:mod:`viik.collision`), rendering, the
 flow's dimensions (``dof``), the model card and the engine all take a ``Robot``.
 
-:data:`PANDA` is the Franka Emika Panda from ``viik/assets/panda.urdf`` (the manufacturer's
-published parameters; meshes from rtb-data, MIT licence):
-
-* TCP ``panda_hand_tcp``: 103.4 mm along the hand's z axis, between the fingertips, the
-  frame a planner targets for grasps. ``panda_hand`` is ``panda_link8`` (the flange, 107 mm
-  past joint 7) turned -45 deg about z.
-* The fingers are rigid at ``FINGER_OPENING_M`` per finger (fully open, 80 mm between the
-  finger pads), so the arm has exactly seven actuated joints.
-
-Example:
-    >>> PANDA.dof, PANDA.tcp_link
-    (7, 'panda_hand_tcp')
-    >>> PANDA.tcp_transform(PANDA.ready[None]).shape
-    (1, 4, 4)
-    >>> [PANDA.link_names[i] for i in PANDA.tcp_rigid_links][:2]
-    ['panda_link7', 'panda_hand']
+The Franka Emika Panda is :data:`viik.robot.panda.PANDA`.
 """
 
 from __future__ import annotations
@@ -34,108 +19,15 @@ import importlib
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from viik.robot.chain import UrdfChain, parse_origin
-from viik.robot.geometry import Pose, matrix_to_quaternion, pose_errors, quaternion_to_matrix
+from viik.robot.chain import UrdfChain
+from viik.robot.urdf_geometry import LazyMeshes, LinkGeometry, collision_geometry, resolve_uri
 
-__all__ = [
-    "Robot",
-    "LinkGeometry",
-    "PANDA",
-    "robot_by_name",
-    "JOINT_NAMES",
-    "LINK_NAMES",
-    "TCP_LINK",
-    "FINGER_OPENING_M",
-    "JOINT_LOWER",
-    "JOINT_UPPER",
-    "READY",
-    "Pose",
-    "normalize_joints",
-    "denormalize_joints",
-    "sample_configurations",
-    "quaternion_to_matrix",
-    "matrix_to_quaternion",
-    "pose_errors",
-]
-
-ASSETS = Path(__file__).parents[1] / "assets"
-URDF_PATH = ASSETS / "panda.urdf"
-
-
-def resolve_uri(uri: str, base: Path | None) -> Path:
-    """A URDF mesh reference as a file path: ``package://<python package>/<path>`` is looked
-    up in the installed Python package of that name (rtb-data installs ``rtbdata``); a
-    relative path is relative to the URDF's directory."""
-    if uri.startswith("package://"):
-        package, _, rest = uri[len("package://"):].partition("/")
-        spec = importlib.util.find_spec(package)
-        if spec is None or not spec.submodule_search_locations:
-            raise FileNotFoundError(f"{uri}: no installed Python package {package!r}")
-        return Path(list(spec.submodule_search_locations)[0]) / rest
-    if uri.startswith("file://"):
-        uri = uri[len("file://"):]
-    path = Path(uri)
-    return path if path.is_absolute() or base is None else base / path
-
-
-@dataclass(frozen=True, eq=False)
-class LinkGeometry:
-    """A link's collision geometry in its link frame: a mesh file or a URDF primitive.
-
-    ``kind`` is ``mesh`` (``path``, ``scale``), ``box`` (``size``: 3 edge lengths),
-    ``cylinder`` (``size``: radius, length along z) or ``sphere`` (``size``: radius);
-    ``origin`` (4, 4) places it in the link frame.
-    """
-
-    kind: str
-    path: str | None = None
-    size: tuple[float, ...] = ()
-    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    origin: np.ndarray = field(default_factory=lambda: np.eye(4))
-    base: Path | None = None
-
-    def mesh(self):
-        """The geometry as a trimesh in the link frame (metres)."""
-        import trimesh
-
-        if self.kind == "mesh":
-            mesh = trimesh.load(resolve_uri(self.path, self.base), force="mesh")
-            mesh.apply_scale(self.scale)
-        elif self.kind == "box":
-            mesh = trimesh.creation.box(extents=self.size)
-        elif self.kind == "cylinder":
-            mesh = trimesh.creation.cylinder(radius=self.size[0], height=self.size[1], sections=32)
-        elif self.kind == "sphere":
-            mesh = trimesh.creation.icosphere(subdivisions=2, radius=self.size[0])
-        else:
-            raise ValueError(f"unsupported link geometry {self.kind!r}")
-        if not np.allclose(self.origin, np.eye(4)):
-            mesh.apply_transform(self.origin)
-        return mesh
-
-
-def _collision_geometry(link: ET.Element, base: Path | None) -> LinkGeometry | None:
-    col = link.find("collision")
-    if col is None or col.find("geometry") is None:
-        return None
-    geom = col.find("geometry")[0]
-    origin = parse_origin(col.find("origin"))
-    if geom.tag == "mesh":
-        scale = tuple(map(float, geom.get("scale", "1 1 1").split()))
-        return LinkGeometry("mesh", path=geom.get("filename"), scale=scale, origin=origin, base=base)
-    if geom.tag == "box":
-        return LinkGeometry("box", size=tuple(map(float, geom.get("size").split())), origin=origin)
-    if geom.tag == "cylinder":
-        return LinkGeometry("cylinder", size=(float(geom.get("radius")), float(geom.get("length"))), origin=origin)
-    if geom.tag == "sphere":
-        return LinkGeometry("sphere", size=(float(geom.get("radius")),), origin=origin)
-    raise ValueError(f"link {link.get('name')!r}: collision geometry <{geom.tag}> is not supported")
-
+__all__ = ["Robot"]
 
 @dataclass(frozen=True, eq=False)
 class Robot:
@@ -214,7 +106,7 @@ class Robot:
                 upper.append(float(limit.get("upper")))
         geometry = dict(geometry or {})
         for link in tree.iter("link"):
-            if link.get("name") not in geometry and (g := _collision_geometry(link, base)) is not None:
+            if link.get("name") not in geometry and (g := collision_geometry(link, base)) is not None:
                 geometry[link.get("name")] = g
         if link_names is None:
             link_names = [lk.get("name") for lk in tree.iter("link") if lk.get("name") in geometry]
@@ -330,8 +222,8 @@ class Robot:
         return self._meshes[name]
 
     @functools.cached_property
-    def _meshes(self) -> _LazyMeshes:
-        return _LazyMeshes(self.geometry)
+    def _meshes(self) -> LazyMeshes:
+        return LazyMeshes(self.geometry)
 
     def mesh_file(self, link: int | str) -> Path | None:
         """The mesh file of a link whose geometry is one (renderers load it), else None."""
@@ -362,16 +254,6 @@ def _resolve(name: str | None) -> Callable | None:
     return getattr(importlib.import_module(module), func)
 
 
-class _LazyMeshes(dict):
-    def __init__(self, geometry: dict[str, LinkGeometry]) -> None:
-        super().__init__()
-        self._geometry = geometry
-
-    def __missing__(self, name: str):
-        mesh = self[name] = self._geometry[name].mesh()
-        return mesh
-
-
 _FITTED: dict[tuple[int, bool], object] = {}
 
 
@@ -388,75 +270,3 @@ def _limits_like(robot: Robot, v):
     if hasattr(v, "new_tensor"):
         return v.new_tensor(robot.lower), v.new_tensor(robot.upper)
     return robot.lower, robot.upper
-
-
-# ---------------------------------------------------------------------------------------
-# The Franka Emika Panda.
-
-FINGER_OPENING_M = 0.04
-_PANDA_MESHES = {
-    "panda_link0": "link0.stl", "panda_link1": "link1.stl", "panda_link2": "link2.stl", "panda_link3": "link3.stl",
-    "panda_link4": "link4.stl", "panda_link5": "link5.stl", "panda_link6": "link6.stl", "panda_link7": "link7.stl",
-    "panda_hand": "hand.stl", "panda_leftfinger": "finger.stl", "panda_rightfinger": "finger.stl",
-}
-#: Link index pairs checked for self-collision: every pair except adjacent links and those that
-#: collide in every or in no sampled configuration (MoveIt's setup-assistant rule). Produced by
-#: ``viik.collision.compute_allowed_collisions(n=5000, seed=0)`` and frozen so that labels do not
-#: change when sampling would; ``tests/test_collision.py`` re-derives it on fewer samples.
-_PANDA_SELF_PAIRS = (
-    (0, 5), (0, 6), (0, 7), (0, 8), (0, 9), (0, 10),
-    (1, 5), (1, 6), (1, 7), (1, 8), (1, 9), (1, 10),
-    (2, 5), (2, 6), (2, 7), (2, 8), (2, 9), (2, 10),
-    (5, 8), (5, 9), (5, 10),
-)
-
-PANDA = Robot.from_urdf(
-    URDF_PATH, tcp_link="panda_hand_tcp", name="franka_panda",
-    link_names=tuple(_PANDA_MESHES),
-    geometry={link: LinkGeometry("mesh", path=f"package://rtbdata/meshes/FRANKA-EMIKA/Panda/{f}")
-              for link, f in _PANDA_MESHES.items()},
-    self_collision_pairs=_PANDA_SELF_PAIRS, static_links=("panda_link0",),
-    ready=(0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
-    closed_form_ik="viik.ik.analytic_ik:nearest_analytic_solution",
-    reachability_test="viik.ik.analytic_ik:reachable",
-    closed_form_sampler="viik.ik.analytic_ik:uniform_solutions",
-    sphere_model_path=ASSETS / "panda_spheres.json", scoring_sphere_model_path=ASSETS / "panda_spheres_scoring.json",
-    wrist_table_path=ASSETS / "wrist_clearance.npz",
-    description=f"panda_hand + 0.1034 m along its z axis; fingers fixed at {FINGER_OPENING_M} m each",
-)
-
-_ROBOTS = {PANDA.name: PANDA}
-
-
-def robot_by_name(name: str) -> Robot:
-    """A robot description this package ships, by its model-card name."""
-    if name not in _ROBOTS:
-        raise KeyError(f"unknown robot {name!r}; known: {', '.join(_ROBOTS)} (or ship its URDF with the model)")
-    return _ROBOTS[name]
-
-
-# Module-level names of the Panda, kept for the code and users that import them.
-JOINT_NAMES = PANDA.joint_names
-LINK_NAMES = PANDA.link_names
-TCP_LINK = PANDA.tcp_link
-JOINT_LOWER = PANDA.lower
-JOINT_UPPER = PANDA.upper
-READY = PANDA.ready
-#: Reach of the TCP from the shoulder (joint 2 axis) at full stretch, for samplers.
-SHOULDER_HEIGHT_M = 0.333
-MAX_REACH_M = math.hypot(0.0825, 0.316) + math.hypot(0.0825, 0.384) + 0.088 + 0.107 + 0.1034
-
-
-def normalize_joints(q, robot: Robot = PANDA):
-    """:meth:`Robot.normalize` (the Panda by default)."""
-    return robot.normalize(q)
-
-
-def denormalize_joints(u, robot: Robot = PANDA):
-    """:meth:`Robot.denormalize` (the Panda by default)."""
-    return robot.denormalize(u)
-
-
-def sample_configurations(n: int, seed: int | np.random.Generator, robot: Robot = PANDA) -> np.ndarray:
-    """(n, dof) configurations drawn uniformly within the joint limits."""
-    return robot.sample_configurations(n, seed)

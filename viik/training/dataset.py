@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from viik.files import atomic_write, atomic_write_text, sha256_file
-from viik.robot import PANDA, sample_configurations
+from viik.robot import PANDA
 from viik.robot.geometry import pose7
 from viik.scenes import Scene, scene_hash
 from viik.vision.render import DEFAULT_RIG, TRAINING_AUGMENTATION, CameraRig, SceneRenderer, stack_views
@@ -102,7 +102,7 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
                 progress.update(n)
                 continue
             rng = np.random.default_rng([spec.seed, si, k])
-            q = sample_configurations(n, rng)
+            q = PANDA.sample_configurations(n, rng)
             pool = pool or CheckPool(spec.processes)        # the runtime's pool, labelling here
             labels = CollisionLabels(*pool.check(q, scene, env=True, robot=PANDA))
             pose = tcp_poses(q)
@@ -120,9 +120,9 @@ def generate_dataset(out: Path, spec: DatasetSpec, rig: CameraRig = DEFAULT_RIG)
         known = manifest["shards"].get(rel)
         if not (known and (out / rel).exists() and sha256_file(out / rel) == known["sha256"]):
             rng = np.random.default_rng([spec.seed, si, 10_000])
-            robot_q = sample_configurations(spec.image_sets_per_scene, rng)
+            robot_q = PANDA.sample_configurations(spec.image_sets_per_scene, rng)
             seeds = rng.integers(0, 2**31, spec.image_sets_per_scene)
-            renderer = SceneRenderer(scene, rig)
+            renderer = SceneRenderer(scene, rig, robot=PANDA)
             images = np.stack([stack_views(renderer.render(qi, TRAINING_AUGMENTATION, int(s)), rig)
                                for qi, s in zip(robot_q, seeds)])
             renderer.close()

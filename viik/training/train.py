@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from viik.robot import denormalize_joints, pose_errors
+from viik.robot import PANDA, pose_errors
 from viik.robot.torch_kinematics import panda
 from viik.sampler.dequantize import build_targets, split_samples
 from viik.sampler.model import ModelConfig, VisionFlow, count_parameters
@@ -113,7 +113,7 @@ def _validate(model: VisionFlow, task: FlowTask, gen: torch.Generator) -> dict:
             eps = torch.randn((len(rows), model.config.latent_dim), generator=gen)
             nll.append(-model.log_prob(x, h, pose, eps).mean().item() / x.shape[1])
             z = torch.randn((len(rows), x.shape[1]), generator=gen)
-            q_hat = denormalize_joints(split_samples(model.sample(h, pose, z, eps))[0])
+            q_hat = PANDA.denormalize(split_samples(model.sample(h, pose, z, eps))[0])
             T_hat, T = kin.tcp_transform(q_hat), kin.tcp_transform(q)
             pos_err.append((T_hat[:, :3, 3] - T[:, :3, 3]).norm(dim=-1))
             ang_err.append(torch.from_numpy(pose_errors(T_hat.double().numpy(), T.double().numpy())[1]))

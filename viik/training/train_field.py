@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viik.robot import PANDA
 from viik.training.field_data import CALIBRATION_SEEDS, FIELD_BOX, FieldData, load_field_data
 from viik.training.loop import LoopConfig, Shard, run_training, start_distributed
 from viik.vision.photometric import PHOTOMETRIC
@@ -230,7 +231,7 @@ def validate(model: SceneField, data: FieldData, sets: np.ndarray, max_grids: in
         scene = int(data.image_scene[i])
         grid = model.grid(*true_rig(data, i), spec)[0][0].numpy()
         rows = data.label_scene == scene
-        scores = environment_scores(grid, spec, data.q[rows].astype(np.float64))
+        scores = environment_scores(grid, spec, data.q[rows].astype(np.float64), robot=PANDA)
         aucs["default" if is_default_rig(data, i) else "random"].append(roc_auc(scores, data.env_flag[rows]))
     model.train()
 

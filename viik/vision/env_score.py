@@ -17,7 +17,7 @@ Example:
     >>> from viik.vision.grid import GridSpec
     >>> spec = GridSpec((-1.0, -1.0, -0.1), 0.05, (43, 43, 31))
     >>> free_space = np.full(spec.shape, 0.15, np.float32)
-    >>> float(environment_scores(free_space, spec, np.zeros((1, 7)), margin=0.0)[0]) < 0
+    >>> float(environment_scores(free_space, spec, np.zeros((1, 7)), margin=0.0, robot=PANDA)[0]) < 0
     True
 """
 
@@ -80,7 +80,7 @@ def sphere_penetrations(grid: np.ndarray, spec: GridSpec, transforms: np.ndarray
 def environment_scores(grid: np.ndarray, spec: GridSpec, q: np.ndarray, margin: float = 0.0,
                        spheres: SphereModel | None = None, outside: float = 0.15,
                        transforms: np.ndarray | None = None, links: tuple[int, ...] = ENV_SPHERE_LINKS,
-                       robot: Robot = PANDA) -> np.ndarray:
+                       *, robot: Robot) -> np.ndarray:
     """(N,) scores (metres, < 0 predicted free) of (N, dof) configurations; see the module docstring.
 
     ``transforms`` (N, L, 4, 4), when the caller already has the link frames, skips FK;

@@ -141,7 +141,7 @@ def _camera_xml(view: CameraView) -> str:
             f'focalpixel="{K[0, 0]:.8g} {K[1, 1]:.8g}" principalpixel="{_fmt(offset)}"/>')
 
 
-def build_mjcf(scene: Scene, rig: CameraRig = DEFAULT_RIG, robot: Robot = PANDA) -> str:
+def build_mjcf(scene: Scene, rig: CameraRig = DEFAULT_RIG, *, robot: Robot) -> str:
     """MJCF of the scene, the robot's links as mocap bodies and the rig's cameras."""
     assets, meshes = _link_assets(robot)
     geoms = []
@@ -182,14 +182,14 @@ class SceneRenderer:
 
     Example:
         >>> from viik.scenes import load_scene
-        >>> renderer = SceneRenderer(load_scene("env-3"))
+        >>> renderer = SceneRenderer(load_scene("env-3"), robot=PANDA)
         >>> renderer.render(np.zeros(7))["front"].shape
         (128, 128, 3)
     """
 
-    def __init__(self, scene: Scene, rig: CameraRig = DEFAULT_RIG, robot: Robot = PANDA) -> None:
+    def __init__(self, scene: Scene, rig: CameraRig = DEFAULT_RIG, *, robot: Robot) -> None:
         self.scene, self.rig, self.robot = scene, rig, robot
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(scene, rig, robot))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(scene, rig, robot=robot))
         self.data = mujoco.MjData(self.model)
         # One offscreen renderer per image size among the views.
         self._renderers = {size: mujoco.Renderer(self.model, size[1], size[0])
@@ -240,7 +240,7 @@ class SceneRenderer:
 def render_views(scene: Scene, q: np.ndarray, rig: CameraRig = DEFAULT_RIG, seed: int = 0,
                  augmentation: Augmentation = Augmentation()) -> dict[str, np.ndarray]:
     """One-shot helper: the rig's views of ``scene`` with the robot at ``q``."""
-    renderer = SceneRenderer(scene, rig)
+    renderer = SceneRenderer(scene, rig, robot=PANDA)
     try:
         return renderer.render(q, augmentation, seed)
     finally:
