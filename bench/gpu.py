@@ -18,7 +18,6 @@ Run: ``python -m bench.gpu --json docs/bench/gpu.json`` (``--requests`` per row)
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
 import platform
@@ -57,7 +56,7 @@ def _gpu_name() -> str | None:
 def _views() -> dict[str, bytes]:
     from bench.service import _views as rendered
 
-    return {name: base64.b64decode(text) for name, text in rendered("env-3").items()}
+    return rendered("env-3")
 
 
 def _poses(n: int):
