@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     jobs = []
     for label, scene in scenes:
         robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
-        views = render_views(scene, robot_q)
+        views = render_views(scene, robot_q, robot=PANDA)
         code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
         engine.solve(code, [targets[0]], SolveOptions(n=1000, refine=True, verify=True, scene=scene, seed=0,
                                                       collision_free_only=True))     # warm: the workers' checkers

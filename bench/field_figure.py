@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from viik.robot import PANDA
+
 
 def main(argv: list[str] | None = None) -> int:
     import matplotlib
@@ -43,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     extent_top = (spec.lo[1] + (spec.shape[1] - 1) * spec.step, spec.lo[1], spec.lo[0] + (spec.shape[0] - 1) * spec.step,
                   spec.lo[0])
     for row, scene in enumerate(scenes):
-        views = render_views(scene, q_robot, engine.rig, seed=3)
+        views = render_views(scene, q_robot, engine.rig, seed=3, robot=PANDA)
         grid = engine.encode_images(stack_views(views, engine.rig)).grid
         exact = scene_distance(scene, nodes).reshape(spec.shape)
         for col, name in enumerate(engine.rig.names):

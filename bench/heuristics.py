@@ -34,6 +34,7 @@ from bench.map_mode import _targets
 from viik.files import atomic_write_text
 from viik.inference import Engine, SolveOptions
 from viik.inference.map_policy import MapModePolicy
+from viik.robot import PANDA
 from viik.scenes import WORKCELL_TEST_SEEDS, generate_workcell, load_scene
 from viik.shipped_models import DEFAULT_MODEL_DIR
 from viik.vision.render import render_views
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         rng = np.random.default_rng(0)
         robot_q, random_targets = _targets(scene, args.targets + args.batch, False, rng)
         _, hard = _targets(scene, args.targets, True, rng)
-        views = render_views(scene, robot_q, engine.rig)
+        views = render_views(scene, robot_q, engine.rig, robot=PANDA)
         code = engine.encode_images([views[n].transpose(2, 0, 1) for n in engine.rig.names])
         rows += [(f"{label} K=10", code, scene, random_targets[:args.targets], 10),
                  (f"{label} K=1000", code, scene, random_targets[:args.targets], 1000),

@@ -25,6 +25,7 @@ from PIL import Image
 
 from viik.inference.engine import Engine
 from viik.inference.images import decode_views
+from viik.robot import PANDA
 from viik.scenes import load_scene
 from viik.vision.render import render_views
 from viik.vision.rig import DEFAULT_RIG, RigEnvelope, sample_rig
@@ -37,7 +38,7 @@ def _png(image: np.ndarray) -> bytes:
 
 
 def measure(engine: Engine, rig, repeats: int) -> dict:
-    views = render_views(load_scene("env-1"), np.zeros(7), rig)
+    views = render_views(load_scene("env-1"), np.zeros(7), rig, robot=PANDA)
     files = {name: _png(image) for name, image in views.items()}
     decode, encode = [], []
     for i in range(repeats + 1):

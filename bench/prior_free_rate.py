@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{'flow':>6} {'flow, best half':>16}")
     for label, scene in scenes:
         robot_q, targets = _targets(scene, 5, True, np.random.default_rng(0))
-        views = render_views(scene, robot_q)
+        views = render_views(scene, robot_q, robot=PANDA)
         code, _ = engine.encode(np.stack([views[n] for n in engine.rig.names]).transpose(0, 3, 1, 2), label)
         for j, T in enumerate(targets):
             rows = np.broadcast_to(T, (2000, 4, 4))

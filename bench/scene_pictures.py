@@ -23,7 +23,7 @@ def main() -> int:
     for sid in builtin_scene_ids():
         scene = load_scene(sid)
         # the ready pose, or the nearest free state where it collides (env-5), as `viik scenes show` draws it
-        sheet = contact_sheet(render_views(scene, free_configuration(scene, robot=PANDA)))
+        sheet = contact_sheet(render_views(scene, free_configuration(scene, robot=PANDA), robot=PANDA))
         Image.fromarray(sheet).save(OUT / f"{sid}.png", optimize=True)
         print(f"wrote {OUT / sid}.png")
     return 0

@@ -3,6 +3,7 @@
 import torch
 
 from tests.conftest import tiny_model
+from viik.robot import PANDA
 from viik.sampler.dequantize import FLOW_DIM, build_targets, split_samples
 from viik.sampler.flow import ConditionalFlow
 from viik.sampler.model import pose_features
@@ -80,7 +81,7 @@ def test_scene_code_reads_the_grid():
 
 def test_targets_and_split():
     q = torch.zeros(5, 7)
-    x = build_targets(q, torch.tensor([True, False, True, False, True]), torch.zeros(5, dtype=torch.bool))
+    x = build_targets(q, torch.tensor([True, False, True, False, True]), torch.zeros(5, dtype=torch.bool), robot=PANDA)
     assert x.shape == (5, FLOW_DIM)
     _, s_self, s_env = split_samples(x)
     assert (s_self[[0, 2, 4]] > 0.9).all() and (s_self[[1, 3]] < -0.9).all() and (s_env < -0.9).all()

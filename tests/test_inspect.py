@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from tests.test_service import call
+from viik.robot import PANDA
 from viik.scenes import load_scene
 from viik.vision.render import render_views
 from viik.vision.rig import DEFAULT_RIG, perturb_rig
@@ -20,7 +21,7 @@ Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 
 @pytest.fixture(scope="module")
 def env1_views():
-    views = render_views(load_scene("env-1"), Q, DEFAULT_RIG)
+    views = render_views(load_scene("env-1"), Q, DEFAULT_RIG, robot=PANDA)
     return [views[name].transpose(2, 0, 1) for name in DEFAULT_RIG.names]
 
 

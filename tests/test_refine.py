@@ -8,7 +8,7 @@ from viik.ik.analytic_ik import feasible_q7, nearest_analytic_solution, sweep_ce
 from viik.ik.closed_form import analytic_ik
 from viik.ik.refine import refine_configurations, refine_samples
 from viik.robot import JOINT_LOWER, JOINT_UPPER, PANDA, pose_errors
-from viik.robot.torch_kinematics import panda
+from viik.robot.torch_kinematics import kinematics
 
 
 def _targets(q):
@@ -185,7 +185,7 @@ def test_refine_samples_uses_analytic_then_lm():
     result = refine_samples(far, T, robot=PANDA)
     assert result.converged.mean() > 0.97
     with torch.no_grad():
-        T_out = panda(torch.float64).tcp_transform(result.q).numpy()
+        T_out = kinematics(PANDA, torch.float64).tcp_transform(result.q).numpy()
     pos, ang = pose_errors(T_out, T)
     assert (pos[result.converged] <= 1e-4 + 1e-9).all() and (ang[result.converged] <= np.radians(0.05) + 1e-9).all()
 

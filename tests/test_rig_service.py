@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from tests.test_service import POSE, call
+from viik.robot import PANDA
 from viik.scenes import load_scene
 from viik.vision.render import render_views
 from viik.vision.rig import DEFAULT_RIG, CameraRig, look_at, sample_rig
@@ -30,7 +31,7 @@ def other_rig() -> CameraRig:
 
 @pytest.fixture(scope="module")
 def other_images(other_rig) -> dict[str, str]:
-    views = render_views(load_scene("env-3"), np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8]), other_rig)
+    views = render_views(load_scene("env-3"), np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8]), other_rig, robot=PANDA)
     return {name: _png(image) for name, image in views.items()}
 
 
@@ -114,7 +115,7 @@ def test_unobserved_space_is_an_obstacle_unless_asked(engine):
     """A single view sees nothing of depth: all of its space is unobserved, so every goal the
     arm reaches there is predicted colliding by default and judged by the field's guess on request."""
     one = CameraRig((DEFAULT_RIG.views[0],))
-    views = render_views(load_scene("env-3"), np.zeros(7), one)
+    views = render_views(load_scene("env-3"), np.zeros(7), one, robot=PANDA)
     images = {name: _png(image) for name, image in views.items()}
     default = call(engine, "POST", "/v1/solve", json=_body(images, one.to_json())).json()["results"][0]
     trusted = call(engine, "POST", "/v1/solve", json=_body(images, one.to_json(), unobserved="free")).json()

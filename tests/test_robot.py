@@ -13,7 +13,7 @@ from viik.robot import (
     pose_errors,
     quaternion_to_matrix,
 )
-from viik.robot.torch_kinematics import TorchKinematics as PandaKinematics
+from viik.robot.torch_kinematics import TorchKinematics
 
 # Franka's published modified (Craig) DH parameters: a_{i-1}, d_i, alpha_{i-1}.
 DH = [(0, 0.333, 0), (0, 0, -np.pi / 2), (0, 0.316, np.pi / 2), (0.0825, 0, np.pi / 2),
@@ -43,7 +43,7 @@ def reference_tcp(q):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fk_matches_published_dh(dtype):
     q = PANDA.sample_configurations(200, 0)
-    T = PandaKinematics(dtype).tcp_transform(q).numpy()
+    T = TorchKinematics(PANDA, dtype).tcp_transform(q).numpy()
     ref = np.stack([reference_tcp(qi) for qi in q])
     # pytorch-kinematics parses URDF origins in float32, so float64 FK is exact to ~1e-7.
     tol = 1e-5 if dtype == torch.float32 else 1e-6
@@ -51,12 +51,12 @@ def test_fk_matches_published_dh(dtype):
 
 
 def test_zero_configuration_tcp():
-    T = PandaKinematics(torch.float64).tcp_transform(np.zeros(7)).numpy()[0]
+    T = TorchKinematics(PANDA, torch.float64).tcp_transform(np.zeros(7)).numpy()[0]
     np.testing.assert_allclose(T[:3, 3], [0.088, 0, 0.333 + 0.316 + 0.384 - FLANGE_D - TCP_OFFSET], atol=1e-12)
 
 
 def test_jacobian_matches_finite_differences():
-    kin = PandaKinematics(torch.float64)
+    kin = TorchKinematics(PANDA, torch.float64)
     q = PANDA.sample_configurations(5, 1)
     J = kin.jacobian(q).numpy()
     h = 1e-6
@@ -76,7 +76,7 @@ def test_jacobian_matches_finite_differences():
 
 
 def test_link_transforms_shape_and_tcp_consistency():
-    kin = PandaKinematics(torch.float64)
+    kin = TorchKinematics(PANDA, torch.float64)
     q = PANDA.sample_configurations(4, 2)
     links = kin.link_transforms(q)
     assert links.shape == (4, 11, 4, 4)
@@ -92,7 +92,7 @@ def test_quaternion_round_trip_and_pose():
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 0] < 0] *= -1
     np.testing.assert_allclose(matrix_to_quaternion(quaternion_to_matrix(q)), q, atol=1e-10)
-    T = PandaKinematics(torch.float64).tcp_transform(np.zeros(7)).numpy()[0]
+    T = TorchKinematics(PANDA, torch.float64).tcp_transform(np.zeros(7)).numpy()[0]
     pose = Pose.from_matrix(T)
     np.testing.assert_allclose(pose.matrix(), T, atol=1e-12)
     dp, da = pose_errors(T[None], pose.matrix()[None])

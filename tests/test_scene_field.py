@@ -10,6 +10,7 @@ import torch
 
 from tests.conftest import tiny_field
 from viik.collision.sdf import scene_distance
+from viik.robot import PANDA
 from viik.scenes import Scene, generate_workcell
 from viik.training.field_data import FIELD_BOX, FieldDataSpec, generate_field_data, load_field_data, sample_query_points
 from viik.vision.render import DEFAULT_RIG, render_views
@@ -27,7 +28,7 @@ def test_projection_lands_on_the_rendered_object():
     """A red ball rendered by MuJoCo is where the field's camera model projects its centre."""
     centre = [0.5, 0.3, 0.4]
     scene = Scene(obstacles=[{"type": "sphere", "radius": 0.05, "position": centre, "color": [1, 0, 0]}])
-    views = render_views(scene, FOLDED)
+    views = render_views(scene, FOLDED, robot=PANDA)
     K, T = _rig_tensors()
     uv, inside, depth, ray = SceneField()._project(K, T, torch.tensor([[centre]], dtype=torch.float32), (128, 128))
     for k, name in enumerate(DEFAULT_RIG.names):

@@ -9,7 +9,7 @@ from viik.collision.sdf import obstacle_distance, scene_distance
 from viik.robot import LINK_NAMES, PANDA, URDF_PATH
 from viik.robot.chain import UrdfChain
 from viik.robot.spheres import fit_sphere_model, load_sphere_model
-from viik.robot.torch_kinematics import panda
+from viik.robot.torch_kinematics import kinematics
 from viik.scenes import Scene, load_scene
 from viik.training.field_data import FIELD_BOX
 from viik.vision.env_score import environment_scores, interpolate_grid
@@ -61,7 +61,7 @@ def test_scene_distance_is_the_union():
 def test_numpy_chain_matches_pytorch_kinematics():
     q = PANDA.sample_configurations(300, 5)
     ours = UrdfChain.from_file(URDF_PATH).link_transforms(q, LINK_NAMES)
-    ref = panda(torch.float64).link_transforms(q).numpy()
+    ref = kinematics(PANDA, torch.float64).link_transforms(q).numpy()
     np.testing.assert_allclose(ours, ref, atol=1e-6)
     with pytest.raises(KeyError, match="nowhere"):
         UrdfChain.from_file(URDF_PATH).link_transforms(q[:1], ["nowhere"])

@@ -63,7 +63,8 @@ def codes(shipped):
     scenes["blank"] = Scene(obstacles=[o for o in scenes["env-1"].obstacles if o.name == "table"])
     out = {}
     for name, scene in scenes.items():
-        out[name] = shipped.encode_images(stack_views(render_views(scene, q_robot, shipped.rig, seed=7), shipped.rig))
+        views = render_views(scene, q_robot, shipped.rig, seed=7, robot=PANDA)
+        out[name] = shipped.encode_images(stack_views(views, shipped.rig))
     return out, scenes
 
 
@@ -226,7 +227,7 @@ def test_shipped_env_margin_keeps_shelf_goals_the_card_margin_rejects(shipped):
 
     scene = load_scene("env-2")
     code = shipped.encode_images(stack_views(render_views(scene, np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]),
-                                                          shipped.rig, seed=7), shipped.rig))
+                                                          shipped.rig, seed=7, robot=PANDA), shipped.rig))
     checker = CollisionChecker(scene, robot=PANDA)
     targets = PANDA.tcp_transform(free_configurations(scene, 28, 5, robot=PANDA))
     assert shipped.env_margin >= 0.02
@@ -291,7 +292,7 @@ def test_shipped_model_needs_the_images_own_calibration(shipped):
         wrong = sample_rig(rng, 4)
         wrong = CameraRig(tuple(CameraView(v.name, v.width, v.height, w.resampled(v.width, v.height).intrinsics,
                                            w.extrinsics) for v, w in zip(rig.views, wrong.views)))
-        views = render_views(scene, q[0], rig)
+        views = render_views(scene, q[0], rig, robot=PANDA)
         images = [views[name].transpose(2, 0, 1) for name in rig.names]
         for name, given in (("own", rig), ("other", wrong)):
             c, n = _image_only_collisions(shipped, scene, images, given, targets)

@@ -122,11 +122,12 @@ def cmd_rig(args) -> int:
 def cmd_scenes_show(args) -> int:
     from PIL import Image
 
+    from viik.robot import PANDA
     from viik.vision.render import contact_sheet, render_views
 
     scene = _scene_arg(args.scene)
     rig = _rig_arg(args.rig)
-    views = render_views(scene, _parse_config(args.config, scene), rig, seed=args.seed)
+    views = render_views(scene, _parse_config(args.config, scene), rig, seed=args.seed, robot=PANDA)
     height = max(v.shape[0] for v in views.values())
     sheet = contact_sheet({k: np.pad(v, ((0, height - v.shape[0]), (0, 0), (0, 0))) for k, v in views.items()})
     if args.scale != 1:
@@ -140,6 +141,7 @@ def cmd_scenes_show(args) -> int:
 def cmd_scenes_render(args) -> int:
     from PIL import Image
 
+    from viik.robot import PANDA
     from viik.vision.render import render_views
 
     out = Path(args.out)
@@ -147,7 +149,7 @@ def cmd_scenes_render(args) -> int:
     scene = _scene_arg(args.scene)
     rig = _rig_arg(args.rig)
     q = _parse_config(args.config, scene)
-    views = render_views(scene, q, rig, seed=args.seed)
+    views = render_views(scene, q, rig, seed=args.seed, robot=PANDA)
     files = {}
     for name, image in views.items():
         Image.fromarray(image).save(out / f"{name}.png")

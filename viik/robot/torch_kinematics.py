@@ -5,7 +5,8 @@ Training and export use these; inference uses the numpy chain of :mod:`viik.robo
 
 Example:
     >>> import torch
-    >>> kin = TorchKinematics(dtype=torch.float64)
+    >>> from viik.robot import PANDA
+    >>> kin = TorchKinematics(PANDA, dtype=torch.float64)
     >>> kin.tcp_transform(torch.zeros(2, 7, dtype=torch.float64)).shape
     torch.Size([2, 4, 4])
 """
@@ -17,17 +18,15 @@ import functools
 import pytorch_kinematics as pk
 import torch
 
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 
-__all__ = ["TorchKinematics", "panda", "kinematics"]
+__all__ = ["TorchKinematics", "kinematics"]
 
 
 class TorchKinematics:
     """A robot's TCP transform, link transforms and geometric Jacobian, batched in torch."""
 
-    def __init__(self, robot: Robot = PANDA, dtype: torch.dtype = torch.float32, device: str = "cpu") -> None:
-        if isinstance(robot, torch.dtype):   # the old signature PandaKinematics(dtype)
-            robot, dtype = PANDA, robot
+    def __init__(self, robot: Robot, dtype: torch.dtype = torch.float32, device: str = "cpu") -> None:
         self.robot = robot
         self.dtype = dtype
         self.device = device
@@ -59,11 +58,6 @@ class TorchKinematics:
 
 
 @functools.lru_cache(maxsize=8)
-def kinematics(robot: Robot = PANDA, dtype: torch.dtype = torch.float32) -> TorchKinematics:
+def kinematics(robot: Robot, dtype: torch.dtype = torch.float32) -> TorchKinematics:
     """A shared :class:`TorchKinematics` per robot and dtype (building the chain parses the URDF)."""
     return TorchKinematics(robot, dtype)
-
-
-def panda(dtype: torch.dtype = torch.float32) -> TorchKinematics:
-    """The Panda's shared :class:`TorchKinematics` for a dtype."""
-    return kinematics(PANDA, dtype)

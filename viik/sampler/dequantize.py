@@ -32,7 +32,7 @@ FLOW_DIM = flow_dim(PANDA.dof)
 
 def build_targets(q: torch.Tensor, self_flag: torch.Tensor, env_flag: torch.Tensor, flag_noise: float = 0.01,
                   pad_noise: float = 2.0, generator: torch.Generator | None = None,
-                  robot: Robot = PANDA) -> torch.Tensor:
+                  *, robot: Robot) -> torch.Tensor:
     """(B, dof + 3) flow targets from joint angles (B, dof) radians and boolean flags (B,)."""
     flags = torch.stack([self_flag, env_flag], dim=-1).to(q.dtype) * 2 - 1
     flags = flags + flag_noise * torch.randn(flags.shape, generator=generator, dtype=q.dtype)

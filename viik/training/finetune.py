@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viik.robot import PANDA
 from viik.sampler.dequantize import build_targets
 from viik.sampler.model import ModelConfig, VisionFlow
 from viik.training.field_data import FIELD_BOX, load_field_data
@@ -125,7 +126,7 @@ def _validate(model: VisionFlow, data, grids: np.ndarray, sets: np.ndarray, gen:
         rows = np.flatnonzero(data.label_scene == scene)[:512]
         q, pose = torch.from_numpy(data.q[rows]), torch.from_numpy(data.pose[rows])
         x = build_targets(q, torch.from_numpy(data.self_flag[rows]), torch.from_numpy(data.env_flag[rows]),
-                          model.config.flag_noise, model.config.pad_noise, gen)
+                          model.config.flag_noise, model.config.pad_noise, gen, robot=PANDA)
         eps = torch.randn((len(rows), model.config.latent_dim), generator=gen)
         h = model.image_feature(torch.from_numpy(grids[i:i + 1].astype(np.float32)))
         own.append(-model.log_prob(x, h, pose, eps).mean().item() / x.shape[1])
@@ -157,7 +158,7 @@ class ConditionTask:
         rows = rng.choice(self.rows_of[scene], self.cfg.batch, p=self.p_of[scene])
         q, pose = torch.from_numpy(data.q[rows]), torch.from_numpy(data.pose[rows])
         x = build_targets(q, torch.from_numpy(data.self_flag[rows]), torch.from_numpy(data.env_flag[rows]),
-                          self.config.flag_noise, self.config.pad_noise, gen)
+                          self.config.flag_noise, self.config.pad_noise, gen, robot=PANDA)
         eps = torch.randn((len(rows), self.config.latent_dim), generator=gen)
         grid = torch.from_numpy(self.grids[i:i + 1].astype(np.float32))
         return grid, shard.take(x), shard.take(pose), shard.take(eps)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from viik.robot import PANDA, pose_errors
-from viik.robot.torch_kinematics import panda
+from viik.robot.torch_kinematics import kinematics
 from viik.sampler.dequantize import build_targets, split_samples
 from viik.sampler.model import ModelConfig, VisionFlow, count_parameters
 from viik.training.dataset import TrainingData, load_dataset
@@ -72,7 +72,7 @@ class FlowTask:
         k = int(rng.integers(len(data.images[s])))
         q = torch.from_numpy(data.q[s][rows])
         x = build_targets(q, torch.from_numpy(data.self_flag[s][rows]), torch.from_numpy(data.env_flag[s][rows]),
-                          self.config.flag_noise, self.config.pad_noise, gen)
+                          self.config.flag_noise, self.config.pad_noise, gen, robot=PANDA)
         eps = torch.randn((len(q), self.config.latent_dim), generator=gen)
         pose = torch.from_numpy(data.pose[s][rows])
         return torch.from_numpy(data.images[s][k:k + 1]), shard.take(x), shard.take(pose), shard.take(eps)
@@ -97,7 +97,7 @@ class FlowTask:
 def _validate(model: VisionFlow, task: FlowTask, gen: torch.Generator) -> dict:
     """Held-out NLL and the raw TCP error of one sample per held-out pose (all scenes)."""
     model.eval()
-    kin = panda(torch.float32)
+    kin = kinematics(PANDA, torch.float32)
     data = task.data
     nll, pos_err, ang_err = [], [], []
     with torch.no_grad():
@@ -109,7 +109,7 @@ def _validate(model: VisionFlow, task: FlowTask, gen: torch.Generator) -> dict:
             h = model.image_feature(images)
             x = build_targets(q, torch.from_numpy(data.self_flag[s][rows]),
                               torch.from_numpy(data.env_flag[s][rows]),
-                              model.config.flag_noise, model.config.pad_noise, gen)
+                              model.config.flag_noise, model.config.pad_noise, gen, robot=PANDA)
             eps = torch.randn((len(rows), model.config.latent_dim), generator=gen)
             nll.append(-model.log_prob(x, h, pose, eps).mean().item() / x.shape[1])
             z = torch.randn((len(rows), x.shape[1]), generator=gen)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from viik.robot import PANDA, Robot
+from viik.robot import Robot
 from viik.robot.geometry import matrix_to_quaternion, quaternion_to_matrix
 from viik.scenes import Box, Capsule, Cylinder, Mesh, Scene, Sphere
 from viik.vision.rig import DEFAULT_RIG, CameraRig, CameraView
@@ -238,9 +238,9 @@ class SceneRenderer:
 
 
 def render_views(scene: Scene, q: np.ndarray, rig: CameraRig = DEFAULT_RIG, seed: int = 0,
-                 augmentation: Augmentation = Augmentation()) -> dict[str, np.ndarray]:
-    """One-shot helper: the rig's views of ``scene`` with the robot at ``q``."""
-    renderer = SceneRenderer(scene, rig, robot=PANDA)
+                 augmentation: Augmentation = Augmentation(), *, robot: Robot) -> dict[str, np.ndarray]:
+    """One-shot helper: the rig's views of ``scene`` with ``robot`` at ``q``."""
+    renderer = SceneRenderer(scene, rig, robot=robot)
     try:
         return renderer.render(q, augmentation, seed)
     finally:
