@@ -182,6 +182,7 @@ class SceneRenderer:
 
     Example:
         >>> from viik.scenes import load_scene
+        >>> from viik.robot import PANDA
         >>> renderer = SceneRenderer(load_scene("env-3"), robot=PANDA)
         >>> renderer.render(np.zeros(7))["front"].shape
         (128, 128, 3)
