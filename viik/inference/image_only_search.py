@@ -46,8 +46,7 @@ class FlowRounds:
             todo = run.todo()
             if not todo:
                 break
-            if run.expired():
-                run.stopped_early = True
+            if run.stop_if_expired():
                 break
             todo = self.start_round(todo)
             if not todo:
@@ -81,8 +80,7 @@ class FlowRounds:
             flow_free: list[int] = []
             used = checked = 0
             while len(flow_free) < shortfall and used < len(order):
-                if run.expired():   # also before a target's first chunk: no target starts late
-                    run.stopped_early = True
+                if run.stop_if_expired():   # also before a target's first chunk: no target starts late
                     break
                 size = s.chunk_size(FLOW, shortfall - len(flow_free), self.policy)
                 used, n_checked = self.check_flow_chunk(s, sub, order, used, size, flow_free)

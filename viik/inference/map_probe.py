@@ -15,7 +15,7 @@ import numpy as np
 
 from viik.inference.cell_posterior import CellPosterior
 from viik.inference.solutions import _select
-from viik.inference.target_state import CLOSED_FORM, TargetState
+from viik.inference.target_state import CLOSED_FORM
 from viik.inference.uniform_draws import UniformBatch
 
 if TYPE_CHECKING:
@@ -74,7 +74,7 @@ def probe_targets(search: MapModeSearch, probe: list[int]) -> list[int]:
         batch = engine._wait(search.uniform(s, size, s.plain, want=need), run.timings)
         if batch.drawn == 0:
             continue    # the deadline came before its probe started: not probed (nor unreachable)
-        _probed(search, s, batch, i in direct, empty, i)
+        _probed(search, i, batch, i in direct, empty)
     if jobs:
         t0 = time.perf_counter()
         pending = engine.checks.submit_uniform_many([job for _, job in jobs], run.scene, engine.robot, margin,
@@ -82,13 +82,13 @@ def probe_targets(search: MapModeSearch, probe: list[int]) -> list[int]:
         run.timings["verify"] += time.perf_counter() - t0
         for (i, _), batch in zip(jobs, engine._wait(pending, run.timings)):
             if batch is not None:       # None: the deadline came before its probe (not probed)
-                _probed(search, states[i], batch, i in direct, empty, i)
+                _probed(search, i, batch, i in direct, empty)
     return empty
 
 
-def _probed(search: MapModeSearch, s: TargetState, batch: UniformBatch, direct: bool, empty: list[int],
-            i: int) -> None:
-    """What target ``i``'s probe (``batch``) found, taken into its state ``s``."""
+def _probed(search: MapModeSearch, i: int, batch: UniformBatch, direct: bool, empty: list[int]) -> None:
+    """What target ``i``'s probe (``batch``) found, taken into its state."""
+    s = search.run.states[i]
     P, n = search.policy, search.run.options.n
     if direct:
         s.plain = None   # later rounds take the sweep's cells

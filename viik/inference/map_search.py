@@ -199,8 +199,7 @@ class MapModeSearch(FlowRounds):
             left = ([FLOW] if used < len(order) else []) + ([CLOSED_FORM] if budget > 0 else [])
             if not left:
                 break
-            if run.expired():   # also before a target's first chunk: no target starts late
-                run.stopped_early = True
+            if run.stop_if_expired():   # also before a target's first chunk: no target starts late
                 break
             # The next chunk's pool: each once, then the one more often free so far (per cost).
             rates = s.rates(self.cost)

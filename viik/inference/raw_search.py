@@ -21,8 +21,7 @@ def raw_search(run: SearchRun) -> None:
     todo = run.todo()
     if not todo:
         return
-    if run.expired():
-        run.stopped_early = True
+    if run.stop_if_expired():
         return
     n = run.options.n
     part, owner, pendings = run.flow_rows(todo, [n - run.states[i].have for i in todo], check=True)

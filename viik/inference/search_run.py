@@ -59,6 +59,14 @@ class SearchRun:
         return (o.deadline is not None and time.monotonic() >= o.deadline) or \
             (o.cancel is not None and o.cancel.is_set())
 
+    def stop_if_expired(self) -> bool:
+        """At a batch boundary: whether the search stops here for the deadline or a cancel
+        (then marked ``stopped_early``: the targets left short get ``status = "deadline"``)."""
+        if not self.expired():
+            return False
+        self.stopped_early = True
+        return True
+
     def inside_margin(self, q: np.ndarray) -> np.ndarray:
         """Per configuration, whether every joint is ``joint_limit_margin`` inside its limits."""
         if self.margin <= 0:
@@ -86,8 +94,7 @@ class SearchRun:
         refine_rows = np.array([self.options.refine and self.states[i].reach is not False for i in todo])[owner]
         parts, pendings = [], []
         for c0 in range(0, len(owner), chunk):
-            if c0 and self.expired():
-                self.stopped_early = True
+            if c0 and self.stop_if_expired():
                 break
             rows = slice(c0, c0 + chunk)
             pending: dict = {}
